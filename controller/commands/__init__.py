@@ -1,0 +1,1 @@
+"""One module per `cablebot` sub-command; each has ``register(subparsers, common)``."""

@@ -1,0 +1,84 @@
+"""The run folder's record schema: the single source of truth shared by the recorder and the report.
+
+A run folder ``logs/<run id>/`` holds:
+
+- ``run.json``: one object with the keys of :data:`RUN_JSON_KEYS` (configuration, budgets, robot
+  description, versions, machine, real-time settings granted, summary).
+- ``cycles.csv``: one row per executed control cycle, columns :data:`CYCLE_COLUMNS` (header row first).
+  Times are microseconds of ``time.perf_counter_ns`` differences; poses are metres in frame {A};
+  tensions newtons; lengths metres (unstretched, paid-out). Missing values are empty cells (NaN).
+- ``events.jsonl``: one JSON object per line with the keys of :data:`EVENT_KEYS`; ``kind`` is one of
+  :data:`EVENT_KINDS`.
+- ``can.log``: the CAN frames the controller sent and received, in candump ``-l`` format
+  (``(1700000000.123456) vcan0 181#3706000000000000``), written by python-can's ``can.Logger``.
+"""
+
+from __future__ import annotations
+
+#: Stages of one cycle, in order (read -> estimate -> plan -> allocate -> IPK -> write).
+STAGES = ("read", "estimate", "plan", "allocate", "ipk", "write")
+
+
+def _per_cable(prefix: str, n: int) -> list[str]:
+    return [f"{prefix}{i}" for i in range(1, n + 1)]
+
+
+def cycle_columns(n_cables: int = 4) -> list[str]:
+    """Column names of ``cycles.csv`` for a robot with ``n_cables`` cables."""
+    cols = [
+        "cycle",            # index of the executed cycle, from 0
+        "period_index",     # index on the phase grid (cycle + skipped periods so far)
+        "t_s",              # deadline of this cycle, s since the start of the cyclic phase
+        "lateness_us",      # wake-up minus absolute deadline (cyclictest's latency)
+        "skipped",          # periods skipped before this cycle because of an overrun
+    ]
+    cols += [f"t_{s}_us" for s in STAGES]
+    cols += ["t_cycle_us"]  # compute time read -> end of write
+    cols += [
+        "ipk_iterations_max",   # largest per-cable Newton iteration count this cycle
+        "ipk_iterations_sum",   # sum over cables
+        "ipk_residual",         # equilibrium residual of the IPK solution, N
+        "ipk_status",           # 0 converged, else failed / capped (the previous lengths were held)
+        "fpk_iterations",
+        "fpk_residual",
+        "qp_iterations",
+        "qp_status",            # piqp status (1 solved, -1 max iterations, ...)
+        "qp_residual",          # |A T - b| of the accepted tensions, N
+        "qp_fallback",          # 1 when the exact one-redundancy solution replaced the QP
+        "nis",                  # normalised innovation squared of the Kalman update
+        "frames_tx", "frames_rx", "bus_bits",  # frames and bits (worst-case stuffing) of this cycle
+    ]
+    cols += ["desired_x", "desired_y", "desired_z"]
+    cols += ["est_x", "est_y", "est_z"]
+    cols += ["true_x", "true_y", "true_z"]  # plant truth when known (embedded rig), else empty
+    cols += _per_cable("tension_cmd_", n_cables)   # allocated (largest along the cable), N
+    cols += _per_cable("tension_meas_", n_cables)  # load-cell reading at the tower, N
+    cols += _per_cable("length_cmd_", n_cables)    # commanded unstretched length, m
+    cols += _per_cable("length_meas_", n_cables)   # length from the encoder, m
+    cols += _per_cable("tpdo_age_", n_cables)      # cycles since the drive's last TPDO
+    cols += _per_cable("state_", n_cables)         # CiA 402 state code of each drive (protocol.cia402)
+    return cols
+
+
+CYCLE_COLUMNS = cycle_columns(4)
+
+EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
+
+EVENT_KINDS = (
+    "start",        # the cyclic phase began
+    "config",       # configuration-phase step (NMT, SDO)
+    "state",        # a drive's CiA 402 state changed (detail: from, to)
+    "emcy",         # an EMCY frame (detail: code, register)
+    "fault",        # a fault that stops the run (detail: reason)
+    "heartbeat",    # heartbeat lost or regained
+    "overrun",      # a cycle overran (detail: skipped periods)
+    "fallback",     # the QP was replaced by the exact solution (detail: status)
+    "quick_stop",   # all drives quick-stopped (detail: reason)
+    "stop",         # the run ended (detail: reason: finished, interrupted, fault, error)
+)
+
+RUN_JSON_KEYS = (
+    "run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory", "method",
+    "interface", "channel", "bitrate_bit_s", "budgets_us", "iteration_caps", "robot", "versions",
+    "machine", "realtime", "summary",
+)

@@ -1,0 +1,351 @@
+"""The robot description: geometry, cable, drums, drives, bus, limits (TOML), loaded and validated.
+
+Both the controller and the emulator read the same description. Keys are dotted paths into the TOML
+(``cable.diameter_m``, ``winch.2.anchor_m`` with cables numbered from 1 in the thesis' order).
+Every value is in SI units; the frame is {A}: origin at the centre of the pond surface, z up.
+
+A description is refused, with an :class:`InputError` that names the key, when it has unknown keys,
+missing keys, values of the wrong type, non-finite values where a finite one is needed, or
+non-physical values (mass <= 0, fewer than 4 winches, coincident anchors, Tmin > Tmax, ...).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable
+
+from .errors import InputError
+
+DEFAULT_ROBOT = "thesis.toml"
+
+# The schema: section -> key -> (kind, constraint). kinds: "float", "int", "vec3", "str", "range2".
+# Constraints: "pos" (> 0, finite), "nonneg" (>= 0, finite), "pos_or_inf" (> 0, inf allowed),
+# "finite", "nonneg_or_inf", None.
+_SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
+    "": {"name": ("str", None), "gravity_m_s2": ("float", "pos")},
+    "effector": {
+        "mass_kg": ("float", "pos"),
+        "external_force_N": ("vec3", "finite"),
+        "start_pose_m": ("vec3", "finite"),
+    },
+    "cable": {
+        "diameter_m": ("float", "pos"),
+        "density_kg_m3": ("float", "pos"),
+        "axial_stiffness_N": ("float", "pos_or_inf"),
+    },
+    "tension": {"min_N": ("float", "nonneg"), "max_N": ("float", "pos_or_inf")},
+    "workspace": {
+        "x_m": ("range2", "finite"),
+        "y_m": ("range2", "finite"),
+        "z_m": ("range2", "finite"),
+        "ground_z_m": ("float", "finite"),
+    },
+    "drum": {"radius_m": ("float", "pos"), "encoder_counts_per_rev": ("int", "pos")},
+    "drive": {
+        "max_speed_m_s": ("float", "pos"),
+        "max_accel_m_s2": ("float", "pos"),
+        "servo_time_constant_s": ("float", "nonneg"),
+        "following_error_window_m": ("float", "pos"),
+        "following_error_timeout_ms": ("int", "nonneg"),
+        "heartbeat_ms": ("int", "pos"),
+        "quick_stop_option": ("int", None),
+        "quick_stop_decel_m_s2": ("float", "pos"),
+        "fault_reaction_cycles": ("int", "nonneg"),
+    },
+    "load_cell": {"noise_N": ("float", "nonneg"), "resolution_N": ("float", "pos")},
+    "bus": {
+        "bitrate_bit_s": ("int", "pos"),
+        "max_load": ("float", "pos"),
+        "master_node_id": ("int", "pos"),
+        "master_heartbeat_ms": ("int", "pos"),
+        "master_heartbeat_timeout_ms": ("int", "pos"),
+        "drive_heartbeat_timeout_ms": ("int", "pos"),
+    },
+}
+_WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
+_OPTIONAL = {("", "name"), ("effector", "external_force_N")}
+
+
+@dataclass(frozen=True)
+class Winch:
+    """One winch: its CANopen node id and its cable's drawing point (tower top) in {A}, m."""
+
+    node_id: int
+    anchor_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class RobotDescription:
+    """A validated robot description. ``raw`` keeps the whole (overridden) TOML as a dict."""
+
+    raw: dict[str, Any]
+    source: str
+
+    # Convenience accessors for the values every side needs; everything else is in ``raw``.
+    @property
+    def name(self) -> str:
+        return self.raw.get("name", "")
+
+    @property
+    def gravity(self) -> float:
+        """Gravitational acceleration, m/s^2 (positive; gravity points along -z)."""
+        return float(self.raw["gravity_m_s2"])
+
+    @property
+    def mass(self) -> float:
+        """End-effector mass, kg."""
+        return float(self.raw["effector"]["mass_kg"])
+
+    @property
+    def external_force(self) -> tuple[float, float, float]:
+        """External force on the end-effector besides gravity, N, frame {A}."""
+        return tuple(float(v) for v in self.raw["effector"].get("external_force_N", (0.0, 0.0, 0.0)))  # type: ignore[return-value]
+
+    @property
+    def start_pose(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in self.raw["effector"]["start_pose_m"])  # type: ignore[return-value]
+
+    @property
+    def cable_diameter(self) -> float:
+        return float(self.raw["cable"]["diameter_m"])
+
+    @property
+    def cable_density(self) -> float:
+        return float(self.raw["cable"]["density_kg_m3"])
+
+    @property
+    def linear_density(self) -> float:
+        """Cable mass per metre, kg/m: rho * pi/4 * d^2."""
+        return self.cable_density * math.pi / 4.0 * self.cable_diameter**2
+
+    @property
+    def cable_weight(self) -> float:
+        """Cable weight per metre w = rho_L g, N/m."""
+        return self.linear_density * self.gravity
+
+    @property
+    def axial_stiffness(self) -> float:
+        """EA of the cable, N; ``math.inf`` for an inextensible cable."""
+        return float(self.raw["cable"]["axial_stiffness_N"])
+
+    @property
+    def tension_min(self) -> float:
+        return float(self.raw["tension"]["min_N"])
+
+    @property
+    def tension_max(self) -> float:
+        return float(self.raw["tension"]["max_N"])
+
+    @property
+    def winches(self) -> tuple[Winch, ...]:
+        return tuple(Winch(int(w["node_id"]), tuple(float(v) for v in w["anchor_m"])) for w in self.raw["winch"])  # type: ignore[misc]
+
+    @property
+    def anchors(self) -> list[tuple[float, float, float]]:
+        return [w.anchor_m for w in self.winches]
+
+    @property
+    def node_ids(self) -> list[int]:
+        return [w.node_id for w in self.winches]
+
+    @property
+    def n_cables(self) -> int:
+        return len(self.raw["winch"])
+
+    def section(self, name: str) -> dict[str, Any]:
+        """One TOML table (``drum``, ``drive``, ``bus``, ...), as a dict."""
+        return self.raw[name]
+
+    def with_overrides(self, overrides: Iterable[str]) -> "RobotDescription":
+        """A new validated description with ``KEY=VALUE`` overrides applied."""
+        raw = copy.deepcopy(self.raw)
+        for item in overrides:
+            apply_override(raw, item)
+        validate(raw)
+        return RobotDescription(raw, self.source)
+
+
+def _parse_value(text: str) -> Any:
+    """Parse a --set value as a TOML value (numbers, inf, arrays, booleans, quoted strings)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare string
+
+
+def apply_override(raw: dict[str, Any], item: str) -> None:
+    """Apply one ``KEY=VALUE`` to a raw description in place. Unknown keys are refused."""
+    if "=" not in item:
+        raise InputError(f"--set {item!r}: expected KEY=VALUE")
+    key, text = item.split("=", 1)
+    key = key.strip()
+    parts = key.split(".")
+    value = _parse_value(text.strip())
+    if parts[0] == "winch":
+        if len(parts) != 3 or not parts[1].isdigit():
+            raise InputError(f"--set {key}: winch keys are winch.N.KEY with N the cable number from 1")
+        n = int(parts[1])
+        winches = raw.get("winch", [])
+        if not 1 <= n <= len(winches):
+            raise InputError(f"--set {key}: there is no winch {n} (cables are numbered 1..{len(winches)})")
+        if parts[2] not in _WINCH_SCHEMA:
+            raise InputError(f"--set {key}: unknown key {parts[2]!r} of a winch")
+        winches[n - 1][parts[2]] = value
+        return
+    if len(parts) == 1:
+        section, name = "", parts[0]
+    elif len(parts) == 2:
+        section, name = parts
+    else:
+        raise InputError(f"--set {key}: unknown key")
+    if section not in _SCHEMA or name not in _SCHEMA[section]:
+        raise InputError(f"--set {key}: unknown key")
+    if section:
+        raw.setdefault(section, {})[name] = value
+    else:
+        raw[name] = value
+
+
+def _check_value(key: str, value: Any, kind: str, constraint: str | None) -> None:
+    def number(v: Any, what: str) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise InputError(f"{what}: expected a number, got {v!r}")
+        return float(v)
+
+    def check_constraint(x: float, what: str) -> None:
+        if math.isnan(x):
+            raise InputError(f"{what}: is NaN")
+        inf_ok = constraint in ("pos_or_inf", "nonneg_or_inf")
+        if math.isinf(x) and not (inf_ok and x > 0):
+            raise InputError(f"{what}: must be finite, got {x}")
+        if constraint in ("pos", "pos_or_inf") and not x > 0:
+            raise InputError(f"{what}: must be > 0, got {x}")
+        if constraint in ("nonneg", "nonneg_or_inf") and not x >= 0:
+            raise InputError(f"{what}: must be >= 0, got {x}")
+
+    if kind == "str":
+        if not isinstance(value, str):
+            raise InputError(f"{key}: expected a string, got {value!r}")
+    elif kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{key}: expected an integer, got {value!r}")
+        check_constraint(float(value), key)
+    elif kind == "float":
+        check_constraint(number(value, key), key)
+    elif kind in ("vec3", "range2"):
+        n = 3 if kind == "vec3" else 2
+        if not isinstance(value, list) or len(value) != n:
+            raise InputError(f"{key}: expected a list of {n} numbers, got {value!r}")
+        xs = [number(v, key) for v in value]
+        for x in xs:
+            check_constraint(x, key)
+        if kind == "range2" and not xs[0] < xs[1]:
+            raise InputError(f"{key}: expected [min, max] with min < max, got {value!r}")
+
+
+def validate(raw: dict[str, Any]) -> None:
+    """Check a raw description against the schema and physics; raise InputError naming the key."""
+    for top, value in raw.items():
+        if top == "winch":
+            continue
+        if top in _SCHEMA and top != "":
+            if not isinstance(value, dict):
+                raise InputError(f"{top}: expected a table")
+            for name in value:
+                if name not in _SCHEMA[top]:
+                    raise InputError(f"{top}.{name}: unknown key")
+        elif top not in _SCHEMA[""]:
+            raise InputError(f"{top}: unknown key")
+    for section, keys in _SCHEMA.items():
+        table = raw if section == "" else raw.get(section)
+        if table is None:
+            raise InputError(f"{section}: missing table")
+        for name, (kind, constraint) in keys.items():
+            key = f"{section}.{name}" if section else name
+            if name not in table:
+                if (section, name) in _OPTIONAL:
+                    continue
+                raise InputError(f"{key}: missing")
+            _check_value(key, table[name], kind, constraint)
+
+    winches = raw.get("winch")
+    if not isinstance(winches, list) or not all(isinstance(w, dict) for w in winches):
+        raise InputError("winch: expected [[winch]] tables")
+    if len(winches) < 4:
+        raise InputError(f"winch: at least 4 winches are needed, got {len(winches)}")
+    for i, w in enumerate(winches, start=1):
+        for name in w:
+            if name not in _WINCH_SCHEMA:
+                raise InputError(f"winch.{i}.{name}: unknown key")
+        for name, (kind, constraint) in _WINCH_SCHEMA.items():
+            if name not in w:
+                raise InputError(f"winch.{i}.{name}: missing")
+            _check_value(f"winch.{i}.{name}", w[name], kind, constraint)
+        if not 1 <= w["node_id"] <= 127:
+            raise InputError(f"winch.{i}.node_id: must be a CANopen node id 1..127, got {w['node_id']}")
+    ids = [w["node_id"] for w in winches]
+    for i, nid in enumerate(ids, start=1):
+        if ids.index(nid) != i - 1:
+            raise InputError(f"winch.{i}.node_id: node id {nid} is used twice")
+    anchors = [tuple(float(v) for v in w["anchor_m"]) for w in winches]
+    for i in range(len(anchors)):
+        for j in range(i):
+            if math.dist(anchors[i], anchors[j]) < 1e-6:
+                raise InputError(f"winch.{i + 1}.anchor_m: coincides with winch.{j + 1}.anchor_m")
+    if raw["bus"]["master_node_id"] in ids or not 1 <= raw["bus"]["master_node_id"] <= 127:
+        raise InputError("bus.master_node_id: must be 1..127 and differ from every drive's node id")
+
+    tmin, tmax = float(raw["tension"]["min_N"]), float(raw["tension"]["max_N"])
+    if tmin > tmax:
+        raise InputError(f"tension.min_N: {tmin} is greater than tension.max_N {tmax}")
+    if raw["drum"]["encoder_counts_per_rev"] > 2**24:
+        raise InputError("drum.encoder_counts_per_rev: more than 2^24 counts per revolution overflow the 32-bit position")
+    zmax = min(a[2] for a in anchors)
+    ws = raw["workspace"]
+    if ws["z_m"][1] >= zmax:
+        raise InputError(f"workspace.z_m: the top {ws['z_m'][1]} must lie below the lowest anchor ({zmax} m)")
+    if ws["ground_z_m"] >= ws["z_m"][0]:
+        raise InputError("workspace.ground_z_m: the ground must lie below the workspace")
+    sp = raw["effector"]["start_pose_m"]
+    for axis, v in zip("xyz", sp):
+        lo, hi = ws[f"{axis}_m"]
+        if not lo <= v <= hi:
+            raise InputError(f"effector.start_pose_m: {axis} = {v} lies outside workspace.{axis}_m [{lo}, {hi}]")
+    if raw["bus"]["master_heartbeat_timeout_ms"] <= raw["bus"]["master_heartbeat_ms"]:
+        raise InputError("bus.master_heartbeat_timeout_ms: must exceed bus.master_heartbeat_ms")
+    if raw["bus"]["drive_heartbeat_timeout_ms"] <= raw["drive"]["heartbeat_ms"]:
+        raise InputError("bus.drive_heartbeat_timeout_ms: must exceed drive.heartbeat_ms")
+    if raw["drive"]["quick_stop_option"] not in (-1, 0, 1, 2, 3, 4, 5, 6, 7, 8):
+        raise InputError("drive.quick_stop_option: 0x605A must be one of -1, 0..8")
+
+
+def load_robot(path: str | Path | None = None, overrides: Iterable[str] = ()) -> RobotDescription:
+    """Load and validate a robot description; ``path=None`` gives the packaged thesis robot.
+
+    Raises :class:`InputError` (one line, naming the file or key) on anything invalid.
+    """
+    if path is None:
+        source = f"(packaged) {DEFAULT_ROBOT}"
+        text = resources.files("protocol.robots").joinpath(DEFAULT_ROBOT).read_text()
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise InputError(f"--robot {path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"--robot {source}: invalid TOML: {exc}") from None
+    try:
+        for item in overrides:
+            apply_override(raw, item)
+        validate(raw)
+    except InputError as exc:
+        raise InputError(f"robot description {source}: {exc}") from None
+    return RobotDescription(raw, source)

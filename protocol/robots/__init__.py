@@ -1,0 +1,1 @@
+"""Packaged robot descriptions (TOML)."""
