@@ -1,0 +1,18 @@
+"""`python -m winch_emulator settle L1 L2 L3 L4 [--json]` or `python -m winch_emulator --interface IF --channel CH`."""
+
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] == "settle":
+        from winch_emulator.settle_cli import main as settle_main
+
+        return settle_main(argv[1:])
+    from winch_emulator.run_cli import main as run_main
+
+    return run_main(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
