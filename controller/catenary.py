@@ -1,0 +1,146 @@
+"""One sagging cable: the elastic (Irvine) and inextensible catenary, written with `math`.
+
+Notation (mechanics.md, "Consistent catenary model"): the span runs from the end-effector
+(sigma = 0) to the tower top (sigma = L, the unstretched length). s > 0 is the horizontal distance
+and h the height of the tower top above the end-effector, m. H > 0 is the horizontal tension
+(constant along the cable), V the vertical component at the end-effector end (positive = pulls the
+end-effector up), N. w is the weight per metre, N/m; ``inv_EA`` = 1/EA, 1/N (0 = inextensible).
+
+    s = H L/EA + (H/w) [asinh((V + w L)/H) - asinh(V/H)]
+    h = (V L + w L^2/2)/EA + (1/w) [sqrt(H^2 + (V + w L)^2) - sqrt(H^2 + V^2)]
+
+Scalar functions of Python floats: numpy's per-call overhead would dominate 4-cable arithmetic.
+Differences of nearly equal terms are rewritten so that w -> 0 stays accurate (straight line).
+"""
+
+from __future__ import annotations
+
+import math
+
+_asinh = math.asinh
+_sqrt = math.sqrt
+
+
+def inv_stiffness(EA: float) -> float:
+    """1/EA, 0 for an inextensible cable (EA = inf)."""
+    return 0.0 if math.isinf(EA) else 1.0 / EA
+
+
+def _asinh_diff(a: float, b: float, ra: float, rb: float) -> float:
+    """asinh(a) - asinh(b) with ra = sqrt(1+a^2), rb = sqrt(1+b^2), without cancellation."""
+    if a * b > 0.0:
+        # asinh a - asinh b = asinh(a rb - b ra) and a rb - b ra = (a^2 - b^2)/(a rb + b ra).
+        return _asinh((a - b) * (a + b) / (a * rb + b * ra))
+    return _asinh(a) - _asinh(b)
+
+
+def span(H: float, V: float, L: float, w: float, inv_EA: float) -> tuple[float, float]:
+    """(s, h) of a cable of unstretched length L with end-effector end forces (H, V), m."""
+    a = (V + w * L) / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    s = H * L * inv_EA + (H / w) * _asinh_diff(a, b, ra, rb)
+    te = H * rb
+    tt = H * ra
+    # (tt - te)/w = L (2V + w L)/(tt + te): no cancellation as w -> 0.
+    h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
+    return s, h
+
+
+def span_jac(H: float, V: float, L: float, w: float, inv_EA: float):
+    """(s, h) and their partial derivatives with respect to (H, V, L).
+
+    Returns s, h, ds_dH, ds_dV, ds_dL, dh_dH, dh_dV, dh_dL.
+    """
+    vt = V + w * L
+    a = vt / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    te = H * rb  # tension at the end-effector
+    tt = H * ra  # tension at the tower
+    ad = _asinh_diff(a, b, ra, rb)
+    s = H * L * inv_EA + (H / w) * ad
+    h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
+    # These differences lose relative accuracy only as w L/H -> 0, where they vanish themselves.
+    ds_dH = L * inv_EA + (ad - (a / ra - b / rb)) / w
+    ds_dV = (1.0 / ra - 1.0 / rb) / w
+    ds_dL = H * inv_EA + 1.0 / ra
+    dh_dH = (H / tt - H / te) / w
+    dh_dV = L * inv_EA + (vt / tt - V / te) / w
+    dh_dL = vt * inv_EA + vt / tt
+    return s, h, ds_dH, ds_dV, ds_dL, dh_dH, dh_dV, dh_dL
+
+
+def inextensible_given_H(H: float, s: float, h: float, w: float) -> tuple[float, float]:
+    """Closed form of the inextensible catenary through (s, h) with horizontal tension H.
+
+    With a = H/w: L = sqrt(h^2 + (2 a sinh(s/(2a)))^2), V = H sinh((2 a atanh(h/L) - s)/(2a)).
+    Returns (V, L): N, m.
+    """
+    a = H / w
+    half = s / (2.0 * a)
+    chord_h = 2.0 * a * math.sinh(half)
+    L = _sqrt(h * h + chord_h * chord_h)
+    V = H * math.sinh(math.atanh(h / L) - half)
+    return V, L
+
+
+def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
+                  V0: float = math.nan, L0: float = math.nan,
+                  tol: float = 1e-11, max_iter: int = 8):
+    """The cable through (s, h) with horizontal tension H: its (V, L) and their H-derivatives.
+
+    Inextensible (inv_EA = 0): closed form, counted as one iteration. Elastic: Newton on (V, L)
+    with the analytic Jacobian, started from (V0, L0) when given (warm start) or else from the
+    inextensible closed form with L shortened by the mean stretch. Stops when the Newton step is
+    below ``tol`` (m, N scaled by L) or after ``max_iter`` steps.
+
+    Returns (V, L, dV_dH, dL_dH, iterations, span_residual_m).
+    """
+    if inv_EA == 0.0:
+        V, L = inextensible_given_H(H, s, h, w)
+        it = 1
+    else:
+        if V0 == V0 and L0 == L0:
+            V, L = V0, L0
+        else:
+            V, L = inextensible_given_H(H, s, h, w)
+            L = L / (1.0 + _sqrt(H * H + V * V) * inv_EA)
+        it = 0
+        while True:
+            ss, hh, _, sv, sl, _, hv, hl = span_jac(H, V, L, w, inv_EA)
+            rs = ss - s
+            rh = hh - h
+            det = sv * hl - sl * hv
+            dV = -(hl * rs - sl * rh) / det
+            dL = -(-hv * rs + sv * rh) / det
+            V += dV
+            L += dL
+            it += 1
+            # Quadratic convergence: the error left after a step is of the order of its square.
+            if (abs(dL) <= tol * (1.0 + L) and abs(dV) <= tol * (H + abs(V))) or it >= max_iter:
+                break
+    ss, hh, sh, sv, sl, hH, hv, hl = span_jac(H, V, L, w, inv_EA)
+    det = sv * hl - sl * hv
+    # Implicit derivative at fixed (s, h): J_(V,L) d(V,L)/dH = -(ds/dH, dh/dH).
+    dV_dH = -(hl * sh - sl * hH) / det
+    dL_dH = -(-hv * sh + sv * hH) / det
+    return V, L, dV_dH, dL_dH, it, math.hypot(ss - s, hh - h)
+
+
+def tension_effector(H: float, V: float) -> float:
+    """Tension at the end-effector end, N."""
+    return math.hypot(H, V)
+
+
+def tension_tower(H: float, V: float, L: float, w: float) -> float:
+    """Tension at the tower end (what the winch's load cell sees), N."""
+    return math.hypot(H, V + w * L)
+
+
+def tension_largest(H: float, V: float, L: float, w: float) -> float:
+    """Largest tension along the cable (at one of its ends, since V(sigma) = V + w sigma), N."""
+    vt = V + w * L
+    return math.hypot(H, vt if abs(vt) >= abs(V) else V)
