@@ -89,15 +89,17 @@ def inextensible_given_H(H: float, s: float, h: float, w: float) -> tuple[float,
 
 def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
                   V0: float = math.nan, L0: float = math.nan,
-                  tol: float = 1e-11, max_iter: int = 8):
-    """The cable through (s, h) with horizontal tension H: its (V, L) and their H-derivatives.
+                  rtol: float = 1e-7, max_iter: int = 8):
+    """The cable through (s, h) with horizontal tension H: its (V, L) and their sensitivities.
 
     Inextensible (inv_EA = 0): closed form, counted as one iteration. Elastic: Newton on (V, L)
     with the analytic Jacobian, started from (V0, L0) when given (warm start) or else from the
-    inextensible closed form with L shortened by the mean stretch. Stops when the Newton step is
-    below ``tol`` (m, N scaled by L) or after ``max_iter`` steps.
+    inextensible closed form shortened by the stretch. Newton converges quadratically, so a step
+    below ``rtol`` (relative) leaves an error of the order of its square: stop there, or after
+    ``max_iter`` steps (0: only evaluate). The span residual returned is evaluated at the final point.
 
-    Returns (V, L, dV_dH, dL_dH, iterations, span_residual_m).
+    Returns (V, L, dV_dH, dL_dH, i11, i12, i21, i22, iterations, span_residual_m) where
+    (dV, dL) = [[i11, i12], [i21, i22]] (ds, dh) at fixed H (the inverse of the span Jacobian).
     """
     if inv_EA == 0.0:
         V, L = inextensible_given_H(H, s, h, w)
@@ -109,7 +111,7 @@ def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
             V, L = inextensible_given_H(H, s, h, w)
             L = L / (1.0 + _sqrt(H * H + V * V) * inv_EA)
         it = 0
-        while True:
+        while it < max_iter:
             ss, hh, _, sv, sl, _, hv, hl = span_jac(H, V, L, w, inv_EA)
             rs = ss - s
             rh = hh - h
@@ -119,15 +121,15 @@ def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
             V += dV
             L += dL
             it += 1
-            # Quadratic convergence: the error left after a step is of the order of its square.
-            if (abs(dL) <= tol * (1.0 + L) and abs(dV) <= tol * (H + abs(V))) or it >= max_iter:
+            if abs(dL) <= rtol * L and abs(dV) <= rtol * (H + abs(V)):
                 break
     ss, hh, sh, sv, sl, hH, hv, hl = span_jac(H, V, L, w, inv_EA)
     det = sv * hl - sl * hv
-    # Implicit derivative at fixed (s, h): J_(V,L) d(V,L)/dH = -(ds/dH, dh/dH).
-    dV_dH = -(hl * sh - sl * hH) / det
-    dL_dH = -(-hv * sh + sv * hH) / det
-    return V, L, dV_dH, dL_dH, it, math.hypot(ss - s, hh - h)
+    i11, i12, i21, i22 = hl / det, -sl / det, -hv / det, sv / det
+    # Implicit derivative at fixed (s, h): d(V, L)/dH = -J_(V,L)^-1 (ds/dH, dh/dH).
+    dV_dH = -(i11 * sh + i12 * hH)
+    dL_dH = -(i21 * sh + i22 * hH)
+    return V, L, dV_dH, dL_dH, i11, i12, i21, i22, it, math.hypot(ss - s, hh - h)
 
 
 def tension_effector(H: float, V: float) -> float:
