@@ -50,7 +50,7 @@ class StraightFPK:
             p = P.mean(axis=0)
             p[2] = P[:, 2].min() - max(1.0, 0.1 * float(np.mean(L)))
         it = 0
-        r = np.zeros_like(L)
+        converged = False
         for it in range(1, self.max_iter + 1):
             d = p - P
             le = np.sqrt(np.einsum("ij,ij->i", d, d))
@@ -59,7 +59,8 @@ class StraightFPK:
             step, *_ = np.linalg.lstsq(J, -r, rcond=None)
             p = p + step
             if float(np.linalg.norm(step)) < self.tol * (1.0 + float(np.linalg.norm(p))):
+                converged = True
                 break
         d = p - P
         r = np.sqrt(np.einsum("ij,ij->i", d, d)) - L
-        return p, it, float(np.linalg.norm(r)), it < self.max_iter or True
+        return p, it, float(np.linalg.norm(r)), converged
