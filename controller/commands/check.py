@@ -12,6 +12,7 @@ systemd (``ExecStartPre=``) can tell "the deployment is not safe" from "the chec
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 EXIT_PREFLIGHT_FAILED = 3
@@ -50,6 +51,8 @@ def main(args: argparse.Namespace) -> int:
     from controller.preflight import run_preflight
     from protocol.errors import InputError
 
+    # canopen logs every SDO timeout of a missing drive as a warning; the table already says it.
+    logging.getLogger("canopen").addHandler(logging.NullHandler())
     robot = load_robot_from_args(args)
     if not args.timeout > 0:
         raise InputError(f"--timeout {args.timeout}: must be > 0 s")
