@@ -194,6 +194,58 @@ def _lowest_z(z_eff: float, H: float, V: float, w: float, c: float) -> float:
     return z_eff - c * V * V / (2.0 * w) + (H - math.hypot(H, V)) / w
 
 
+def _length_for(s: float, h: float, H: float, w: float, c: float) -> tuple[float, float, float, float, bool]:
+    """The cable that spans (s, h) with horizontal tension H: its V at the end-effector and its
+    unstretched length L, with the derivatives dV/dH and dL/dH. Returns (V, L, dV/dH, dL/dH, ok).
+
+    Newton on Irvine's two span equations in (V, L), started from the inextensible catenary.
+    """
+    a = H / w
+    half = s / (2.0 * a)
+    L = math.sqrt(h * h + (2.0 * a * math.sinh(half)) ** 2)
+    V = H * math.sinh(math.atanh(h / L) - half)
+    for _ in range(50):
+        ss, hh, fhh, fhv, _, Te, Tt = _span(H, V, L, w, c)
+        rs, rh = ss - s, hh - h
+        Vt = V + w * L
+        # d(s, h)/d(V, L) at fixed H
+        sv, sl = fhv, H * c + H / Tt
+        hv, hl = L * c + (Vt / Tt - V / Te) / w, c * Vt + Vt / Tt
+        det = sv * hl - sl * hv
+        dV = -(hl * rs - sl * rh) / det
+        dL = -(-hv * rs + sv * rh) / det
+        V += dV
+        L += dL
+        if abs(dL) + abs(dV) * 1e-6 <= 1e-14 * L and abs(rs) + abs(rh) <= 1e-11:
+            break
+    ss, hh, fhh, fhv, _, Te, Tt = _span(H, V, L, w, c)
+    Vt = V + w * L
+    sv, sl = fhv, H * c + H / Tt
+    hv, hl = L * c + (Vt / Tt - V / Te) / w, c * Vt + Vt / Tt
+    det = sv * hl - sl * hv
+    # implicit derivative: d(V, L)/dH = -J_VL^-1 d(s, h)/dH
+    dVdH = -(hl * fhh - sl * fhv) / det
+    dLdH = -(-hv * fhh + sv * fhv) / det
+    ok = abs(ss - s) + abs(hh - h) <= 1e-9 and L > 0.0
+    return V, L, dVdH, dLdH, ok
+
+
+@dataclass
+class RestSolution:
+    """The cable state at which the plant rests at a given pose (see :meth:`Plant.rest_lengths`)."""
+
+    pose_m: np.ndarray
+    lengths_m: np.ndarray
+    H_N: np.ndarray
+    V_N: np.ndarray
+    tensions_effector_N: np.ndarray
+    tensions_tower_N: np.ndarray
+    active_bounds: list[str]
+    equilibrium_residual_N: float
+    kkt_residual: float
+    iterations: int
+
+
 def _solve3(a: list[float], b: list[float]) -> list[float] | None:
     """Solve the symmetric 3x3 system a x = b (a as [a00, a01, a02, a11, a12, a22]) by Cramer's rule."""
     a00, a01, a02, a11, a12, a22 = a
@@ -235,6 +287,8 @@ class Plant:
         self.tension_min = robot.tension_min
         self.tension_max = robot.tension_max
         self.broken = [False] * self.n
+        self._cold_counts = [0, 0]
+        self._energy_noise = 0.0
 
     # --- faults -------------------------------------------------------------------------------------
     def break_cable(self, i: int) -> None:
@@ -246,6 +300,180 @@ class Plant:
     def repair(self) -> None:
         """Repair every broken cable."""
         self.broken = [False] * self.n
+
+    # --- inverse statics ------------------------------------------------------------------------------
+    def rest_lengths(self, pose) -> np.ndarray:
+        """Unstretched lengths (m) at which the plant rests at ``pose`` (m, frame {A}).
+
+        The one (n - 3) degree(s) of redundancy is resolved by the team-wide objective: minimise the
+        2-norm of the end-effector tensions sqrt(H_i^2 + V_i^2), subject to equilibrium and
+        Tmin <= the largest tension along each cable <= Tmax. Offline speed (SciPy SLSQP, then a
+        Newton polish of its KKT conditions so the lengths are exact to ~1e-12 m).
+        """
+        return self.rest_solution(pose).lengths_m
+
+    def _cable_fns(self, i: int, s: float, h: float, H: float):
+        """V, L, max tension T and their H-derivatives for cable i at span (s, h)."""
+        w = self.w
+        V, L, dV, dL, ok = _length_for(s, h, H, w, self.c)
+        if not ok:
+            raise RuntimeError(f"cable {i + 1}: no catenary for H = {H} N at span ({s}, {h}) m")
+        Vt = V + w * L
+        Te, Tt = math.hypot(H, V), math.hypot(H, Vt)
+        if Tt >= Te:  # the largest tension along the cable is at an end; usually the tower's
+            T, dT = Tt, (H + Vt * (dV + w * dL)) / Tt
+        else:
+            T, dT = Te, (H + V * dV) / Te
+        return V, L, dV, T, dT
+
+    def rest_solution(self, pose) -> RestSolution:
+        """Like :meth:`rest_lengths`, with the forces, tensions, active bounds and residuals."""
+        p = np.asarray(pose, dtype=float).reshape(3)
+        n, w = self.n, self.w
+        d = self.anchors - p
+        s = np.hypot(d[:, 0], d[:, 1])
+        if np.any(s < 1e-6):
+            raise ValueError("rest_lengths: the pose lies directly below an anchor")
+        h = d[:, 2]
+        u = d[:, :2] / s[:, None]
+        fx, fy, fz = self._load
+        mg = self.mass * self.g
+        scale = mg  # variables are H / mg, the objective is sum T_e^2 / mg^2
+        tmin, tmax = self.tension_min, self.tension_max
+
+        cache: dict[bytes, list] = {}
+
+        def fns(x):
+            key = x.tobytes()
+            if key not in cache:
+                cache.clear()
+                cache[key] = [self._cable_fns(i, s[i], h[i], x[i] * scale) for i in range(n)]
+            return cache[key]
+
+        def obj(x):
+            return sum((x[i] * scale) ** 2 + f[0] ** 2 for i, f in enumerate(fns(x))) / scale**2
+
+        def obj_grad(x):
+            return np.array([2.0 * (x[i] * scale + f[0] * f[2]) for i, f in enumerate(fns(x))]) / scale
+
+        def eq(x):
+            H = x * scale
+            V = np.array([f[0] for f in fns(x)])
+            return np.array([H @ u[:, 0] + fx, H @ u[:, 1] + fy, V.sum() + fz]) / scale
+
+        def eq_jac(x):
+            return np.vstack([u[:, 0], u[:, 1], [f[2] for f in fns(x)]])
+
+        def ineq(x):
+            T = np.array([f[3] for f in fns(x)])
+            g = [T - tmin]
+            if math.isfinite(tmax):
+                g.append(tmax - T)
+            return np.concatenate(g) / scale
+
+        def ineq_jac(x):
+            dT = np.diag([f[4] for f in fns(x)])
+            return np.vstack([dT, -dT]) if math.isfinite(tmax) else dT
+
+        # Start: straight-line minimum-norm tensions, doubled (the towers also carry the cables).
+        A = np.vstack([(d / np.linalg.norm(d, axis=1)[:, None]).T])
+        t0 = np.linalg.pinv(A) @ -np.array(self._load)
+        lower = max(1e-2, 0.05 * tmin / scale)
+        x0 = np.maximum(2.0 * t0 * s / np.linalg.norm(d, axis=1) / scale, max(lower, tmin / scale))
+        res = minimize(
+            obj,
+            x0,
+            jac=obj_grad,
+            method="SLSQP",
+            bounds=[(lower, None)] * n,
+            constraints=[
+                {"type": "eq", "fun": eq, "jac": eq_jac},
+                {"type": "ineq", "fun": ineq, "jac": ineq_jac},
+            ],
+            options={"maxiter": 500, "ftol": 1e-15},
+        )
+        H = res.x * scale
+        # Active tension bounds: kept as equalities in the polish.
+        T = np.array([f[3] for f in fns(res.x)])
+        act = [(i, tmin) for i in range(n) if T[i] - tmin <= 1e-6 * scale]
+        if math.isfinite(tmax):
+            act += [(i, tmax) for i in range(n) if tmax - T[i] <= 1e-6 * scale]
+        H, kkt, it = self._polish(s, h, u, H, act)
+        V = np.empty(n)
+        L = np.empty(n)
+        for i in range(n):
+            V[i], L[i], *_ = self._cable_fns(i, s[i], h[i], H[i])
+        net = np.array([H @ u[:, 0] + fx, H @ u[:, 1] + fy, V.sum() + fz])
+        resid = float(np.linalg.norm(net))
+        if not resid < 1e-6 or not kkt < 1e-6:
+            raise RuntimeError(
+                f"rest_lengths at {p.tolist()}: not solved (net force {resid:.3g} N, KKT residual {kkt:.3g}; {res.message})"
+            )
+        Te = np.hypot(H, V)
+        Tt = np.hypot(H, V + w * L)
+        names = [f"cable {i + 1} at {'Tmin' if b == tmin else 'Tmax'}" for i, b in act]
+        return RestSolution(p, L, H, V, Te, Tt, names, resid, kkt, int(res.nit) + it)
+
+    def _polish(self, s, h, u, H, act):
+        """Newton on the KKT conditions of the allocation with the given active bounds.
+
+        Unknowns H (n), multipliers of the 3 equilibrium equations and of the active bounds. The
+        problem is separable per cable, so the Lagrangian's Hessian is diagonal; its second
+        derivatives come from central differences of the analytic first derivatives (the fixed
+        point, which only involves first derivatives, stays exact).
+        """
+        n = self.n
+        fx, fy, fz = self._load
+        k = len(act)
+        H = np.array(H, dtype=float)
+        lam = np.zeros(3 + k)
+
+        def first(Hv):
+            out = [self._cable_fns(i, s[i], h[i], Hv[i]) for i in range(n)]
+            V = np.array([o[0] for o in out])
+            dV = np.array([o[2] for o in out])
+            T = np.array([o[3] for o in out])
+            dT = np.array([o[4] for o in out])
+            return V, dV, T, dT
+
+        def system(Hv, lamv):
+            V, dV, T, dT = first(Hv)
+            Jc = np.zeros((3 + k, n))
+            Jc[0], Jc[1], Jc[2] = u[:, 0], u[:, 1], dV
+            cv = [Hv @ u[:, 0] + fx, Hv @ u[:, 1] + fy, V.sum() + fz]
+            for j, (i, b) in enumerate(act):
+                Jc[3 + j, i] = dT[i]
+                cv.append(T[i] - b)
+            grad = 2.0 * (Hv + V * dV)
+            return grad - Jc.T @ lamv, np.array(cv), Jc, V, dV, T, dT
+
+        r, cv, Jc, V, dV, T, dT = system(H, lam)
+        # Initial multipliers: least squares on stationarity.
+        lam = np.linalg.lstsq(Jc.T, 2.0 * (H + V * dV), rcond=None)[0]
+        mg = self.mass * self.g
+        it = 0
+        for it in range(1, 40):
+            r, cv, Jc, V, dV, T, dT = system(H, lam)
+            norm = float(np.linalg.norm(r) / mg + np.linalg.norm(cv) / mg)
+            if norm < 1e-13:
+                break
+            eps = 1e-5 * H
+            Vp, dVp, Tp, dTp = first(H + eps)
+            Vm, dVm, Tm, dTm = first(H - eps)
+            d2V = (dVp - dVm) / (2.0 * eps)
+            d2T = (dTp - dTm) / (2.0 * eps)
+            W = 2.0 + 2.0 * dV**2 + 2.0 * V * d2V - lam[2] * d2V
+            for j, (i, _) in enumerate(act):
+                W[i] -= lam[3 + j] * d2T[i]
+            K = np.zeros((n + 3 + k, n + 3 + k))
+            K[:n, :n] = np.diag(W)
+            K[:n, n:] = -Jc.T
+            K[n:, :n] = Jc
+            step = np.linalg.solve(K, -np.concatenate([r, cv]))
+            H = H + step[:n]
+            lam = lam + step[n:]
+        r, cv, *_ = system(H, lam)
+        return H, float(np.linalg.norm(r) / mg + np.linalg.norm(cv) / mg), it
 
     # --- equilibrium ---------------------------------------------------------------------------------
     def _slack_length(self, i: int, p: list[float]) -> float:
@@ -309,7 +537,9 @@ class Plant:
                 scale = 1e-4 / max(gnorm, 1e-30)
                 d = [-scale * g[0], -scale * g[1], -scale * g[2]]
             step = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
-            if gnorm <= _OUTER_TOL_N and step <= 1e3 * _OUTER_STEP_TOL_M:
+            # Converged: the net force is below tolerance, or the Newton step says the pose is exact
+            # to _OUTER_STEP_TOL_M (then the force left is the rounding of very stiff cables).
+            if (gnorm <= _OUTER_TOL_N and step <= 1e3 * _OUTER_STEP_TOL_M) or step <= _OUTER_STEP_TOL_M:
                 return p, True, it - 1, inner, gnorm
             slope = g[0] * d[0] + g[1] * d[1] + g[2] * d[2]
             alpha = 1.0
@@ -330,7 +560,7 @@ class Plant:
                 alpha *= 0.5
             if not accepted:
                 H[:], V[:] = Hs, Vs
-                return p, gnorm <= _OUTER_TOL_N, it, inner, gnorm
+                return p, gnorm <= _OUTER_TOL_N or step <= 1e2 * _OUTER_STEP_TOL_M, it, inner, gnorm
             p, E, g, hes, gnorm = q, En, gn, hn, gnn
             if gnorm <= _OUTER_TOL_N and alpha * step <= _OUTER_STEP_TOL_M:
                 return p, True, it, inner, gnorm
@@ -355,11 +585,40 @@ class Plant:
         zmax = float(A[:, 2].min())
         if self.c > 0.0:
             return [float(p[0]), float(p[1]), float(min(p[2], zmax - 1e-3))]
-        # Moving up toward the anchors' height shortens every chord; find a pose where all can sag.
-        for dz in (1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0):
-            q = np.array([p[0], p[1], min(p[2] + dz, zmax)])
-            if np.all(np.linalg.norm(A - q, axis=1) < Ls * (1.0 - 1e-7)):
-                return [float(v) for v in q]
+        # Inextensible: far from the solution the damped Newton would crawl along the boundary where
+        # a cable is taut (its energy stays finite there while its force diverges). Continuation:
+        # settle stiff elastic cables first (no such boundary), then step inside the feasible set.
+        q = [float(p[0]), float(p[1]), float(min(p[2], zmax - 1e-3))]
+        H, V = [0.0] * self.n, [0.0] * self.n
+        try:
+            for ea in (1e7, 1e9):
+                self.c = 1.0 / ea
+                q, conv, it, inner, _ = self._newton(q, active, L, H, V)
+                self._cold_counts[0] += it
+                self._cold_counts[1] += inner
+                if not conv:
+                    break
+            else:
+                p = np.array(q)
+        finally:
+            self.c = 0.0
+        # Moving up toward the anchors' height shortens every chord: of the raised poses where every
+        # cable can sag, take the one of least potential energy (away from the nearly-taut boundary,
+        # where the cable forces are huge and Newton steps short).
+        best, best_e = None, math.inf
+        H, V = [0.0] * self.n, [0.0] * self.n
+        for dz in (1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1, 0.2, 0.4, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0, 10.0, 30.0):
+            q = [float(p[0]), float(p[1]), float(min(p[2] + dz, zmax))]
+            if np.all(np.linalg.norm(A - np.array(q), axis=1) < Ls * (1.0 - 1e-7)):
+                for i in active:
+                    H[i] = V[i] = 0.0
+                ok, e, *_ = self._evaluate(q, active, L, H, V, False)
+                if ok and e < best_e:
+                    best, best_e = q, e
+                elif best is not None:
+                    break  # the energy is convex along the vertical: past its minimum
+        if best is not None:
+            return best
         # General fallback: the point deepest inside all the balls |P_i - p| <= L_i.
         res = minimize(
             lambda x: -x[3],
@@ -422,7 +681,10 @@ class Plant:
                     return self._no_equilibrium(L, slack, "one cable cannot hold a horizontal load", total_it)
             else:
                 if p is None or (self.c == 0.0 and not self._feasible(p, active, L)):
+                    self._cold_counts = [0, 0]
                     p = self._cold_pose(active, L)
+                    total_it += self._cold_counts[0]  # continuation iterations count too
+                    total_inner += self._cold_counts[1]
                     if p is None:
                         return self._no_equilibrium(
                             L, slack, "the cables are too short to reach one common point", total_it
@@ -435,6 +697,10 @@ class Plant:
             if not converged:
                 status, reason = "not_converged", f"net force {gnorm:.3g} N after {total_it} iterations"
                 break
+            if p[2] < self.ground_z:  # it would hit the pond bottom before any cable goes slack
+                return self._no_equilibrium(
+                    L, slack, f"the end-effector would rest below the ground (z = {p[2]:.3f} m)", total_it
+                )
             # Slack bookkeeping at this equilibrium: drop the worst offender, re-admit hanging ones.
             excess = [L[i] - self._slack_length(i, p) for i in range(n)]
             new = list(slack)
