@@ -1,0 +1,413 @@
+"""The report's content: one function per section, each turning the loaded run into blocks.
+
+Section titles (:data:`SECTION_TITLES`) are fixed so that readers and tests can find them. Numbers
+are printed with a fixed precision (:func:`fmt`): times in us with one decimal.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import budget, canbus, figures
+from .cyclictest import CyclictestResult
+from .document import Bullets, Code, Document, Figure, Heading, Para, Table
+from .load import RunData
+
+SECTION_TITLES = (
+    "Run", "Missing or damaged files", "Budget", "Lateness", "Iteration budgets", "CAN", "Motion", "Events",
+    "Machine and software",
+)
+HISTOGRAM_TEXT_FILE = "lateness_histogram.txt"
+MAX_EVENT_ROWS = 200
+MAX_HISTOGRAM_LINES = 80
+
+
+def fmt(v: Any, digits: int = 1) -> str:
+    """A number with ``digits`` decimals; '-' for missing/NaN, 'inf' for infinity."""
+    if v is None or isinstance(v, bool):
+        return "-" if v is None else str(v)
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    if math.isnan(x):
+        return "-"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return f"{x:.{digits}f}"
+
+
+def _pct(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{100 * v:.1f} %"
+
+
+def _fig(doc: Document, figs: dict[str, Path], name: str) -> None:
+    path = figs.get(name)
+    if path is None:
+        return
+    caption = next(c for n, c, _ in figures.FIGURES if n == name)
+    doc.add(Figure(path, caption))
+
+
+def _flatten(obj: Any, prefix: str = "") -> list[tuple[str, str]]:
+    """(dotted key, value text) pairs of a nested dict (lists of dicts numbered from 1)."""
+    if isinstance(obj, dict) and obj:
+        out: list[tuple[str, str]] = []
+        for k, v in obj.items():
+            out += _flatten(v, f"{prefix}{k}.")
+        return out
+    if isinstance(obj, list) and obj and all(isinstance(x, dict) for x in obj):
+        out = []
+        for i, x in enumerate(obj, start=1):
+            out += _flatten(x, f"{prefix}{i}.")
+        return out
+    return [(prefix.rstrip("."), obj if isinstance(obj, str) else json.dumps(obj))]
+
+
+def run_section(doc: Document, data: RunData) -> None:
+    r = data.run
+    doc.add(Heading(1, "Run"))
+    rows = [[k, fmt(r.get(k), 3) if isinstance(r.get(k), float) else ("-" if r.get(k) is None else str(r.get(k)))]
+            for k in ("run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory",
+                      "method", "interface", "channel", "bitrate_bit_s")]
+    rows.append(["cycles recorded", str(data.n_cycles)])
+    doc.add(Table(["item", "value"], rows))
+    summary = r.get("summary")
+    if isinstance(summary, dict) and summary:
+        doc.add(Para("Summary the run recorded:"), Table(["key", "value"], [[k, v] for k, v in _flatten(summary)]))
+
+
+def problems_section(doc: Document, data: RunData, extra: list[str]) -> None:
+    doc.add(Heading(1, "Missing or damaged files"))
+    problems = data.problems + extra
+    if problems:
+        doc.add(Para("The report below is built from what could be read; these parts of the run folder are "
+                     "missing or damaged:"), Bullets(problems))
+    else:
+        doc.add(Para("None: run.json, cycles.csv, events.jsonl and can.log were all read completely."))
+
+
+def budget_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
+    doc.add(Heading(1, "Budget"))
+    period = budget.period_us(data)
+    rows = []
+    for r in budget.budget_table(data):
+        s = r.stats
+        if s is None:
+            rows.append([r.name, "0", "-", "-", "-", "-", "-", fmt(r.budget_us), "-", "-"])
+            continue
+        rows.append([r.name, str(s.n), fmt(s.min), fmt(s.p50), fmt(s.p99), fmt(s.p999), fmt(s.max),
+                     fmt(r.budget_us), str(r.over_budget), _pct(r.share_of_period_p99)])
+    doc.add(Para(f"Compute time per stage and for the whole cycle (read to end of write), us, over "
+                 f"{data.n_cycles} cycles; period {fmt(period)} us. Percentiles are linear interpolations "
+                 f"(numpy). \"over\" counts the cycles above the budget."))
+    wait = budget.stats(data.col("t_wait_us"))
+    if wait is not None:
+        # waiting for the drives' TPDOs is not compute: shown apart, not part of t_cycle_us
+        rows.append(["(wait for TPDOs)", str(wait.n), fmt(wait.min), fmt(wait.p50), fmt(wait.p99), fmt(wait.p999),
+                     fmt(wait.max), "-", "-", _pct(wait.p99 / period if period > 0 else math.nan)])
+    doc.add(Table(["stage", "n", "min", "p50", "p99", "p99.9", "max", "budget", "over", "p99 / period"], rows))
+    if data.n_cycles == 0:
+        doc.add(Para("No cycle rows: no budget figures."))
+    _fig(doc, figs, "fig_stages.png")
+
+
+def lateness_section(doc: Document, data: RunData, machine: CyclictestResult | None, figs: dict[str, Path]) -> None:
+    doc.add(Heading(1, "Lateness"))
+    late = budget.lateness(data)
+    pid, prio = budget.loop_identity(data)
+    period = budget.period_us(data)
+    doc.add(Para("Cycle-start lateness as cyclictest defines it: wake-up time minus the absolute deadline, us. "
+                 "Summary line in cyclictest's form (Act = last cycle):"),
+            Code(late.summary_line(pid, prio, period)))
+    if late.stats is not None:
+        s = late.stats
+        doc.add(Table(["", "min", "p50", "p99", "p99.9", "max", "mean"],
+                      [["loop lateness, us", fmt(s.min), fmt(s.p50), fmt(s.p99), fmt(s.p999), fmt(s.max), fmt(s.mean)]]))
+        if late.negative:
+            doc.add(Para(f"**{late.negative} cycles woke before their deadline** (counted in bucket 0)."))
+    _fig(doc, figs, "fig_lateness.png")
+    text = late.histogram_text()
+    lines = text.splitlines()
+    body = [ln for ln in lines if not ln.startswith("#")]
+    if len(body) > MAX_HISTOGRAM_LINES:
+        shown = body[:MAX_HISTOGRAM_LINES] + [f"... ({len(body) - MAX_HISTOGRAM_LINES} more buckets in "
+                                               f"{HISTOGRAM_TEXT_FILE})"]
+        text = "\n".join(shown + [ln for ln in lines if ln.startswith("#")])
+    doc.add(Para(f"Histogram in 1 us buckets (cyclictest `-h` layout, empty buckets left out; the full one is "
+                 f"{HISTOGRAM_TEXT_FILE}):"), Code(text))
+    ov = budget.overruns(data)
+    doc.add(Heading(2, "Overruns and skipped cycles"),
+            Table(["", "count"], [
+                ["cycles whose compute time exceeded the period", str(ov.over_period)],
+                ["cycles after skipped periods", str(ov.cycles_with_skip)],
+                ["periods skipped", str(ov.skipped_periods)],
+                ["cycles that started more than a period late", str(ov.late_beyond_period)],
+                ["overrun events", str(ov.overrun_events)],
+            ]))
+    doc.add(Heading(2, "The machine's own latency (cyclictest)"))
+    ct_info = data.run.get("realtime", {}).get("cyclictest") if isinstance(data.run.get("realtime"), dict) else None
+    if machine is None:
+        reason = ct_info.get("reason") if isinstance(ct_info, dict) else None
+        doc.add(Para("**Not available**: cyclictest was not run beside this loop"
+                     + (f" ({reason})." if reason else " (no cyclictest.txt in the run folder).")
+                     + " Install Debian's `rt-tests` to measure the machine's latency floor in the same run."))
+        return
+    rows = []
+    loop = late.stats
+    for name, m in (("min", machine.min_us), ("avg", machine.avg_us), ("p50", machine.percentile_us(50)),
+                    ("p99", machine.percentile_us(99)), ("max", machine.max_us)):
+        lv = {"min": loop.min, "avg": loop.mean, "p50": loop.p50, "p99": loop.p99, "max": loop.max}[name] if loop else math.nan
+        ratio = lv / m if math.isfinite(lv) and math.isfinite(m) and m > 0 else math.nan
+        rows.append([name, fmt(lv), fmt(m), fmt(ratio, 2)])
+    cmd = ct_info.get("command") if isinstance(ct_info, dict) else None
+    doc.add(Para(f"cyclictest ran beside the loop for the same duration ({machine.total} wake-ups, "
+                 f"{machine.overflows} beyond its histogram)" + (f": `{cmd}`" if cmd else "") + "."),
+            Table(["latency, us", "loop", "machine (cyclictest)", "loop / machine"], rows))
+
+
+def iterations_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
+    doc.add(Heading(1, "Iteration budgets"))
+    caps = figures.iteration_caps(data)
+    rows = []
+    for name, col, label in figures.ITERATION_COLUMNS:
+        v = data.col(col)
+        v = v[np.isfinite(v)]
+        cap = caps.get(name, math.nan)
+        if v.size == 0:
+            rows.append([label, "-", "-", "-", fmt(cap, 0), "-"])
+            continue
+        at_cap = int(np.sum(v >= cap)) if math.isfinite(cap) else 0
+        rows.append([label, fmt(v.mean(), 2), fmt(np.percentile(v, 99), 1), fmt(v.max(), 0), fmt(cap, 0), str(at_cap)])
+    doc.add(Table(["solver", "mean", "p99", "max", "cap", "cycles at cap"], rows))
+    status_rows = []
+    for col, ok, label in (("ipk_status", 0, "IPK not converged (lengths held)"), ("qp_status", 1, "QP not solved")):
+        v = data.col(col)
+        v = v[np.isfinite(v)]
+        if v.size:
+            bad = Counter(int(x) for x in v if int(x) != ok)
+            status_rows.append([label, str(sum(bad.values())),
+                                ", ".join(f"{k}: {n}" for k, n in sorted(bad.items())) or "-"])
+    if status_rows:
+        doc.add(Table(["status", "cycles", "by status code"], status_rows))
+    fb = data.col("qp_fallback")
+    t = data.col("t_s")
+    hit = np.flatnonzero(np.isfinite(fb) & (fb > 0))
+    fb_events = [e for e in data.events if e.get("kind") == "fallback"]
+    when = ", ".join(f"{fmt(t[i], 3)} s (cycle {int(data.col('cycle')[i]) if data.has('cycle') else i})"
+                     for i in hit[:20]) + (" ..." if hit.size > 20 else "")
+    doc.add(Para(f"QP fallbacks to the exact one-redundancy solution: **{hit.size}** cycles"
+                 + (f", at {when}" if hit.size else "") + f"; {len(fb_events)} fallback events."))
+    _fig(doc, figs, "fig_iterations.png")
+
+
+def can_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
+    doc.add(Heading(1, "CAN"))
+    bl = canbus.bus_load(data)
+    rate, source = canbus.bitrate(data)
+    if bl is None:
+        doc.add(Para("No frames in can.log (or no can.log): no bus load from the wire."))
+    else:
+        cut = "at the SYNC frames" if bl.cut_at_sync else "on a grid of the period (no SYNC in the log)"
+        doc.add(Para(f"{bl.frames} frames over {bl.periods} periods, cut {cut}; bitrate {rate:.0f} bit/s "
+                     f"({source}). Bits per frame from protocol/busload.py: exact stuff bits of each frame's "
+                     f"content, and worst-case stuffing (55 + 10 N for an 11-bit id)."))
+        rows = []
+        for label, arr in (("exact stuffing", bl.load_exact), ("worst-case stuffing", bl.load_worst),
+                           ("loop's own count (cycles.csv bus_bits)", bl.recorded_load)):
+            s = budget.stats(arr * 100)
+            if s is not None:
+                rows.append([label, fmt(s.min), fmt(s.p50), fmt(s.p99), fmt(s.max), fmt(s.mean)])
+        bits = budget.stats(bl.bits_worst)
+        doc.add(Table(["bus load per period, %", "min", "p50", "p99", "max", "mean"], rows))
+        doc.add(Para(f"Mean over the whole log (exact): {fmt(bl.mean_load_exact * 100)} %; "
+                     f"worst-case bits per period p50 {fmt(bits.p50 if bits else math.nan, 0)}, "
+                     f"max {fmt(bits.max if bits else math.nan, 0)}."))
+        doc.add(Table(["service", "frames"], [[k, str(v)] for k, v in sorted(bl.by_service.items())]))
+        _fig(doc, figs, "fig_busload.png")
+    doc.add(Heading(2, "TPDO age and lost frames per drive"))
+    rows = []
+    for d in canbus.drive_traffic(data):
+        a = d.tpdo_age
+        rows.append([str(d.cable), str(d.node_id), fmt(a.mean if a else math.nan, 2), fmt(a.p99 if a else math.nan, 1),
+                     fmt(a.max if a else math.nan, 0), str(d.stale_cycles), str(d.tpdos_logged),
+                     str(d.tpdo_periods_missing), str(d.rpdos_logged), str(d.rpdo_periods_missing)])
+    doc.add(Para("TPDO age: cycles since the drive's last TPDO as the loop saw it (1 = fresh). Missing: SYNC "
+                 "periods, between a drive's first and last PDO in can.log, that hold none."),
+            Table(["cable", "node", "age mean", "age p99", "age max", "stale cycles", "TPDOs logged",
+                   "TPDO periods missing", "RPDOs logged", "RPDO periods missing"], rows))
+    fc = canbus.frame_counts(data)
+    doc.add(Table(["frames", "loop (cycles.csv)", "can.log"], [
+        ["sent by the controller", fmt(fc.loop_tx), str(fc.log_tx) if fc.log_has_direction else "- (no direction)"],
+        ["received by the controller", fmt(fc.loop_rx), str(fc.log_rx) if fc.log_has_direction else "-"],
+    ]))
+    lost_t = sum(d.tpdo_periods_missing for d in canbus.drive_traffic(data))
+    lost_r = sum(d.rpdo_periods_missing for d in canbus.drive_traffic(data))
+    drops = data.col("tx_drops")
+    refused = f"; **{int(np.nansum(drops))}** frames refused by the bus at send (cycles.csv tx_drops)" \
+        if data.has("tx_drops") else ""
+    doc.add(Para(f"Frames lost: **{lost_t}** TPDOs and **{lost_r}** RPDOs missing from their periods{refused}."))
+
+
+def _err_row(label: str, e: np.ndarray) -> list[str]:
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return [label, "-", "-", "-"]
+    return [label, fmt(np.sqrt(np.mean(e ** 2)), 2), fmt(np.percentile(e, 99), 2), fmt(e.max(), 2)]
+
+
+def motion_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
+    doc.add(Heading(1, "Motion"))
+    doc.add(Table(["error, mm", "rms", "p99", "max"], [
+        _err_row("tracking (true - desired)", figures.pose_error_mm(data, "true", "desired")),
+        _err_row("estimation (estimated - true)", figures.pose_error_mm(data, "est", "true")),
+        _err_row("estimated - desired", figures.pose_error_mm(data, "est", "desired")),
+    ]))
+    if not data.has("true_x"):
+        doc.add(Para("No plant truth in this run (a deployment): tracking and estimation errors against the "
+                     "truth are unknown."))
+    lo, hi = figures.tension_bounds(data)
+    rows = []
+    for i in range(1, data.n_cables + 1):
+        cmd, meas = data.col(f"tension_cmd_{i}"), data.col(f"tension_meas_{i}")
+        below = int(np.sum(cmd[np.isfinite(cmd)] < lo - 1e-6)) if math.isfinite(lo) else 0
+        above = int(np.sum(cmd[np.isfinite(cmd)] > hi + 1e-6)) if math.isfinite(hi) else 0
+        rows.append([str(i), fmt(np.nanmin(cmd) if np.isfinite(cmd).any() else math.nan),
+                     fmt(np.nanmax(cmd) if np.isfinite(cmd).any() else math.nan),
+                     fmt(np.nanmin(meas) if np.isfinite(meas).any() else math.nan),
+                     fmt(np.nanmax(meas) if np.isfinite(meas).any() else math.nan), str(below), str(above)])
+    doc.add(Para(f"Tension bounds: Tmin {fmt(lo)} N, Tmax {fmt(hi)} N."),
+            Table(["cable", "allocated min, N", "allocated max, N", "measured min, N", "measured max, N",
+                   "cycles below Tmin", "cycles above Tmax"], rows))
+    rows = []
+    for i in range(1, data.n_cables + 1):
+        cmd, meas = data.col(f"length_cmd_{i}"), data.col(f"length_meas_{i}")
+        diff = np.abs(cmd - meas)
+        rows.append([str(i), fmt(np.nanmin(cmd) if np.isfinite(cmd).any() else math.nan, 4),
+                     fmt(np.nanmax(cmd) if np.isfinite(cmd).any() else math.nan, 4),
+                     fmt(np.nanmax(diff) * 1e3 if np.isfinite(diff).any() else math.nan, 2)])
+    doc.add(Table(["cable", "commanded min, m", "commanded max, m", "max |commanded - encoder|, mm"], rows))
+    for name in ("fig_pose.png", "fig_plan.png", "fig_errors.png", "fig_tensions.png", "fig_lengths.png"):
+        _fig(doc, figs, name)
+
+
+def _state_name(code: Any) -> str:
+    try:
+        from protocol.cia402 import State
+
+        return State(int(code)).name
+    except Exception:  # protocol.cia402 absent, or a code outside the table
+        return str(code)
+
+
+def _detail(d: Any) -> str:
+    if d is None:
+        return ""
+    if isinstance(d, dict) and set(d) >= {"from", "to"}:
+        rest = {k: v for k, v in d.items() if k not in ("from", "to")}
+        return f"{d['from']} -> {d['to']}" + (f" {json.dumps(rest)}" if rest else "")
+    return d if isinstance(d, str) else json.dumps(d)
+
+
+def events_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
+    doc.add(Heading(1, "Events"))
+    counts = Counter(str(e.get("kind")) for e in data.events)
+    if counts:
+        doc.add(Table(["kind", "count"], [[k, str(v)] for k, v in sorted(counts.items())]))
+    else:
+        doc.add(Para("No events recorded."))
+    # drive state changes seen in cycles.csv (the state columns), beside the events
+    changes = []
+    cyc_t = data.col("t_s")
+    for i in range(1, data.n_cables + 1):
+        s = data.col(f"state_{i}")
+        ok = np.isfinite(s)
+        idx = np.flatnonzero(ok)
+        if idx.size < 2:
+            continue
+        jumps = idx[1:][np.diff(s[idx]) != 0]
+        for j in jumps[:20]:
+            prev = s[idx[idx < j][-1]]
+            changes.append([fmt(cyc_t[j], 3), str(i), f"{_state_name(prev)} -> {_state_name(s[j])}"])
+    if changes:
+        doc.add(Para("Drive state changes in the cyclic phase (cycles.csv state columns):"),
+                Table(["t, s", "cable", "change"], changes))
+    rows = []
+    for e in data.events[:MAX_EVENT_ROWS]:
+        rows.append([fmt(e.get("t_s"), 4), fmt(e.get("cycle")), str(e.get("kind")), fmt(e.get("node")),
+                     _detail(e.get("detail"))])
+    if rows:
+        more = len(data.events) - MAX_EVENT_ROWS
+        doc.add(Table(["t, s", "cycle", "kind", "node", "detail"], rows))
+        if more > 0:
+            doc.add(Para(f"... and {more} more events in events.jsonl."))
+    _fig(doc, figs, "fig_events.png")
+
+
+def machine_section(doc: Document, data: RunData) -> None:
+    doc.add(Heading(1, "Machine and software"))
+    machine = data.run.get("machine")
+    if isinstance(machine, dict) and machine:
+        rows = [[k, v] for k, v in _flatten({k: v for k, v in machine.items() if k != "packages"})]
+        doc.add(Table(["machine", "value"], rows))
+        rt = machine.get("preempt_rt")
+        if rt is not None:
+            doc.add(Para(f"Kernel: **{'PREEMPT_RT' if rt else 'not PREEMPT_RT'}**"
+                         + (f" ({machine['preempt_rt_source']})" if machine.get("preempt_rt_source") else "") + "."))
+    else:
+        doc.add(Para("The machine was not recorded in run.json."))
+    realtime = data.run.get("realtime")
+    if isinstance(realtime, dict) and realtime:
+        pol = "SCHED_FIFO" if realtime.get("sched_fifo") else realtime.get("policy", "SCHED_OTHER (FIFO not granted)")
+        doc.add(Para(f"Scheduling granted to the loop: **{pol}**, priority {realtime.get('priority', '-')}."),
+                Table(["real-time setting", "value"],
+                      [[k, v] for k, v in _flatten({k: v for k, v in realtime.items() if k != "cyclictest"})]))
+    else:
+        doc.add(Para("The real-time settings granted were not recorded in run.json."))
+    versions: dict[str, Any] = {}
+    if isinstance(machine, dict) and isinstance(machine.get("packages"), dict):
+        versions.update(machine["packages"])
+    if isinstance(data.run.get("versions"), dict):
+        versions.update(data.run["versions"])
+    if versions:
+        doc.add(Table(["package", "version"], [[k, str(v) if v is not None else "not installed"]
+                                               for k, v in sorted(versions.items())]))
+    robot = data.run.get("robot")
+    if robot:
+        doc.add(Para("The robot description used:"),
+                Code(_robot_text(robot)))
+    else:
+        doc.add(Para("The robot description was not recorded in run.json."))
+
+
+def _robot_text(robot: Any) -> str:
+    """The robot description, one top-level key (or TOML section) per line."""
+    if isinstance(robot, str):
+        return robot
+    if isinstance(robot, dict):
+        return "\n".join(f"{k} = {json.dumps(v)}" for k, v in robot.items())
+    return json.dumps(robot)
+
+
+def build_document(data: RunData, figs: dict[str, Path], machine: CyclictestResult | None,
+                   extra_problems: list[str]) -> Document:
+    run_id = data.run.get("run_id") or data.run_dir.name
+    doc = Document(f"cablebot run report: {run_id}")
+    run_section(doc, data)
+    problems_section(doc, data, extra_problems)
+    budget_section(doc, data, figs)
+    lateness_section(doc, data, machine, figs)
+    iterations_section(doc, data, figs)
+    can_section(doc, data, figs)
+    motion_section(doc, data, figs)
+    events_section(doc, data, figs)
+    machine_section(doc, data)
+    return doc
