@@ -126,6 +126,9 @@ def test_iterations_can_motion_events_machine(report):
     cycles = _read_csv_independently(run / "cycles.csv")
     it = _table_rows(_section(md, "Iteration budgets"))
     assert it["QP"][2:5] == [str(int(cycles["qp_iterations"].max())), "25", str(int(np.sum(cycles["qp_iterations"] >= 25)))]
+    # the IPK's cap is on its allocate+finish rounds (ipk_outer), not on the per-cable Newton count
+    assert it["IPK rounds (allocate+finish)"][3:5] == ["3", str(int(np.sum(cycles["ipk_outer"] >= 3)))]
+    assert it["IPK Newton (largest per cable)"][3] == "-"
     fb = int(np.sum(cycles["qp_fallback"] > 0))
     assert f"**{fb}** cycles" in _section(md, "Iteration budgets")
     can = _section(md, "CAN")

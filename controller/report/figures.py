@@ -108,19 +108,27 @@ def stage_times(data: RunData, path: Path) -> Path | None:
 
 
 def iteration_caps(data: RunData) -> dict[str, float]:
-    """Iteration caps (ipk, fpk, qp) from run.json's ``iteration_caps``."""
+    """Iteration caps from run.json's ``iteration_caps`` by solver key (``qp``, ``fpk``, ``ipk_outer``, ``ipk``).
+
+    Keys are matched exactly after dropping a ``_max_iter`` / ``_cap`` suffix, so ``ipk_outer`` (the
+    IPK's allocate+finish rounds) is never taken for a cap on the per-cable Newton iterations.
+    """
     raw = data.run.get("iteration_caps")
     out: dict[str, float] = {}
     if isinstance(raw, dict):
         for key, val in raw.items():
             if isinstance(val, (int, float)) and not isinstance(val, bool):
-                for name in ("ipk", "fpk", "qp"):
-                    if str(key).lower().startswith(name):
-                        out.setdefault(name, float(val))
+                name = str(key).lower()
+                for suffix in ("_max_iter", "_max_iterations", "_cap", "_iterations"):
+                    if name.endswith(suffix):
+                        name = name[: -len(suffix)]
+                out[name] = float(val)
     return out
 
 
-ITERATION_COLUMNS = (("ipk", "ipk_iterations_max", "IPK (largest per cable)"),
+#: (cap key, cycles.csv column, label) of each iteration count the report shows.
+ITERATION_COLUMNS = (("ipk", "ipk_iterations_max", "IPK Newton (largest per cable)"),
+                     ("ipk_outer", "ipk_outer", "IPK rounds (allocate+finish)"),
                      ("fpk", "fpk_iterations", "FPK"), ("qp", "qp_iterations", "QP"))
 
 
@@ -129,7 +137,7 @@ def iterations(data: RunData, path: Path) -> Path | None:
     if not present and not data.has("qp_fallback"):
         return None
     caps = iteration_caps(data)
-    fig, ax = _new(1, len(present) + 1, w=10.0, h=3.0)
+    fig, ax = _new(1, len(present) + 1, w=2.6 * (len(present) + 1), h=3.0)
     for a, (name, col, label) in zip(ax[0], present):
         v = data.col(col)
         v = v[np.isfinite(v)].astype(int)
