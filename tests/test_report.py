@@ -299,3 +299,32 @@ def test_machine_info_records_kernel_and_versions():
     assert info["packages"]["numpy"] == np.__version__
     assert info["scheduling"]["policy"].startswith("SCHED_")
     json.dumps(info)
+
+
+def test_loader_reads_what_the_recorder_writes(tmp_path):
+    """The report's loader against controller.recorder's own files (not the fixture generator's)."""
+    import can
+
+    from controller.records import CYCLE_COLUMNS, RUN_JSON_KEYS
+    from controller.recorder import Recorder
+
+    rec = Recorder(tmp_path / "run", capacity=64)
+    idx = {c: i for i, c in enumerate(CYCLE_COLUMNS)}
+    for k in range(10):
+        row = np.full(len(CYCLE_COLUMNS), np.nan)
+        row[idx["cycle"]], row[idx["period_index"]], row[idx["t_s"]] = k, k, k * 0.004
+        row[idx["lateness_us"]], row[idx["t_cycle_us"]] = 3.5 + k, 100.0 + k
+        rec.push(row)
+        rec.can_frame(can.Message(timestamp=100.0 + k * 0.004, arbitration_id=0x080, data=b"", is_extended_id=False,
+                                  is_rx=False, channel="vcan0"))
+        rec.can_frame(can.Message(timestamp=100.0 + k * 0.004 + 1e-4, arbitration_id=0x181, data=bytes(8),
+                                  is_extended_id=False, channel="vcan0"))
+    rec.event(0.0, 0, "start")
+    rec.write_run_json(**{k: None for k in RUN_JSON_KEYS} | {"rate_hz": 250.0, "period_us": 4000.0})
+    rec.close()
+    data = load_run(tmp_path / "run")
+    assert data.problems == []
+    assert data.n_cycles == 10 and np.allclose(data.col("t_cycle_us"), 100.0 + np.arange(10))
+    assert np.isnan(data.col("est_x")).all()
+    assert len(data.frames) == 20 and int((~data.frames.rx).sum()) == 10
+    assert data.events[0]["kind"] == "start"
