@@ -39,6 +39,12 @@ a catenary resting partly on the ground (its lowest point is reported in ``lowes
 ``touches_ground`` flags it), which makes the cable force jump to zero at the slack threshold.
 A broken cable (:meth:`Plant.break_cable`) carries no tension either.
 
+Cold start: the straight-line pose (Gauss-Newton on |P_i - p| = L_i). For inextensible cables the
+feasible set (every chord shorter than its cable) has a boundary where the energy stays finite while
+the force diverges, so the cold start first settles stiff elastic cables (EA 1e7 then 1e9 N) and then
+steps up into the feasible set, choosing the raised pose of least energy. Warm start: the previous
+state's pose, forces and slack set (2-4 Newton iterations for a 1 mm change of lengths).
+
 No equilibrium (status ``"no_equilibrium"``, pose and tensions NaN, ``reason`` says why): inextensible
 cables too short to reach one common point; the end-effector would come to rest below the ground;
 no cable left to hold it.
@@ -147,23 +153,24 @@ def _guess(s: float, h: float, L: float, w: float, c: float) -> tuple[float, flo
     return T * s / chord, T * h / chord - 0.5 * w * L
 
 
-def _hang(s: float, h: float, L: float, w: float, c: float, H: float, V: float) -> tuple[float, float, int, bool]:
+def _hang(s: float, h: float, L: float, w: float, c: float, H: float, V: float):
     """Inner problem: the forces (H, V) at the end-effector of a cable spanning (s, h) with length L.
 
     Damped Newton on the convex function C(H, V) - H s - V h, started from (H, V). Returns
-    (H, V, iterations, ok); ok is False when no catenary exists (inextensible and L <= chord).
+    (H, V, iterations, ok, (f_HH, f_HV, f_VV)) with the flexibility matrix at the solution; ok is
+    False when no catenary exists (inextensible and L <= chord).
     """
     if c == 0.0 and L * L <= s * s + h * h:
-        return H, V, 0, False
+        return H, V, 0, False, None
     if not (H > 0.0 and math.isfinite(H) and math.isfinite(V)):
         H, V = _guess(s, h, L, w, c)
-    phi = _complementary(H, V, L, w, c) - H * s - V * h
     ss, hh, fhh, fhv, fvv, _, _ = _span(H, V, L, w, c)
     rs, rh = ss - s, hh - h
+    phi = None  # computed only when the cheap residual test does not accept a step
     for it in range(1, _INNER_MAX_IT + 1):
         rnorm = abs(rs) + abs(rh)
         if rnorm <= _INNER_TOL_M:
-            return H, V, it - 1, True
+            return H, V, it - 1, True, (fhh, fhv, fvv)
         det = fhh * fvv - fhv * fhv
         dH = -(fvv * rs - fhv * rh) / det
         dV = -(-fhv * rs + fhh * rh) / det
@@ -175,15 +182,21 @@ def _hang(s: float, h: float, L: float, w: float, c: float, H: float, V: float) 
         noise = 1e-13 * (abs(H * s) + abs(V * h) + 1.0)
         for _ in range(60):
             Hn, Vn = H + alpha * dH, V + alpha * dV
-            phin = _complementary(Hn, Vn, L, w, c) - Hn * s - Vn * h
             ss, hh, fhh, fhv, fvv, _, _ = _span(Hn, Vn, L, w, c)
             rsn, rhn = ss - s, hh - h
-            # Armijo on the convex phi, or (once phi is below its rounding noise) a halved residual.
-            if phin <= phi + 1e-4 * alpha * slope + noise or abs(rsn) + abs(rhn) <= 0.5 * rnorm:
+            # A halved residual, or Armijo on the convex phi (the globalisation far from the root).
+            if abs(rsn) + abs(rhn) <= 0.5 * rnorm:
+                phi = None
+                break
+            if phi is None:
+                phi = _complementary(H, V, L, w, c) - H * s - V * h
+            phin = _complementary(Hn, Vn, L, w, c) - Hn * s - Vn * h
+            if phin <= phi + 1e-4 * alpha * slope + noise:
+                phi = phin
                 break
             alpha *= 0.5
-        H, V, phi, rs, rh = Hn, Vn, phin, rsn, rhn
-    return H, V, _INNER_MAX_IT, abs(rs) + abs(rh) <= 1e3 * _INNER_TOL_M
+        H, V, rs, rh = Hn, Vn, rsn, rhn
+    return H, V, _INNER_MAX_IT, abs(rs) + abs(rh) <= 1e3 * _INNER_TOL_M, (fhh, fhv, fvv)
 
 
 def _lowest_z(z_eff: float, H: float, V: float, w: float, c: float) -> float:
@@ -499,7 +512,7 @@ class Plant:
             if s < 1e-9:
                 s = 1e-9  # directly below the anchor: the direction is arbitrary, the force vertical
             h = self._az[i] - p[2]
-            Hi, Vi, it, ok = _hang(s, h, L[i], w, c, H[i], V[i])
+            Hi, Vi, it, ok, flex = _hang(s, h, L[i], w, c, H[i], V[i])
             inner += it
             if not ok:
                 return False, math.inf, None, None, inner
@@ -512,7 +525,7 @@ class Plant:
             gy -= Hi * uy
             gz -= Vi
             if need_hessian:
-                _, _, fhh, fhv, fvv, _, _ = _span(Hi, Vi, L[i], w, c)
+                fhh, fhv, fvv = flex
                 det = fhh * fvv - fhv * fhv
                 k11, k12, k22 = fvv / det, -fhv / det, fhh / det
                 q = Hi / s
