@@ -28,6 +28,8 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from protocol.errors import InputError
+
 # Repetition profiles: (warmup, min_reps, max_reps, min_time_s). "quick" is for tests and CI smoke runs.
 PROFILES: dict[str, tuple[int, int, int, float]] = {
     "full": (200, 2000, 20000, 0.5),
@@ -123,6 +125,45 @@ def time_call(
     return Timing(name, p50, p99, n, None, None)
 
 
+def time_interleaved(
+    calls: dict[str, Callable[[], int | Sequence[int] | None]],
+    reps_per_round: dict[str, int],
+    rounds: int,
+    warmup: int = 2,
+) -> dict[str, Timing]:
+    """Time several callables in alternating blocks (round 1: a x reps_a, b x reps_b; round 2: ...),
+    so that a change of the shared machine's load hits all of them alike: the fair way to measure a
+    ratio of medians. Same per-call timing, gc discipline and statistics as :func:`time_call`."""
+    for name, fn in calls.items():
+        for _ in range(warmup):
+            fn()
+    samples = {k: [] for k in calls}
+    iters: dict[str, list[int]] = {k: [] for k in calls}
+    clock = time.perf_counter_ns
+    with gc_frozen():
+        for _ in range(rounds):
+            for name, fn in calls.items():
+                out = samples[name]
+                its = iters[name]
+                for _ in range(reps_per_round[name]):
+                    t0 = clock()
+                    it = fn()
+                    t1 = clock()
+                    out.append(t1 - t0)
+                    if it is not None:
+                        if isinstance(it, (int, np.integer)):
+                            its.append(int(it))
+                        else:
+                            its.extend(int(v) for v in it)
+    result = {}
+    for name in calls:
+        p50, p99 = percentiles_us(np.asarray(samples[name], dtype=np.int64))
+        its = iters[name]
+        result[name] = Timing(name, p50, p99, len(samples[name]), float(np.mean(its)) if its else None,
+                              int(max(its)) if its else None)
+    return result
+
+
 def _cpu_model() -> str:
     try:
         with open("/proc/cpuinfo") as f:
@@ -208,11 +249,12 @@ def _kalman_cv(dt: float):
     return kf
 
 
-def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float = 1000.0) -> dict:
+def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float = 1000.0,
+              max_samples: int | None = None) -> dict:
     """All figures of ``cablebot bench`` in one process and one run, as the JSON of cli.md.
 
-    ``quick`` shortens the repetitions (for tests); the 1 kHz trajectory pass is always complete,
-    since ``ipk_warm_iterations`` is defined over it.
+    ``quick`` shortens the repetitions; the 1 kHz trajectory pass stays complete (``ipk_warm_iterations``
+    is defined over it) unless ``max_samples`` cuts the path to its first samples (smoke tests).
     """
     from .allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
     from .baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
@@ -225,6 +267,10 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     profile = "quick" if quick else "full"
     dt = 1.0 / rate_hz
     path = sample_path(THESIS_POSES_M, speed_m_s, dt)
+    if max_samples is not None:
+        if max_samples < 3:
+            raise InputError(f"--samples {max_samples}: at least 3 samples of the trajectory are needed")
+        path = path[:max_samples]
     npath = len(path)
     model = RobotModel.from_description(robot)
     ea = model.EA if math.isfinite(model.EA) else _DEFAULT_EA_N
@@ -243,42 +289,30 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         return call
 
     # Straight-line IPK and the thesis method on this project's Newton.
-    for name, method, alloc in (("ipk_straight", "straight", "lp"), ("ipk_thesis_newton", "thesis", "lp")):
+    # (The thesis method uses its LP, as the thesis did; the straight line the loop's QP.)
+    for name, method, alloc in (("ipk_straight", "straight", "qp"), ("ipk_thesis_newton", "thesis", "lp")):
         ipk = make_ipk(model, method=method, allocator=alloc)
         solvers[name] = time_call(name, cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
 
-    # Consistent IPK, cold (no warm start) and warm (from the previous 1 kHz sample), both models.
+    # Consistent IPK, cold (no warm start), and warm along the 1 kHz path in two forms:
+    # "warm" = solve(pose, warm=previous result), allocate + finish repeated to the solver's
+    # tolerance (1e-7 N); "step_warm" = one allocate + one finish per cycle, which is what the
+    # controller loop runs (the equilibrium residual it leaves is recorded).
     warm_iters: dict[str, np.ndarray] = {}
+    warm_resid: dict[str, float] = {}
     lengths_along: dict[str, np.ndarray] = {}
     for kind, m in models.items():
         ipk = make_ipk(m, method="consistent", allocator="qp")
         solvers[f"ipk_consistent_cold_{kind}"] = time_call(
             f"ipk_consistent_cold_{kind}", cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
-        # Warm: one complete pass along the 1 kHz path, every call timed (the iteration figure is
-        # over the whole pass); the first sample is solved cold to start the chain.
-        prev = [ipk.solve(path[0])]
-        its = np.zeros((npath, m.n), dtype=np.int64)
-        lens = np.zeros((npath, m.n))
-        lens[0] = prev[0].lengths_m
-
-        def warm_at(k, ipk=ipk, prev=prev, its=its, lens=lens):
-            r = ipk.solve(path[k], warm=prev[0])
-            prev[0] = r
-            its[k] = r.iterations
-            lens[k] = r.lengths_m
-            return r.iterations
-
-        state = [1]
-
-        def warm_call(warm_at=warm_at, state=state):
-            k = state[0]
-            state[0] = k + 1
-            return warm_at(k)
-
-        w_prof = dict(warmup=0, min_reps=npath - 1, max_reps=npath - 1, min_time_s=0.0)
-        solvers[f"ipk_consistent_warm_{kind}"] = time_call(f"ipk_consistent_warm_{kind}", warm_call, **w_prof)
-        warm_iters[kind] = its[1:]
-        lengths_along[kind] = lens
+        for form in ("warm", "step_warm"):
+            t, its, lens, resid = _warm_pass(ipk, path, form)
+            name = f"ipk_consistent_{form}_{kind}"
+            solvers[name] = t
+            warm_iters[name] = its
+            warm_resid[name] = resid
+            if form == "step_warm":
+                lengths_along[kind] = lens
 
     # Allocators on the straight-line wrench matrices along the path (the allocation step's shape).
     b = np.array(model.wrench_target, dtype=float)
@@ -298,7 +332,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         solvers[name] = time_call(name, call, profile)
 
     # Consistent FPK, warm-started from the previous sample, on the elastic IPK's lengths.
-    fpk = make_fpk(models["elastic"], method="consistent")
+    fpk = make_fpk(models["elastic"], method="consistent")  # from the elastic step form's lengths
     lens = lengths_along["elastic"]
     fprev = [fpk.solve(lens[0])]
 
@@ -323,44 +357,91 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     # One whole cycle's compute.
     solvers["cycle_compute"] = _time_cycle(robot, models["elastic"], path, lens, dt, profile)
 
-    # The SciPy thesis method (fsolve per cable + linprog) from both initial guesses, at the 25
-    # trajectory poses' 1 kHz samples taken evenly along the path.
+    # The speed-up, measured side by side: the SciPy thesis method (fsolve per cable + linprog, from
+    # both initial guesses) and the warm consistent IPK (one allocate + finish per cycle, and the
+    # converged solve()), in alternating blocks so that the shared machine's load hits all alike.
+    # The IPK walks the 1 kHz path back and forth (warm from the previous sample); the baseline
+    # visits 400 samples evenly spread along the same path.
     params = ThesisParams.from_robot(robot)
     base_poses = path[:: max(1, npath // 400)]
     nb = len(base_poses)
-    w, lo, hi, t = _BASELINE_REPS[profile]
-    for name, guess in (("scipy_thesis", GUESS_STRAIGHT_FORCE), ("scipy_thesis_code_guess", GUESS_THESIS_CODE)):
+    ipk_step = make_ipk(models["elastic"], method="consistent", allocator="qp")
+    ipk_full = make_ipk(models["elastic"], method="consistent", allocator="qp")
+    walk = {"k": 0, "dir": 1, "step": ipk_step.solve(path[0]), "full": ipk_full.solve(path[0])}
+
+    def advance() -> int:
+        k = walk["k"] + walk["dir"]
+        if not 0 <= k < npath:
+            walk["dir"] = -walk["dir"]
+            k = walk["k"] + walk["dir"]
+        walk["k"] = k
+        return k
+
+    def ipk_step_call():
+        k = advance()
+        r = ipk_step.finish(path[k], ipk_step.allocate(path[k], walk["step"]))
+        walk["step"] = r
+        return r.iterations
+
+    def ipk_full_call():
+        k = advance()
+        r = ipk_full.solve(path[k], warm=walk["full"])
+        walk["full"] = r
+        return r.iterations
+
+    def scipy_call(guess):
         st = [0]
 
-        def call(guess=guess, st=st):
+        def call():
             k = st[0]
             st[0] = k + 1 if k + 1 < nb else 0
             return thesis_ipk(params, base_poses[k], guess=guess).nfev
 
-        solvers[name] = time_call(name, call, warmup=w, min_reps=lo, max_reps=hi, min_time_s=t)
+        return call
 
-    wi = warm_iters["elastic"]
-    base = solvers["scipy_thesis"].p50_us
-    warm = solvers["ipk_consistent_warm_elastic"].p50_us
+    rounds = 3 if quick else 25
+    side = time_interleaved(
+        {"ipk_consistent_step_warm": ipk_step_call, "ipk_consistent_warm": ipk_full_call,
+         "scipy_thesis": scipy_call(GUESS_STRAIGHT_FORCE), "scipy_thesis_code_guess": scipy_call(GUESS_THESIS_CODE)},
+        {"ipk_consistent_step_warm": 300, "ipk_consistent_warm": 150, "scipy_thesis": 16, "scipy_thesis_code_guess": 16},
+        rounds)
+    solvers["scipy_thesis"] = side["scipy_thesis"]
+    solvers["scipy_thesis_code_guess"] = side["scipy_thesis_code_guess"]
+
+    base = side["scipy_thesis"].p50_us
+    step = side["ipk_consistent_step_warm"].p50_us
+    full = side["ipk_consistent_warm"].p50_us
+    wi = warm_iters["ipk_consistent_step_warm_elastic"]
+
+    def it_stats(name):
+        v = warm_iters[name]
+        return {"mean": round(float(v.mean()), 4), "max": int(v.max()),
+                "max_equilibrium_residual_N": float(f"{warm_resid[name]:.3g}")}
+
     out = {
         "solvers": {k: v.as_json() for k, v in solvers.items()},
         "cycle_compute_us": {"p50": round(solvers["cycle_compute"].p50_us, 3),
                              "p99": round(solvers["cycle_compute"].p99_us, 3)},
         "ipk_warm_iterations": {"mean": round(float(wi.mean()), 4), "max": int(wi.max())},
-        "speedup_vs_scipy_thesis": round(base / warm, 2),
+        "speedup_vs_scipy_thesis": round(base / step, 2),
         "machine": machine_description()["summary"],
         # Additions beyond cli.md's keys (cli.md: add freely).
-        "ipk_warm_iterations_inextensible": {"mean": round(float(warm_iters["inextensible"].mean()), 4),
-                                             "max": int(warm_iters["inextensible"].max())},
-        "speedup_vs_scipy_thesis_code_guess": round(solvers["scipy_thesis_code_guess"].p50_us / warm, 2),
+        "ipk_warm_iterations_by_form": {name: it_stats(name) for name in warm_iters},
+        "speedup_vs_scipy_thesis_converged_solve": round(base / full, 2),
+        "speedup_vs_scipy_thesis_code_guess": round(side["scipy_thesis_code_guess"].p50_us / step, 2),
+        "speedup_measurement": {k: v.as_json() for k, v in side.items()},
         "machine_detail": machine_description(),
-        "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath},
+        "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
+                       "complete": max_samples is None},
         "elastic_EA_N": ea,
         "profile": profile,
         "notes": [
             "times per call in microseconds (time.perf_counter_ns), gc collected, frozen and disabled while timing",
-            "speedup = p50(scipy_thesis) / p50(ipk_consistent_warm_elastic), both measured in this run; "
-            "the warm consistent IPK includes its tension allocation",
+            "speedup_vs_scipy_thesis = p50(scipy_thesis) / p50(ipk_consistent_step_warm), measured side by side in "
+            "alternating blocks of this run (speedup_measurement): one allocate (piqp QP) + one finish per cycle, "
+            "warm from the previous 1 kHz sample, as the controller loop runs it (elastic model); "
+            "ipk_warm_iterations are that form's, per cable per cycle, over one whole pass of the trajectory; "
+            "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead",
             "scipy_thesis iterations are MINPACK function evaluations per cable (fsolve reports no iteration count)",
             "scipy_thesis starts fsolve from (T x_end/Le, T z_end/Le, Le), which reproduces the thesis' values; "
             "scipy_thesis_code_guess from the thesis code's (10, -10, Le), which can land on a wrong branch",
@@ -369,10 +450,52 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     return out
 
 
+def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np.ndarray, float]:
+    """One complete pass of a consistent IPK along the path, every call timed, each warm-started from
+    the previous sample's result (the first sample is solved cold to start the chain).
+
+    Returns the timing, the iterations (samples-1 x n), the lengths (samples x n, m) and the largest
+    equilibrium residual (N) along the pass."""
+    npath = len(path)
+    n = ipk.model.n
+    its = np.zeros((npath, n), dtype=np.int64)
+    lens = np.zeros((npath, n))
+    first = ipk.solve(path[0])
+    lens[0] = first.lengths_m
+    st = {"k": 1, "prev": first, "resid": 0.0}
+
+    if form == "warm":
+        def call():
+            k = st["k"]
+            st["k"] = k + 1
+            r = ipk.solve(path[k], warm=st["prev"])
+            st["prev"] = r
+            its[k] = r.iterations
+            lens[k] = r.lengths_m
+            if r.equilibrium_residual_N > st["resid"]:
+                st["resid"] = r.equilibrium_residual_N
+            return r.iterations
+    elif form == "step_warm":
+        def call():
+            k = st["k"]
+            st["k"] = k + 1
+            r = ipk.finish(path[k], ipk.allocate(path[k], st["prev"]))
+            st["prev"] = r
+            its[k] = r.iterations
+            lens[k] = r.lengths_m
+            if r.equilibrium_residual_N > st["resid"]:
+                st["resid"] = r.equilibrium_residual_N
+            return r.iterations
+    else:
+        raise ValueError(f"unknown warm form {form!r}")
+    t = time_call(f"{form}", call, warmup=0, min_reps=npath - 1, max_reps=npath - 1, min_time_s=0.0)
+    return t, its[1:], lens, float(st["resid"])
+
+
 def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, profile: str) -> Timing:
     """One whole cycle's compute along the 1 kHz path: the controller loop's own per-cycle function
     when it exists, otherwise the same stages composed here (FPK warm from the measured lengths,
-    Kalman step, then the warm consistent IPK with its allocation at the next desired pose)."""
+    Kalman step, then one warm allocate + finish of the consistent IPK at the next desired pose)."""
     from .fpk import make_fpk
     from .ipk import make_ipk
 
@@ -390,7 +513,7 @@ def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, 
         st["f"] = f
         kf.predict()
         kf.update(f.pose_m)
-        r = ipk.solve(path[k + 1], warm=st["i"])
+        r = ipk.finish(path[k + 1], ipk.allocate(path[k + 1], st["i"]))
         st["i"] = r
         return r.iterations
 

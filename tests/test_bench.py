@@ -52,3 +52,72 @@ def test_sample_path_is_at_constant_speed():
     np.testing.assert_allclose(steps, 0.5e-3, atol=1e-12)
     np.testing.assert_allclose(p[0], poses[0])
     np.testing.assert_allclose(p[-1], poses[-1])
+
+
+SOLVERS = (
+    "ipk_straight", "ipk_thesis_newton",
+    "ipk_consistent_cold_inextensible", "ipk_consistent_warm_inextensible", "ipk_consistent_step_warm_inextensible",
+    "ipk_consistent_cold_elastic", "ipk_consistent_warm_elastic", "ipk_consistent_step_warm_elastic",
+    "alloc_qp_piqp", "alloc_exact", "alloc_lp", "alloc_pi",
+    "fpk_consistent_warm", "kalman_step", "cycle_compute", "scipy_thesis", "scipy_thesis_code_guess",
+)
+
+
+@pytest.fixture(scope="module")
+def bench_json():
+    """`cablebot bench --json --quick` on the first 1500 samples (1.5 s) of the 1 kHz trajectory:
+    the vertical rise and the first corner."""
+    import io
+    import json
+    from contextlib import redirect_stdout
+
+    from controller.cli import main
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        code = main(["bench", "--json", "--quick", "--samples", "1500"])
+    assert code == 0
+    return json.loads(buf.getvalue())
+
+
+def test_bench_json_keys_and_types(bench_json):
+    r = bench_json
+    for key in ("solvers", "cycle_compute_us", "ipk_warm_iterations", "speedup_vs_scipy_thesis", "machine"):
+        assert key in r
+    assert set(SOLVERS) <= set(r["solvers"])
+    for name, t in r["solvers"].items():
+        assert set(t) >= {"p50_us", "p99_us", "iterations_mean", "iterations_max"}, name
+        assert isinstance(t["p50_us"], float) and t["p50_us"] > 0, name
+        assert t["p99_us"] >= t["p50_us"], name
+        if t["iterations_max"] is not None:
+            assert isinstance(t["iterations_max"], int) and 0 <= t["iterations_mean"] <= t["iterations_max"], name
+    assert r["solvers"]["kalman_step"]["iterations_max"] is None
+    assert set(r["cycle_compute_us"]) == {"p50", "p99"} and r["cycle_compute_us"]["p50"] > 0
+    assert set(r["ipk_warm_iterations"]) >= {"mean", "max"}
+    assert isinstance(r["speedup_vs_scipy_thesis"], float) and r["speedup_vs_scipy_thesis"] > 0
+    assert isinstance(r["machine"], str) and "Python" in r["machine"]
+    assert r["trajectory"]["samples"] == 1500 and r["trajectory"]["rate_hz"] == 1000.0
+
+
+def test_bench_iteration_counts_within_bounds(bench_json):
+    r = bench_json
+    s = r["solvers"]
+    # Warm consistent IPK along the 1 kHz trajectory: at most 3 per cable, mean at most 2 (issue 7).
+    assert r["ipk_warm_iterations"]["max"] <= 3 and r["ipk_warm_iterations"]["mean"] <= 2.0
+    for form, stats in r["ipk_warm_iterations_by_form"].items():
+        assert stats["max"] <= 3 and stats["mean"] <= 2.0, form
+        # Warm-started solutions are still in equilibrium (N; the effector weighs 2537 N).
+        assert stats["max_equilibrium_residual_N"] < 1e-2, form
+    # The iteration caps of the solvers (A's defaults: consistent 8 outer, thesis Newton 30, piqp 30).
+    assert s["ipk_consistent_cold_elastic"]["iterations_max"] <= 8
+    assert s["ipk_thesis_newton"]["iterations_max"] <= 30
+    assert s["alloc_qp_piqp"]["iterations_max"] <= 30
+    assert s["alloc_exact"]["iterations_max"] == 0
+    # The SciPy baseline's MINPACK evaluations per cable: more than a handful.
+    assert s["scipy_thesis"]["iterations_mean"] > 5
+
+
+def test_bench_refuses_a_too_short_trajectory():
+    from controller.cli import main
+
+    assert main(["bench", "--quick", "--samples", "2"]) == 2
