@@ -26,11 +26,12 @@ def inv_stiffness(EA: float) -> float:
     return 0.0 if math.isinf(EA) else 1.0 / EA
 
 
-def _asinh_diff(a: float, b: float, ra: float, rb: float) -> float:
-    """asinh(a) - asinh(b) with ra = sqrt(1+a^2), rb = sqrt(1+b^2), without cancellation."""
+def _asinh_diff(a: float, b: float, ra: float, rb: float, d: float) -> float:
+    """asinh(a) - asinh(b) with ra = sqrt(1+a^2), rb = sqrt(1+b^2), d = a - b (computed exactly
+    by the caller as w L/H), without cancellation."""
     if a * b > 0.0:
         # asinh a - asinh b = asinh(a rb - b ra) and a rb - b ra = (a^2 - b^2)/(a rb + b ra).
-        return _asinh((a - b) * (a + b) / (a * rb + b * ra))
+        return _asinh(d * (a + b) / (a * rb + b * ra))
     return _asinh(a) - _asinh(b)
 
 
@@ -40,7 +41,7 @@ def span(H: float, V: float, L: float, w: float, inv_EA: float) -> tuple[float, 
     b = V / H
     ra = _sqrt(1.0 + a * a)
     rb = _sqrt(1.0 + b * b)
-    s = H * L * inv_EA + (H / w) * _asinh_diff(a, b, ra, rb)
+    s = H * L * inv_EA + (H / w) * _asinh_diff(a, b, ra, rb, w * L / H)
     te = H * rb
     tt = H * ra
     # (tt - te)/w = L (2V + w L)/(tt + te): no cancellation as w -> 0.
@@ -60,7 +61,7 @@ def span_jac(H: float, V: float, L: float, w: float, inv_EA: float):
     rb = _sqrt(1.0 + b * b)
     te = H * rb  # tension at the end-effector
     tt = H * ra  # tension at the tower
-    ad = _asinh_diff(a, b, ra, rb)
+    ad = _asinh_diff(a, b, ra, rb, w * L / H)
     s = H * L * inv_EA + (H / w) * ad
     h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
     # These differences lose relative accuracy only as w L/H -> 0, where they vanish themselves.

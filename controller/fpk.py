@@ -44,6 +44,9 @@ class ConsistentFPK:
         self.n = n = model.n
         self.max_iter = max_iter
         self.tol = tol
+        # Stop when the scaled system residual is below this (spans 1e-8 m, forces 1e-8 m g): the
+        # rounding floor of the 11 x 11 system near the workspace's edges is a few 1e-9.
+        self.tol_stop = 1e-8
         self.sigma_L, self.sigma_F, self.sigma_T = sigma_L, sigma_F, sigma_T
         self.inv_EA = inv_stiffness(model.EA)
         self._straight = StraightFPK(model)
@@ -157,11 +160,11 @@ class ConsistentFPK:
             small = float(np.max(np.abs(zn[:3] - z[:3]))) < 1e-10 and \
                 float(np.max(np.abs(zn[3:] - z[3:]))) < 1e-7 * (1.0 + float(np.max(np.abs(z[3:]))))
             z, rw, norm = zn, rn, nn
-            if (Tm is None and norm < self.tol * 10 + 1e-13) or small:
+            if (Tm is None and norm < self.tol_stop) or small:
                 converged = True
                 break
         if Tm is None:
-            converged = converged and norm < 1e-8
+            converged = converged and norm < self.tol_stop
         status = "solved" if converged else f"not converged after {it} iterations (residual {norm:.3g})"
         return FPKResult(z[:3].copy(), z[3:3 + n].copy(), z[3 + n:].copy(), it, norm, status, converged,
                          method="consistent", lengths_m=np.array(L))

@@ -90,6 +90,7 @@ class ConsistentIPK:
         self.tol_force = tol_force
         self.tol_span = 1e-10  # m: the catenaries' own residual at convergence
         self.inner_iter = 1
+        self.tol_tension = 1e-2  # N, largest tension step of the last outer iteration (~1e-7 m in L)
         self.ref = None if ref is None else np.asarray(ref, dtype=float)
         self.w = model.w
         self.inv_EA = inv_stiffness(model.EA)
@@ -257,14 +258,30 @@ class ConsistentIPK:
     def solve(self, pose, warm: IPKResult | None = None, ref=None) -> IPKResult:
         """Allocate + finish until the equilibrium residual is below tol_force (or max_iter)."""
         res = None
+        prev_dx = None
         for outer in range(1, self.max_iter + 1):
             sol = self.allocate(pose, warm, ref, _keep_state=outer > 1)
             if sol.code not in (SOLVED, 2) or not np.all(np.isfinite(sol.x)):
                 res = self.finish(pose, sol) if np.all(np.isfinite(sol.x)) else None
                 break
+            # The Gauss-Newton linearisation neglects the cables' curvature, so along the
+            # redundant direction the iteration converges linearly, and oscillates (rate r < 0)
+            # where long cables sag much. Aitken-style: when the tension step reverses, stretch
+            # it by 1/(1 - r), which removes that mode to first order; stay inside the bounds.
+            te = np.array(self.Te)
+            dx = sol.x - te
+            if prev_dx is not None:
+                den = float(np.dot(prev_dx, prev_dx))
+                r = float(np.dot(dx, prev_dx)) / den if den > 0.0 else 0.0
+                if r < -0.3:
+                    sol.x = np.clip(te + dx / (1.0 - r), self._lb, self._ub)
+            prev_dx = dx
             res = self.finish(pose, sol)
             res.outer_iterations = outer
-            if res.equilibrium_residual_N <= self.tol_force and res.span_residual_m <= self.tol_span:
+            # Converged: equilibrium and catenaries hold, and the tension step along the redundant
+            # direction (where the linearisation converges linearly) has become negligible.
+            if (res.equilibrium_residual_N <= self.tol_force and res.span_residual_m <= self.tol_span
+                    and float(np.max(np.abs(dx))) <= self.tol_tension):
                 res.converged = sol.ok
                 res.status = "solved" if sol.ok else "allocation " + sol.status
                 return res

@@ -1,0 +1,90 @@
+"""Tension allocators: the thesis' LP/PI values, central LP at ties, QP = exact, statuses."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
+from controller.allocation.solution import INFEASIBLE, SOLVED, SOLVED_IGNORING_BOUNDS, UNSUPPORTED
+from controller.model import RobotModel
+from controller.straight import wrench_matrix
+from protocol.robot import load_robot
+
+SNAP = json.loads(Path("/work/shared/data/thesis_snapshot.json").read_text()) if Path(
+    "/work/shared/data/thesis_snapshot.json").exists() else None
+MODEL = RobotModel.from_description(load_robot())
+B = np.array(MODEL.wrench_target)
+LB = np.full(4, MODEL.Tmin)
+UB = np.full(4, MODEL.Tmax)
+
+
+def snapshots():
+    if SNAP is None:
+        pytest.skip("thesis_snapshot.json not available")
+    return SNAP["snapshots"]
+
+
+def test_lp_and_pi_reproduce_the_thesis_tensions():
+    for s in snapshots():
+        A = wrench_matrix(MODEL, s["pose_m"])
+        lp = LPAllocator().solve(A, B, LB, UB)
+        pi = PIAllocator().solve(A, B, LB, UB)
+        assert lp.ok and pi.ok
+        assert np.abs(lp.x - s["recomputed"]["T_lp_N"]).max() < 0.5
+        assert np.abs(pi.x - s["recomputed"]["T_pi_N"]).max() < 0.5
+
+
+def test_lp_breaks_ties_toward_the_central_solution():
+    for pose, t in [((0, 0, 0), 4714.6), ((0, 0, 2), 6371.9)]:
+        sol = LPAllocator().solve(wrench_matrix(MODEL, pose), B, LB, UB)
+        assert np.abs(sol.x - t).max() < 0.1  # a simplex vertex would give 6892.4 / 2536.9
+        assert "tie" in sol.status
+
+
+def test_qp_equals_exact_on_random_problems():
+    rng = np.random.default_rng(1)
+    qp, ex = QPAllocator(4, 3), ExactAllocator()
+    for _ in range(30):
+        p = rng.uniform([-38, -23, 0], [38, 23, 5])
+        A = wrench_matrix(MODEL, p)
+        ref = rng.uniform(2000, 8000, 4) if rng.random() < 0.5 else None
+        a, b = qp.solve(A, B, LB, UB, ref), ex.solve(A, B, LB, UB, ref)
+        # Near the pond's edges the straight-line problem with Tmin = m g can be infeasible:
+        # both must then say so.
+        assert a.code == b.code and a.code in (SOLVED, INFEASIBLE)
+        if a.code != SOLVED:
+            continue
+        assert a.iterations > 0 and b.iterations == 0
+        assert np.abs(a.x - b.x).max() < 1e-3  # piqp eps 1e-9 on ~1e4 N
+        assert a.eq_residual < 1e-6 and b.eq_residual < 1e-8
+
+
+def test_infeasible_bounds_are_reported():
+    A = wrench_matrix(MODEL, (0, 0, 0))
+    ub = np.full(4, 3000.0)  # each cable would need 4714 N
+    for al in (ExactAllocator(), QPAllocator(4, 3), LPAllocator()):
+        sol = al.solve(A, B, LB, ub)
+        assert sol.code == INFEASIBLE and not sol.ok
+
+
+def test_pi_ignores_bounds_but_reports_the_violation():
+    A = wrench_matrix(MODEL, (0, 0, 0))
+    sol = PIAllocator().solve(A, B, np.full(4, 5000.0), UB)
+    assert sol.code == SOLVED_IGNORING_BOUNDS and not sol.ok
+    assert sol.bound_violation == pytest.approx(5000.0 - 4714.6, abs=0.1)
+
+
+def test_qp_iteration_cap_reported_and_exact_has_no_cap():
+    A = wrench_matrix(MODEL, (-33, -18.8, 2))
+    sol = QPAllocator(4, 3, max_iter=1).solve(A, B, LB, UB)
+    assert sol.code != SOLVED and sol.iterations <= 1
+    assert ExactAllocator().solve(A, B, LB, UB).ok
+
+
+def test_exact_says_when_redundancy_is_more_than_one():
+    A = np.hstack([wrench_matrix(MODEL, (1, 2, 1)), wrench_matrix(MODEL, (1, 2, 1))[:, :1]])
+    sol = ExactAllocator().solve(A, B, np.full(5, 100.0), np.full(5, math.inf))
+    assert sol.code == UNSUPPORTED and "redundancy" in sol.status
