@@ -1,0 +1,652 @@
+"""CAN adapter: the rig's drives as CANopen nodes on any python-can bus.
+
+Per drive, a ``canopen.LocalNode`` built from ``protocol/winch_drive.eds`` serves SDO (its read and
+write callbacks map the objects onto the live :class:`~winch_emulator.drive.Drive402`, the comm
+configuration and the fault hooks). Everything canopen 2.4.1 does not do for a slave is done here
+(can-protocol.md 2.2/2.2a): NMT (boot-up, PRE-OPERATIONAL, OPERATIONAL, STOPPED, reset node, reset
+communication restoring the comm objects and PDO configuration), SYNC handling, RPDO reception with
+length checks, TPDO transmission gated by NMT, heartbeat producer (0x1017) and consumer (0x1016),
+RPDO deadline (0x1400:5) and SYNC loss (1.5 x 0x1006, free-running mode), EMCY frames (always 8 bytes).
+
+Threads: one python-can Notifier on the bus (created here; no canopen ``Network.connect``, which would
+create a second one) delivers every frame to :meth:`CanAdapter.handle`; in free-running mode a
+:class:`~winch_emulator.rig.FreeRunningClock` thread calls :meth:`CanAdapter.tick`. One lock
+serialises both. Bad frames never raise: they are ignored and counted, and where a drive would
+answer (PDO length 0x8210, SYNC length 0x8240, reference limit 0x8612) it answers with an EMCY.
+Time: integer microseconds of emulated time; in lockstep it advances by the period at each SYNC.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+import threading
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any, Callable
+
+import can
+import canopen
+from canopen.sdo import SdoAbortedError
+
+from protocol import objects as obj
+from protocol import pdo
+from protocol.cia402 import State
+from protocol.units import interpolation_period_s
+
+from .rig import FREE_RUNNING, LOCKSTEP, FreeRunningClock, Rig
+
+log = logging.getLogger(__name__)
+
+EDS_PATH = str(resources.files("protocol").joinpath("winch_drive.eds"))
+
+
+@dataclass
+class CommConfig:
+    """The communication objects of one node (0x1000-0x1FFF) that the adapter acts on."""
+
+    heartbeat_ms: int = 0  # 0x1017
+    consumer_node: int = 0  # 0x1016:1 bits 16..22
+    consumer_ms: int = 0  # 0x1016:1 bits 0..15
+    cycle_period_us: int = 0  # 0x1006
+    error_behaviour: int = 1  # 0x1029:1
+    sync_cob: int = obj.COB_SYNC  # 0x1005
+    rpdo_cob: int = 0  # 0x1400:1 (with bit 31)
+    rpdo_type: int = 1
+    rpdo_event_timer_ms: int = 0
+    rpdo_mapped: int = 2  # 0x1600:0
+    tpdo_cob: int = 0  # 0x1800:1 (with bit 31)
+    tpdo_type: int = 1
+    tpdo_mapped: int = 3  # 0x1A00:0
+
+    def copy(self) -> "CommConfig":
+        return CommConfig(**self.__dict__)
+
+
+@dataclass
+class _Node:
+    i: int
+    node_id: int
+    local: canopen.LocalNode
+    defaults: CommConfig
+    comm: CommConfig
+    nmt: int = obj.NMT_STATE_BOOTUP
+    hb_next_us: int = 0
+    master_seen_us: int | None = None
+    master_lost: bool = False
+    rpdo_seen_us: int | None = None
+    rpdo_lost: bool = False
+    sync_count: int = 0
+    tpdo_sent: int = 0
+    boots: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class CanAdapter:
+    """All drives of ``rig`` on ``bus``. ``start()`` attaches the notifier and sends the boot-ups."""
+
+    def __init__(self, bus: can.BusABC, rig: Rig, master_node_id: int | None = None,
+                 master_heartbeat_timeout_ms: int | None = None, heartbeat_ms: int | None = None) -> None:
+        self.bus = bus
+        self.rig = rig
+        self.lock = threading.RLock()
+        self.now_us = 0
+        self.period_us = max(1, int(round(rig.period_s * 1e6)))
+        self.frames_ignored = 0
+        self.sync_received = 0
+        self.tx_errors = 0
+        self.internal_errors = 0
+        self.last_sync_us: int | None = None
+        self.sync_lost = False
+        self.network = canopen.Network(bus)  # never connected: the notifier below is the only one
+        bus_cfg = rig.robot.section("bus")
+        master = int(bus_cfg["master_node_id"]) if master_node_id is None else master_node_id
+        consumer_ms = int(bus_cfg["master_heartbeat_timeout_ms"]) if master_heartbeat_timeout_ms is None \
+            else master_heartbeat_timeout_ms
+        hb_ms = int(rig.robot.section("drive")["heartbeat_ms"]) if heartbeat_ms is None else heartbeat_ms
+        self.nodes: list[_Node] = []
+        od_cache: dict[int, Any] = {}
+        for i, nid in enumerate(rig.node_ids):
+            od = od_cache.get(nid) or canopen.import_od(EDS_PATH, nid)
+            local = canopen.LocalNode(nid, od)
+            self.network.add_node(local)
+            # canopen's NmtSlave would start a send_periodic heartbeat on a 0x1017 write; this adapter
+            # produces the heartbeat itself on emulated time, so its hook is removed (canopen 2.4.1).
+            local._write_callbacks.clear()
+            defaults = CommConfig(heartbeat_ms=hb_ms, consumer_node=master, consumer_ms=consumer_ms,
+                                  rpdo_cob=pdo.rpdo1_cob_id(nid), tpdo_cob=pdo.tpdo1_cob_id(nid))
+            node = _Node(i, nid, local, defaults, defaults.copy())
+            local.add_read_callback(self._make_read(node))
+            local.add_write_callback(self._make_write(node))
+            self.nodes.append(node)
+        self._by_cob: dict[int, Callable[[can.Message], None]] = {}
+        self._rebuild_dispatch()
+        self._notifier: can.Notifier | None = None
+        self._clock: FreeRunningClock | None = None
+        self.sent_frames = 0
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Boot every node (boot-up frame, PRE-OPERATIONAL), attach the notifier, start the clock."""
+        with self.lock:
+            for n in self.nodes:
+                self._boot(n)
+        self._notifier = can.Notifier(self.bus, [_Listener(self)], timeout=0.1)
+        if self.rig.mode == FREE_RUNNING:
+            self._clock = FreeRunningClock(self.rig.period_s, self._clock_tick)
+            self._clock.start()
+
+    def stop(self) -> None:
+        """Stop the clock and the notifier (the bus stays open: its owner shuts it down)."""
+        if self._clock is not None:
+            self._clock.stop()
+            self._clock = None
+        if self._notifier is not None:
+            self._notifier.stop(timeout=2.0)
+            self._notifier = None
+
+    def __enter__(self) -> "CanAdapter":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- sending -----------------------------------------------------------------------------------
+    def _send(self, cob_id: int, data: bytes) -> None:
+        try:
+            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+            self.sent_frames += 1
+        except (can.CanError, OSError, ValueError):
+            self.tx_errors += 1  # a full TX queue drops this frame, it does not stop the drive
+
+    def _flush_emcy(self) -> None:
+        for n in self.nodes:
+            d = self.rig.drives[n.i]
+            if not d.emcy_out:
+                continue
+            out = d.take_emcy()
+            if n.nmt == obj.NMT_STATE_STOPPED:
+                continue  # only NMT and heartbeat in STOPPED
+            for code, reg in out:
+                self._send(pdo.emcy_cob_id(n.node_id), pdo.encode_emcy(code, reg))
+
+    # --- NMT ---------------------------------------------------------------------------------------
+    def _boot(self, n: _Node) -> None:
+        n.nmt = obj.NMT_STATE_BOOTUP
+        n.boots += 1
+        self._send(pdo.heartbeat_cob_id(n.node_id), bytes([obj.NMT_STATE_BOOTUP]))
+        n.nmt = obj.NMT_STATE_PRE_OPERATIONAL
+        n.hb_next_us = self.now_us + n.comm.heartbeat_ms * 1000
+        n.master_seen_us = None
+        n.master_lost = False
+        n.rpdo_seen_us = None
+        n.rpdo_lost = False
+        n.sync_count = 0
+
+    def _reset_communication(self, n: _Node) -> None:
+        n.comm = n.defaults.copy()
+        for index in [k for k in n.local.data_store if 0x1000 <= k <= 0x1FFF]:
+            del n.local.data_store[index]
+        self._rebuild_dispatch()
+
+    def _on_nmt(self, msg: can.Message) -> None:
+        cmd = pdo.decode_nmt(msg.data)
+        if cmd is None:
+            self.frames_ignored += 1
+            return
+        code, target = cmd
+        for n in self.nodes:
+            if target not in (0, n.node_id):
+                continue
+            if code == obj.NMT_START:
+                if n.nmt != obj.NMT_STATE_OPERATIONAL:
+                    n.nmt = obj.NMT_STATE_OPERATIONAL
+                    n.rpdo_seen_us = None
+                    n.rpdo_lost = False
+            elif code == obj.NMT_STOP:
+                n.nmt = obj.NMT_STATE_STOPPED
+            elif code == obj.NMT_PRE_OPERATIONAL:
+                n.nmt = obj.NMT_STATE_PRE_OPERATIONAL
+            elif code == obj.NMT_RESET_NODE:
+                self.rig.reset_drive(n.i)
+                for index in [k for k in n.local.data_store if k >= 0x2000]:
+                    del n.local.data_store[index]
+                self._reset_communication(n)
+                self._boot(n)
+            elif code == obj.NMT_RESET_COMMUNICATION:
+                self._reset_communication(n)
+                self._boot(n)
+
+    # --- dispatch ----------------------------------------------------------------------------------
+    def _rebuild_dispatch(self) -> None:
+        table: dict[int, Callable[[can.Message], None]] = {obj.COB_NMT: self._on_nmt}
+        for n in self.nodes:
+            table[pdo.sdo_rx_cob_id(n.node_id)] = self._make_sdo(n)
+            if not n.comm.rpdo_cob & obj.COB_ID_INVALID and n.comm.rpdo_mapped:
+                table[n.comm.rpdo_cob & obj.COB_ID_MASK] = self._make_rpdo(n)
+        sync_cobs = {n.comm.sync_cob & obj.COB_ID_MASK for n in self.nodes}
+        for cob in sync_cobs:
+            table[cob] = self._on_sync
+        masters = {n.comm.consumer_node for n in self.nodes if n.comm.consumer_ms and n.comm.consumer_node}
+        for m in masters:
+            table.setdefault(pdo.heartbeat_cob_id(m), self._on_master_heartbeat)
+        self._by_cob = table
+
+    def handle(self, msg: can.Message) -> None:
+        """One received frame. Never raises."""
+        with self.lock:
+            try:
+                if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
+                    self.frames_ignored += 1
+                    return
+                handler = self._by_cob.get(msg.arbitration_id)
+                if handler is None:
+                    self.frames_ignored += 1
+                    return
+                handler(msg)
+                self._flush_emcy()
+            except Exception:  # a bug must not stop the drives; counted and logged (tests assert 0)
+                self.internal_errors += 1
+                log.exception("winch emulator: error while handling 0x%03X", msg.arbitration_id)
+
+    def _make_sdo(self, n: _Node) -> Callable[[can.Message], None]:
+        def on_sdo(msg: can.Message) -> None:
+            if len(msg.data) != 8 or n.nmt == obj.NMT_STATE_STOPPED:
+                self.frames_ignored += 1
+                return
+            n.local.sdo.on_request(msg.arbitration_id, bytearray(msg.data), msg.timestamp)
+        return on_sdo
+
+    def _make_rpdo(self, n: _Node) -> Callable[[can.Message], None]:
+        d = self.rig.drives[n.i]
+
+        def on_rpdo(msg: can.Message) -> None:
+            if n.nmt != obj.NMT_STATE_OPERATIONAL:
+                self.frames_ignored += 1
+                return
+            r = pdo.decode_rpdo1(msg.data)
+            if r is None:
+                d.pdo_length_error()
+                return
+            d.receive_rpdo(r.controlword, r.target_position)
+            n.rpdo_seen_us = self.now_us
+            if n.rpdo_lost:
+                n.rpdo_lost = False
+                d.clear_error(obj.EMCY_RPDO_TIMEOUT)
+        return on_rpdo
+
+    def _on_master_heartbeat(self, msg: can.Message) -> None:
+        if pdo.decode_heartbeat(msg.data) is None:
+            self.frames_ignored += 1
+            return
+        master = msg.arbitration_id - obj.COB_HEARTBEAT
+        for n in self.nodes:
+            if n.comm.consumer_node != master or not n.comm.consumer_ms:
+                continue
+            n.master_seen_us = self.now_us
+            if n.master_lost:
+                n.master_lost = False
+                self.rig.drives[n.i].clear_error(obj.EMCY_HEARTBEAT)
+
+    def _on_sync(self, msg: can.Message) -> None:
+        counter = pdo.decode_sync(msg.data)
+        if counter is None:
+            self.frames_ignored += 1
+            for d in self.rig.drives:
+                d.add_error(obj.EMCY_SYNC_LENGTH)
+            return
+        self.sync_received += 1
+        for d in self.rig.drives:
+            d.clear_error(obj.EMCY_SYNC_LENGTH)
+        self.last_sync_us = self.now_us
+        if self.sync_lost:
+            self.sync_lost = False
+            for d in self.rig.drives:
+                d.clear_error(obj.EMCY_SYNC_LOSS)
+        self.rig.sync()
+        for n in self.nodes:
+            n.sync_count += 1
+            if n.nmt != obj.NMT_STATE_OPERATIONAL or n.comm.tpdo_cob & obj.COB_ID_INVALID or not n.comm.tpdo_mapped:
+                continue
+            every = n.comm.tpdo_type if 1 <= n.comm.tpdo_type <= 240 else 1
+            if n.sync_count % every:
+                continue
+            payload = self.rig.tpdo_payload(n.i)
+            if payload is not None:
+                self._send(n.comm.tpdo_cob & obj.COB_ID_MASK, payload)
+                n.tpdo_sent += 1
+        self._flush_emcy()
+        if self.rig.mode == LOCKSTEP:
+            self._advance(self.period_us)
+
+    # --- time ----------------------------------------------------------------------------------------
+    def _clock_tick(self, dt: float) -> None:
+        with self.lock:
+            try:
+                self._advance(self.period_us)
+                self._flush_emcy()
+            except Exception:
+                self.internal_errors += 1
+                log.exception("winch emulator: error in the clock tick")
+
+    def tick(self, dt_us: int | None = None) -> None:
+        """Let one period (or ``dt_us``) of emulated time pass without a SYNC (free-running step, tests)."""
+        with self.lock:
+            self._advance(self.period_us if dt_us is None else int(dt_us))
+            self._flush_emcy()
+
+    def _advance(self, dt_us: int) -> None:
+        self.rig.advance(dt_us / 1e6)
+        self.now_us += dt_us
+        now = self.now_us
+        for n in self.nodes:
+            c = n.comm
+            d = self.rig.drives[n.i]
+            if c.heartbeat_ms > 0:
+                step = c.heartbeat_ms * 1000
+                while now >= n.hb_next_us:
+                    if not self.rig.hooks[n.i].heartbeat_stopped:
+                        self._send(pdo.heartbeat_cob_id(n.node_id), bytes([n.nmt]))
+                    n.hb_next_us += step
+            else:
+                n.hb_next_us = now
+            if (c.consumer_ms and n.master_seen_us is not None and not n.master_lost
+                    and now - n.master_seen_us > c.consumer_ms * 1000):
+                n.master_lost = True
+                d.abort_connection(obj.EMCY_HEARTBEAT)
+                if c.error_behaviour == 0 and n.nmt == obj.NMT_STATE_OPERATIONAL:
+                    n.nmt = obj.NMT_STATE_PRE_OPERATIONAL
+                elif c.error_behaviour == 2:
+                    n.nmt = obj.NMT_STATE_STOPPED
+            if (n.nmt == obj.NMT_STATE_OPERATIONAL and c.rpdo_event_timer_ms and n.rpdo_seen_us is not None
+                    and not n.rpdo_lost and now - n.rpdo_seen_us > c.rpdo_event_timer_ms * 1000):
+                n.rpdo_lost = True
+                d.abort_connection(obj.EMCY_RPDO_TIMEOUT)
+        if (self.rig.mode == FREE_RUNNING and self.last_sync_us is not None and not self.sync_lost):
+            period = self.nodes[0].comm.cycle_period_us if self.nodes else 0
+            if period and now - self.last_sync_us > 1.5 * period:
+                self.sync_lost = True
+                for d in self.rig.drives:
+                    d.abort_connection(obj.EMCY_SYNC_LOSS)
+
+    # --- the object dictionary ---------------------------------------------------------------------
+    def _make_read(self, n: _Node) -> Callable[..., int | None]:
+        d = self.rig.drives[n.i]
+        rig = self.rig
+
+        def diag(sub: int) -> int:
+            c = d.counters
+            return {
+                obj.DIAG_RPDO_RECEIVED: c.rpdo_received,
+                obj.DIAG_PDO_LENGTH_ERRORS: c.pdo_length_errors,
+                obj.DIAG_REFERENCE_LIMIT: c.reference_limit,
+                obj.DIAG_TPDO_SENT: n.tpdo_sent,
+                obj.DIAG_TPDO_DROPPED: rig.hooks[n.i].dropped,
+                obj.DIAG_SYNC_RECEIVED: self.sync_received,
+                obj.DIAG_FRAMES_IGNORED: self.frames_ignored,
+            }.get(sub, obj.DIAGNOSTICS_SUBS) & 0xFFFFFFFF
+
+        def read(index: int, subindex: int, od: Any) -> int | None:
+            c = n.comm
+            p = d.params
+            if index == obj.STATUSWORD:
+                return d.statusword
+            if index == obj.POSITION_ACTUAL_VALUE:
+                return rig.encoders[n.i].read(d.x)
+            if index == obj.LOAD_CELL_TENSION:
+                return 0 if rig.hooks[n.i].cable_broken else rig.scaling.tension_to_units(rig.tensions_N[n.i])
+            if index == obj.CONTROLWORD:
+                return d.controlword
+            if index == obj.TARGET_POSITION:
+                return d.target
+            if index == obj.MODES_OF_OPERATION:
+                return d.mode_requested
+            if index == obj.MODES_OF_OPERATION_DISPLAY:
+                return d.mode_display
+            if index == obj.POSITION_DEMAND_VALUE:
+                return d.position_demand
+            if index == obj.VELOCITY_ACTUAL_VALUE:
+                return d.velocity
+            if index == obj.FOLLOWING_ERROR_ACTUAL:
+                return d.following_error
+            if index == obj.ERROR_CODE:
+                return d.error_code
+            if index == obj.ERROR_REGISTER:
+                return d.error_register
+            if index == obj.PREDEFINED_ERROR_FIELD:
+                if subindex == 0:
+                    return len(d.history)
+                return d.history[subindex - 1] if subindex <= len(d.history) else 0
+            if index == obj.FOLLOWING_ERROR_WINDOW:
+                return p.following_error_window
+            if index == obj.FOLLOWING_ERROR_TIMEOUT:
+                return p.following_error_timeout_ms
+            if index == obj.POSITION_WINDOW:
+                return p.position_window
+            if index == obj.QUICK_STOP_OPTION:
+                return p.quick_stop_option
+            if index == obj.FAULT_REACTION_OPTION:
+                return p.fault_reaction_option
+            if index == obj.ABORT_CONNECTION_OPTION:
+                return p.abort_connection_option
+            if index == obj.SOFTWARE_POSITION_LIMIT and subindex in (1, 2):
+                return p.position_limit_min if subindex == 1 else p.position_limit_max
+            if index == obj.MAX_MOTOR_SPEED:
+                return min(int(round(p.max_speed)), 0xFFFFFFFF)
+            if index == obj.MAX_ACCELERATION:
+                return min(int(round(p.max_accel)), 0xFFFFFFFF)
+            if index == obj.QUICK_STOP_DECELERATION:
+                return min(int(round(p.quick_stop_decel)), 0xFFFFFFFF)
+            if index == obj.PROFILE_DECELERATION:
+                return min(int(round(p.profile_decel)), 0xFFFFFFFF)
+            if index == obj.PRODUCER_HEARTBEAT_TIME:
+                return c.heartbeat_ms
+            if index == obj.CONSUMER_HEARTBEAT_TIME and subindex == 1:
+                return (c.consumer_node << 16) | c.consumer_ms
+            if index == obj.COMMUNICATION_CYCLE_PERIOD:
+                return c.cycle_period_us
+            if index == obj.ERROR_BEHAVIOUR and subindex == 1:
+                return c.error_behaviour
+            if index == obj.COB_ID_SYNC:
+                return c.sync_cob
+            if index == obj.RPDO1_COMMUNICATION:
+                return {1: c.rpdo_cob, 2: c.rpdo_type, 5: c.rpdo_event_timer_ms}.get(subindex)
+            if index == obj.TPDO1_COMMUNICATION:
+                return {1: c.tpdo_cob, 2: c.tpdo_type}.get(subindex)
+            if index == obj.RPDO1_MAPPING and subindex == 0:
+                return c.rpdo_mapped
+            if index == obj.TPDO1_MAPPING and subindex == 0:
+                return c.tpdo_mapped
+            if index == obj.TEST_HOOKS:
+                return rig.read_hook(n.i, subindex)
+            if index == obj.DIAGNOSTICS:
+                return diag(subindex)
+            return None
+        return read
+
+    def _make_write(self, n: _Node) -> Callable[..., None]:
+        d = self.rig.drives[n.i]
+        rig = self.rig
+
+        def write(index: int, subindex: int, od: Any, data: bytes) -> None:
+            value = od.decode_raw(data)
+            c = n.comm
+            p = d.params
+
+            def abort(code: int) -> None:
+                raise SdoAbortedError(code)
+
+            def u32_param(lo: int = 0) -> int:
+                if not lo <= value <= 0xFFFFFFFF:
+                    abort(obj.ABORT_VALUE_RANGE)
+                return int(value)
+
+            if index == obj.CONTROLWORD:
+                d.write_controlword(value)
+            elif index == obj.TARGET_POSITION:
+                if not d.write_target(value):
+                    abort(obj.ABORT_VALUE_RANGE)
+            elif index == obj.MODES_OF_OPERATION:
+                code = d.request_mode(value)
+                if code:
+                    abort(code)
+            elif index == obj.FOLLOWING_ERROR_WINDOW:
+                p.following_error_window = u32_param()
+            elif index == obj.FOLLOWING_ERROR_TIMEOUT:
+                p.following_error_timeout_ms = int(value)
+            elif index == obj.POSITION_WINDOW:
+                p.position_window = u32_param()
+            elif index == obj.QUICK_STOP_OPTION:
+                if value not in (-1, 0, 1, 2, 3, 4, 5, 6, 7, 8):
+                    abort(obj.ABORT_VALUE_RANGE)
+                p.quick_stop_option = int(value)
+            elif index == obj.FAULT_REACTION_OPTION:
+                if value not in (0, 1, 2):
+                    abort(obj.ABORT_VALUE_RANGE)
+                p.fault_reaction_option = int(value)
+            elif index == obj.ABORT_CONNECTION_OPTION:
+                if value not in (0, 1, 2, 3):
+                    abort(obj.ABORT_VALUE_RANGE)
+                p.abort_connection_option = int(value)
+            elif index == obj.SOFTWARE_POSITION_LIMIT:
+                if subindex == 1:
+                    p.position_limit_min = int(value)
+                elif subindex == 2:
+                    p.position_limit_max = int(value)
+            elif index == obj.MAX_MOTOR_SPEED:
+                p.max_speed = float(u32_param(1))
+            elif index == obj.MAX_ACCELERATION:
+                p.max_accel = float(u32_param(1))
+            elif index == obj.QUICK_STOP_DECELERATION:
+                p.quick_stop_decel = float(u32_param(1))
+            elif index == obj.PROFILE_DECELERATION:
+                p.profile_decel = float(u32_param(1))
+            elif index == obj.INTERPOLATION_TIME_PERIOD:
+                self._write_interpolation(n, subindex, int(value))
+            elif index == obj.PRODUCER_HEARTBEAT_TIME:
+                c.heartbeat_ms = int(value)
+                n.hb_next_us = self.now_us + c.heartbeat_ms * 1000
+            elif index == obj.CONSUMER_HEARTBEAT_TIME:
+                node_id, ms = (value >> 16) & 0xFF, value & 0xFFFF
+                if value >> 24 or node_id > 127:
+                    abort(obj.ABORT_VALUE_RANGE)
+                c.consumer_node, c.consumer_ms = node_id, ms
+                n.master_seen_us, n.master_lost = None, False
+                self._rebuild_dispatch()
+            elif index == obj.COMMUNICATION_CYCLE_PERIOD:
+                c.cycle_period_us = int(value)
+            elif index == obj.ERROR_BEHAVIOUR:
+                if value not in (0, 1, 2):
+                    abort(obj.ABORT_VALUE_RANGE)
+                c.error_behaviour = int(value)
+            elif index == obj.COB_ID_SYNC:
+                if value & (1 << 30) or value & 0x1FFFF800:
+                    abort(obj.ABORT_VALUE_RANGE)  # this drive consumes SYNC, never produces it
+                c.sync_cob = int(value)
+                self._rebuild_dispatch()
+            elif index == obj.PREDEFINED_ERROR_FIELD:
+                if subindex != 0 or value != 0:
+                    abort(obj.ABORT_VALUE_RANGE)
+                d.clear_history()
+            elif index in (obj.RPDO1_COMMUNICATION, obj.TPDO1_COMMUNICATION):
+                self._write_pdo_comm(n, index, subindex, int(value))
+            elif index in (obj.RPDO1_MAPPING, obj.TPDO1_MAPPING):
+                self._write_pdo_mapping(n, index, subindex, int(value))
+            elif index == obj.TEST_HOOKS:
+                code = rig.write_hook(n.i, subindex, int(value))
+                if code:
+                    abort(code)
+        return write
+
+    def _write_interpolation(self, n: _Node, subindex: int, value: int) -> None:
+        store = n.local.data_store.get(obj.INTERPOLATION_TIME_PERIOD, {})
+        od = n.local.object_dictionary[obj.INTERPOLATION_TIME_PERIOD]
+
+        def current(sub: int) -> int:
+            raw = store.get(sub)
+            return od[sub].decode_raw(raw) if raw is not None else od[sub].default
+
+        v = value if subindex == 1 else current(1)
+        e = value if subindex == 2 else current(2)
+        period = interpolation_period_s(v, e)
+        if not 1e-5 <= period <= 1.0:
+            raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+        self.rig.drives[n.i].params.period_s = period
+
+    def _write_pdo_comm(self, n: _Node, index: int, subindex: int, value: int) -> None:
+        c = n.comm
+        rx = index == obj.RPDO1_COMMUNICATION
+        if subindex == obj.PDO_COB_ID:
+            if value & 0x1FFFF800 or (not value & obj.COB_ID_INVALID and not 0x181 <= value & 0x7FF <= 0x57F):
+                raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+            current = c.rpdo_cob if rx else c.tpdo_cob
+            # CiA 301: the COB-ID of a valid PDO may only change after it was made invalid (bit 31).
+            if not current & obj.COB_ID_INVALID and not value & obj.COB_ID_INVALID and \
+                    (value & 0x7FF) != (current & 0x7FF):
+                raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+            if rx:
+                c.rpdo_cob = value
+            else:
+                c.tpdo_cob = value
+            self._rebuild_dispatch()
+        elif subindex == obj.PDO_TRANSMISSION_TYPE:
+            if not (value <= 240 or value in (254, 255)):
+                raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+            if rx:
+                c.rpdo_type = value
+            else:
+                c.tpdo_type = value
+        elif subindex == obj.PDO_EVENT_TIMER and rx:
+            c.rpdo_event_timer_ms = value
+            n.rpdo_seen_us, n.rpdo_lost = None, False
+
+    def _write_pdo_mapping(self, n: _Node, index: int, subindex: int, value: int) -> None:
+        """Only the packed layout of protocol/pdo.py can be mapped (the hot path packs it with struct)."""
+        c = n.comm
+        rx = index == obj.RPDO1_MAPPING
+        entries = pdo.RPDO1_MAPPING_ENTRIES if rx else pdo.TPDO1_MAPPING_ENTRIES
+        cob = c.rpdo_cob if rx else c.tpdo_cob
+        if not cob & obj.COB_ID_INVALID:
+            raise SdoAbortedError(obj.ABORT_DEVICE_STATE)  # remap only while the PDO is invalid
+        if subindex == 0:
+            if value not in (0, len(entries)):
+                raise SdoAbortedError(obj.ABORT_MAP_LENGTH)
+            if rx:
+                c.rpdo_mapped = value
+            else:
+                c.tpdo_mapped = value
+            self._rebuild_dispatch()
+        elif not (1 <= subindex <= len(entries) and value == entries[subindex - 1]):
+            raise SdoAbortedError(obj.ABORT_CANNOT_MAP)
+
+    # --- inspection (tests, CLI) -------------------------------------------------------------------
+    def nmt_state(self, node_id: int) -> int:
+        return self.nodes[self.rig.index_of(node_id)].nmt
+
+    def drive(self, node_id: int):
+        return self.rig.drives[self.rig.index_of(node_id)]
+
+    def consistent(self) -> str:
+        """Empty when every node and drive is self-consistent (for the fuzz test)."""
+        for n in self.nodes:
+            if n.nmt not in (obj.NMT_STATE_STOPPED, obj.NMT_STATE_OPERATIONAL, obj.NMT_STATE_PRE_OPERATIONAL):
+                return f"node {n.node_id}: NMT state 0x{n.nmt:02X}"
+            why = self.rig.drives[n.i].consistent()
+            if why:
+                return f"node {n.node_id}: {why}"
+        if self.internal_errors:
+            return f"{self.internal_errors} internal errors"
+        return ""
+
+
+class _Listener(can.Listener):
+    def __init__(self, adapter: CanAdapter) -> None:
+        self.adapter = adapter
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.adapter.handle(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.adapter.internal_errors += 1
+        log.error("winch emulator: bus receive failed: %s", exc)

@@ -1,0 +1,45 @@
+"""The winch's sensors, seeded: the drum encoder (quantisation, freezing) and the load cell (noise, resolution).
+
+Every random number comes from a ``numpy.random.Generator`` seeded from (seed, stream), so two rigs
+built with the same seed read the same noise sequence. The drive's own servo loop uses the true
+motor position; what the drive *reports* in 0x6064 is this encoder's reading, so a frozen encoder is
+seen by the controller and not hidden by the drive.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.units import I32_MAX, I32_MIN, Scaling
+
+
+def make_rng(seed: int, stream: int) -> np.random.Generator:
+    """An independent generator per (seed, stream): stream 0..n-1 the load cells, 1000+ the fault hooks."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(stream)])
+
+
+class Encoder:
+    """Absolute drum encoder: rounds the motor position to whole counts; can freeze at its last reading."""
+
+    def __init__(self) -> None:
+        self.frozen = False
+        self._last = 0
+
+    def read(self, x_counts: float) -> int:
+        if not self.frozen:
+            c = round(x_counts)
+            self._last = int(I32_MIN if c < I32_MIN else I32_MAX if c > I32_MAX else c)
+        return self._last
+
+
+class LoadCell:
+    """Tower load cell: tension + N(0, noise_N^2), quantised to ``resolution_N`` in the U16 of 0x2100."""
+
+    def __init__(self, noise_N: float, scaling: Scaling, rng: np.random.Generator) -> None:
+        self.noise_N = float(noise_N)
+        self.scaling = scaling
+        self.rng = rng
+
+    def read(self, tension_N: float) -> int:
+        noise = self.rng.normal(0.0, self.noise_N) if self.noise_N > 0 else 0.0
+        return self.scaling.tension_to_units(float(tension_N) + noise)
