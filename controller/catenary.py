@@ -82,6 +82,8 @@ def inextensible_given_H(H: float, s: float, h: float, w: float) -> tuple[float,
     """
     a = H / w
     half = s / (2.0 * a)
+    if half > 350.0:
+        half = 350.0  # a nearly slack cable (H -> 0): keep sinh finite, the caller sees a huge L
     chord_h = 2.0 * a * math.sinh(half)
     L = _sqrt(h * h + chord_h * chord_h)
     V = H * math.sinh(math.atanh(h / L) - half)

@@ -105,10 +105,14 @@ class ConsistentFPK:
         if self.model.pose_problem(p0) is not None:
             p0 = np.array([*self.model.anchors[:, :2].mean(axis=0), self.model.anchors[:, 2].min() - 5.0])
         res = self._ipk.solve(p0)
-        if not np.all(np.isfinite(res.H_N)):
-            T = self.model.weight
-            return np.concatenate([p0, np.full(n, T), np.full(n, T / n)])
-        return np.concatenate([p0, res.H_N, res.V_N])
+        if res.converged and np.all(np.isfinite(res.H_N)):
+            return np.concatenate([p0, res.H_N, res.V_N])
+        # p0 (the chord fit of sagging lengths) can be a pose without a consistent solution: start
+        # from the straight-line guess there instead (min-norm straight tensions, their catenaries).
+        ipk = self._ipk
+        ipk._geometry(p0)
+        ipk._cold_state(p0)
+        return np.concatenate([p0, np.array(ipk.H), np.array(ipk.V)])
 
     def solve(self, lengths, tensions=None, warm: FPKResult | None = None, max_iter: int | None = None) -> FPKResult:
         n = self.n
