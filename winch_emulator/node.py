@@ -255,7 +255,14 @@ class CanAdapter:
             if len(msg.data) != 8 or n.nmt == obj.NMT_STATE_STOPPED:
                 self.frames_ignored += 1
                 return
-            n.local.sdo.on_request(msg.arbitration_id, bytearray(msg.data), msg.timestamp)
+            try:
+                n.local.sdo.on_request(msg.arbitration_id, bytearray(msg.data), msg.timestamp)
+            except struct.error:
+                # canopen 2.4.1's SdoServer.abort() packs its last index, which is None when a segment
+                # request arrives with no transfer open: answer the abort here instead.
+                self.frames_ignored += 1
+                index, sub = struct.unpack_from("<HB", bytes(msg.data), 1)
+                self._send(pdo.sdo_tx_cob_id(n.node_id), struct.pack("<BHBL", 0x80, index, sub, 0x05040001))
         return on_sdo
 
     def _make_rpdo(self, n: _Node) -> Callable[[can.Message], None]:
