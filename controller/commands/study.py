@@ -1,0 +1,53 @@
+"""`cablebot study NAME [--out DIR] [--quick]`: the thesis' studies as CSV and PNG.
+
+NAME is one of snapshot, trajectory, diameter, density, mass, area, aspect, materials, iterations,
+or ``all``. Each study shows the thesis method and the consistent method side by side and, for each,
+where the plant settles when commanded that method's lengths. This command is a command-line
+composition: it hands the emulator's plant (the independent static-equilibrium solve) to the studies,
+which themselves know only the controller.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from controller.cli import load_robot_from_args, print_json
+from protocol.errors import InputError
+
+
+def register(subparsers, common) -> None:
+    p = subparsers.add_parser("study", parents=[common], help="the thesis' studies as CSV and PNG",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("name", metavar="NAME", help="snapshot, trajectory, diameter, density, mass, area, aspect, "
+                                               "materials, iterations, or all")
+    p.add_argument("--out", metavar="DIR", default="studies", help="output folder (default: ./studies)")
+    p.add_argument("--quick", action="store_true", help="fewer parameter values (for tests)")
+    p.set_defaults(func=run)
+
+
+def make_plant(robot):
+    """The emulator's plant for a robot description: ``.settle(lengths, warm=None) -> PlantState``."""
+    from winch_emulator.plant import Plant
+
+    return Plant(robot)
+
+
+def run(args: argparse.Namespace) -> int:
+    from controller.studies import STUDIES, StudyContext, run_study
+
+    names = list(STUDIES) if args.name == "all" else [args.name]
+    for n in names:
+        if n not in STUDIES:
+            raise InputError(f"unknown study {n!r}; expected one of {', '.join(STUDIES)} or all")
+    robot = load_robot_from_args(args)
+    ctx = StudyContext(robot, make_plant, quick=args.quick)
+    written = {}
+    for n in names:
+        res = run_study(n, ctx, args.out)
+        written[n] = {"csv": str(res.csv_path), "png": str(res.png_path), "rows": len(res.rows), **res.summary}
+        if not args.json:
+            sys.stdout.write(f"{n}: {res.csv_path} ({len(res.rows)} rows), {res.png_path}\n")
+    if args.json:
+        print_json({"studies": written})
+    return 0
