@@ -29,6 +29,7 @@ class Master:
         self.net = canopen.Network()
         self.reader = can.BufferedReader()
         self.net.listeners.append(self.reader)
+        self.net.NOTIFIER_CYCLE = 0.05  # fast teardown
         self.net.connect(interface="virtual", channel=channel, receive_own_messages=False)
         self.nodes = {nid: self.net.add_node(nid, EDS) for nid in node_ids}
         self.ids = node_ids
@@ -364,3 +365,21 @@ def test_free_running_sync_loss_gives_8700(rig_factory):
     master.barrier()
     f = master.frames()
     assert 0x0000 in master.emcys(f, 1) and 0x0000 not in master.emcys(f, 2)  # a fault needs its reset
+
+
+def test_rig_with_the_plant_reports_rest_lengths_and_tower_tensions():
+    robot = load_robot()
+    rig = Rig(robot, seed=7, period_s=0.01)  # the real plant of winch_emulator/plant.py
+    rest = rig.plant.rest_lengths(robot.start_pose)
+    cpm = rig.scaling.counts_per_metre
+    for i, d in enumerate(rig.drives):
+        assert d.position == round(rest[i] * cpm)
+    rig.sync()
+    t = [pdo.decode_tpdo1(rig.tpdo_payload(i)) for i in range(rig.n)]
+    for i in range(rig.n):
+        assert t[i].position_actual == rig.drives[i].position
+        assert abs(rig.scaling.units_to_tension(t[i].tension) - rig.tensions_N[i]) < 6 * 5.0 + 1.0  # noise 5 N
+        assert rig.tensions_N[i] > 0.5 * robot.mass * robot.gravity / rig.n
+    assert rig.write_hook(0, obj.HOOK_BREAK_CABLE, 1) == 0
+    rig.advance()
+    assert pdo.decode_tpdo1(rig.tpdo_payload(0)).tension == 0 and rig.tensions_N[0] == 0.0

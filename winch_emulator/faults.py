@@ -2,7 +2,7 @@
 
 Sub-indices (protocol/objects.py): 1 TPDO drop share (per mille, seeded), 2 TPDO delay (whole SYNC
 cycles), 3 heartbeat stop, 4 raise a drive fault code, 5 freeze the encoder, 6 break the cable,
-7 seed of the drop generator. The same :meth:`protocol`-level path (``Rig.write_hook``) serves the
+7 seed of the drop generator. One path (``winch_emulator.rig.Rig.write_hook``) serves the
 command-line flags and SDO writes, so a start-up fault and a run-time fault behave the same.
 """
 
