@@ -359,6 +359,8 @@ def machine_section(doc: Document, data: RunData) -> None:
         rows = [[k, v] for k, v in _flatten({k: v for k, v in machine.items() if k != "packages"})]
         doc.add(Table(["machine", "value"], rows))
         rt = machine.get("preempt_rt")
+        if rt is None and isinstance(data.run.get("realtime"), dict):
+            rt = data.run["realtime"].get("preempt_rt")  # the loop's real-time probe records it too
         if rt is not None:
             doc.add(Para(f"Kernel: **{'PREEMPT_RT' if rt else 'not PREEMPT_RT'}**"
                          + (f" ({machine['preempt_rt_source']})" if machine.get("preempt_rt_source") else "") + "."))
