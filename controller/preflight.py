@@ -580,8 +580,9 @@ def run_preflight(robot: RobotDescription, interface: str, channel: str, rate_hz
         raise InputError(f"--rate {rate_hz}: must be a positive number of Hz")
     expected_bitrate = int(robot.section("bus")["bitrate_bit_s"])
     rows, bitrate = check_interface(interface, channel, expected_bitrate, ip_reader)
+    interface_usable = not any(r.blocks for r in rows)
     rows.append(check_bus_load(robot, rate_hz, bitrate or expected_bitrate))
-    if not any(r.blocks for r in rows):
+    if interface_usable:
         rows.extend(_drives_on_bus(robot, interface, channel, expected_bitrate, bus, timeout_s, reset))
     else:
         rows.append(CheckRow("drives", False, "fail", "not checked: the interface is not usable"))
@@ -608,6 +609,7 @@ def _drives_on_bus(robot: RobotDescription, interface: str, channel: str, bitrat
         except (can.CanError, OSError, ValueError) as exc:
             return [CheckRow("open bus", False, "fail", f"cannot open {interface} {channel}: {exc}")]
     network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = 0.1   # the notifier's recv timeout: how long stopping it may take
     try:
         network.connect()
         return check_drives(network, robot, timeout_s=timeout_s, reset=reset)

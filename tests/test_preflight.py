@@ -16,7 +16,8 @@ import pytest
 from controller.cli import main
 from controller.commands.check import EXIT_PREFLIGHT_FAILED
 from controller.preflight import (CheckRow, PreflightReport, check_bus_load, check_interface, kernel_rows,
-                                  link_rows, parse_ip_link, probe_realtime, read_ip_link, realtime_rows)
+                                  link_rows, parse_ip_link, probe_realtime, read_ip_link, realtime_rows,
+                                  run_preflight)
 from protocol.robot import load_robot
 
 
@@ -143,6 +144,14 @@ def test_kernel_rows_from_a_sysfs_tree(tmp_path):
     assert not rows["PREEMPT_RT kernel"].ok
 
 
+def test_unusable_interface_skips_the_drives():
+    report = run_preflight(load_robot(), "socketcan", "can7", 250, ip_reader=lambda ch: None,
+                           realtime_probe=lambda prio, cpus: {"sched_fifo": True, "priority": prio, "mlockall": True,
+                                                              "affinity": [0], "notes": []})
+    assert not report.ok
+    assert [r.name for r in report.failures] == ["interface", "drives"]
+
+
 def test_realtime_rows_report_refusals_as_warnings():
     refused = {"sched_fifo": False, "priority": 0, "mlockall": False, "affinity": [0, 1],
                "notes": ["SCHED_FIFO: Operation not permitted (needs CAP_SYS_NICE or an rtprio limit)"]}
@@ -180,3 +189,126 @@ def test_check_refuses_bad_input_with_exit_2(capsys):
     assert main(["check", "--interface", "virtual", "--channel", "x", "--rate", "0"]) == 2
     assert main(["check", "--interface", "virtual", "--channel", "x", "--set", "bus.max_load=-1"]) == 2
 
+
+
+# --------------------------------------------------------------------------- against the emulated drives
+
+import itertools
+
+import can
+import canopen
+
+from protocol import objects as obj
+from protocol import pdo
+from winch_emulator.node import CanAdapter
+from winch_emulator.rig import FREE_RUNNING, LOCKSTEP, Rig
+
+_channels = itertools.count()
+
+
+@pytest.fixture
+def emulated():
+    """Start the emulated drives of a robot on a fresh virtual channel; yields a factory -> channel."""
+    made = []
+
+    def start(overrides=(), mode=LOCKSTEP):
+        channel = f"preflight-{os.getpid()}-{next(_channels)}"
+        bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        rig = Rig(load_robot(None, list(overrides)), plant=None, seed=1, period_s=0.01, mode=mode)
+        adapter = CanAdapter(bus, rig)
+        adapter.start()
+        made.append((adapter, bus))
+        return channel, adapter
+
+    yield start
+    for adapter, bus in made:
+        adapter.stop()
+        bus.shutdown()
+
+
+def _check(capsys, channel, *extra, timeout="1"):
+    code = main(["check", "--interface", "virtual", "--channel", channel, "--timeout", timeout, "--json", *extra])
+    out = json.loads(capsys.readouterr().out)
+    return code, out, {r["name"]: r for r in out["rows"]}
+
+
+def test_check_passes_against_the_emulated_drives(emulated, capsys):
+    channel, adapter = emulated()
+    code, out, rows = _check(capsys, channel, timeout="0.3")
+    assert code == 0 and out["ok"] and out["failures"] == [], out["failures"]
+    for cable, nid in enumerate([1, 2, 3, 4], start=1):
+        answer = rows[f"drive {cable} (node {nid})"]
+        # Lockstep drives send no heartbeat without SYNC: the reset communication made them boot.
+        assert answer["status"] == "PASS" and "boot-up after NMT reset communication" in answer["detail"]
+        assert "product 0x" in answer["detail"]
+        assert rows[f"drive {cable} (node {nid}) objects"]["status"] == "PASS"
+        assert rows[f"drive {cable} (node {nid}) PDO mapping"]["status"] == "PASS"
+    assert rows["bus load"]["status"] == "PASS" and "26.8 %" in rows["bus load"]["detail"]
+    assert "no bitrate" in rows["interface"]["detail"]
+
+
+def test_check_listens_to_heartbeats_without_resetting(emulated, capsys):
+    channel, adapter = emulated(mode=FREE_RUNNING)   # free-running drives produce their 0x1017 heartbeat
+    boots = [n.boots for n in adapter.nodes]
+    code, out, rows = _check(capsys, channel)
+    assert code == 0, out["failures"]
+    assert "heartbeat PRE-OPERATIONAL" in rows["drive 1 (node 1)"]["detail"]
+    assert [n.boots for n in adapter.nodes] == boots   # no NMT reset was needed
+
+
+def test_check_fails_naming_a_missing_drive(emulated, capsys):
+    # The drive of cable 3 answers as node 9; free-running, so node 9's heartbeat is on the bus.
+    channel, _ = emulated(overrides=["winch.3.node_id=9"], mode=FREE_RUNNING)
+    code, out, rows = _check(capsys, channel, timeout="0.3")
+    assert code == EXIT_PREFLIGHT_FAILED and not out["ok"]
+    assert out["failures"] == ["drive 3 (node 3)"]
+    assert "node 3 does not answer: no boot-up within 0.3 s after NMT reset communication" in \
+        rows["drive 3 (node 3)"]["detail"]
+    assert rows["other nodes"]["detail"].endswith("[9]")
+    # The table names it too.
+    assert main(["check", "--interface", "virtual", "--channel", channel, "--timeout", "0.3"]) == EXIT_PREFLIGHT_FAILED
+    table = capsys.readouterr().out
+    assert "FAIL  drive 3 (node 3)" in table and "preflight: FAIL" in table
+
+
+def test_check_fails_naming_a_wrong_pdo_mapping(emulated, capsys):
+    channel, adapter = emulated(mode=FREE_RUNNING)   # heard by heartbeat: no reset restores the mapping
+    # Unmap TPDO1 of node 2 over SDO as a configuration tool would (CiA 301 remap procedure).
+    net = canopen.Network()
+    net.NOTIFIER_CYCLE = 0.05
+    net.connect(interface="virtual", channel=channel, receive_own_messages=False)
+    try:
+        node = net.add_node(2, canopen.ObjectDictionary())
+        cob = pdo.tpdo1_cob_id(2)
+        node.sdo.download(obj.TPDO1_COMMUNICATION, obj.PDO_COB_ID, (cob | obj.COB_ID_INVALID).to_bytes(4, "little"))
+        node.sdo.download(obj.TPDO1_MAPPING, 0, bytes([0]))
+        node.sdo.download(obj.TPDO1_COMMUNICATION, obj.PDO_COB_ID, cob.to_bytes(4, "little"))
+    finally:
+        net.disconnect()
+    code, out, rows = _check(capsys, channel)
+    assert code == EXIT_PREFLIGHT_FAILED
+    assert out["failures"] == ["drive 2 (node 2) PDO mapping"]
+    assert "0x1A00:00 is 0, expected 3 entries" in rows["drive 2 (node 2) PDO mapping"]["detail"]
+
+
+def test_check_fails_a_rate_whose_bus_load_exceeds_the_limit(emulated, capsys):
+    channel, _ = emulated()
+    code, out, rows = _check(capsys, channel, "--rate", "1000", timeout="0.3")
+    assert code == EXIT_PREFLIGHT_FAILED
+    assert out["failures"] == ["bus load"]
+    assert "105.9 % of 1000000 bit/s at 1000 Hz" in rows["bus load"]["detail"]
+
+
+def test_check_refuses_to_reset_under_another_master(emulated, capsys):
+    """SYNC frames on the bus mean a controller is running: no NMT reset, and the check fails."""
+    channel, adapter = emulated(mode=FREE_RUNNING)
+    sync_bus = can.Bus(interface="virtual", channel=channel)
+    task = sync_bus.send_periodic(can.Message(arbitration_id=obj.COB_SYNC, data=b"", is_extended_id=False), 0.02)
+    try:
+        boots = [n.boots for n in adapter.nodes]
+        code, out, rows = _check(capsys, channel)
+    finally:
+        task.stop()
+        sync_bus.shutdown()
+    assert code == EXIT_PREFLIGHT_FAILED and "no other master" in out["failures"]
+    assert [n.boots for n in adapter.nodes] == boots
