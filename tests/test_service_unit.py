@@ -50,12 +50,14 @@ def test_install_writes_unit_and_robot_description(tmp_path, capsys):
     assert svc["ExecStartPre"].startswith(f"{CABLEBOT} check --robot /etc/cablebot/robot.toml --interface socketcan --channel can0")
     # Restart only after a clean exit (a controlled stop); SIGTERM is the controlled stop.
     assert svc["Restart"] == "on-success"
-    assert "SuccessExitStatus" not in svc   # no non-zero status counts as clean
+    # 130 is `cablebot run`'s status after a handled SIGTERM/SIGINT (a controlled stop); nothing else.
+    assert svc["SuccessExitStatus"] == "130"
     assert svc["KillSignal"] == "SIGTERM"
     assert int(svc["TimeoutStopSec"]) > 0
     assert svc["CPUSchedulingPolicy"] == "fifo" and 1 <= int(svc["CPUSchedulingPriority"]) <= 99
     assert svc["LimitMEMLOCK"] == "infinity" and int(svc["LimitRTPRIO"]) >= int(svc["CPUSchedulingPriority"])
-    assert svc["CPUAffinity"] == "1"
+    assert svc["CPUAffinity"] == "1" and "--cpu 1 " in svc["ExecStart"]
+    assert "--trajectory thesis --duration 3600" in svc["ExecStart"]
     assert unit["Unit"]["BindsTo"] == "sys-subsystem-net-devices-can0.device"
     assert "sys-subsystem-net-devices-can0.device" in unit["Unit"]["After"].split()
     assert not re.search(r"@[A-Z_]+@", unit_path.read_text())  # every template field filled in

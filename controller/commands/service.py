@@ -20,6 +20,8 @@ from protocol.errors import InputError
 
 UNIT_NAME = "cablebot.service"
 DEFAULT_RATE_HZ = 250.0
+DEFAULT_TRAJECTORY = "thesis"
+DEFAULT_DURATION_S = 3600.0   # one job of the service; it restarts after the job ends cleanly
 
 
 def device_unit(channel: str) -> str:
@@ -51,8 +53,12 @@ def default_executable() -> str:
 
 
 def render_unit(executable: str, channel: str = "can0", rate_hz: float = DEFAULT_RATE_HZ, cpus: str = "1",
-                priority: int = 40, confdir: str = "/etc/cablebot") -> str:
-    """The unit text with its placeholder fields (@NAME@) filled in."""
+                priority: int = 40, confdir: str = "/etc/cablebot", trajectory: str = DEFAULT_TRAJECTORY,
+                duration_s: float = DEFAULT_DURATION_S) -> str:
+    """The unit text with its placeholder fields (@NAME@) filled in.
+
+    ``cpus``: CPUAffinity= of the whole process; the loop thread is pinned to the first of them.
+    """
     if not Path(executable).is_absolute():
         raise InputError(f"--exec {executable}: systemd needs an absolute path")
     if not channel or any(c.isspace() for c in channel) or "/" in channel:
@@ -61,9 +67,15 @@ def render_unit(executable: str, channel: str = "can0", rate_hz: float = DEFAULT
         raise InputError(f"--priority {priority}: SCHED_FIFO priorities are 1..99")
     if not rate_hz > 0:
         raise InputError(f"--rate {rate_hz}: must be > 0 Hz")
+    if not (duration_s > 0 and duration_s != float("inf")):
+        raise InputError(f"--duration {duration_s}: must be a positive number of seconds")
+    if not trajectory or any(c.isspace() for c in trajectory):
+        raise InputError(f"--trajectory {trajectory!r}: a name or a path without spaces")
     template = resources.files("controller.deploy").joinpath(UNIT_NAME).read_text()
     fields = {"@CABLEBOT@": executable, "@CHANNEL@": channel, "@DEVICE_UNIT@": device_unit(channel),
-              "@RATE@": f"{rate_hz:g}", "@CPUS@": cpus, "@PRIORITY@": str(priority), "@CONFDIR@": confdir}
+              "@RATE@": f"{rate_hz:g}", "@CPUS@": cpus, "@LOOP_CPU@": cpus.split(",")[0],
+              "@PRIORITY@": str(priority), "@CONFDIR@": confdir, "@TRAJECTORY@": trajectory,
+              "@DURATION@": f"{duration_s:g}"}
     for key, value in fields.items():
         template = template.replace(key, value)
     return template
@@ -88,6 +100,10 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help="the cablebot executable the unit runs (default: this installation's)")
     p.add_argument("--channel", default="can0", help="SocketCAN interface (default can0)")
     p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, metavar="HZ", help=f"controller rate (default {DEFAULT_RATE_HZ:g})")
+    p.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, metavar="NAME|FILE",
+                   help=f"trajectory of each job (default {DEFAULT_TRAJECTORY}; a file: give its absolute path)")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
+                   help=f"length of each job, s (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--cpus", type=_cpus, default="1", metavar="LIST", help="CPUAffinity= of the controller (default 1)")
     p.add_argument("--priority", type=int, default=40, help="CPUSchedulingPriority= of the process (default 40)")
     p.set_defaults(func=main)
@@ -104,7 +120,7 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(f"--prefix {args.prefix}: must be an absolute path")
     confdir = prefix / "cablebot"
     unit = render_unit(args.executable or default_executable(), args.channel, args.rate, args.cpus,
-                       args.priority, str(confdir))
+                       args.priority, str(confdir), args.trajectory, args.duration)
     if args.action == "show":
         sys.stdout.write(unit)
         return 0
