@@ -57,6 +57,14 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
     cols += _per_cable("length_meas_", n_cables)   # length from the encoder, m
     cols += _per_cable("tpdo_age_", n_cables)      # cycles since the drive's last TPDO
     cols += _per_cable("state_", n_cables)         # CiA 402 state code of each drive (protocol.cia402)
+    cols += [
+        "t_wait_us",            # waiting for this cycle's TPDOs (not compute; not in t_cycle_us)
+        "tracking_error_mm",    # |true - desired| when the truth is known, mm
+        "pose_error_mm",        # |estimate - true| when the truth is known, mm
+        "ipk_outer",            # allocate+finish rounds of the IPK this cycle
+        "tx_drops",             # frames the bus refused this cycle (never retried)
+        "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
+    ]
     return cols
 
 

@@ -1,0 +1,394 @@
+"""One control cycle's compute, ros2_control style: read -> update (estimate, plan, allocate, IPK) -> write.
+
+:class:`ControlCycle` holds everything the cycle needs, built once: the IPK and FPK of the chosen
+method, the estimator, the trajectory, the scaling, the encoder reference, the preallocated record
+row. The bus side (:mod:`controller.can_io`) and the drive state machines (:mod:`controller.supervision`)
+are outside it, so the compute can be timed alone (:func:`time_cycle_compute`, for ``cablebot bench``).
+
+Stages and their budgets (``CycleConfig.budgets_us``):
+
+- read:     encoder counts -> lengths (m) with the start-pose reference, load-cell units -> N;
+- estimate: FPK (warm-started, capped) + Kalman filter (:class:`controller.estimator.PoseEstimator`);
+- plan:     the desired pose one step ahead: ``t_{k+1} + lead`` (the CSP pipeline delays a target
+            by about one SYNC period; planning ahead makes the plant's pose at t match p_des(t));
+- allocate: the tension allocation of the consistent IPK (piqp under ``qp_max_iter``; a capped
+            result is accepted only when its residuals pass, otherwise the exact one-redundancy
+            solution replaces it: the fallback cannot overrun);
+- ipk:      the catenary lengths, warm-started from the last cycle's result, at most
+            ``ipk_outer_cap`` allocate+finish rounds (each one Newton step per cable);
+- write:    lengths -> drive counts (targets of the RPDOs).
+
+If the IPK fails (non-finite or not converged within its cap) the previous targets are held and the
+cycle's record says so (``ipk_status`` 1). Nothing here allocates arrays of note, writes files or logs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from protocol.units import scaling_from_robot
+
+from .allocation import make_allocator
+from .allocation.solution import MAX_ITER_REACHED, SOLVED
+from .estimator import PoseEstimator
+from .fpk import make_fpk
+from .ipk import make_ipk
+from .loop import StageClock
+from .model import RobotModel
+from .records import STAGES, cycle_columns
+
+ST_READ, ST_EST, ST_PLAN, ST_ALLOC, ST_IPK, ST_WRITE = range(6)
+
+
+@dataclass
+class CycleConfig:
+    """Budgets and caps of the cycle."""
+
+    rate_hz: float = 100.0
+    method: str = "consistent"
+    allocator: str = "qp"
+    qp_max_iter: int = 10          # piqp iteration cap in the loop
+    qp_tol_eq_N: float = 1e-6      # a capped QP's |A x - b| must be below this to be accepted
+    ipk_outer_cap: int = 3         # allocate+finish rounds per cycle (each: 1 Newton step per cable)
+    ipk_tol_N: float = 1e-6        # equilibrium residual that ends the rounds early
+    fpk_max_iter: int = 6
+    lead_s: float = 0.0            # extra look-ahead beyond t_{k+1}
+    # Feedforward for the drives' position loop: a CSP servo without velocity feedforward lags its
+    # demand by e(v) = max(|v| tau, v^2 / (2 a)) at cable speed v (first-order lag tau, braking under
+    # the acceleration limit a: the emulated drive's loop). The target is advanced by e(v) so that the
+    # cable is where the IPK wants it. None: no compensation (a drive with its own feedforward).
+    servo_tau_s: float | None = None
+    servo_accel_m_s2: float | None = None
+    use_tensions: bool = True      # FPK from lengths + load-cell tensions (least squares)
+    budgets_us: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.budgets_us:
+            period_us = 1e6 / self.rate_hz
+            # shares of the period; the rest is the bus (SYNC, TPDO wait, RPDOs) and slack
+            share = {"read": 0.02, "estimate": 0.12, "plan": 0.01, "allocate": 0.08, "ipk": 0.08, "write": 0.02}
+            self.budgets_us = {k: v * period_us for k, v in share.items()}
+
+    @property
+    def iteration_caps(self) -> dict[str, int]:
+        return {"qp": self.qp_max_iter, "ipk_outer": self.ipk_outer_cap, "fpk": self.fpk_max_iter}
+
+
+class CappedQP:
+    """The piqp allocator under an iteration cap; a capped result is accepted when its residuals pass.
+
+    ``last_code`` / ``last_iterations`` keep piqp's own status of the last call for the records.
+    """
+
+    name = "qp"
+
+    def __init__(self, n: int, m: int, max_iter: int, tol_eq: float) -> None:
+        self.qp = make_allocator("qp", n, m, max_iter=max_iter)
+        self.tol_eq = tol_eq
+        self.last_code = 0
+        self.last_iterations = 0
+        self.accepted_capped = 0
+
+    def solve(self, A, b, lb, ub, ref=None):
+        s = self.qp.solve(A, b, lb, ub, ref)
+        self.last_code = s.code
+        self.last_iterations = s.iterations
+        if (s.code == MAX_ITER_REACHED and s.eq_residual <= self.tol_eq and s.bound_violation <= self.tol_eq
+                and np.all(np.isfinite(s.x))):
+            self.accepted_capped += 1
+            s = dataclasses.replace(s, code=SOLVED, detail="iteration cap reached; residuals pass",
+                                    tol_eq=max(s.tol_eq, self.tol_eq))
+        return s
+
+
+class ControlCycle:
+    """The compute of one cycle (see the module docstring). Build once per run."""
+
+    def __init__(self, robot: Any, cfg: CycleConfig, trajectory: Any = None,
+                 model: RobotModel | None = None, columns: Sequence[str] | None = None) -> None:
+        self.robot = robot
+        self.cfg = cfg
+        self.model = model or RobotModel.from_description(robot)
+        m = self.model
+        self.n = n = m.n
+        self.period_s = 1.0 / cfg.rate_hz
+        self.scaling = scaling_from_robot(robot)
+        self.mpc = self.scaling.metres_per_count
+        self.cpm = self.scaling.counts_per_metre
+        self.res_N = self.scaling.tension_resolution_N
+        self.ipk = make_ipk(m, cfg.method, cfg.allocator)
+        self.qp: CappedQP | None = None
+        if cfg.method == "consistent" and cfg.allocator == "qp":
+            self.qp = CappedQP(n, 3, cfg.qp_max_iter, cfg.qp_tol_eq_N)
+            self.ipk.allocator = self.qp
+        self.split = hasattr(self.ipk, "allocate") and hasattr(self.ipk, "finish")
+        self.fpk = make_fpk(m, cfg.method)
+        self.start_pose = np.array(robot.start_pose, dtype=float)
+        self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter)
+        self.trajectory = trajectory
+        self.t_run0 = 0.0                  # trajectory time origin (s on the loop's grid)
+        self.moving = False
+        # state
+        self.offset_m = [0.0] * n          # length = counts * mpc + offset (start-pose reference)
+        self.lengths = np.zeros(n)
+        self.tensions = np.zeros(n)
+        self.target_counts = [0] * n
+        self.length_cmd = np.full(n, np.nan)
+        self.length_nom = np.full(n, np.nan)   # IPK lengths of the desired pose (before feedforward)
+        self._nom_prev = [math.nan] * n
+        self.desired = [0.0, 0.0, 0.0]     # pose for the next SYNC (what this cycle commands)
+        self.desired_now = [0.0, 0.0, 0.0]  # p_des(t_k): the pose the plant should have at this SYNC
+        self.prev: Any = None              # last IPKResult (warm start)
+        self.ipk_status = 0
+        self.ipk_outer = 0
+        self.qp_fallback = 0
+        self.fallbacks = 0
+        self.ipk_failures = 0
+        self.last_sol: Any = None
+        self.clock = StageClock(len(STAGES))
+        cols = list(columns) if columns is not None else cycle_columns(n)
+        self.col = {c: i for i, c in enumerate(cols)}
+        self.row = np.full(len(cols), np.nan)
+
+    # ---- reference ---------------------------------------------------------------------------------
+    def set_reference(self, counts: Sequence[int], pose: Sequence[float] | None = None) -> np.ndarray:
+        """Map the encoder counts at rest at ``pose`` (default: the configured start pose) to the
+        controller's IPK lengths there: ``length_i = counts_i * mpc + offset_i``. Returns the lengths."""
+        pose = self.start_pose if pose is None else np.asarray(pose, dtype=float)
+        res = self.ipk.solve(pose)
+        if not res.converged:
+            raise RuntimeError(f"IPK at the reference pose {tuple(pose)} failed: {res.status}")
+        for i in range(self.n):
+            self.offset_m[i] = float(res.lengths_m[i]) - counts[i] * self.mpc
+        self.prev = res
+        self.length_cmd[:] = res.lengths_m
+        self.length_nom[:] = res.lengths_m
+        self._nom_prev[:] = [float(v) for v in res.lengths_m]
+        return np.array(res.lengths_m, dtype=float)
+
+    def lengths_to_counts(self, lengths: Sequence[float], out: list[int]) -> None:
+        cpm = self.cpm
+        for i in range(self.n):
+            out[i] = int(round((lengths[i] - self.offset_m[i]) * cpm))
+
+    # ---- stages ----------------------------------------------------------------------------------------
+    def read(self, positions: Sequence[int], tension_units: Sequence[int]) -> None:
+        mpc, res = self.mpc, self.res_N
+        for i in range(self.n):
+            self.lengths[i] = positions[i] * mpc + self.offset_m[i]
+            self.tensions[i] = tension_units[i] * res
+
+    def estimate(self) -> None:
+        self.estimator.update(self.lengths, self.tensions if self.cfg.use_tensions else None)
+
+    def start_motion(self, t_s: float, trajectory: Any) -> None:
+        """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
+        self.trajectory = trajectory
+        self.t_run0 = t_s
+        self.moving = True
+
+    def plan(self, t_s: float) -> None:
+        """Desired pose for the next SYNC: p_des(t_{k+1} + lead) (hold the start pose until moving)."""
+        d = self.desired
+        if self.moving and self.trajectory is not None:
+            self.trajectory.pose_at(t_s + self.period_s + self.cfg.lead_s - self.t_run0, d)
+            # the pose the plant should have now: what tracking is measured against
+            self.trajectory.pose_at(t_s - self.t_run0, self.desired_now)
+        elif self.trajectory is not None:
+            self.trajectory.pose_at(0.0, d)
+            self.trajectory.pose_at(0.0, self.desired_now)
+
+    def allocate_and_ipk(self) -> None:
+        """Allocation then IPK (split for the consistent method, timed as two stages)."""
+        p = self.desired
+        ipk = self.ipk
+        if self.split:
+            sol = ipk.allocate(p, self.prev)
+            self.clock.mark(ST_ALLOC)
+            res = ipk.finish(p, sol)
+            outer = 1
+            cap, tol = self.cfg.ipk_outer_cap, self.cfg.ipk_tol_N
+            while outer < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > 1e-9) and sol.ok:
+                sol = ipk.allocate(p, None, _keep_state=True)
+                res = ipk.finish(p, sol)
+                outer += 1
+        else:
+            self.clock.mark(ST_ALLOC)  # allocation is inside the method's solve
+            res = ipk.solve(p, self.prev)
+            sol = res.allocation
+            outer = int(getattr(res, "outer_iterations", 1) or 1)
+        self.ipk_outer = outer
+        self.last_sol = sol
+        fb = 1 if (sol is not None and self.qp is not None and getattr(sol, "solver", "qp") != "qp") else 0
+        self.qp_fallback = fb
+        self.fallbacks += fb
+        L = res.lengths_m
+        if res.converged and math.isfinite(float(L[0] + L[1] + L[2] + L[-1])):
+            self.prev = res
+            self.ipk_status = 0
+            self._feedforward(L)
+        else:
+            self.ipk_status = 1       # hold the previous lengths; the record says so
+            self.ipk_failures += 1
+            if math.isfinite(float(np.sum(L))) and self.split:
+                self.prev = res       # keep the Newton state moving towards the new pose
+        self.last_res = res
+
+    def _feedforward(self, L: Sequence[float]) -> None:
+        """length_cmd = L + e(v): the servo-lag feedforward (see CycleConfig.servo_tau_s)."""
+        tau, acc = self.cfg.servo_tau_s, self.cfg.servo_accel_m_s2
+        inv_T = 1.0 / self.period_s
+        for i in range(self.n):
+            li = float(L[i])
+            prev = self._nom_prev[i]
+            self.length_nom[i] = li
+            e = 0.0
+            if tau is not None and prev == prev:
+                v = (li - prev) * inv_T
+                av = abs(v)
+                e = av * tau
+                if acc:
+                    e2 = av * av / (2.0 * acc)
+                    if e2 > e:
+                        e = e2
+                if v < 0:
+                    e = -e
+            self._nom_prev[i] = li
+            self.length_cmd[i] = li + e
+
+    def write(self) -> None:
+        self.lengths_to_counts(self.length_cmd, self.target_counts)
+
+    def hold_actual(self, positions: Sequence[int]) -> None:
+        """Targets := actual positions (enabling: no jump when the drive starts following)."""
+        for i in range(self.n):
+            self.target_counts[i] = int(positions[i])
+
+    def compute(self, t_s: float, positions: Sequence[int], tension_units: Sequence[int]) -> float:
+        """read -> estimate -> plan -> allocate -> IPK -> write; returns the compute time, us."""
+        c = self.clock
+        c.begin()
+        self.read(positions, tension_units)
+        c.mark(ST_READ)
+        self.estimate()
+        c.mark(ST_EST)
+        self.plan(t_s)
+        c.mark(ST_PLAN)
+        self.allocate_and_ipk()
+        c.mark(ST_IPK)
+        self.write()
+        c.mark(ST_WRITE)
+        return c.end()
+
+    # ---- record row ------------------------------------------------------------------------------------
+    def fill_row(self) -> np.ndarray:
+        """Write this cycle's solver and pose fields into the preallocated record row."""
+        r, col = self.row, self.col
+        res = self.last_res if hasattr(self, "last_res") else None
+        t = self.clock.times_us
+        for k, s in enumerate(STAGES):
+            r[col[f"t_{s}_us"]] = t[k]
+        r[col["t_cycle_us"]] = self.clock.total_us
+        if res is not None:
+            it = res.iterations
+            r[col["ipk_iterations_max"]] = max(it) if len(it) else 0
+            r[col["ipk_iterations_sum"]] = sum(it)
+            r[col["ipk_residual"]] = res.equilibrium_residual_N
+        r[col["ipk_status"]] = self.ipk_status
+        r[col["ipk_outer"]] = self.ipk_outer
+        est = self.estimator
+        r[col["fpk_iterations"]] = est.fpk_iterations
+        r[col["fpk_residual"]] = est.fpk_residual
+        sol = self.last_sol
+        if self.qp is not None:
+            r[col["qp_iterations"]] = self.qp.last_iterations
+            r[col["qp_status"]] = self.qp.last_code
+        elif sol is not None:
+            r[col["qp_iterations"]] = sol.iterations
+            r[col["qp_status"]] = sol.code
+        if sol is not None:
+            r[col["qp_residual"]] = sol.eq_residual
+        r[col["qp_fallback"]] = self.qp_fallback
+        r[col["nis"]] = est.nis
+        dn = self.desired_now
+        r[col["desired_x"]], r[col["desired_y"]], r[col["desired_z"]] = dn[0], dn[1], dn[2]
+        p = est.pose
+        r[col["est_x"]], r[col["est_y"]], r[col["est_z"]] = p[0], p[1], p[2]
+        n = self.n
+        Tcmd = res.tensions_N if res is not None else None
+        for i in range(n):
+            j = i + 1
+            if Tcmd is not None:
+                r[col[f"tension_cmd_{j}"]] = Tcmd[i]
+            r[col[f"tension_meas_{j}"]] = self.tensions[i]
+            r[col[f"length_cmd_{j}"]] = self.length_cmd[i]
+            r[col[f"length_meas_{j}"]] = self.lengths[i]
+        return r
+
+
+def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000, method: str = "consistent",
+                       trajectory: str = "thesis", warmup: int = 200, freeze_gc: bool = True,
+                       cfg: CycleConfig | None = None) -> dict[str, Any]:
+    """Time one whole cycle's compute (read -> write) along a trajectory, without a bus.
+
+    The feedback of cycle k is the counts commanded in cycle k-1 (a perfect servo) and the allocated
+    tower tensions, so the estimator, allocation and IPK see what they see on the rig. Returns
+    ``{"p50_us", "p99_us", "max_us", "mean_us", "cycles", "ipk_iterations": {"mean", "max"},
+    "qp_fallbacks", "stages_p50_us": {...}}``. For ``cablebot bench`` and the benchmark script.
+    """
+    import gc
+
+    from .trajectory import load_trajectory
+
+    cfg = cfg or CycleConfig(rate_hz=rate_hz, method=method)
+    cyc = ControlCycle(robot, cfg)
+    traj = load_trajectory(trajectory).with_start(cyc.start_pose)
+    cyc.trajectory = traj
+    counts0 = [int(round(v * cyc.cpm)) for v in cyc.ipk.solve(cyc.start_pose).lengths_m]
+    cyc.set_reference(counts0)
+    cyc.start_motion(0.0, traj)
+    pos = list(counts0)
+    ten = [0] * cyc.n
+    total = warmup + n_cycles
+    times = np.zeros(n_cycles)
+    stages = np.zeros((n_cycles, len(STAGES)))
+    iters = np.zeros((n_cycles, cyc.n))
+    fb = 0
+    period = 1.0 / rate_hz
+    was = gc.isenabled()
+    try:
+        for k in range(total):
+            if k == warmup and freeze_gc:
+                gc.collect()
+                gc.freeze()
+                gc.disable()
+            us = cyc.compute(k * period, pos, ten)
+            pos[:] = cyc.target_counts
+            T = cyc.last_res.tensions_tower_N
+            for i in range(cyc.n):
+                ten[i] = int(round(float(T[i]) / cyc.res_N)) if math.isfinite(float(T[i])) else 0
+            if k >= warmup:
+                j = k - warmup
+                times[j] = us
+                stages[j] = cyc.clock.times_us
+                iters[j] = cyc.last_res.iterations
+                fb += cyc.qp_fallback
+    finally:
+        if freeze_gc:
+            gc.unfreeze()
+            if was:
+                gc.enable()
+    return {
+        "p50_us": float(np.percentile(times, 50)), "p99_us": float(np.percentile(times, 99)),
+        "max_us": float(times.max()), "mean_us": float(times.mean()), "cycles": n_cycles,
+        "rate_hz": rate_hz, "method": method, "trajectory": trajectory,
+        "ipk_iterations": {"mean": float(iters.mean()), "max": int(iters.max())},
+        "qp_fallbacks": fb,
+        "stages_p50_us": {s: float(np.percentile(stages[:, k], 50)) for k, s in enumerate(STAGES)},
+    }

@@ -1,0 +1,130 @@
+"""Pose estimator: FPK from the measured lengths (and load-cell tensions), then a Kalman filter.
+
+Each cycle:
+
+1. FPK (:func:`controller.fpk.make_fpk` of the controller's method) from the encoder lengths and the
+   tower tensions, warm-started from the previous cycle's FPK pose, under an iteration cap. Its pose
+   is the measurement ``z`` (frame {A}, m).
+2. filterpy :class:`~filterpy.kalman.KalmanFilter` with a constant-velocity model: state
+   ``[x, y, z, vx, vy, vz]`` (m, m/s), white-noise acceleration of spectral density ``q_accel``
+   (m^2/s^3 per axis), measurement noise ``r_pos`` (m, standard deviation per axis).
+   The normalised innovation squared ``nis = y' S^-1 y`` (chi-square with 3 degrees of freedom when
+   the filter is consistent) is kept for supervision and the report.
+
+A failed FPK (not converged, non-finite) skips the update: the filter only predicts and ``nis`` is
+NaN. A ``LinAlgError`` in the update resets the covariance; P is symmetrised after every update so
+round-off cannot make it indefinite (filterpy issues #62, #218, #296 are about exactly that).
+
+The FPK's iterations, residual and convergence of every cycle are kept for the run records.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+
+class PoseEstimator:
+    """FPK + constant-velocity Kalman filter. All buffers are allocated here, once."""
+
+    def __init__(self, fpk: Any, dt: float, pose0: Sequence[float], fpk_max_iter: int = 8,
+                 q_accel: float = 0.5, r_pos: float = 5e-4, p0_pos: float = 0.05, p0_vel: float = 0.1,
+                 ) -> None:
+        self.fpk = fpk
+        self.dt = float(dt)
+        self.fpk_max_iter = int(fpk_max_iter)
+        kf = KalmanFilter(dim_x=6, dim_z=3)
+        F = np.eye(6)
+        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        kf.F = F
+        H = np.zeros((3, 6))
+        H[0, 0] = H[1, 1] = H[2, 2] = 1.0
+        kf.H = H
+        # Discrete white-noise acceleration per axis (position, velocity coupled), blocks on the diagonal.
+        q11, q12, q22 = dt**4 / 4.0, dt**3 / 2.0, dt**2
+        Q = np.zeros((6, 6))
+        for a in range(3):
+            Q[a, a] = q11 * q_accel
+            Q[a, a + 3] = Q[a + 3, a] = q12 * q_accel
+            Q[a + 3, a + 3] = q22 * q_accel
+        kf.Q = Q
+        kf.R = np.eye(3) * r_pos**2
+        self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3)
+        self.kf = kf
+        self._z = np.zeros(3)
+        self.pose = np.zeros(3)
+        self.velocity = np.zeros(3)
+        self.measured_pose = np.full(3, np.nan)
+        self.nis = math.nan
+        self.fpk_iterations = 0
+        self.fpk_residual = math.nan
+        self.fpk_converged = False
+        self.linalg_errors = 0
+        self.fpk_failures = 0
+        self._warm: Any = None
+        self.reset(pose0)
+
+    def reset(self, pose: Sequence[float]) -> None:
+        """Restart at ``pose`` (m), at rest, with the initial covariance."""
+        x = np.zeros(6)
+        x[:3] = np.asarray(pose, dtype=float)
+        self.kf.x = x.reshape(6, 1) if np.ndim(self.kf.x) == 2 else x
+        self.kf.P = self._P0.copy()
+        self.pose[:] = x[:3]
+        self.velocity[:] = 0.0
+        self._warm = None
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.kf.P
+
+    def measure(self, lengths: np.ndarray, tensions: np.ndarray | None) -> bool:
+        """Run the FPK only (warm-started); sets ``measured_pose``. Returns whether it converged."""
+        try:
+            res = self.fpk.solve(lengths, tensions=tensions, warm=self._warm, max_iter=self.fpk_max_iter)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            self.fpk_converged = False
+            self.fpk_failures += 1
+            self.fpk_iterations = self.fpk_max_iter
+            self.fpk_residual = math.nan
+            return False
+        self.fpk_iterations = int(res.iterations)
+        self.fpk_residual = float(res.residual)
+        p = res.pose_m
+        ok = bool(res.converged) and all(math.isfinite(float(v)) for v in p)
+        self.fpk_converged = ok
+        if ok:
+            self.measured_pose[0] = p[0]
+            self.measured_pose[1] = p[1]
+            self.measured_pose[2] = p[2]
+            self._warm = res
+        else:
+            self.fpk_failures += 1
+        return ok
+
+    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None) -> bool:
+        """One estimator cycle: FPK, predict, update. Returns whether a measurement was used."""
+        ok = self.measure(lengths, tensions)
+        kf = self.kf
+        kf.predict()
+        if ok:
+            self._z[:] = self.measured_pose
+            try:
+                kf.update(self._z)
+                y = np.ravel(kf.y)
+                self.nis = float(y @ kf.SI @ y)
+            except np.linalg.LinAlgError:
+                self.linalg_errors += 1
+                kf.P = self._P0.copy()
+                self.nis = math.nan
+            P = kf.P
+            kf.P = 0.5 * (P + P.T)
+        else:
+            self.nis = math.nan
+        x = np.ravel(kf.x)
+        self.pose[:] = x[:3]
+        self.velocity[:] = x[3:6]
+        return ok

@@ -1,0 +1,386 @@
+"""The main job on any python-can bus: configure the drives, enable them, run the fixed-rate cycle.
+
+:class:`Controller` composes the pieces: :class:`~controller.can_io.CanIO` (bus side),
+:class:`~controller.supervision.DriveGroup` (CiA 402 master), :class:`~controller.cycle.ControlCycle`
+(compute), :class:`~controller.loop.FixedRateLoop` (timing) and :class:`~controller.recorder.Recorder`
+(run folder). It knows nothing about the emulator: the embedded rig of ``cablebot run`` passes a
+``truth`` callable (the plant's pose at the last SYNC) and nothing else.
+
+Order of a run:
+1. the trajectory is checked against the workspace and tension bounds with the IPK (refused with an
+   InputError before any frame is sent);
+2. configuration phase over SDO (blocking is fine: nothing moves);
+3. a few SYNCs with the drives disabled: the start-pose reference maps the encoder counts to the
+   IPK lengths, and the estimator finds the start pose; the move from it to the first waypoint is
+   checked too;
+4. warm-up computes, then the real-time settings and a frozen GC;
+5. the cyclic phase: enabling (targets := actual), running, then a controlled stop (shutdown at the
+   end, quick stop of all drives on any fault, shutdown on SIGINT / SIGTERM).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from protocol import objects as obj
+from protocol.errors import InputError
+
+from . import realtime
+from .can_io import CanIO
+from .cycle import ControlCycle, CycleConfig
+from .loop import FixedRateLoop
+from .recorder import Recorder, machine_description, new_run_id
+from .records import cycle_columns
+from .supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits, configure_drives,
+                          cycles_of, drive_config_from_robot)
+from .trajectory import check_feasible, ipk_pose_check, load_trajectory
+
+PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
+SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iterations_max", "ipk_iterations_sum",
+                   "qp_fallback", "phase", "lateness_us")
+
+
+@dataclass
+class RunOptions:
+    rate_hz: float = 100.0
+    duration_s: float = 30.0
+    trajectory: str = "thesis"
+    method: str = "consistent"
+    interface: str | None = None
+    channel: str | None = None
+    log_dir: str = "logs"
+    paced: bool = True              # real-time pacing (False: lockstep as fast as possible)
+    realtime: bool = True           # try SCHED_FIFO / mlockall / gc freeze
+    cpus: list[int] | None = None
+    tpdo_wait_share: float = 0.6    # TPDO deadline as a share of the period (paced)
+    tpdo_wait_lockstep_s: float = 0.5
+    lead_s: float | None = None     # extra look-ahead of the plan, s
+    feedforward: bool = True        # servo-lag feedforward from the drive description (CycleConfig)
+    v_max: float = 0.4              # path speed limit, m/s
+    a_max: float = 0.5              # path acceleration limit, m/s^2
+    sync_time: bool = False         # motion time = SYNC count x period (the embedded lockstep rig)
+    run_id: str | None = None
+    command: str = "cablebot run"
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class StopRequest:
+    """Set by SIGINT / SIGTERM: the loop ends in a controlled stop at the next cycle."""
+
+    def __init__(self) -> None:
+        self.reason = ""
+        self._old: dict[int, Any] = {}
+
+    def __call__(self, signum, frame) -> None:
+        if self.reason:  # second signal: stop now (the finally blocks still write the run folder)
+            raise KeyboardInterrupt
+        self.reason = "interrupted" if signum == signal.SIGINT else "terminated"
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for s in (signal.SIGINT, signal.SIGTERM):
+            self._old[s] = signal.signal(s, self)
+
+    def restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old.clear()
+
+
+class Controller:
+    """One run of the controller on ``bus`` (see the module docstring)."""
+
+    def __init__(self, robot: Any, opts: RunOptions, bus: Any, truth: Callable[[int], Any] | None = None,
+                 versions: dict[str, str] | None = None) -> None:
+        if not (opts.rate_hz > 0 and opts.rate_hz <= 1000.0):
+            raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
+        if not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
+            raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
+        self.robot = robot
+        self.opts = opts
+        self.bus = bus
+        self.truth = truth
+        self.versions = versions or {}
+        self.period_s = 1.0 / opts.rate_hz
+        drv = robot.section("drive")
+        # The drive interpolates from the previous target to the latched one over the next period
+        # (0x60C2): the demand reaches a target one period after its SYNC, so plan one more period ahead.
+        lead = self.period_s if opts.lead_s is None else opts.lead_s
+        self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
+                               servo_tau_s=float(drv["servo_time_constant_s"]) if opts.feedforward else None,
+                               servo_accel_m_s2=float(drv["max_accel_m_s2"]) if opts.feedforward else None)
+        self.cycle = ControlCycle(robot, self.cfg)
+        # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
+        self.trajectory = load_trajectory(opts.trajectory, v_max=opts.v_max, a_max=opts.a_max)
+        self.columns = cycle_columns(self.cycle.n)
+        self.col = {c: i for i, c in enumerate(self.columns)}
+        self.summary: dict[str, Any] = {}
+        self.recorder: Recorder | None = None
+        self.grant: realtime.RealtimeGrant | None = None
+        self.stop = StopRequest()
+
+    # ---- checks before anything moves --------------------------------------------------------------------
+    def check_trajectory(self, traj: Any) -> int:
+        from .ipk import make_ipk
+
+        checker = make_ipk(self.cycle.model, self.opts.method)
+        return check_feasible(traj, ipk_pose_check(checker, self.cycle.model))
+
+    # ---- the run -----------------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        opts = self.opts
+        self.check_trajectory(self.trajectory)   # InputError before any frame
+        run_id = opts.run_id or new_run_id()
+        run_dir = Path(opts.log_dir) / run_id
+        rec = Recorder(run_dir, self.columns, keep=SUMMARY_COLUMNS,
+                       capacity=max(4096, int(4 * opts.rate_hz)))
+        self.recorder = rec
+        bus_cfg = self.robot.section("bus")
+        rec.write_run_json(
+            run_id=run_id, started_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), command=opts.command,
+            rate_hz=opts.rate_hz, period_us=self.period_s * 1e6, duration_s=opts.duration_s,
+            trajectory=self.trajectory.source, method=opts.method, interface=opts.interface or "virtual (embedded rig)",
+            channel=opts.channel, bitrate_bit_s=int(bus_cfg["bitrate_bit_s"]), budgets_us=self.cfg.budgets_us,
+            iteration_caps=self.cfg.iteration_caps, robot=self.robot.raw, versions=self.versions,
+            machine=machine_description(), realtime=None, summary=None)
+        rec.start()
+        self.stop.install()
+        network = None
+        reason = "error"
+        try:
+            import canopen
+
+            io = CanIO(self.bus, self.robot.node_ids, int(bus_cfg["master_node_id"]), recorder=rec)
+            self.io = io
+            network = canopen.Network(self.bus)
+            network.listeners.append(io.listener)
+            network.connect()
+            reason = self._run(network, io, rec)
+        except InputError:
+            reason = "refused"
+            raise
+        except KeyboardInterrupt:
+            reason = "interrupted"
+            raise
+        finally:
+            self.stop.restore()
+            if self.grant is not None:
+                realtime.release_realtime(self.grant)
+            try:
+                if network is not None:
+                    network.disconnect()
+            except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
+                pass
+            rec.close()
+            self.summary = self._summary(rec, reason)
+            rec.closed = False  # run.json can still be rewritten after close
+            rec.write_run_json(summary=self.summary, realtime=self.grant.to_dict() if self.grant else None)
+        return self.summary
+
+    def _sync_and_wait(self, io: CanIO, k: int, timeout: float) -> bool:
+        io.begin_cycle(k)
+        io.send_sync()
+        return io.wait_tpdos(timeout)
+
+    def _run(self, network: Any, io: CanIO, rec: Recorder) -> str:
+        opts, cyc, robot = self.opts, self.cycle, self.robot
+        period = self.period_s
+        log = lambda kind, node, detail: rec.event(0.0, -1, kind, node, detail)  # noqa: E731
+        cfg = drive_config_from_robot(robot, period)
+        pre_k = [-1000]
+
+        def pump() -> None:  # the lockstep rig advances on SYNC
+            pre_k[0] += 1
+            io.begin_cycle(pre_k[0])
+            io.send_sync()
+
+        configure_drives(network, io, cfg, log, pump=pump)
+        # Drives are OPERATIONAL (NMT) and disabled: read their feedback, set the reference, estimate.
+        wait = opts.tpdo_wait_lockstep_s if not opts.paced else max(0.05, 2 * period)
+        for _ in range(3):
+            pump()
+            if not io.wait_tpdos(wait):
+                missing = [io.node_ids[i] for i in range(io.n) if io.tpdo_age(i) > 0]
+                raise RuntimeError(f"no TPDO from drive(s) {missing} after NMT start")
+        cyc.set_reference(io.position)
+        for _ in range(5):
+            pump()
+            io.wait_tpdos(wait)
+            cyc.read(io.position, io.tension)
+            cyc.estimate()
+        est = cyc.estimator.pose.copy()
+        rec.event(0.0, -1, "config", None, {"step": "start pose estimated", "pose_m": est.tolist(),
+                                           "configured_m": list(robot.start_pose)})
+        traj = self.trajectory.with_start(est)
+        self.check_trajectory(traj)  # the move from the estimated start: still before any RPDO
+        cyc.trajectory = traj
+        cyc.estimator.reset(est)
+        # Warm-up computes at the start pose (allocations, caches), then the real-time settings.
+        for _ in range(20):
+            cyc.compute(0.0, io.position, io.tension)
+        cyc.estimator.reset(est)
+        cyc.prev = None
+        io.emcy.clear()
+        # Rebase the pre-cyclic stamps so that the last pre-cyclic SYNC was cycle -1.
+        shift = -1 - pre_k[0]
+        for i in range(io.n):
+            io.tpdo_cycle[i] += shift
+            io.hb_cycle[i] += shift
+        if opts.realtime:
+            self.grant = realtime.apply_realtime(cpus=opts.cpus)
+        else:
+            self.grant = realtime.RealtimeGrant(notes=["real-time settings not requested"])
+        # TPDO time-out: 3 cycles, but never under 50 ms (a shared 2-core VM stalls for tens of ms)
+        lim = Limits(tpdo_timeout_cycles=max(3, cycles_of(50, period)),
+                     heartbeat_timeout_ms=float(robot.section("bus")["drive_heartbeat_timeout_ms"]),
+                     enable_timeout_cycles=cycles_of(2000, period), stop_timeout_cycles=cycles_of(2000, period))
+        group = DriveGroup(robot.node_ids, lim, int(robot.section("drive")["quick_stop_option"]), period)
+        self.group = group
+        return self._cyclic(io, rec, group, traj)
+
+    def _cyclic(self, io: CanIO, rec: Recorder, group: DriveGroup, traj: Any) -> str:
+        opts, cyc = self.opts, self.cycle
+        period = self.period_s
+        col, row = self.col, cyc.row
+        loop = FixedRateLoop(opts.rate_hz, paced=opts.paced)
+        self.loop = loop
+        wait_s = period * opts.tpdo_wait_share if opts.paced else opts.tpdo_wait_lockstep_s
+        hb_cycles = cycles_of(float(self.robot.section("bus")["master_heartbeat_ms"]), period)
+        hb_wall_s = float(self.robot.section("bus")["master_heartbeat_ms"]) / 1000.0
+        last_hb = -1e9
+        n = cyc.n
+        hold = list(cyc.target_counts)
+        truth = self.truth
+        stop_t = opts.duration_s
+        run_started = False
+        perf = time.perf_counter_ns
+        mono = time.monotonic
+        realtime.freeze_gc(self.grant)
+        loop.start()
+        rec.event(0.0, 0, "start", None, {"rate_hz": opts.rate_hz, "paced": opts.paced})
+        k = 0
+        while True:
+            loop.wait()
+            # Ages and supervision count executed cycles (SYNCs sent): a skipped period sends no SYNC,
+            # so no drive could have answered it. Motion time: the phase grid (wall time), or, for the
+            # embedded lockstep rig whose plant advances one period per SYNC, the SYNC count.
+            k = loop.cycles
+            t_s = k * period if opts.sync_time else loop.t_s
+            io.begin_cycle(k)
+            io.send_sync()
+            t0 = perf()
+            io.wait_tpdos(wait_s)
+            t_wait = (perf() - t0) / 1000.0
+            # read (supervision first: a fault quick-stops every drive in this very cycle)
+            group.step(k, io)
+            phase = group.phase
+            if phase == RUNNING and not run_started:
+                run_started = True
+                cyc.start_motion(t_s, traj)
+                rec.event(t_s, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
+            us = cyc.compute(t_s, io.position, io.tension)
+            if phase == ENABLING:
+                cyc.hold_actual(io.position)
+                targets = cyc.target_counts
+                hold[:] = targets
+            elif phase == RUNNING:
+                targets = cyc.target_counts
+                hold[:] = targets
+            else:
+                targets = hold  # quick stop / shutdown: the drives ramp down themselves; hold the last target
+            io.send_rpdos(group.controlword, targets)
+            now = mono()
+            if k % hb_cycles == 0 or now - last_hb >= hb_wall_s:
+                io.send_heartbeat()
+                last_hb = now
+            # record
+            row[col["cycle"]] = loop.cycles
+            row[col["period_index"]] = loop.period_index
+            row[col["t_s"]] = loop.t_s
+            row[col["lateness_us"]] = loop.lateness_ns / 1000.0
+            row[col["skipped"]] = loop.skipped
+            row[col["t_wait_us"]] = t_wait
+            cyc.fill_row()
+            row[col["frames_tx"]] = io.frames_tx
+            row[col["frames_rx"]] = io.frames_rx
+            row[col["bus_bits"]] = io.bits
+            row[col["tx_drops"]] = io.tx_drops
+            row[col["phase"]] = PHASE_CODES[phase]
+            for i in range(n):
+                row[col[f"tpdo_age_{i + 1}"]] = io.tpdo_age(i)
+                row[col[f"state_{i + 1}"]] = int(group.state[i])
+            p = truth(io.syncs_sent) if truth is not None else None
+            if p is not None:
+                row[col["true_x"]], row[col["true_y"]], row[col["true_z"]] = p[0], p[1], p[2]
+                dn = cyc.desired_now
+                row[col["tracking_error_mm"]] = 1000.0 * math.sqrt((p[0] - dn[0]) ** 2 + (p[1] - dn[1]) ** 2 + (p[2] - dn[2]) ** 2)
+                e = cyc.estimator.pose
+                row[col["pose_error_mm"]] = 1000.0 * math.sqrt((p[0] - e[0]) ** 2 + (p[1] - e[1]) ** 2 + (p[2] - e[2]) ** 2)
+            rec.push(row)
+            for (c, kind, node, detail) in group.events:
+                rec.event(t_s, c, kind, node, detail)
+            if cyc.qp_fallback:
+                rec.event(t_s, k, "fallback", None, {"status": getattr(cyc.last_sol, "detail", "")})
+            if group.done:
+                return group.stop_reason or "finished"
+            if self.stop.reason and group.phase in (ENABLING, RUNNING):
+                group.request_shutdown(k, self.stop.reason)
+            elif run_started and t_s - cyc.t_run0 >= stop_t and group.phase == RUNNING:
+                group.request_shutdown(k, "finished")
+            elif not run_started and t_s >= stop_t + 5.0 and group.phase == ENABLING:
+                group.quick_stop_all(k, "the drives never reached OPERATION ENABLED")
+            skipped = loop.finish_cycle()
+            if skipped:
+                rec.event(t_s, k, "overrun", None, {"skipped": skipped})
+
+    def _summary(self, rec: Recorder, reason: str) -> dict[str, Any]:
+        kept = rec.kept()
+        t = kept.get("t_cycle_us", np.zeros(0))
+        phase = kept.get("phase", np.zeros(0))
+        running = phase == PHASE_CODES[RUNNING]
+
+        def pct(a, q):
+            a = a[np.isfinite(a)]
+            return float(np.percentile(a, q)) if a.size else math.nan
+
+        def rms_max(a):
+            a = a[np.isfinite(a)]
+            if not a.size:
+                return {"rms": math.nan, "max": math.nan}
+            return {"rms": float(np.sqrt(np.mean(a * a))), "max": float(a.max())}
+
+        tr = kept.get("tracking_error_mm", np.zeros(0))
+        pe = kept.get("pose_error_mm", np.zeros(0))
+        it = kept.get("ipk_iterations_max", np.zeros(0))
+        group = getattr(self, "group", None)
+        loop = getattr(self, "loop", None)
+        faults = [f.to_dict() for f in group.faults] if group is not None else []
+        it_run = it[running] if it.size else it
+        return {
+            "run_dir": str(rec.run_dir),
+            "cycles": int(rec.rows_on_disk),
+            "overruns": int(loop.overruns) if loop is not None else 0,
+            "skipped_periods": int(loop.skipped_total) if loop is not None else 0,
+            "cycle_time_us": {"p50": pct(t, 50), "p99": pct(t, 99), "max": float(np.nanmax(t)) if t.size else math.nan},
+            "pose_error_mm": rms_max(pe[running] if pe.size else pe),
+            "tracking_error_mm": rms_max(tr[running] if tr.size else tr),
+            "ipk_iterations": {"mean": float(np.nanmean(it_run)) if it_run.size else math.nan,
+                               "max": int(np.nanmax(it_run)) if it_run.size else 0},
+            "qp_fallbacks": int(np.nansum(kept.get("qp_fallback", np.zeros(0)))),
+            "faults": faults,
+            "stop_reason": reason,
+            "dropped_rows": rec.dropped_rows,
+            "tx_drops": int(getattr(getattr(self, "io", None), "tx_drops", 0)),
+            "method": self.opts.method,
+            "rate_hz": self.opts.rate_hz,
+            "trajectory": self.trajectory.source,
+        }

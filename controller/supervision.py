@@ -1,0 +1,352 @@
+"""The CiA 402 master: configuration over SDO, enabling, and cyclic supervision of every drive.
+
+Configuration phase (:func:`configure_drives`; blocking SDO is fine here, nothing moves yet):
+NMT reset communication -> wait for every boot-up -> per drive over SDO (canopen
+:class:`~canopen.RemoteNode` on the packaged EDS): producer heartbeat 0x1017, consumer heartbeat
+0x1016:1 of the master's heartbeat, interpolation period 0x60C2 = the cycle period, following-error
+window / time-out 0x6065 / 0x6066, software position limits 0x607D, max speed 0x6080, quick-stop
+deceleration 0x6085 and option 0x605A, mode 8 (CSP) in 0x6060 and wait for its echo in 0x6061 ->
+NMT start. Every step is an event in the run folder.
+
+Cyclic phase (:class:`DriveGroup`; no blocking call, no SDO, nothing from canopen's
+``BaseNode402``): each cycle it decodes every cached statusword, drives each state machine one step
+towards its target state with ros2_canopen's ``Op(set, reset)`` table applied to the cached
+controlword (the fault-reset rising edge takes two cycles: bit 7 cleared, then set), and checks
+every drive: TPDO age, heartbeat age and NMT state (canopen has no heartbeat consumer timeout,
+#543), EMCY, FAULT / FAULT REACTION ACTIVE, the following-error bit 13, an unexpected exit from
+OPERATION ENABLED. On any of them **all** drives get the quick-stop command in the same cycle (so
+no rope goes slack or overloads while the others keep pulling), and the group ends the run in a
+controlled stop: quick-stop until every drive has stopped (or a time-out), then disable voltage.
+
+A normal end (duration over) is also controlled: the targets are held and every drive is shut down
+(OPERATION ENABLED -> READY TO SWITCH ON, transition 8).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any, Callable, Sequence
+
+from protocol import cia402
+from protocol import objects as obj
+from protocol.cia402 import COMMAND_OPS, Command, State
+
+# Phases of the group.
+ENABLING, RUNNING, QUICK_STOP, SHUTDOWN, DONE = "enabling", "running", "quick_stop", "shutdown", "done"
+
+_CW_FR = cia402.CW_FAULT_RESET
+
+
+@dataclass
+class Limits:
+    """Supervision thresholds, in cycles (converted from the robot description by the caller)."""
+
+    tpdo_timeout_cycles: int = 3       # a drive whose TPDO is older is lost
+    heartbeat_timeout_ms: float = 300.0  # bus.drive_heartbeat_timeout_ms
+    enable_timeout_cycles: int = 200    # enabling must finish within this
+    stop_timeout_cycles: int = 200      # quick stop / shutdown must finish within this
+    fault_resets: int = 3               # fault-reset attempts per drive while enabling
+
+
+@dataclass
+class Fault:
+    cycle: int
+    node: int           # node id (0 for a group-level reason)
+    reason: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"cycle": self.cycle, "node": self.node, "reason": self.reason}
+
+
+class DriveGroup:
+    """State machines of ``n`` drives, driven from the cached statuswords of a :class:`controller.can_io.CanIO`.
+
+    After :meth:`step`, ``controlword[i]`` is what drive i gets this cycle, ``phase`` what the group is
+    doing, ``state[i]`` the decoded CiA 402 state, ``faults`` every reason found (first = the cause),
+    ``events`` the (cycle, kind, node, detail) tuples of this step for the recorder.
+    """
+
+    def __init__(self, node_ids: Sequence[int], limits: Limits | None = None,
+                 quick_stop_option: int = 6, period_s: float = 0.01) -> None:
+        self.period_s = float(period_s)
+        self.node_ids = list(node_ids)
+        self.n = len(self.node_ids)
+        self.limits = limits or Limits()
+        self.quick_stop_option = int(quick_stop_option)
+        self.controlword = [0] * self.n
+        self.state = [State.NOT_READY_TO_SWITCH_ON] * self.n
+        self._last_state = [None] * self.n
+        self.target = [State.OPERATION_ENABLED] * self.n
+        self.phase = ENABLING
+        self.phase_cycle = 0          # cycle at which the phase began
+        self.faults: list[Fault] = []
+        self.events: list[tuple[int, str, int | None, Any]] = []
+        self._resets = [0] * self.n
+        self.stop_reason = ""
+        self.quick_stop_cycle = -1    # cycle in which the quick stop was commanded
+        self.enabled_cycle = -1       # cycle in which all drives reported OPERATION ENABLED
+        self._started = False
+
+    # ---- phase control ---------------------------------------------------------------------------
+    def _enter(self, phase: str, cycle: int) -> None:
+        self.phase = phase
+        self.phase_cycle = cycle
+
+    def request_shutdown(self, cycle: int, reason: str = "finished") -> None:
+        """A controlled end: hold the targets and shut every drive down."""
+        if self.phase in (ENABLING, RUNNING):
+            self.stop_reason = reason
+            self._enter(SHUTDOWN, cycle)
+
+    def quick_stop_all(self, cycle: int, reason: str, node: int = 0) -> None:
+        """Quick-stop every drive in this cycle (idempotent; each drive's first reason is kept)."""
+        if any(f.node == node for f in self.faults) and self.phase in (QUICK_STOP, DONE):
+            return  # this drive's fault is already known; its later symptoms add nothing
+        self.faults.append(Fault(cycle, node, reason))
+        self.events.append((cycle, "fault", node or None, {"reason": reason}))
+        if self.phase in (QUICK_STOP, DONE):
+            return
+        self.stop_reason = "fault"
+        self.quick_stop_cycle = cycle
+        self.events.append((cycle, "quick_stop", None, {"reason": reason}))
+        self._enter(QUICK_STOP, cycle)
+
+    @property
+    def running(self) -> bool:
+        return self.phase == RUNNING
+
+    @property
+    def done(self) -> bool:
+        return self.phase == DONE
+
+    # ---- checks ------------------------------------------------------------------------------------
+    def _check(self, cycle: int, io: Any) -> None:
+        lim = self.limits
+        while io.emcy:
+            i, code, register, c = io.emcy.popleft()
+            nid = self.node_ids[i]
+            self.events.append((cycle, "emcy", nid, {"code": f"0x{code:04X}", "register": register}))
+            if code != obj.EMCY_NO_ERROR and self.phase != DONE:
+                self.quick_stop_all(cycle, f"drive {nid}: EMCY 0x{code:04X}", nid)
+        for i in range(self.n):
+            nid = self.node_ids[i]
+            if io.tpdo_age(i) > lim.tpdo_timeout_cycles:
+                self.quick_stop_all(cycle, f"drive {nid}: no TPDO for {io.tpdo_age(i)} cycles", nid)
+                continue
+            if io.hb_count[i] > 0:  # consumer monitoring starts at the first heartbeat (CiA 301 7.5.2.19)
+                age = io.hb_age_ms(i, self.period_s)
+                if age > lim.heartbeat_timeout_ms:
+                    self.events.append((cycle, "heartbeat", nid, {"lost": True, "age_ms": round(age, 1)}))
+                    self.quick_stop_all(cycle, f"drive {nid}: heartbeat lost ({age:.0f} ms)", nid)
+                    continue
+                if io.hb_state[i] not in (obj.NMT_STATE_OPERATIONAL,):
+                    name = obj.NMT_STATE_NAMES.get(io.hb_state[i], str(io.hb_state[i]))
+                    self.quick_stop_all(cycle, f"drive {nid}: NMT state {name}", nid)
+                    continue
+            st = self.state[i]
+            if st in (State.FAULT, State.FAULT_REACTION_ACTIVE) and (self.phase != ENABLING or self._resets[i] >= lim.fault_resets):
+                self.quick_stop_all(cycle, f"drive {nid}: {cia402.STATE_NAMES[st]} (statusword 0x{io.statusword[i]:04X})", nid)
+            elif self.phase == RUNNING and io.statusword[i] & cia402.SW_FOLLOWING_ERROR:
+                self.quick_stop_all(cycle, f"drive {nid}: following error (statusword bit 13)", nid)
+            elif self.phase == RUNNING and st != State.OPERATION_ENABLED:
+                self.quick_stop_all(cycle, f"drive {nid}: left OPERATION ENABLED ({cia402.STATE_NAMES[st]})", nid)
+
+    # ---- one cycle -----------------------------------------------------------------------------------
+    def step(self, cycle: int, io: Any) -> None:
+        """Decode, check, and compute this cycle's controlwords (no blocking, no allocation of note)."""
+        self.events.clear()
+        for i in range(self.n):
+            st = cia402.decode_statusword(io.statusword[i])
+            self.state[i] = st
+            if st != self._last_state[i]:
+                prev = self._last_state[i]
+                self.events.append((cycle, "state", self.node_ids[i],
+                                    {"from": cia402.STATE_NAMES[prev] if prev is not None else None,
+                                     "to": cia402.STATE_NAMES[st]}))
+                self._last_state[i] = st
+        if self.phase != DONE:
+            self._check(cycle, io)
+        lim = self.limits
+        if self.phase == ENABLING:
+            if all(s == State.OPERATION_ENABLED for s in self.state):
+                self.enabled_cycle = cycle
+                self._enter(RUNNING, cycle)
+            elif cycle - self.phase_cycle > lim.enable_timeout_cycles:
+                self.quick_stop_all(cycle, f"enabling timed out after {lim.enable_timeout_cycles} cycles")
+        if self.phase in (ENABLING, RUNNING):
+            for i in range(self.n):
+                self.controlword[i] = self._towards(i, State.OPERATION_ENABLED)
+        elif self.phase == QUICK_STOP:
+            qs = COMMAND_OPS[Command.QUICK_STOP]
+            stopped = all(s in (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED, State.FAULT,
+                                State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.NOT_READY_TO_SWITCH_ON)
+                          for s in self.state)
+            if cycle == self.phase_cycle or not stopped and cycle - self.phase_cycle <= lim.stop_timeout_cycles:
+                for i in range(self.n):
+                    self.controlword[i] = qs.apply(self.controlword[i]) & ~_CW_FR
+            else:
+                # every drive has stopped (or the time-out passed): remove the power stage
+                dv = COMMAND_OPS[Command.DISABLE_VOLTAGE]
+                for i in range(self.n):
+                    self.controlword[i] = dv.apply(self.controlword[i])
+                self.events.append((cycle, "stop", None, {"reason": self.stop_reason or "fault"}))
+                self._enter(DONE, cycle)
+        elif self.phase == SHUTDOWN:
+            sd = COMMAND_OPS[Command.SHUTDOWN]
+            for i in range(self.n):
+                self.controlword[i] = sd.apply(self.controlword[i])
+            if (all(s in (State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED) for s in self.state)
+                    or cycle - self.phase_cycle > lim.stop_timeout_cycles):
+                self.events.append((cycle, "stop", None, {"reason": self.stop_reason or "finished"}))
+                self._enter(DONE, cycle)
+
+    def _towards(self, i: int, target: State) -> int:
+        cw = self.controlword[i]
+        st = self.state[i]
+        cmd = cia402.next_command(st, target)
+        if cmd == Command.NONE:
+            return cw & ~_CW_FR
+        if cmd == Command.FAULT_RESET:
+            if cw & _CW_FR:
+                return cw & ~_CW_FR     # give the drive a 0 first: bit 7 acts on the rising edge
+            self._resets[i] += 1
+            return COMMAND_OPS[Command.FAULT_RESET].apply(cw)
+        return COMMAND_OPS[cmd].apply(cw)
+
+
+# ---- configuration phase ---------------------------------------------------------------------------
+
+@dataclass
+class DriveConfig:
+    """What the configuration phase writes to every drive (SI in, scaled to drive units here)."""
+
+    period_s: float
+    heartbeat_ms: int
+    master_node_id: int
+    master_heartbeat_timeout_ms: int
+    following_error_window_counts: int
+    following_error_timeout_ms: int
+    max_speed_counts_s: int
+    quick_stop_decel_counts_s2: int
+    quick_stop_option: int
+    position_limits_counts: tuple[int, int] | None = None
+    extra: dict[tuple[int, int], int] = field(default_factory=dict)
+
+
+def drive_config_from_robot(robot: Any, period_s: float) -> DriveConfig:
+    """The configuration of the robot description's drives at a cycle period (s)."""
+    from protocol.units import scaling_from_robot
+
+    sc = scaling_from_robot(robot)
+    d = robot.section("drive")
+    bus = robot.section("bus")
+    return DriveConfig(
+        period_s=period_s,
+        heartbeat_ms=int(d["heartbeat_ms"]),
+        master_node_id=int(bus["master_node_id"]),
+        master_heartbeat_timeout_ms=int(bus["master_heartbeat_timeout_ms"]),
+        following_error_window_counts=int(round(sc.metres_to_counts(float(d["following_error_window_m"])))),
+        following_error_timeout_ms=int(d["following_error_timeout_ms"]),
+        max_speed_counts_s=int(round(sc.speed_to_counts(float(d["max_speed_m_s"])))),
+        quick_stop_decel_counts_s2=int(round(sc.accel_to_counts(float(d["quick_stop_decel_m_s2"])))),
+        quick_stop_option=int(d["quick_stop_option"]),
+    )
+
+
+def eds_path() -> str:
+    """The packaged EDS of the winch drive."""
+    return str(resources.files("protocol").joinpath("winch_drive.eds"))
+
+
+class ConfigurationError(RuntimeError):
+    """The configuration phase failed (a drive did not boot, an SDO was refused...)."""
+
+
+def configure_drives(network: Any, io: Any, cfg: DriveConfig, log: Callable[[str, int | None, Any], None],
+                     bootup_timeout_s: float = 3.0, sdo_timeout_s: float = 1.0,
+                     pump: Callable[[], None] | None = None) -> list[Any]:
+    """NMT reset communication, boot-ups, SDO configuration, mode 8, NMT start. Returns the RemoteNodes.
+
+    ``io`` is the :class:`~controller.can_io.CanIO` whose listener counts boot-ups. ``log(kind, node,
+    detail)`` records each step. ``pump`` is called while waiting for the mode echo (the embedded rig
+    in lockstep advances its drives on SYNC, so the caller sends one). Raises ConfigurationError.
+    """
+    import canopen
+    from canopen.sdo.exceptions import SdoError
+
+    from protocol.units import period_to_interpolation
+
+    nodes = []
+    for nid in io.node_ids:
+        node = canopen.RemoteNode(nid, eds_path())
+        node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        network.add_node(node)
+        nodes.append(node)
+    before = list(io.bootups)
+    io.send_nmt(obj.NMT_RESET_COMMUNICATION, 0)
+    log("config", None, {"step": "NMT reset communication"})
+    t_end = time.monotonic() + bootup_timeout_s
+    while any(io.bootups[i] <= before[i] for i in range(io.n)):
+        if time.monotonic() > t_end:
+            missing = [io.node_ids[i] for i in range(io.n) if io.bootups[i] <= before[i]]
+            raise ConfigurationError(f"no boot-up from drive(s) {missing} within {bootup_timeout_s} s")
+        time.sleep(0.002)
+    log("config", None, {"step": "boot-up", "nodes": list(io.node_ids)})
+    value, exponent = period_to_interpolation(cfg.period_s)
+    for node in nodes:
+        nid = node.id
+        writes = [
+            (obj.PRODUCER_HEARTBEAT_TIME, 0, cfg.heartbeat_ms, "U16"),
+            (obj.CONSUMER_HEARTBEAT_TIME, 1, (cfg.master_node_id << 16) | cfg.master_heartbeat_timeout_ms, "U32"),
+            (obj.INTERPOLATION_TIME_PERIOD, 1, value, "U8"),
+            (obj.INTERPOLATION_TIME_PERIOD, 2, exponent, "I8"),
+            (obj.FOLLOWING_ERROR_WINDOW, 0, cfg.following_error_window_counts, "U32"),
+            (obj.FOLLOWING_ERROR_TIMEOUT, 0, cfg.following_error_timeout_ms, "U16"),
+            (obj.MAX_MOTOR_SPEED, 0, cfg.max_speed_counts_s, "U32"),
+            (obj.QUICK_STOP_DECELERATION, 0, cfg.quick_stop_decel_counts_s2, "U32"),
+            (obj.QUICK_STOP_OPTION, 0, cfg.quick_stop_option, "I16"),
+        ]
+        if cfg.position_limits_counts is not None:
+            writes += [(obj.SOFTWARE_POSITION_LIMIT, 1, cfg.position_limits_counts[0], "I32"),
+                       (obj.SOFTWARE_POSITION_LIMIT, 2, cfg.position_limits_counts[1], "I32")]
+        writes += [(idx, sub, v, "I32") for (idx, sub), v in cfg.extra.items()]
+        writes.append((obj.MODES_OF_OPERATION, 0, obj.MODE_CSP, "I8"))
+        for idx, sub, v, kind in writes:
+            try:
+                node.sdo.download(idx, sub, _pack(kind, v))
+            except (SdoError, canopen.SdoAbortedError) as exc:  # type: ignore[attr-defined]
+                raise ConfigurationError(f"drive {nid}: SDO write 0x{idx:04X}:{sub} = {v} failed: {exc}") from None
+        log("config", nid, {"step": "SDO configuration", "heartbeat_ms": cfg.heartbeat_ms,
+                            "interpolation_period": [value, exponent], "mode": obj.MODE_CSP})
+    # Wait for every drive to echo mode 8 in 0x6061.
+    for node in nodes:
+        t_end = time.monotonic() + bootup_timeout_s
+        while True:
+            try:
+                mode = int.from_bytes(node.sdo.upload(obj.MODES_OF_OPERATION_DISPLAY, 0), "little", signed=True)
+            except Exception as exc:  # noqa: BLE001 - any SDO failure ends the configuration
+                raise ConfigurationError(f"drive {node.id}: reading 0x6061 failed: {exc}") from None
+            if mode == obj.MODE_CSP:
+                break
+            if time.monotonic() > t_end:
+                raise ConfigurationError(f"drive {node.id}: 0x6061 shows mode {mode}, not 8 (CSP)")
+            if pump is not None:
+                pump()
+            time.sleep(0.001)
+        log("config", node.id, {"step": "mode 8 echoed in 0x6061"})
+    io.send_nmt(obj.NMT_START, 0)
+    log("config", None, {"step": "NMT start"})
+    return nodes
+
+
+def _pack(kind: str, v: int) -> bytes:
+    size = {"U8": 1, "I8": 1, "U16": 2, "I16": 2, "U32": 4, "I32": 4}[kind]
+    return int(v).to_bytes(size, "little", signed=kind.startswith("I"))
+
+
+def cycles_of(ms: float, period_s: float) -> int:
+    """A time in ms as a whole number of cycles (at least 1), rounded up."""
+    return max(1, int(math.ceil(ms / 1000.0 / period_s - 1e-9)))
