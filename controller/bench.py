@@ -32,7 +32,7 @@ from protocol.errors import InputError
 
 # Repetition profiles: (warmup, min_reps, max_reps, min_time_s). "quick" is for tests and CI smoke runs.
 PROFILES: dict[str, tuple[int, int, int, float]] = {
-    "full": (200, 2000, 20000, 0.5),
+    "full": (200, 1000, 20000, 0.5),
     "quick": (10, 50, 200, 0.02),
 }
 
@@ -229,9 +229,16 @@ _BASELINE_REPS = {"full": (20, 400, 400, 0.0), "quick": (2, 20, 20, 0.0)}
 _DEFAULT_EA_N = 2.0e7
 
 
-def _kalman_cv(dt: float):
-    """The estimator's filter shape: filterpy KalmanFilter, constant velocity in x, y, z (6 states,
-    3 position measurements from the FPK)."""
+def _kalman(model, dt: float, pose0):
+    """The estimator's Kalman filter: controller.estimator.PoseEstimator's filterpy KalmanFilter
+    (constant velocity in x, y, z: 6 states, 3 position measurements from the FPK) when it is there,
+    else a filter of the same shape built here."""
+    try:
+        from .estimator import PoseEstimator
+    except ImportError:
+        PoseEstimator = None
+    if PoseEstimator is not None:
+        return PoseEstimator(None, dt, pose0).kf
     from filterpy.kalman import KalmanFilter
 
     kf = KalmanFilter(dim_x=6, dim_z=3)
@@ -241,11 +248,12 @@ def _kalman_cv(dt: float):
     h = np.zeros((3, 6))
     h[0:3, 0:3] = np.eye(3)
     kf.H = h
-    q = 1.0  # m/s^2 white acceleration
+    q = 0.5  # white acceleration spectral density, m^2/s^3 per axis
     g = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
-    kf.Q = g @ g.T * q * q
-    kf.R = np.eye(3) * 1e-6
-    kf.P = np.eye(6) * 1e-2
+    kf.Q = g @ g.T * q
+    kf.R = np.eye(3) * (5e-4) ** 2
+    kf.P = np.diag([0.05**2] * 3 + [0.1**2] * 3)
+    kf.x = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(3)]).reshape(6, 1)
     return kf
 
 
@@ -294,10 +302,11 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         ipk = make_ipk(model, method=method, allocator=alloc)
         solvers[name] = time_call(name, cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
 
-    # Consistent IPK, cold (no warm start), and warm along the 1 kHz path in two forms:
+    # Consistent IPK, cold (no warm start), and warm along the 1 kHz path in three forms:
     # "warm" = solve(pose, warm=previous result), allocate + finish repeated to the solver's
-    # tolerance (1e-7 N); "step_warm" = one allocate + one finish per cycle, which is what the
-    # controller loop runs (the equilibrium residual it leaves is recorded).
+    # tolerance (1e-7 N); "loop_warm" = what the controller loop runs (allocate + finish, a second
+    # or third round only while the residual exceeds the loop's 1e-6 N); "step_warm" = exactly one
+    # allocate + finish (the equilibrium residual it leaves is recorded).
     warm_iters: dict[str, np.ndarray] = {}
     warm_resid: dict[str, float] = {}
     lengths_along: dict[str, np.ndarray] = {}
@@ -305,13 +314,13 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         ipk = make_ipk(m, method="consistent", allocator="qp")
         solvers[f"ipk_consistent_cold_{kind}"] = time_call(
             f"ipk_consistent_cold_{kind}", cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
-        for form in ("warm", "step_warm"):
+        for form in ("warm", "loop_warm", "step_warm"):
             t, its, lens, resid = _warm_pass(ipk, path, form)
             name = f"ipk_consistent_{form}_{kind}"
             solvers[name] = t
             warm_iters[name] = its
             warm_resid[name] = resid
-            if form == "step_warm":
+            if form == "loop_warm":
                 lengths_along[kind] = lens
 
     # Allocators on the straight-line wrench matrices along the path (the allocation step's shape).
@@ -331,31 +340,36 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
 
         solvers[name] = time_call(name, call, profile)
 
-    # Consistent FPK, warm-started from the previous sample, on the elastic IPK's lengths.
-    fpk = make_fpk(models["elastic"], method="consistent")  # from the elastic step form's lengths
-    lens = lengths_along["elastic"]
-    fprev = [fpk.solve(lens[0])]
+    # Consistent FPK, warm-started from the previous sample, on the elastic loop IPK's lengths: from
+    # the lengths alone, and from lengths + tower tensions (least squares, as the estimator uses it).
+    fpk = make_fpk(models["elastic"], method="consistent")
+    lens, tens = lengths_along["elastic"]
+    for name, with_t in (("fpk_consistent_warm", False), ("fpk_consistent_warm_with_tensions", True)):
+        fprev = [fpk.solve(lens[0], tensions=tens[0] if with_t else None)]
 
-    def fpk_at(k):
-        r = fpk.solve(lens[k], warm=fprev[0])
-        fprev[0] = r
-        return r.iterations
+        def fpk_at(k, fprev=fprev, with_t=with_t):
+            k = max(k, 1)
+            r = fpk.solve(lens[k], tensions=tens[k] if with_t else None, warm=fprev[0])
+            fprev[0] = r
+            return r.iterations
 
-    solvers["fpk_consistent_warm"] = time_call("fpk_consistent_warm", cycling(lambda k: fpk_at(max(k, 1))), profile)
+        solvers[name] = time_call(name, cycling(fpk_at), profile)
 
     # The Kalman filter step (predict + update on a position measurement).
-    kf = _kalman_cv(dt)
-    kf.x[:3, 0] = path[0]
+    kf = _kalman(model, dt, path[0])
 
     def kf_at(k):
+        # As the estimator's update: predict, update on the FPK's position, symmetrise P.
         kf.predict()
         kf.update(path[k])
+        p = kf.P
+        kf.P = 0.5 * (p + p.T)
         return None
 
     solvers["kalman_step"] = time_call("kalman_step", cycling(kf_at), profile)
 
     # One whole cycle's compute.
-    solvers["cycle_compute"] = _time_cycle(robot, models["elastic"], path, lens, dt, profile)
+    solvers["cycle_compute"], cycle_info = _time_cycle(robot, models["elastic"], path, lens, dt, profile)
 
     # The speed-up, measured side by side: the SciPy thesis method (fsolve per cable + linprog, from
     # both initial guesses) and the warm consistent IPK (one allocate + finish per cycle, and the
@@ -377,9 +391,11 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         walk["k"] = k
         return k
 
+    cap, tol = _loop_rounds()
+
     def ipk_step_call():
         k = advance()
-        r = ipk_step.finish(path[k], ipk_step.allocate(path[k], walk["step"]))
+        r = loop_ipk(ipk_step, path[k], walk["step"], cap, tol)
         walk["step"] = r
         return r.iterations
 
@@ -401,17 +417,17 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
 
     rounds = 3 if quick else 25
     side = time_interleaved(
-        {"ipk_consistent_step_warm": ipk_step_call, "ipk_consistent_warm": ipk_full_call,
+        {"ipk_consistent_loop_warm": ipk_step_call, "ipk_consistent_warm": ipk_full_call,
          "scipy_thesis": scipy_call(GUESS_STRAIGHT_FORCE), "scipy_thesis_code_guess": scipy_call(GUESS_THESIS_CODE)},
-        {"ipk_consistent_step_warm": 300, "ipk_consistent_warm": 150, "scipy_thesis": 16, "scipy_thesis_code_guess": 16},
+        {"ipk_consistent_loop_warm": 300, "ipk_consistent_warm": 150, "scipy_thesis": 16, "scipy_thesis_code_guess": 16},
         rounds)
     solvers["scipy_thesis"] = side["scipy_thesis"]
     solvers["scipy_thesis_code_guess"] = side["scipy_thesis_code_guess"]
 
     base = side["scipy_thesis"].p50_us
-    step = side["ipk_consistent_step_warm"].p50_us
+    step = side["ipk_consistent_loop_warm"].p50_us
     full = side["ipk_consistent_warm"].p50_us
-    wi = warm_iters["ipk_consistent_step_warm_elastic"]
+    wi = warm_iters["ipk_consistent_loop_warm_elastic"]
 
     def it_stats(name):
         v = warm_iters[name]
@@ -431,15 +447,19 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "speedup_vs_scipy_thesis_code_guess": round(side["scipy_thesis_code_guess"].p50_us / step, 2),
         "speedup_measurement": {k: v.as_json() for k, v in side.items()},
         "machine_detail": machine_description(),
+        "cycle_compute_detail": cycle_info,
+        "kalman": "controller.estimator.PoseEstimator's filterpy KalmanFilter" if _has("controller.estimator")
+                  else "filterpy KalmanFilter, constant velocity, 6 states, 3 measurements (built in controller.bench)",
         "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
                        "complete": max_samples is None},
         "elastic_EA_N": ea,
         "profile": profile,
         "notes": [
             "times per call in microseconds (time.perf_counter_ns), gc collected, frozen and disabled while timing",
-            "speedup_vs_scipy_thesis = p50(scipy_thesis) / p50(ipk_consistent_step_warm), measured side by side in "
-            "alternating blocks of this run (speedup_measurement): one allocate (piqp QP) + one finish per cycle, "
-            "warm from the previous 1 kHz sample, as the controller loop runs it (elastic model); "
+            "speedup_vs_scipy_thesis = p50(scipy_thesis) / p50(ipk_consistent_loop_warm), measured side by side in "
+            "alternating blocks of this run (speedup_measurement): allocate (piqp QP) + finish warm from the "
+            "previous 1 kHz sample, a further round only while the residual exceeds the loop's tolerance, as the "
+            "controller loop runs it (elastic model); "
             "ipk_warm_iterations are that form's, per cable per cycle, over one whole pass of the trajectory; "
             "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead",
             "scipy_thesis iterations are MINPACK function evaluations per cable (fsolve reports no iteration count)",
@@ -450,18 +470,51 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     return out
 
 
+def _has(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
+
+
+def _loop_rounds() -> tuple[int, float]:
+    """(rounds cap, equilibrium tolerance N) of the controller loop's IPK stage: its CycleConfig
+    defaults when the loop is there, else the same rule's values (3 rounds, 1e-6 N)."""
+    try:
+        from .cycle import CycleConfig
+    except ImportError:
+        return 3, 1e-6
+    cfg = CycleConfig(rate_hz=1000.0)
+    return int(cfg.ipk_outer_cap), float(cfg.ipk_tol_N)
+
+
+def loop_ipk(ipk, pose, prev, cap: int, tol: float):
+    """The consistent IPK as the controller loop runs it: allocate + finish warm from the previous
+    cycle's result, repeated (at most ``cap`` rounds) while the equilibrium residual exceeds ``tol``
+    N or the catenaries' own residual exceeds 1e-9 m (controller/cycle.py, allocate_and_ipk)."""
+    sol = ipk.allocate(pose, prev)
+    res = ipk.finish(pose, sol)
+    rounds = 1
+    while rounds < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > 1e-9) and sol.ok:
+        sol = ipk.allocate(pose, None, _keep_state=True)
+        res = ipk.finish(pose, sol)
+        rounds += 1
+    return res
+
+
 def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np.ndarray, float]:
     """One complete pass of a consistent IPK along the path, every call timed, each warm-started from
     the previous sample's result (the first sample is solved cold to start the chain).
 
-    Returns the timing, the iterations (samples-1 x n), the lengths (samples x n, m) and the largest
-    equilibrium residual (N) along the pass."""
+    Returns the timing, the iterations (samples-1 x n), (lengths m, tower tensions N) (samples x n
+    each) and the largest equilibrium residual (N) along the pass."""
     npath = len(path)
     n = ipk.model.n
     its = np.zeros((npath, n), dtype=np.int64)
     lens = np.zeros((npath, n))
+    tens = np.zeros((npath, n))
     first = ipk.solve(path[0])
     lens[0] = first.lengths_m
+    tens[0] = first.tensions_tower_N
     st = {"k": 1, "prev": first, "resid": 0.0}
 
     if form == "warm":
@@ -472,6 +525,7 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
             st["prev"] = r
             its[k] = r.iterations
             lens[k] = r.lengths_m
+            tens[k] = r.tensions_tower_N
             if r.equilibrium_residual_N > st["resid"]:
                 st["resid"] = r.equilibrium_residual_N
             return r.iterations
@@ -483,27 +537,57 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
             st["prev"] = r
             its[k] = r.iterations
             lens[k] = r.lengths_m
+            tens[k] = r.tensions_tower_N
+            if r.equilibrium_residual_N > st["resid"]:
+                st["resid"] = r.equilibrium_residual_N
+            return r.iterations
+    elif form == "loop_warm":
+        cap, tol = _loop_rounds()
+
+        def call():
+            k = st["k"]
+            st["k"] = k + 1
+            r = loop_ipk(ipk, path[k], st["prev"], cap, tol)
+            st["prev"] = r
+            its[k] = r.iterations
+            lens[k] = r.lengths_m
+            tens[k] = r.tensions_tower_N
             if r.equilibrium_residual_N > st["resid"]:
                 st["resid"] = r.equilibrium_residual_N
             return r.iterations
     else:
         raise ValueError(f"unknown warm form {form!r}")
     t = time_call(f"{form}", call, warmup=0, min_reps=npath - 1, max_reps=npath - 1, min_time_s=0.0)
-    return t, its[1:], lens, float(st["resid"])
+    return t, its[1:], (lens, tens), float(st["resid"])
 
 
-def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, profile: str) -> Timing:
-    """One whole cycle's compute along the 1 kHz path: the controller loop's own per-cycle function
-    when it exists, otherwise the same stages composed here (FPK warm from the measured lengths,
-    Kalman step, then one warm allocate + finish of the consistent IPK at the next desired pose)."""
+def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, profile: str) -> tuple[Timing, dict]:
+    """One whole cycle's compute at the bench's rate: the controller loop's own
+    ``controller.cycle.time_cycle_compute`` (read -> estimate -> plan -> allocate -> IPK -> write
+    along the thesis trajectory, no bus) when the loop is there; otherwise the same stages composed
+    here (FPK warm from the lengths, Kalman step, the loop's warm consistent IPK at the next pose).
+    Returns the timing and a description of what was timed."""
+    try:
+        from .cycle import time_cycle_compute
+    except ImportError:
+        time_cycle_compute = None
+    if time_cycle_compute is not None:
+        n = 300 if profile == "quick" else 5000
+        r = time_cycle_compute(robot, rate_hz=1.0 / dt, n_cycles=n, trajectory="thesis",
+                               warmup=20 if profile == "quick" else 200)
+        it = r["ipk_iterations"]
+        t = Timing("cycle_compute", float(r["p50_us"]), float(r["p99_us"]), int(r["cycles"]), float(it["mean"]),
+                   int(it["max"]))
+        return t, {"source": "controller.cycle.time_cycle_compute", "stages_p50_us": r.get("stages_p50_us"),
+                   "qp_fallbacks": r.get("qp_fallbacks"), "max_us": r.get("max_us")}
     from .fpk import make_fpk
     from .ipk import make_ipk
 
     npath = len(path)
     fpk = make_fpk(model, method="consistent")
     ipk = make_ipk(model, method="consistent", allocator="qp")
-    kf = _kalman_cv(dt)
-    kf.x[:3, 0] = path[0]
+    kf = _kalman(model, dt, path[0])
+    cap, tol = _loop_rounds()
     st = {"k": 1, "f": fpk.solve(lengths[0]), "i": ipk.solve(path[1])}
 
     def cycle():
@@ -513,8 +597,8 @@ def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, 
         st["f"] = f
         kf.predict()
         kf.update(f.pose_m)
-        r = ipk.finish(path[k + 1], ipk.allocate(path[k + 1], st["i"]))
+        r = loop_ipk(ipk, path[k + 1], st["i"], cap, tol)
         st["i"] = r
         return r.iterations
 
-    return time_call("cycle_compute", cycle, profile)
+    return time_call("cycle_compute", cycle, profile), {"source": "composed in controller.bench (FPK + Kalman + IPK)"}

@@ -59,7 +59,8 @@ SOLVERS = (
     "ipk_consistent_cold_inextensible", "ipk_consistent_warm_inextensible", "ipk_consistent_step_warm_inextensible",
     "ipk_consistent_cold_elastic", "ipk_consistent_warm_elastic", "ipk_consistent_step_warm_elastic",
     "alloc_qp_piqp", "alloc_exact", "alloc_lp", "alloc_pi",
-    "fpk_consistent_warm", "kalman_step", "cycle_compute", "scipy_thesis", "scipy_thesis_code_guess",
+    "ipk_consistent_loop_warm_inextensible", "ipk_consistent_loop_warm_elastic",
+    "fpk_consistent_warm", "fpk_consistent_warm_with_tensions", "kalman_step", "cycle_compute", "scipy_thesis", "scipy_thesis_code_guess",
 )
 
 
