@@ -31,10 +31,12 @@ import numpy as np
 from protocol.errors import InputError
 from protocol.robot import RobotDescription
 
+from .trajectories_data import THESIS_POSES_M
 from .baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
 
 # The thesis' poses (its inputs, not its results): the five snapshot poses of Tables 3-4 and the 25
-# poses of its harvesting trajectory (a pick-and-place path in 0.5 m steps), frame {A}, m.
+# poses of its harvesting trajectory (a pick-and-place path in 0.5 m steps; controller/trajectories_data),
+# frame {A}, m.
 SNAPSHOT_POSES: tuple[tuple[float, float, float], ...] = (
     (0.0, 0.0, 0.0),
     (-29.4, 10.2, 1.5),
@@ -42,11 +44,7 @@ SNAPSHOT_POSES: tuple[tuple[float, float, float], ...] = (
     (28.5, -18.0, 3.1),
     (35.0, 22.0, 5.0),
 )
-TRAJECTORY_POSES: tuple[tuple[float, float, float], ...] = (
-    ((-3.0, -4.0, 1.0), (-3.0, -4.0, 1.5))
-    + tuple((round(-3.0 + 0.3 * k, 10), round(-4.0 + 0.4 * k, 10), 2.0) for k in range(21))
-    + ((3.0, 4.0, 1.5), (3.0, 4.0, 1.0))
-)
+TRAJECTORY_POSES: tuple[tuple[float, float, float], ...] = THESIS_POSES_M
 # The parameter studies' two poses (Figures 22-27).
 VARIATION_POSES: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (8.0, -5.0, 2.0))
 # Table 8's cable materials, kg/m^3.
@@ -178,9 +176,11 @@ def _cable_rows(ev: dict[str, Any], extra: dict[str, Any]) -> list[dict[str, Any
             x_m=p[0], y_m=p[1], z_m=p[2], cable=i + 1, Le_m=float(le[i]),
             thesis_L_m=lt, thesis_D_mm=(lt - le[i]) * 1e3, thesis_ER_percent=(lt - le[i]) / lt * 100.0,
             thesis_T_N=float(th.tensions_N[i]), thesis_iterations=int(th.iterations[i]),
+            thesis_converged=bool(th.converged),
             thesis_pi_L_m=float(tpi.lengths_m[i]), thesis_pi_T_N=float(tpi.tensions_N[i]),
             scipy_thesis_L_m=float(sp.lengths_m[i]), scipy_thesis_T_N=float(sp.tensions_N[i]),
             scipy_thesis_nfev=sp.cables[i].nfev if sp.cables else -1,
+            scipy_thesis_converged=bool(sp.cables[i].converged) if sp.cables else False,
             consistent_L_m=lc, consistent_D_mm=(lc - le[i]) * 1e3, consistent_ER_percent=(lc - le[i]) / lc * 100.0,
             consistent_T_N=float(cs.tensions_N[i]), consistent_iterations=int(cs.iterations[i]),
             consistent_converged=bool(cs.converged),
@@ -230,10 +230,15 @@ def _save(fig, path: Path) -> None:
 
 
 def _per_cable(rows: list[dict[str, Any]], key: str, where: Callable[[dict[str, Any]], bool], n: int) -> list[list[float]]:
+    """Per cable, the values of ``key`` in the rows selected; NaN (a gap in the plot) where the method
+    the key belongs to did not converge (the thesis equations have no root when the tower tension
+    cannot carry the cable's own weight)."""
     out: list[list[float]] = [[] for _ in range(n)]
+    method = key.split("_")[0]
     for r in rows:
         if where(r):
-            out[r["cable"] - 1].append(r[key])
+            ok = r.get(f"{method}_converged", True)
+            out[r["cable"] - 1].append(r[key] if ok else math.nan)
     return out
 
 

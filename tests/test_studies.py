@@ -169,9 +169,29 @@ def test_every_study_writes_csv_and_png(name, tmp_path):
         # The default (elastic) plant holds the consistent method's pose.
         errs = [float(r["consistent_pose_error_mm"]) for r in rows]
         assert max(errs) < 1e-2
+        # This project's Newton on the thesis equations agrees with SciPy's fsolve wherever the
+        # equations have a root, and both report the poses where they have none.
+        ok = [r for r in rows if r["scipy_thesis_converged"] == "True"]
+        assert ok
+        np.testing.assert_allclose([float(r["thesis_L_m"]) for r in ok], [float(r["scipy_thesis_L_m"]) for r in ok],
+                                   atol=1e-6)
+        # Rows of one evaluation share the columns before x_m (the parameter value and pose index).
+        keys = list(rows[0])[: list(rows[0]).index("x_m")]
+        groups: dict[tuple, list] = {}
+        for r in rows:
+            groups.setdefault(tuple(r[k] for k in keys), []).append(r)
+        for g in groups.values():
+            if g[0]["thesis_converged"] == "True":
+                assert all(r["scipy_thesis_converged"] == "True" for r in g), g[0]
     else:
         one = [r for r in rows if r["group"] == "1kHz"]
         assert one and max(int(r["consistent_1kHz_iterations_max"]) for r in one) <= 3
+
+
+def test_trajectory_poses_are_the_thesis_trajectory(snapshot):
+    from controller.studies import TRAJECTORY_POSES
+
+    assert [list(p) for p in TRAJECTORY_POSES] == snapshot["trajectory_poses_m"]
 
 
 def test_study_command_unknown_name_is_exit_2(tmp_path, capsys):
