@@ -185,7 +185,10 @@ class ControlCycle:
             self.tensions[i] = tension_units[i] * res
 
     def estimate(self) -> None:
-        self.estimator.update(self.lengths, self.tensions if self.cfg.use_tensions else None)
+        # Load-cell tensions only help the consistent model: the thesis and straight models predict
+        # tensions the real cables do not have, and their FPK would be pulled off by them.
+        use = self.cfg.use_tensions and self.cfg.method == "consistent"
+        self.estimator.update(self.lengths, self.tensions if use else None)
 
     def start_motion(self, t_s: float, trajectory: Any) -> None:
         """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
