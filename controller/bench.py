@@ -32,7 +32,7 @@ from protocol.errors import InputError
 
 # Repetition profiles: (warmup, min_reps, max_reps, min_time_s). "quick" is for tests and CI smoke runs.
 PROFILES: dict[str, tuple[int, int, int, float]] = {
-    "full": (200, 1000, 20000, 0.5),
+    "full": (100, 300, 20000, 0.5),
     "quick": (10, 50, 200, 0.02),
 }
 
@@ -314,7 +314,8 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         ipk = make_ipk(m, method="consistent", allocator="qp")
         solvers[f"ipk_consistent_cold_{kind}"] = time_call(
             f"ipk_consistent_cold_{kind}", cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
-        for form in ("warm", "loop_warm", "step_warm"):
+        # (The inextensible model: the loop's form only, to keep the whole run short.)
+        for form in ("warm", "loop_warm", "step_warm") if kind == "elastic" else ("loop_warm",):
             t, its, lens, resid = _warm_pass(ipk, path, form)
             name = f"ipk_consistent_{form}_{kind}"
             solvers[name] = t
@@ -572,7 +573,7 @@ def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, 
     except ImportError:
         time_cycle_compute = None
     if time_cycle_compute is not None:
-        n = 300 if profile == "quick" else 5000
+        n = 300 if profile == "quick" else 3000
         r = time_cycle_compute(robot, rate_hz=1.0 / dt, n_cycles=n, trajectory="thesis",
                                warmup=20 if profile == "quick" else 200)
         it = r["ipk_iterations"]

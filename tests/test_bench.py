@@ -56,10 +56,10 @@ def test_sample_path_is_at_constant_speed():
 
 SOLVERS = (
     "ipk_straight", "ipk_thesis_newton",
-    "ipk_consistent_cold_inextensible", "ipk_consistent_warm_inextensible", "ipk_consistent_step_warm_inextensible",
+    "ipk_consistent_cold_inextensible", "ipk_consistent_loop_warm_inextensible",
     "ipk_consistent_cold_elastic", "ipk_consistent_warm_elastic", "ipk_consistent_step_warm_elastic",
     "alloc_qp_piqp", "alloc_exact", "alloc_lp", "alloc_pi",
-    "ipk_consistent_loop_warm_inextensible", "ipk_consistent_loop_warm_elastic",
+    "ipk_consistent_loop_warm_elastic",
     "fpk_consistent_warm", "fpk_consistent_warm_with_tensions", "kalman_step", "cycle_compute", "scipy_thesis", "scipy_thesis_code_guess",
 )
 
