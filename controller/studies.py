@@ -280,7 +280,7 @@ def study_snapshot(ctx: StudyContext) -> StudyResult:
     for j, m in enumerate(("thesis", "straight", "consistent")):
         color, label = _METHOD_STYLE[m]
         ax[1][1].bar(idx + (j - 1) * 0.27, np.maximum(errs[m], 1e-3), 0.27, color=color, label=label)
-    ax[1][1].set(title="where the plant settles: pose error", xlabel="snapshot pose", ylabel="error (mm)", yscale="log")
+    ax[1][1].set(title="where the plant settles: pose error", xlabel="snapshot pose", ylabel="error (mm; < 0.001 drawn at 0.001)", yscale="log")
     for a in ax.flat:
         a.legend(fontsize=7)
         a.set_xticks(idx)
@@ -314,7 +314,7 @@ def _plot_errors(a, xs, errs: dict[str, list[float]], xlabel: str) -> None:
     for m in ("thesis", "straight", "consistent"):
         color, label = _METHOD_STYLE[m]
         a.plot(xs, np.maximum(errs[m], 1e-3), "o-", color=color, label=label)
-    a.set(title="where the plant settles: pose error", xlabel=xlabel, ylabel="error (mm)", yscale="log")
+    a.set(title="where the plant settles: pose error", xlabel=xlabel, ylabel="error (mm; < 0.001 drawn at 0.001)", yscale="log")
 
 
 def _error_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -452,7 +452,7 @@ def study_materials(ctx: StudyContext) -> StudyResult:
         ax[0][2].plot(idx, np.maximum(errs["consistent"], 1e-3), "s--", label=f"consistent, {name}")
     ax[0][0].set(title="thesis method: largest D", xlabel="snapshot pose", ylabel="D (mm)")
     ax[0][1].set(title="consistent catenary: largest D", xlabel="snapshot pose", ylabel="D (mm)")
-    ax[0][2].set(title="where the plant settles: pose error", xlabel="snapshot pose", ylabel="error (mm)", yscale="log")
+    ax[0][2].set(title="where the plant settles: pose error", xlabel="snapshot pose", ylabel="error (mm; < 0.001 drawn at 0.001)", yscale="log")
     for a in ax.flat:
         a.legend(fontsize=7)
     res = StudyResult("materials", rows, summary=_error_summary(rows), figure=fig)
