@@ -392,7 +392,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         walk["k"] = k
         return k
 
-    cap, tol = _loop_rounds()
+    cap, tol = loop_rounds()
 
     def ipk_step_call():
         k = advance()
@@ -477,7 +477,7 @@ def _has(module: str) -> bool:
     return importlib.util.find_spec(module) is not None
 
 
-def _loop_rounds() -> tuple[int, float]:
+def loop_rounds() -> tuple[int, float]:
     """(rounds cap, equilibrium tolerance N) of the controller loop's IPK stage: its CycleConfig
     defaults when the loop is there, else the same rule's values (3 rounds, 1e-6 N)."""
     try:
@@ -543,7 +543,7 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
                 st["resid"] = r.equilibrium_residual_N
             return r.iterations
     elif form == "loop_warm":
-        cap, tol = _loop_rounds()
+        cap, tol = loop_rounds()
 
         def call():
             k = st["k"]
@@ -588,7 +588,7 @@ def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, 
     fpk = make_fpk(model, method="consistent")
     ipk = make_ipk(model, method="consistent", allocator="qp")
     kf = _kalman(model, dt, path[0])
-    cap, tol = _loop_rounds()
+    cap, tol = loop_rounds()
     st = {"k": 1, "f": fpk.solve(lengths[0]), "i": ipk.solve(path[1])}
 
     def cycle():

@@ -467,10 +467,11 @@ def study_iterations(ctx: StudyContext) -> StudyResult:
     length, within 1 mm), this project's Newton on the thesis equations, the consistent IPK cold
     (straight-line start) and, along the trajectory, warm from the previous trajectory pose (0.5 m
     away). Rows of group ``1kHz`` (one per trajectory segment and cable): the consistent IPK as the
-    controller runs it -- one allocate + finish per cycle, warm from the previous cycle -- along the
+    controller runs it -- allocate + finish warm from the previous cycle, a further round only while
+    the residual exceeds the loop's tolerance (:func:`controller.bench.loop_ipk`) -- along the
     trajectory at 0.5 m/s sampled at 1 kHz: mean and max iterations per cable per cycle.
     """
-    from .bench import sample_path
+    from .bench import loop_rounds, loop_ipk, sample_path
 
     s = ctx.solvers()
     rows: list[dict[str, Any]] = []
@@ -502,11 +503,12 @@ def study_iterations(ctx: StudyContext) -> StudyResult:
         path = path[:2000]
     seg_len = 0.5 / (0.5 * 1e-3)  # samples per 0.5 m segment
     ipk = s.consistent
+    cap, tol = loop_rounds()
     prev = ipk.solve(path[0])
     its = np.zeros((len(path) - 1, s.model.n), dtype=np.int64)
     resid = 0.0
     for k in range(1, len(path)):
-        prev = ipk.finish(path[k], ipk.allocate(path[k], prev))
+        prev = loop_ipk(ipk, path[k], prev, cap, tol)
         its[k - 1] = prev.iterations
         resid = max(resid, prev.equilibrium_residual_N)
     seg = (np.arange(1, len(path)) - 1) // int(seg_len)
