@@ -312,3 +312,17 @@ def test_check_refuses_to_reset_under_another_master(emulated, capsys):
         sync_bus.shutdown()
     assert code == EXIT_PREFLIGHT_FAILED and "no other master" in out["failures"]
     assert [n.boots for n in adapter.nodes] == boots
+
+
+def test_run_refuses_to_move_the_robot_when_the_preflight_fails(emulated, tmp_path, capsys):
+    channel, adapter = emulated(overrides=["winch.3.node_id=9"])
+    argv = ["run", "--interface", "virtual", "--channel", channel, "--duration", "1", "--lockstep", "--no-realtime",
+            "--log-dir", str(tmp_path / "logs")]
+    assert main(argv) == EXIT_PREFLIGHT_FAILED
+    err = capsys.readouterr().err
+    assert "FAIL  drive 3 (node 3)" in err and "not moving the robot" in err
+    assert not (tmp_path / "logs").exists()          # the controller never started: no run folder
+    assert all(n.nmt == obj.NMT_STATE_PRE_OPERATIONAL for n in adapter.nodes)   # nobody was started
+    # --skip-preflight hands over to the controller, which then meets the missing drive itself.
+    assert main(argv + ["--skip-preflight"]) != EXIT_PREFLIGHT_FAILED
+    assert len(list((tmp_path / "logs").iterdir())) == 1

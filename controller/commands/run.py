@@ -44,6 +44,8 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu", type=int, action="append", default=None, metavar="N", help="pin the loop to CPU N")
     p.add_argument("--no-realtime", action="store_true", help="do not try SCHED_FIFO / mlockall")
     p.add_argument("--run-id", default=None, help="name of the run folder (default: UTC time and pid)")
+    p.add_argument("--skip-preflight", action="store_true",
+                   help="with --interface: move the robot even if the preflight (cablebot check) fails")
     p.set_defaults(func=main)
 
 
@@ -163,6 +165,15 @@ def main(args: argparse.Namespace) -> int:
     if args.interface is None:
         summary, ctl = run_embedded(robot, opts)
     else:
+        # Preflight (controller/preflight.py): refuse to move the robot when it fails (exit 3, as check).
+        if not args.skip_preflight:
+            from ..preflight import run_preflight
+
+            preflight = run_preflight(robot, args.interface, args.channel, args.rate, cpus=args.cpu)
+            if not preflight.ok:
+                sys.stderr.write(preflight.table() + "\ncablebot run: preflight failed, not moving the robot "
+                                 "(--skip-preflight overrides)\n")
+                return 3
         summary, ctl = run_on_bus(robot, opts)
     report = write_report(summary["run_dir"])
     if report:
