@@ -223,38 +223,16 @@ def sample_path(poses: Sequence[Sequence[float]], speed_m_s: float = 0.5, dt_s: 
 
 # --- the suite of `cablebot bench` -------------------------------------------------------------------
 
-# Repetitions of the SciPy baseline (about 1-3 ms a call): enough for a stable median.
-_BASELINE_REPS = {"full": (20, 400, 400, 0.0), "quick": (2, 20, 20, 0.0)}
 # Inextensible / elastic: the elastic figures use the robot's EA, or a 20 mm steel rope's if it has none.
 _DEFAULT_EA_N = 2.0e7
 
 
-def _kalman(model, dt: float, pose0):
+def _kalman(dt: float, pose0):
     """The estimator's Kalman filter: controller.estimator.PoseEstimator's filterpy KalmanFilter
-    (constant velocity in x, y, z: 6 states, 3 position measurements from the FPK) when it is there,
-    else a filter of the same shape built here."""
-    try:
-        from .estimator import PoseEstimator
-    except ImportError:
-        PoseEstimator = None
-    if PoseEstimator is not None:
-        return PoseEstimator(None, dt, pose0).kf
-    from filterpy.kalman import KalmanFilter
+    (constant velocity in x, y, z: 6 states, 3 position measurements from the FPK)."""
+    from .estimator import PoseEstimator
 
-    kf = KalmanFilter(dim_x=6, dim_z=3)
-    f = np.eye(6)
-    f[0:3, 3:6] = dt * np.eye(3)
-    kf.F = f
-    h = np.zeros((3, 6))
-    h[0:3, 0:3] = np.eye(3)
-    kf.H = h
-    q = 0.5  # white acceleration spectral density, m^2/s^3 per axis
-    g = np.vstack([0.5 * dt * dt * np.eye(3), dt * np.eye(3)])
-    kf.Q = g @ g.T * q
-    kf.R = np.eye(3) * (5e-4) ** 2
-    kf.P = np.diag([0.05**2] * 3 + [0.1**2] * 3)
-    kf.x = np.concatenate([np.asarray(pose0, dtype=float), np.zeros(3)]).reshape(6, 1)
-    return kf
+    return PoseEstimator(None, dt, pose0).kf
 
 
 def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float = 1000.0,
@@ -357,7 +335,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         solvers[name] = time_call(name, cycling(fpk_at), profile)
 
     # The Kalman filter step (predict + update on a position measurement).
-    kf = _kalman(model, dt, path[0])
+    kf = _kalman(dt, path[0])
 
     def kf_at(k):
         # As the estimator's update: predict, update on the FPK's position, symmetrise P.
@@ -369,8 +347,8 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
 
     solvers["kalman_step"] = time_call("kalman_step", cycling(kf_at), profile)
 
-    # One whole cycle's compute.
-    solvers["cycle_compute"], cycle_info = _time_cycle(robot, models["elastic"], path, lens, dt, profile)
+    # One whole cycle's compute (the controller loop's own timing function, at 1 kHz).
+    solvers["cycle_compute"], cycle_info = _time_cycle(robot, dt, profile)
 
     # The speed-up, measured side by side: the SciPy thesis method (fsolve per cable + linprog, from
     # both initial guesses) and the warm consistent IPK (one allocate + finish per cycle, and the
@@ -449,8 +427,8 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "speedup_measurement": {k: v.as_json() for k, v in side.items()},
         "machine_detail": machine_description(),
         "cycle_compute_detail": cycle_info,
-        "kalman": "controller.estimator.PoseEstimator's filterpy KalmanFilter" if _has("controller.estimator")
-                  else "filterpy KalmanFilter, constant velocity, 6 states, 3 measurements (built in controller.bench)",
+        "kalman": "controller.estimator.PoseEstimator's filterpy KalmanFilter (constant velocity, 6 states, "
+                  "3 position measurements): predict + update + symmetrise P",
         "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
                        "complete": max_samples is None},
         "elastic_EA_N": ea,
@@ -471,19 +449,10 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     return out
 
 
-def _has(module: str) -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec(module) is not None
-
-
 def loop_rounds() -> tuple[int, float]:
-    """(rounds cap, equilibrium tolerance N) of the controller loop's IPK stage: its CycleConfig
-    defaults when the loop is there, else the same rule's values (3 rounds, 1e-6 N)."""
-    try:
-        from .cycle import CycleConfig
-    except ImportError:
-        return 3, 1e-6
+    """(rounds cap, equilibrium tolerance N) of the controller loop's IPK stage (its CycleConfig)."""
+    from .cycle import CycleConfig
+
     cfg = CycleConfig(rate_hz=1000.0)
     return int(cfg.ipk_outer_cap), float(cfg.ipk_tol_N)
 
@@ -562,44 +531,17 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
     return t, its[1:], (lens, tens), float(st["resid"])
 
 
-def _time_cycle(robot, model, path: np.ndarray, lengths: np.ndarray, dt: float, profile: str) -> tuple[Timing, dict]:
+def _time_cycle(robot, dt: float, profile: str) -> tuple[Timing, dict]:
     """One whole cycle's compute at the bench's rate: the controller loop's own
-    ``controller.cycle.time_cycle_compute`` (read -> estimate -> plan -> allocate -> IPK -> write
-    along the thesis trajectory, no bus) when the loop is there; otherwise the same stages composed
-    here (FPK warm from the lengths, Kalman step, the loop's warm consistent IPK at the next pose).
-    Returns the timing and a description of what was timed."""
-    try:
-        from .cycle import time_cycle_compute
-    except ImportError:
-        time_cycle_compute = None
-    if time_cycle_compute is not None:
-        n = 300 if profile == "quick" else 3000
-        r = time_cycle_compute(robot, rate_hz=1.0 / dt, n_cycles=n, trajectory="thesis",
-                               warmup=20 if profile == "quick" else 200)
-        it = r["ipk_iterations"]
-        t = Timing("cycle_compute", float(r["p50_us"]), float(r["p99_us"]), int(r["cycles"]), float(it["mean"]),
-                   int(it["max"]))
-        return t, {"source": "controller.cycle.time_cycle_compute", "stages_p50_us": r.get("stages_p50_us"),
-                   "qp_fallbacks": r.get("qp_fallbacks"), "max_us": r.get("max_us")}
-    from .fpk import make_fpk
-    from .ipk import make_ipk
+    :func:`controller.cycle.time_cycle_compute` (read -> estimate -> plan -> allocate -> IPK -> write
+    along the thesis trajectory, no bus). Returns the timing and the loop's stage medians."""
+    from .cycle import time_cycle_compute
 
-    npath = len(path)
-    fpk = make_fpk(model, method="consistent")
-    ipk = make_ipk(model, method="consistent", allocator="qp")
-    kf = _kalman(model, dt, path[0])
-    cap, tol = loop_rounds()
-    st = {"k": 1, "f": fpk.solve(lengths[0]), "i": ipk.solve(path[1])}
-
-    def cycle():
-        k = st["k"]
-        st["k"] = k + 1 if k + 2 < npath else 1
-        f = fpk.solve(lengths[k], warm=st["f"])
-        st["f"] = f
-        kf.predict()
-        kf.update(f.pose_m)
-        r = loop_ipk(ipk, path[k + 1], st["i"], cap, tol)
-        st["i"] = r
-        return r.iterations
-
-    return time_call("cycle_compute", cycle, profile), {"source": "composed in controller.bench (FPK + Kalman + IPK)"}
+    n = 300 if profile == "quick" else 3000
+    r = time_cycle_compute(robot, rate_hz=1.0 / dt, n_cycles=n, trajectory="thesis",
+                           warmup=20 if profile == "quick" else 200)
+    it = r["ipk_iterations"]
+    t = Timing("cycle_compute", float(r["p50_us"]), float(r["p99_us"]), int(r["cycles"]), float(it["mean"]),
+               int(it["max"]))
+    return t, {"source": "controller.cycle.time_cycle_compute", "stages_p50_us": r.get("stages_p50_us"),
+               "qp_fallbacks": r.get("qp_fallbacks"), "max_us": r.get("max_us")}
