@@ -220,12 +220,12 @@ def _figure(nrows: int, ncols: int, title: str, size=(11.0, 7.5)):
     return fig, axes
 
 
-def _save(fig, path: Path) -> None:
+def _save(fig, path: Path, dpi: int = 110) -> None:
     import matplotlib.pyplot as plt
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
 
@@ -572,6 +572,6 @@ def run_study(name: str, ctx: StudyContext, out_dir: str | os.PathLike) -> Study
     res.csv_path = out / f"{name}.csv"
     res.png_path = out / f"{name}.png"
     write_csv(res.csv_path, res.rows)
-    _save(res.figure, res.png_path)
+    _save(res.figure, res.png_path, dpi=60 if ctx.quick else 110)
     res.figure = None
     return res
