@@ -9,8 +9,11 @@ Stages and their budgets (``CycleConfig.budgets_us``):
 
 - read:     encoder counts -> lengths (m) with the start-pose reference, load-cell units -> N;
 - estimate: FPK (warm-started, capped) + Kalman filter (:class:`controller.estimator.PoseEstimator`);
-- plan:     the desired pose one step ahead: ``t_{k+1} + lead`` (the CSP pipeline delays a target
-            by about one SYNC period; planning ahead makes the plant's pose at t match p_des(t));
+- plan:     the desired pose ``t_{k+1} + lead`` (the CSP pipeline: the target sent after SYNC_k is
+            latched at SYNC_{k+1} and the drive interpolates to it over the next period 0x60C2, so it
+            is reached at SYNC_{k+2}; with ``lead`` = one period the plant's pose at t matches
+            p_des(t)). Nothing else about the drives' loops is assumed: a CSP drive follows its
+            interpolated demand with its own velocity feedforward;
 - allocate: the tension allocation of the consistent IPK (piqp under ``qp_max_iter``; a capped
             result is accepted only when its residuals pass, otherwise the exact one-redundancy
             solution replaces it: the fallback cannot overrun);
@@ -58,13 +61,9 @@ class CycleConfig:
     ipk_outer_cap: int = 3         # allocate+finish rounds per cycle (each: 1 Newton step per cable)
     ipk_tol_N: float = 1e-6        # equilibrium residual that ends the rounds early
     fpk_max_iter: int = 6
-    lead_s: float = 0.0            # extra look-ahead beyond t_{k+1}
-    # Feedforward for the drives' position loop: a CSP servo without velocity feedforward lags its
-    # demand by e(v) = max(|v| tau, v^2 / (2 a)) at cable speed v (first-order lag tau, braking under
-    # the acceleration limit a: the emulated drive's loop). The target is advanced by e(v) so that the
-    # cable is where the IPK wants it. None: no compensation (a drive with its own feedforward).
-    servo_tau_s: float | None = None
-    servo_accel_m_s2: float | None = None
+    # Look-ahead beyond t_{k+1}: one period for the CSP interpolation (0x60C2) of the drives (the
+    # runner sets it); 0 plans for the latching SYNC only.
+    lead_s: float = 0.0
     use_tensions: bool = True      # FPK from lengths + load-cell tensions (least squares)
     budgets_us: dict[str, float] = field(default_factory=dict)
 
@@ -128,7 +127,9 @@ class ControlCycle:
             self.qp = CappedQP(n, 3, cfg.qp_max_iter, cfg.qp_tol_eq_N)
             self.ipk.allocator = self.qp
         self.split = hasattr(self.ipk, "allocate") and hasattr(self.ipk, "finish")
-        self.fpk = make_fpk(m, cfg.method)
+        # The thesis FPK inverts the thesis IPK: with the loop's allocator, so that it inverts the
+        # lengths this cycle commands (with another allocator it finds another model's pose).
+        self.fpk = make_fpk(m, cfg.method, allocator=cfg.allocator) if cfg.method == "thesis" else make_fpk(m, cfg.method)
         self.start_pose = np.array(robot.start_pose, dtype=float)
         self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter)
         self.trajectory = trajectory
@@ -140,8 +141,6 @@ class ControlCycle:
         self.tensions = np.zeros(n)
         self.target_counts = [0] * n
         self.length_cmd = np.full(n, np.nan)
-        self.length_nom = np.full(n, np.nan)   # IPK lengths of the desired pose (before feedforward)
-        self._nom_prev = [math.nan] * n
         self.desired = [0.0, 0.0, 0.0]     # pose for the next SYNC (what this cycle commands)
         self.desired_now = [0.0, 0.0, 0.0]  # p_des(t_k): the pose the plant should have at this SYNC
         self.prev: Any = None              # last IPKResult (warm start)
@@ -168,8 +167,6 @@ class ControlCycle:
             self.offset_m[i] = float(res.lengths_m[i]) - counts[i] * self.mpc
         self.prev = res
         self.length_cmd[:] = res.lengths_m
-        self.length_nom[:] = res.lengths_m
-        self._nom_prev[:] = [float(v) for v in res.lengths_m]
         return np.array(res.lengths_m, dtype=float)
 
     def lengths_to_counts(self, lengths: Sequence[float], out: list[int]) -> None:
@@ -235,35 +232,14 @@ class ControlCycle:
         if res.converged and math.isfinite(float(L[0] + L[1] + L[2] + L[-1])):
             self.prev = res
             self.ipk_status = 0
-            self._feedforward(L)
+            for i in range(self.n):
+                self.length_cmd[i] = float(L[i])
         else:
             self.ipk_status = 1       # hold the previous lengths; the record says so
             self.ipk_failures += 1
             if math.isfinite(float(np.sum(L))) and self.split:
                 self.prev = res       # keep the Newton state moving towards the new pose
         self.last_res = res
-
-    def _feedforward(self, L: Sequence[float]) -> None:
-        """length_cmd = L + e(v): the servo-lag feedforward (see CycleConfig.servo_tau_s)."""
-        tau, acc = self.cfg.servo_tau_s, self.cfg.servo_accel_m_s2
-        inv_T = 1.0 / self.period_s
-        for i in range(self.n):
-            li = float(L[i])
-            prev = self._nom_prev[i]
-            self.length_nom[i] = li
-            e = 0.0
-            if tau is not None and prev == prev:
-                v = (li - prev) * inv_T
-                av = abs(v)
-                e = av * tau
-                if acc:
-                    e2 = av * av / (2.0 * acc)
-                    if e2 > e:
-                        e = e2
-                if v < 0:
-                    e = -e
-            self._nom_prev[i] = li
-            self.length_cmd[i] = li + e
 
     def write(self) -> None:
         self.lengths_to_counts(self.length_cmd, self.target_counts)

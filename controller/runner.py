@@ -63,7 +63,6 @@ class RunOptions:
     tpdo_wait_share: float = 0.6    # TPDO deadline as a share of the period (paced)
     tpdo_wait_lockstep_s: float = 0.5
     lead_s: float | None = None     # extra look-ahead of the plan, s
-    feedforward: bool = True        # servo-lag feedforward from the drive description (CycleConfig)
     v_max: float = 0.4              # path speed limit, m/s
     a_max: float = 0.5              # path acceleration limit, m/s^2
     sync_time: bool = False         # motion time = SYNC count x period (the embedded lockstep rig)
@@ -111,13 +110,11 @@ class Controller:
         self.truth = truth
         self.versions = versions or {}
         self.period_s = 1.0 / opts.rate_hz
-        drv = robot.section("drive")
-        # The drive interpolates from the previous target to the latched one over the next period
-        # (0x60C2): the demand reaches a target one period after its SYNC, so plan one more period ahead.
+        # The CSP pipeline (can-protocol.md 1.7): a target sent after SYNC_k is latched at SYNC_{k+1}
+        # and the drive interpolates to it over the next period (0x60C2), so it is reached at
+        # SYNC_{k+2}: plan one period beyond t_{k+1}. The drives' own loops are theirs to close.
         lead = self.period_s if opts.lead_s is None else opts.lead_s
-        self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
-                               servo_tau_s=float(drv["servo_time_constant_s"]) if opts.feedforward else None,
-                               servo_accel_m_s2=float(drv["max_accel_m_s2"]) if opts.feedforward else None)
+        self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
         self.trajectory = load_trajectory(opts.trajectory, v_max=opts.v_max, a_max=opts.a_max)

@@ -118,20 +118,78 @@ def test_disable_voltage_from_quick_stop_is_12():
     assert d.state == State.SWITCH_ON_DISABLED and d.transitions[-1] == 12
 
 
-def test_csp_tracks_with_lag_and_respects_speed_limit():
-    p = DriveParams(max_speed=10_000.0, max_accel=1e9, following_error_window=0xFFFFFFFF)
+def ramp(d: Drive402, speed: float, accel: float, cycles: int) -> list[int]:
+    """Targets of a ramp to ``speed`` counts/s at ``accel`` counts/s^2, one per cycle; returns the
+    following errors 0x60F4 sampled at the end of each period (stops at the first fault)."""
+    x0, s, v = d.x, 0.0, 0.0
+    fe = []
+    for _ in range(cycles):
+        v = min(speed, v + accel * T)
+        s += v * T
+        cycle(d, 0x0F, int(round(x0 + s)))
+        fe.append(d.following_error)
+        if d.state != State.OPERATION_ENABLED:
+            break
+    return fe
+
+
+def test_csp_interpolates_with_feedforward_no_lag_at_constant_speed():
+    # A slow loop (tau 50 ms): without velocity feedforward it would lag v tau = 1000 counts.
+    p = DriveParams(max_speed=100_000.0, max_accel=200_000.0, servo_time_constant_s=0.05,
+                    following_error_window=2000)
     d = enabled(p, 0.0)
-    tgt = 0
-    for _ in range(50):
-        tgt += 50  # 5000 counts/s, below the limit
-        cycle(d, 0x0F, tgt)
-    assert abs(d.x - tgt) < 0.05 * tgt
+    fe = ramp(d, 20_000.0, 20_000.0, 200)  # 1 s of acceleration, 1 s at constant speed
+    assert d.state == State.OPERATION_ENABLED
+    assert max(abs(e) for e in fe[-80:]) <= 1  # constant speed: the following error vanishes
+    assert max(abs(e) for e in fe) <= 20       # within the limits it stays tiny throughout
+    # the demand is interpolated over the period: half way, 0x6062 is half way between the targets
+    x = d.x
+    d.receive_rpdo(0x0F, d.target + 200)
+    d.sync()
+    d.advance(T / 2)
+    assert d.position_demand == pytest.approx(d.target - 100, abs=1)
+    assert d.x == pytest.approx(x + 100, abs=2)
+
+
+def test_csp_reaches_each_target_at_the_end_of_its_period():
+    d = enabled(DriveParams(max_speed=100_000.0, max_accel=1e9), 0.0)
+    ramp(d, 10_000.0, 1e9, 20)
+    assert abs(d.x - d.target) <= 1.0
+
+
+def test_csp_respects_speed_limit():
+    p = DriveParams(max_speed=10_000.0, max_accel=1e9, following_error_window=0xFFFFFFFF)
     d2 = enabled(p, 0.0)
-    cycle(d2, 0x0F, 1_000_000)
-    for _ in range(9):
+    for _ in range(10):
         cycle(d2, 0x0F, 1_000_000)
     # ten periods at most 10000 counts/s: at most 1000 counts moved
     assert 0 < d2.x <= 10_000.0 * 10 * T + 1e-6
+    assert max(abs(d2.v), 0) <= 10_000.0 + 1e-6
+
+
+def test_target_stream_beyond_the_speed_limit_lags_and_trips_the_following_error():
+    p = DriveParams(max_speed=10_000.0, max_accel=1e9, following_error_window=1000, following_error_timeout_ms=20)
+    ok = enabled(p, 0.0)
+    fe = ramp(ok, 9_500.0, 1e9, 300)
+    assert ok.state == State.OPERATION_ENABLED and max(abs(e) for e in fe[5:]) <= 1
+    d = enabled(p, 0.0)
+    d.take_emcy()
+    fe = ramp(d, 12_000.0, 1e9, 300)
+    # 2000 counts/s too fast: the lag grows by 20 counts per cycle, the 1000-count window trips
+    assert d.state in (State.FAULT_REACTION_ACTIVE, State.FAULT)
+    assert 40 <= len(fe) <= 60 and fe[-1] > 1000
+    assert d.statusword & cia402.SW_FOLLOWING_ERROR
+    assert obj.EMCY_FOLLOWING_ERROR in [c for c, _ in d.take_emcy()]
+
+
+def test_target_stream_beyond_the_acceleration_limit_lags_and_trips():
+    p = DriveParams(max_speed=1e9, max_accel=50_000.0, following_error_window=1000)
+    ok = enabled(p, 0.0)
+    fe = ramp(ok, 40_000.0, 25_000.0, 200)
+    assert ok.state == State.OPERATION_ENABLED and max(abs(e) for e in fe) <= 100
+    d = enabled(p, 0.0)
+    fe = ramp(d, 1e9, 500_000.0, 200)  # ten times the drive's acceleration
+    assert d.state in (State.FAULT_REACTION_ACTIVE, State.FAULT) and fe[-1] > 1000
 
 
 def test_acceleration_limit():

@@ -10,11 +10,21 @@ new state) and the position actual value (where the motor is now). During the pe
 target reaches the position feedback one cycle later.
 
 Units: positions counts, velocities counts/s, accelerations counts/s^2, times s (the OD's ms are
-converted by the adapter). Motor model: a first-order position loop (time constant
-``drive.servo_time_constant_s``) whose velocity is limited by 0x6080 and whose acceleration is
-limited by 0x60C5, and which brakes no later than the acceleration limit allows (no overshoot).
-The following error 0x60F4 = position demand (the latched target) - actual; if its magnitude stays
-above 0x6065 for longer than 0x6066 the drive sets statusword bit 13, sends EMCY 0x8611 and faults.
+converted by the adapter).
+
+Motor model, as a CSP drive closes its loops: the position demand is the linear interpolation from
+target_{k-1} to target_k over the interpolation period 0x60C2, and the velocity command is the
+demand's own velocity (feedforward, (target_k - target_{k-1}) / period) plus a position correction
+that closes the residual error with the first-order time constant ``drive.servo_time_constant_s``.
+The motor's velocity is limited by 0x6080 and its acceleration by 0x60C5; the correction brakes no
+later than the acceleration limit allows (no overshoot after a lag). So a target stream within the
+limits is followed with a following error that vanishes at constant speed (only velocity changes
+leave a transient, decaying with the time constant), and a stream beyond the limits lags more and
+more until the following-error monitor trips. The controller needs to know none of this.
+
+The following error 0x60F4 = position demand (the interpolated demand at the end of the elapsed
+time) - actual; if its magnitude stays above 0x6065 for longer than 0x6066 the drive sets
+statusword bit 13, sends EMCY 0x8611 and faults.
 
 Errors: ``errors`` holds the active error codes in the order they appeared. A new code sends its
 EMCY (queued in ``emcy_out`` as (code, error register)); when the last one clears, EMCY 0x0000.
@@ -295,12 +305,19 @@ class Drive402:
         if self.following:
             T = p.period_s if p.period_s > 0 else dt
             d0, d1 = self._demand_start, self._demand_end
+            v_interp = (d1 - d0) / T
             for _ in range(n):
-                self._elapsed += h
+                # demand and its velocity at the start of the sub-step (the loop acts on what it sees)
                 frac = self._elapsed / T
-                demand = d1 if frac >= 1.0 else d0 + (d1 - d0) * frac
-                self._servo_step(demand, tau, h)
-            fe = self._demand_end - self.x
+                if frac >= 1.0:
+                    demand, v_ff = d1, 0.0
+                else:
+                    demand, v_ff = d0 + (d1 - d0) * frac, v_interp
+                self._servo_step(demand, v_ff, tau, h)
+                self._elapsed += h
+            frac = self._elapsed / T
+            demand = d1 if frac >= 1.0 else d0 + (d1 - d0) * frac
+            fe = demand - self.x
             self.following_error = int(max(_I32_MIN, min(_I32_MAX, round(fe))))
             self._monitor_following_error(abs(fe), dt)
             return
@@ -325,14 +342,23 @@ class Drive402:
             self.v = 0.0  # power stage off: the holding brake keeps the drum
         self._demand_start = self._demand_end = self.x
 
-    def _servo_step(self, demand: float, tau: float, h: float) -> None:
+    def _servo_step(self, demand: float, v_ff: float, tau: float, h: float) -> None:
+        """One sub-step of the loop: velocity command = feedforward + correction, then the limits."""
         p = self.params
         e = demand - self.x
         ae = abs(e)
-        v_des = ae / tau if tau > 0 else ae / h
-        # Brake early enough to stop at the demand under the acceleration limit.
-        v_des = min(v_des, math.sqrt(2.0 * p.max_accel * ae), p.max_speed)
-        v_des = math.copysign(v_des, e)
+        # The correction closes the residual error with time constant tau, but never faster than a
+        # stop under the acceleration limit allows: after a lag (a demand beyond the limits) the motor
+        # arrives at the demand instead of overshooting it.
+        corr = ae / tau if tau > 0 else ae / h
+        brake = math.sqrt(2.0 * p.max_accel * ae)
+        if brake < corr:
+            corr = brake
+        v_des = v_ff + math.copysign(corr, e)
+        if v_des > p.max_speed:
+            v_des = p.max_speed
+        elif v_des < -p.max_speed:
+            v_des = -p.max_speed
         dv = v_des - self.v
         lim = p.max_accel * h
         if dv > lim:
@@ -388,8 +414,11 @@ class Drive402:
 
     @property
     def position_demand(self) -> int:
-        """0x6062, counts."""
-        return int(max(_I32_MIN, min(_I32_MAX, round(self._demand_end))))
+        """0x6062, counts: the interpolated demand now (the latched target once the period is over)."""
+        T = self.params.period_s
+        d0, d1 = self._demand_start, self._demand_end
+        demand = d1 if not T > 0 or self._elapsed >= T else d0 + (d1 - d0) * (self._elapsed / T)
+        return int(max(_I32_MIN, min(_I32_MAX, round(demand))))
 
     @property
     def position(self) -> int:
