@@ -360,7 +360,9 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     nb = len(base_poses)
     ipk_step = make_ipk(models["elastic"], method="consistent", allocator="qp")
     ipk_full = make_ipk(models["elastic"], method="consistent", allocator="qp")
-    walk = {"k": 0, "dir": 1, "step": ipk_step.solve(path[0]), "full": ipk_full.solve(path[0])}
+    ipk_exact = make_ipk(models["elastic"], method="consistent", allocator="exact")
+    walk = {"k": 0, "dir": 1, "step": ipk_step.solve(path[0]), "full": ipk_full.solve(path[0]),
+            "exact": ipk_exact.solve(path[0])}
 
     def advance() -> int:
         k = walk["k"] + walk["dir"]
@@ -376,6 +378,12 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         k = advance()
         r = loop_ipk(ipk_step, path[k], walk["step"], cap, tol)
         walk["step"] = r
+        return r.iterations
+
+    def ipk_exact_call():
+        k = advance()
+        r = loop_ipk(ipk_exact, path[k], walk["exact"], cap, tol)
+        walk["exact"] = r
         return r.iterations
 
     def ipk_full_call():
@@ -397,8 +405,9 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     rounds = 3 if quick else 25
     side = time_interleaved(
         {"ipk_consistent_loop_warm": ipk_step_call, "ipk_consistent_warm": ipk_full_call,
+         "ipk_consistent_loop_warm_exact_allocator": ipk_exact_call,
          "scipy_thesis": scipy_call(GUESS_STRAIGHT_FORCE), "scipy_thesis_code_guess": scipy_call(GUESS_THESIS_CODE)},
-        {"ipk_consistent_loop_warm": 300, "ipk_consistent_warm": 150, "scipy_thesis": 16, "scipy_thesis_code_guess": 16},
+        {"ipk_consistent_loop_warm": 300, "ipk_consistent_warm": 150, "ipk_consistent_loop_warm_exact_allocator": 300, "scipy_thesis": 16, "scipy_thesis_code_guess": 16},
         rounds)
     solvers["scipy_thesis"] = side["scipy_thesis"]
     solvers["scipy_thesis_code_guess"] = side["scipy_thesis_code_guess"]
@@ -423,6 +432,8 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         # Additions beyond cli.md's keys (cli.md: add freely).
         "ipk_warm_iterations_by_form": {name: it_stats(name) for name in warm_iters},
         "speedup_vs_scipy_thesis_converged_solve": round(base / full, 2),
+        "speedup_vs_scipy_thesis_exact_allocator": round(
+            base / side["ipk_consistent_loop_warm_exact_allocator"].p50_us, 2),
         "speedup_vs_scipy_thesis_code_guess": round(side["scipy_thesis_code_guess"].p50_us / step, 2),
         "speedup_measurement": {k: v.as_json() for k, v in side.items()},
         "machine_detail": machine_description(),
@@ -440,7 +451,9 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
             "previous 1 kHz sample, a further round only while the residual exceeds the loop's tolerance, as the "
             "controller loop runs it (elastic model); "
             "ipk_warm_iterations are that form's, per cable per cycle, over one whole pass of the trajectory; "
-            "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead",
+            "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead; "
+            "speedup_vs_scipy_thesis_exact_allocator the loop's form with the closed-form one-redundancy allocator "
+            "in place of piqp",
             "scipy_thesis iterations are MINPACK function evaluations per cable (fsolve reports no iteration count)",
             "scipy_thesis starts fsolve from (T x_end/Le, T z_end/Le, Le), which reproduces the thesis' values; "
             "scipy_thesis_code_guess from the thesis code's (10, -10, Le), which can land on a wrong branch",
