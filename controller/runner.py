@@ -41,7 +41,7 @@ from .recorder import Recorder, machine_description, new_run_id
 from .records import cycle_columns
 from .supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits, configure_drives,
                           cycles_of, drive_config_from_robot)
-from .trajectory import check_feasible, ipk_pose_check, load_trajectory
+from .trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
 
 PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
 SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iterations_max", "ipk_iterations_sum",
@@ -51,7 +51,8 @@ SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iter
 @dataclass
 class RunOptions:
     rate_hz: float = 100.0
-    duration_s: float = 30.0
+    duration_s: float | None = None  # None: the trajectory's duration + settle_s
+    settle_s: float = 0.5           # after the trajectory's end: the plant comes to rest at its last pose
     trajectory: str = "thesis"
     method: str = "consistent"
     interface: str | None = None
@@ -63,8 +64,8 @@ class RunOptions:
     tpdo_wait_share: float = 0.6    # TPDO deadline as a share of the period (paced)
     tpdo_wait_lockstep_s: float = 0.5
     lead_s: float | None = None     # extra look-ahead of the plan, s
-    v_max: float = 0.4              # path speed limit, m/s
-    a_max: float = 0.5              # path acceleration limit, m/s^2
+    v_max: float = DEFAULT_V_MAX    # path speed limit, m/s
+    a_max: float = DEFAULT_A_MAX    # path acceleration limit, m/s^2
     sync_time: bool = False         # motion time = SYNC count x period (the embedded lockstep rig)
     run_id: str | None = None
     command: str = "cablebot run"
@@ -102,7 +103,7 @@ class Controller:
                  versions: dict[str, str] | None = None) -> None:
         if not (opts.rate_hz > 0 and opts.rate_hz <= 1000.0):
             raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
-        if not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
+        if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
             raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
         self.robot = robot
         self.opts = opts
@@ -257,7 +258,11 @@ class Controller:
         n = cyc.n
         hold = list(cyc.target_counts)
         truth = self.truth
-        stop_t = opts.duration_s
+        # The run ends when the trajectory has ended and the plant has settled, or at --duration.
+        stop_t = traj.duration_s + opts.settle_s
+        if opts.duration_s is not None:
+            stop_t = min(stop_t, opts.duration_s)
+        self.trajectory_s, self.stop_after_s = traj.duration_s, stop_t
         run_started = False
         perf = time.perf_counter_ns
         mono = time.monotonic
@@ -380,4 +385,6 @@ class Controller:
             "method": self.opts.method,
             "rate_hz": self.opts.rate_hz,
             "trajectory": self.trajectory.source,
+            "trajectory_s": getattr(self, "trajectory_s", math.nan),
+            "stop_after_s": getattr(self, "stop_after_s", math.nan),
         }

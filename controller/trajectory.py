@@ -35,8 +35,10 @@ from .trajectories_data import SWEEP_POSES_M, THESIS_POSES_M
 NAMED = {"thesis": THESIS_POSES_M, "sweep": SWEEP_POSES_M}
 
 #: Default limits of the end-effector's path (m/s, m/s^2). The cable speed never exceeds the
-#: effector's speed, so v_max below the drives' cable-speed limit keeps every winch inside its own.
-DEFAULT_V_MAX = 0.8
+#: effector's speed, so v_max below the drives' cable-speed limit (drive.max_speed_m_s, 1 m/s on the
+#: thesis robot) keeps every winch inside its own. At 0.5 m/s and 0.5 m/s^2 the thesis path (12 m,
+#: three legs) takes 27 s.
+DEFAULT_V_MAX = 0.5
 DEFAULT_A_MAX = 0.5
 
 

@@ -114,3 +114,17 @@ def test_feasibility_check_names_the_waypoint_and_the_reason():
     with pytest.raises(InputError, match="segment from waypoint 1 to waypoint 2"):
         check_feasible(t2, lambda p: "bad middle" if 2.0 < p[0] < 3.0 else None)
     assert check_feasible(t2, lambda p: None) >= 20
+
+
+def test_default_limits_cover_the_thesis_path_from_the_configured_start_within_30_s():
+    from protocol.robot import load_robot
+
+    robot = load_robot()
+    t = load_trajectory("thesis")
+    # the thesis robot rests at the path's first pose: no extra move before the path
+    assert np.allclose(robot.start_pose, t.waypoints[0])
+    ts = t.with_start(robot.start_pose)
+    assert len(ts.legs) == len(t.legs) and ts.length_m == pytest.approx(12.0)
+    assert 20.0 < ts.duration_s < 30.0
+    v_drive = float(robot.section("drive")["max_speed_m_s"])
+    assert max(ts.speed_at(x) for x in np.arange(0.0, ts.duration_s, 0.01)) <= min(t.v_max, v_drive) + 1e-9

@@ -32,7 +32,8 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p = subparsers.add_parser("run", parents=[common], help="run the fixed-rate controller (the main job)",
                               description="The main job: the fixed-rate controller, on the embedded rig or a CAN bus.")
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="cycle rate, Hz (default 100, up to 1000)")
-    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="length of the motion, s (default 30)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop the motion after S s at the latest (default: when the trajectory ends, plus 0.5 s to settle)")
     p.add_argument("--trajectory", default="thesis", metavar="NAME|FILE",
                    help="thesis, sweep, or a waypoint file (.csv x,y,z per line, or .toml)")
     p.add_argument("--method", default="consistent", choices=("consistent", "thesis", "straight"),
