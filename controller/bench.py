@@ -283,7 +283,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     # Consistent IPK, cold (no warm start), and warm along the 1 kHz path in three forms:
     # "warm" = solve(pose, warm=previous result), allocate + finish repeated to the solver's
     # tolerance (1e-7 N); "loop_warm" = what the controller loop runs (allocate + finish, a second
-    # or third round only while the residual exceeds the loop's 1e-6 N); "step_warm" = exactly one
+    # or third round only while the residual exceeds the loop's CycleConfig tolerances); "step_warm" = exactly one
     # allocate + finish (the equilibrium residual it leaves is recorded).
     warm_iters: dict[str, np.ndarray] = {}
     warm_resid: dict[str, float] = {}
@@ -372,17 +372,17 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         walk["k"] = k
         return k
 
-    cap, tol = loop_rounds()
+    cap, tol, stol = loop_rounds()
 
     def ipk_step_call():
         k = advance()
-        r = loop_ipk(ipk_step, path[k], walk["step"], cap, tol)
+        r = loop_ipk(ipk_step, path[k], walk["step"], cap, tol, stol)
         walk["step"] = r
         return r.iterations
 
     def ipk_exact_call():
         k = advance()
-        r = loop_ipk(ipk_exact, path[k], walk["exact"], cap, tol)
+        r = loop_ipk(ipk_exact, path[k], walk["exact"], cap, tol, stol)
         walk["exact"] = r
         return r.iterations
 
@@ -462,22 +462,23 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     return out
 
 
-def loop_rounds() -> tuple[int, float]:
-    """(rounds cap, equilibrium tolerance N) of the controller loop's IPK stage (its CycleConfig)."""
+def loop_rounds() -> tuple[int, float, float]:
+    """(rounds cap, equilibrium tolerance N, catenary span tolerance m) of the controller loop's IPK
+    stage, read from its CycleConfig so that the bench always times what the loop runs."""
     from .cycle import CycleConfig
 
     cfg = CycleConfig(rate_hz=1000.0)
-    return int(cfg.ipk_outer_cap), float(cfg.ipk_tol_N)
+    return int(cfg.ipk_outer_cap), float(cfg.ipk_tol_N), float(getattr(cfg, "ipk_tol_span_m", 1e-9))
 
 
-def loop_ipk(ipk, pose, prev, cap: int, tol: float):
+def loop_ipk(ipk, pose, prev, cap: int, tol: float, span_tol: float = 1e-9):
     """The consistent IPK as the controller loop runs it: allocate + finish warm from the previous
     cycle's result, repeated (at most ``cap`` rounds) while the equilibrium residual exceeds ``tol``
-    N or the catenaries' own residual exceeds 1e-9 m (controller/cycle.py, allocate_and_ipk)."""
+    N or the catenaries' own residual exceeds ``span_tol`` m (controller/cycle.py, allocate_and_ipk)."""
     sol = ipk.allocate(pose, prev)
     res = ipk.finish(pose, sol)
     rounds = 1
-    while rounds < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > 1e-9) and sol.ok:
+    while rounds < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > span_tol) and sol.ok:
         sol = ipk.allocate(pose, None, _keep_state=True)
         res = ipk.finish(pose, sol)
         rounds += 1
@@ -525,12 +526,12 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
                 st["resid"] = r.equilibrium_residual_N
             return r.iterations
     elif form == "loop_warm":
-        cap, tol = loop_rounds()
+        cap, tol, stol = loop_rounds()
 
         def call():
             k = st["k"]
             st["k"] = k + 1
-            r = loop_ipk(ipk, path[k], st["prev"], cap, tol)
+            r = loop_ipk(ipk, path[k], st["prev"], cap, tol, stol)
             st["prev"] = r
             its[k] = r.iterations
             lens[k] = r.lengths_m

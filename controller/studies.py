@@ -503,12 +503,12 @@ def study_iterations(ctx: StudyContext) -> StudyResult:
         path = path[:2000]
     seg_len = 0.5 / (0.5 * 1e-3)  # samples per 0.5 m segment
     ipk = s.consistent
-    cap, tol = loop_rounds()
+    cap, tol, stol = loop_rounds()
     prev = ipk.solve(path[0])
     its = np.zeros((len(path) - 1, s.model.n), dtype=np.int64)
     resid = 0.0
     for k in range(1, len(path)):
-        prev = loop_ipk(ipk, path[k], prev, cap, tol)
+        prev = loop_ipk(ipk, path[k], prev, cap, tol, stol)
         its[k - 1] = prev.iterations
         resid = max(resid, prev.equilibrium_residual_N)
     seg = (np.arange(1, len(path)) - 1) // int(seg_len)
