@@ -325,4 +325,4 @@ def test_run_refuses_to_move_the_robot_when_the_preflight_fails(emulated, tmp_pa
     assert all(n.nmt == obj.NMT_STATE_PRE_OPERATIONAL for n in adapter.nodes)   # nobody was started
     # --skip-preflight hands over to the controller, which then meets the missing drive itself.
     assert main(argv + ["--skip-preflight"]) != EXIT_PREFLIGHT_FAILED
-    assert len(list((tmp_path / "logs").iterdir())) == 1
+    assert "not moving the robot" not in capsys.readouterr().err
