@@ -64,7 +64,10 @@ class PoseEstimator:
         self.fpk_converged = False
         self.linalg_errors = 0
         self.fpk_failures = 0
+        self.fpk_status = ""
         self._warm: Any = None
+        # The loop's FPK state, allocated once (None: the FPK has no warm-step method).
+        self._track = fpk.new_track() if hasattr(fpk, "track") and hasattr(fpk, "new_track") else None
         self.reset(pose0)
 
     def reset(self, pose: Sequence[float]) -> None:
@@ -76,30 +79,42 @@ class PoseEstimator:
         self.pose[:] = x[:3]
         self.velocity[:] = 0.0
         self._warm = None
+        if self._track is not None:
+            self._track.valid = False
 
     @property
     def covariance(self) -> np.ndarray:
         return self.kf.P
 
     def measure(self, lengths: np.ndarray, tensions: np.ndarray | None) -> bool:
-        """Run the FPK only (warm-started); sets ``measured_pose``. Returns whether it converged."""
+        """Run the FPK only (warm-started); sets ``measured_pose``. Returns whether it converged.
+
+        An FPK with ``track`` (the loop's warm step, :meth:`controller.fpk.ConsistentFPK.track`) fills
+        the estimator's preallocated :class:`~controller.fpk.FPKTrack`; any other FPK is called
+        through ``solve`` with the previous result as its warm start."""
         try:
-            res = self.fpk.solve(lengths, tensions=tensions, warm=self._warm, max_iter=self.fpk_max_iter)
+            if self._track is not None:
+                res = self.fpk.track(lengths, tensions, self._track, self.fpk_max_iter)
+            else:
+                res = self.fpk.solve(lengths, tensions=tensions, warm=self._warm, max_iter=self.fpk_max_iter)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             self.fpk_converged = False
             self.fpk_failures += 1
             self.fpk_iterations = self.fpk_max_iter
             self.fpk_residual = math.nan
+            if self._track is not None:
+                self._track.valid = False
             return False
         self.fpk_iterations = int(res.iterations)
         self.fpk_residual = float(res.residual)
+        self.fpk_status = res.status
         p = res.pose_m
-        ok = bool(res.converged) and all(math.isfinite(float(v)) for v in p)
+        x, y, z = float(p[0]), float(p[1]), float(p[2])
+        ok = bool(res.converged) and math.isfinite(x + y + z)
         self.fpk_converged = ok
         if ok:
-            self.measured_pose[0] = p[0]
-            self.measured_pose[1] = p[1]
-            self.measured_pose[2] = p[2]
+            mp = self.measured_pose
+            mp[0], mp[1], mp[2] = x, y, z
             self._warm = res
         else:
             self.fpk_failures += 1
