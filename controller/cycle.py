@@ -17,8 +17,9 @@ Stages and their budgets (``CycleConfig.budgets_us``):
 - allocate: the tension allocation of the consistent IPK (piqp under ``qp_max_iter``; a capped
             result is accepted only when its residuals pass, otherwise the exact one-redundancy
             solution replaces it: the fallback cannot overrun);
-- ipk:      the catenary lengths, warm-started from the last cycle's result, at most
-            ``ipk_outer_cap`` allocate+finish rounds (each one Newton step per cable);
+- ipk:      the catenary lengths, warm-started from the last cycle's result: one allocate+finish
+            round (one Newton step per cable), a further one only while the equilibrium residual
+            exceeds ``ipk_tol_N``, at most ``ipk_outer_cap`` (the rounds are recorded);
 - write:    lengths -> drive counts (targets of the RPDOs).
 
 If the IPK fails (non-finite or not converged within its cap) the previous targets are held and the
@@ -59,7 +60,12 @@ class CycleConfig:
     qp_max_iter: int = 10          # piqp iteration cap in the loop
     qp_tol_eq_N: float = 1e-6      # a capped QP's |A x - b| must be below this to be accepted
     ipk_outer_cap: int = 3         # allocate+finish rounds per cycle (each: 1 Newton step per cable)
-    ipk_tol_N: float = 1e-6        # equilibrium residual that ends the rounds early
+    # Equilibrium residual (N) a round's result must reach to be commanded; a further round runs
+    # only above it. One round from the last cycle's state (which carries the sensitivities) leaves
+    # a residual second order in the pose step: <= 4e-3 N along the thesis path at 100 Hz, where a
+    # second round changes the lengths by < 1 um. 1e-2 N is ~4e-6 of the weight on the thesis rig.
+    ipk_tol_N: float = 1e-2
+    ipk_tol_span_m: float = 1e-9   # the catenaries' own residual a result must reach
     fpk_max_iter: int = 6
     # Look-ahead beyond t_{k+1}: one period for the CSP interpolation (0x60C2) of the drives (the
     # runner sets it); 0 plans for the latching SYNC only.
@@ -214,22 +220,27 @@ class ControlCycle:
             res = ipk.finish(p, sol)
             outer = 1
             cap, tol = self.cfg.ipk_outer_cap, self.cfg.ipk_tol_N
-            while outer < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > 1e-9) and sol.ok:
+            stol = self.cfg.ipk_tol_span_m
+            while outer < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > stol) and sol.ok:
                 sol = ipk.allocate(p, None, _keep_state=True)
                 res = ipk.finish(p, sol)
                 outer += 1
+            # Accepted at the loop's tolerance (the IPK's own ``converged`` is its offline one, 1e-6 N).
+            accepted = res.converged or (sol.ok and res.equilibrium_residual_N <= tol
+                                         and res.span_residual_m <= stol)
         else:
             self.clock.mark(ST_ALLOC)  # allocation is inside the method's solve
             res = ipk.solve(p, self.prev)
             sol = res.allocation
             outer = int(getattr(res, "outer_iterations", 1) or 1)
+            accepted = res.converged
         self.ipk_outer = outer
         self.last_sol = sol
         fb = 1 if (sol is not None and self.qp is not None and getattr(sol, "solver", "qp") != "qp") else 0
         self.qp_fallback = fb
         self.fallbacks += fb
         L = res.lengths_m
-        if res.converged and math.isfinite(float(L[0] + L[1] + L[2] + L[-1])):
+        if accepted and math.isfinite(float(L[0] + L[1] + L[2] + L[-1])):
             self.prev = res
             self.ipk_status = 0
             for i in range(self.n):
