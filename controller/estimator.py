@@ -54,7 +54,8 @@ class PoseEstimator:
         kf.R = np.eye(3) * r_pos**2
         self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3)
         self.kf = kf
-        self._z = np.zeros(3)
+        self._R, self._H = kf.R, kf.H
+        self._z = np.zeros((3, 1))
         self.pose = np.zeros(3)
         self.velocity = np.zeros(3)
         self.measured_pose = np.full(3, np.nan)
@@ -126,9 +127,12 @@ class PoseEstimator:
         kf = self.kf
         kf.predict()
         if ok:
-            self._z[:] = self.measured_pose
+            z = self._z
+            mp = self.measured_pose
+            z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
             try:
-                kf.update(self._z)
+                # z already a column of the state's shape, R and H passed: filterpy skips reshape_z.
+                kf.update(z, self._R, self._H)
                 y = np.ravel(kf.y)
                 self.nis = float(y @ kf.SI @ y)
             except np.linalg.LinAlgError:

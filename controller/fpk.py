@@ -252,6 +252,9 @@ class ConsistentFPK:
         failed = ""
         for it in range(1, max_iter + 1):
             J, rw = self._Jw[withT], self._rw[withT]
+            if not np.isfinite(J).all():  # a finite residual can still have an overflowed slope
+                failed = "non-finite Jacobian"
+                break
             if not withT:
                 try:
                     step = np.linalg.solve(J, -rw)
@@ -324,10 +327,14 @@ class ConsistentFPK:
                 _, d, info = _dposv(N.T, g, lower=0, overwrite_a=1, overwrite_b=1)
                 if info == 0:
                     step = d.tolist()
+                    if not _isfinite(math.fsum(step)):
+                        step = None
             else:
                 try:
-                    step = np.linalg.solve(J, rw).tolist()
+                    step = np.linalg.solve(J, rw).tolist() if np.isfinite(J).all() else None
                 except np.linalg.LinAlgError:
+                    step = None
+                if step is not None and not _isfinite(math.fsum(step)):
                     step = None
         if step is not None:
             # d solves J'J d = J'r (the sign folded in here): the Gauss-Newton step is -d.
