@@ -135,6 +135,38 @@ def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
     return V, L, dV_dH, dL_dH, i11, i12, i21, i22, it, math.hypot(ss - s, hh - h)
 
 
+def curvature_given_H(H: float, V: float, L: float, k: float, mL: float,
+                      i11: float, i12: float, i21: float, i22: float, w: float, inv_EA: float) -> tuple[float, float]:
+    """Second derivatives (d2V/dH2, d2L/dH2) of the cable through a fixed (s, h), 1/N and m/N^2.
+
+    (k, mL) = (dV/dH, dL/dH) and [[i11, i12], [i21, i22]] the inverse span Jacobian in (V, L), as
+    returned by :func:`solve_given_H`. Differentiating the span equations F(H, V(H), L(H)) = 0
+    twice along the direction d = (1, k, mL) gives J_(V,L) (V'', L'') = -(d' F_ss d, d' F_hh d),
+    with the Hessians of s and h in (H, V, L) in closed form: writing v for V (end-effector end)
+    or V + w L (tower end) and R = sqrt(H^2 + v^2), the catenary parts are differences of
+    G = (H/w) asinh(v/H) (for s) and K = R/w (for h), whose second derivatives are
+        G_HH = -v^3/(w H R^3), G_Hv = v^2/(w R^3), G_vv = -H v/(w R^3),
+        K_HH = v^2/(w R^3),    K_Hv = -H v/(w R^3), K_vv = H^2/(w R^3);
+    the elastic parts H L/EA and (V L + w L^2/2)/EA add 1/EA to s_HL, h_VL and w/EA to h_LL.
+    Used as the curvature term of the consistent IPK's Lagrangian Hessian.
+    """
+    vt = V + w * L
+    rt2 = H * H + vt * vt
+    re2 = H * H + V * V
+    rt3 = rt2 * _sqrt(rt2)
+    re3 = re2 * _sqrt(re2)
+    # Along d = (1, k, mL) the tower end's v = V + w L moves by dvt = k + w mL, the end-effector's
+    # by k; each end contributes X_HH + 2 X_Hv dv + X_vv dv^2 (times w, the 1/w applied once).
+    dvt = k + w * mL
+    qs = ((-vt * vt * vt / rt3 + V * V * V / re3) / H
+          + 2.0 * (vt * vt / rt3 * dvt - V * V / re3 * k)
+          - H * (vt / rt3 * dvt * dvt - V / re3 * k * k)) / w + 2.0 * mL * inv_EA
+    qh = ((vt * vt / rt3 - V * V / re3)
+          - 2.0 * H * (vt / rt3 * dvt - V / re3 * k)
+          + H * H * (dvt * dvt / rt3 - k * k / re3)) / w + (2.0 * k * mL + w * mL * mL) * inv_EA
+    return -(i11 * qs + i12 * qh), -(i21 * qs + i22 * qh)
+
+
 def tension_effector(H: float, V: float) -> float:
     """Tension at the end-effector end, N."""
     return math.hypot(H, V)

@@ -9,14 +9,22 @@ in equilibrium, sum_i (H_i u_i + V_i e_z) = b = -F - m g_vec; the objective is t
 end-effector tensions T_e,i = sqrt(H_i^2 + V_i^2) (or the distance to a reference tension), with
 Tmin <= largest tension along each cable <= Tmax.
 
-It is solved as a sequence of allocations (SQP). For the current H the cables' (V, L) and their
-sensitivities to H and to the geometry are known; in the variable x = T_e the equilibrium is
-linearised, x = T_e keeps the objective exact and the bounds become x + (T_largest - T_e) in
-[Tmin, Tmax]. One step is
-    allocate(pose, warm) -> Solution   (the linearised allocation: the bounded QP of the cycle)
+It is solved as a sequence of allocations (SQP, a Newton method on the KKT conditions). For the
+current H the cables' (V, L) and their first and second derivatives along each cable's family
+through the fixed (s, h) are known; in the variable x = T_e the objective stays exact, the
+equilibrium is linearised, and the bounds become linear bounds on x (slope of the largest tension
+included). The problem is separable per cable, so the Lagrangian's Hessian is diagonal,
+P = I + diag(lam . c_i''(x_i)), with lam the least-squares multipliers at the current point; it is
+handed to any |x - ref| allocator by scaling the variables (y = sqrt(P) x), so piqp, the exact
+allocator and the loop's capped QP all solve the Newton QP unchanged. One step is
+    allocate(pose, warm) -> Solution   (the Newton QP: the bounded QP of the cycle)
     finish(pose, allocation) -> IPKResult   (H from x, then each cable's (V, L) exactly)
-and solve() repeats them until the equilibrium residual is below ``tol_force``. The fixed point
-is the optimum (Gauss-Newton linearisation: the KKT conditions coincide).
+and solve() repeats them until the allocation is feasible, the equilibrium residual is below
+``tol_force`` and the tension step below ``tol_tension``; convergence is quadratic (3-4 steps
+from the cold guess anywhere in the workspace). Safeguards: P's entries are kept in
+[hess_min, hess_max], a step is scaled down so that no H more than doubles or halves, and a step
+whose linearised bounds are infeasible is a phase-1 step (bounds relaxed just enough). The cold
+guess is the straight-line allocation with half of each cable's weight on the end-effector.
 
 Real-time use (the controller loop times "allocate" and "IPK" separately): per cycle call
 ``sol = ipk.allocate(p_k, prev)`` then ``res = ipk.finish(p_k, sol)`` once, with ``prev`` the
@@ -34,8 +42,9 @@ import numpy as np
 from protocol.errors import InputError
 
 from .allocation import ExactAllocator, Solution, make_allocator
-from .allocation.solution import SOLVED
-from .catenary import inv_stiffness, solve_given_H
+from .allocation.exact import solve_sym3
+from .allocation.solution import INFEASIBLE, NUMERICS, SOLVED
+from .catenary import curvature_given_H, inv_stiffness, solve_given_H
 from .model import RobotModel
 from .results import IPKResult
 from .straight import wrench_matrix
@@ -77,6 +86,9 @@ class ConsistentIPK:
     """Kinetostatically consistent catenary IPK (see the module docstring)."""
 
     method = "consistent"
+    # Allocators whose objective is |x - ref|^2 (the consistent IPK's): the curvature term of the
+    # Lagrangian Hessian is passed to them by scaling the variables. "lp" minimises sum(x) instead.
+    _NORM_ALLOCATORS = ("qp", "exact", "pi")
 
     def __init__(self, model: RobotModel, allocator: str = "qp", max_iter: int = 8,
                  tol_force: float = 1e-7, ref=None):
@@ -86,22 +98,36 @@ class ConsistentIPK:
         self.allocator_name = allocator
         self.allocator = make_allocator(allocator, n, 3)
         self.fallback = ExactAllocator(n, 3) if n == 4 else None
+        self._least = ExactAllocator(n, 3) if n == 4 else make_allocator("pi", n, 3)
         self.max_iter = int(max_iter)
         self.tol_force = tol_force
         self.tol_span = 1e-10  # m: the catenaries' own residual at convergence
         self.inner_iter = 1
-        self.tol_tension = 1e-2  # N, largest tension step of the last outer iteration (~1e-7 m in L)
+        self.guess_weight_share = 0.5  # of the cables' weight the cold guess hangs on the end-effector
+        self.warm_radius = 0.5  # m: a warm start farther than this (in any cable's span) starts cold
+        # N, largest tension step of the last outer iteration. Newton converges quadratically, so
+        # the error left after a step of 1e-2 N is of the order of 1e-7 N (~1e-12 m in L).
+        self.tol_tension = 1e-2
+        # Safeguard of the curvature term: the diagonal Hessian entries are kept in this range
+        # (a far-off first iterate can give a poor multiplier estimate; the solution never does).
+        self.hess_min, self.hess_max = 0.05, 20.0
         self.ref = None if ref is None else np.asarray(ref, dtype=float)
         self.w = model.w
         self.inv_EA = inv_stiffness(model.EA)
         self.anchors = [tuple(float(v) for v in a) for a in model.anchors]
         self.target = model.wrench_target
         self.Hmin = 1e-6 * max(model.weight, 1.0)
-        # Preallocated allocation problem (numpy, as the allocators want it).
-        self._A = np.zeros((3, n), order="F")
+        # Preallocated allocation problem.
+        # The linearisation in x (columns a0, a1, a2 of A, bounds lb, ub: Python lists, the arithmetic
+        # is scalar) and its scaled form (variables y = sqrt(p) x) handed to the allocator (numpy).
+        self._a0, self._a1, self._a2 = [0.0] * n, [0.0] * n, [0.0] * n
+        self._lb, self._ub = [0.0] * n, [0.0] * n
+        self._sq, self._refl = [1.0] * n, [0.0] * n
         self._b = np.zeros(3)
-        self._lb = np.zeros(n)
-        self._ub = np.zeros(n)
+        self._As = np.zeros((3, n), order="F")
+        self._lbs = np.zeros(n)
+        self._ubs = np.zeros(n)
+        self._refs = np.zeros(n)
         self._sA = np.zeros((3, n), order="F")
         self._sb = np.array(self.target)
         self._slb = np.full(n, model.Tmin)
@@ -111,9 +137,14 @@ class ConsistentIPK:
         self.s, self.h, self.ux, self.uy, self.le = list(z), list(z), list(z), list(z), list(z)
         self.H, self.V, self.L, self.k, self.mL = list(z), list(z), list(z), list(z), list(z)
         self.Te, self.g = list(z), list(z)
+        self.d2V, self.d2L, self.Hxx = list(z), list(z), list(z)
+        self.p = [1.0] * n
+        self.lam = [0.0, 0.0, 0.0]
         self.inv = [(0.0, 0.0, 0.0, 0.0)] * n
         self.iters = [0] * n
         self._step_iters = [0] * n
+        self.step_scale = 1.0  # the last finish()'s step factor (1: the full Newton step)
+        self.phase1_steps = 0  # allocations since the last cold/warm start that needed phase 1
 
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
@@ -126,8 +157,15 @@ class ConsistentIPK:
             self.le[i] = math.hypot(s, az - pz)
 
     def _cold_state(self, pose) -> None:
-        """The straight-line guess: min-norm straight-line tensions, then each cable's catenary."""
+        """The straight-line guess: min-norm straight-line tensions, then each cable's catenary.
+
+        The straight-line equilibrium is given the cables' weight: a nearly straight cable hangs
+        about half of its weight w Le on the end-effector, so the tensions are allocated against
+        b + (0, 0, w sum(Le)/2). Without it the guess is about half the consistent tensions, and
+        at the workspace's edges it leaves the long cables slack (tens of metres of sag).
+        """
         A = wrench_matrix(self.model, pose, out=self._sA)
+        self._sb[2] = self.target[2] + self.guess_weight_share * self.w * sum(self.le)
         sol = ExactAllocator().solve(A, self._sb, self._slb, self._sub) if self.n == 4 else None
         if sol is None or sol.code != SOLVED:
             sol = make_allocator("pi", self.n, 3).solve(A, self._sb, self._slb, self._sub)
@@ -149,7 +187,13 @@ class ConsistentIPK:
         st = warm.extra.get("state") if warm is not None else None
         if st is None or warm.method != "consistent" or len(st[0]) != self.n:
             return False
-        H, V, L, k, mL, inv, s0, h0 = st
+        H, V, L, k, mL, inv, s0, h0 = st[:8]
+        # The first-order prediction is only good nearby; from farther away the cold start (3-4
+        # Newton steps anywhere in the workspace) is as fast and cannot be led astray.
+        rad = self.warm_radius
+        for i in range(self.n):
+            if abs(self.s[i] - s0[i]) > rad or abs(self.h[i] - h0[i]) > rad:
+                return False
         for i in range(self.n):
             i11, i12, i21, i22 = inv[i]
             ds, dh = self.s[i] - s0[i], self.h[i] - h0[i]
@@ -162,65 +206,232 @@ class ConsistentIPK:
 
     # -- the two steps of a cycle ------------------------------------------------------------
     def allocate(self, pose, warm: IPKResult | None = None, ref=None, _keep_state: bool = False) -> Solution:
-        """The linearised tension allocation at ``pose`` (warm: the previous IPKResult).
+        """The tension allocation of one Newton (SQP) step at ``pose`` (warm: the previous IPKResult).
 
         Returns the allocator's Solution in x = end-effector tensions, N (falls back to the exact
-        allocator when the QP's result is not usable).
+        allocator when the QP's result is not usable). When the linearised bounds admit no
+        solution, the returned x is a phase-1 step (the allocation with the bounds relaxed just
+        enough, status infeasible) that :meth:`solve` follows toward the feasible set.
         """
         if not _keep_state:
             self.iters = [0] * self.n
+            self.phase1_steps = 0
             self._geometry(pose)
             if warm is None or not self._warm_state(warm):
                 self._cold_state(pose)
-        w, A, b = self.w, self._A, self._b
+        n, w, ie = self.n, self.w, self.inv_EA
+        a0, a1, a2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
         bx, by, bz = self.target
         tmin, tmax = self.model.Tmin, self.model.Tmax
-        for i in range(self.n):
-            H, V, L, k = self.H[i], self.V[i], self.L[i], self.k[i]
+        curv = self.allocator_name in self._NORM_ALLOCATORS
+        r = self.ref if ref is None else ref
+        for i in range(n):
+            H, V, L, k, mL = self.H[i], self.V[i], self.L[i], self.k[i], self.mL[i]
             te = math.hypot(H, V)
-            dte = (H + V * k) / te
+            if not (0.0 < te < 1e300 and abs(V * k) < 1e300 and abs(L) < 1e300):
+                # A diverged iterate (only at poses without a solution, outside the workspace).
+                return Solution(np.full(n, math.nan), NUMERICS, 0, math.inf, math.inf, solver=self.allocator_name,
+                                detail=f"cable {i + 1}'s state is not finite (H = {H:.3g} N, V = {V:.3g} N)")
+            dte = (H + V * k) / te  # dT_e/dH along the cable through the fixed (s, h)
             if dte < 1e-6:
                 dte = 1e-6  # T_e must grow with H on the branch we use; guard the division
-            g = 1.0 / dte
+            g = 1.0 / dte  # dH/dx
             self.Te[i], self.g[i] = te, g
             c0 = H - te * g  # H = c0 + g x
             cz = V - k * te * g  # V = cz + k g x
-            A[0, i] = g * self.ux[i]
-            A[1, i] = g * self.uy[i]
-            A[2, i] = g * k
-            bx -= c0 * self.ux[i]
-            by -= c0 * self.uy[i]
+            ux, uy = self.ux[i], self.uy[i]
+            a0[i], a1[i], a2[i] = g * ux, g * uy, g * k
+            bx -= c0 * ux
+            by -= c0 * uy
             bz -= cz
+            if curv:
+                # Second derivatives of H(x) and V(x): the curvature of cable i's contribution
+                # c_i(x_i) = (H u, V) to the equilibrium (the problem is separable per cable).
+                i11, i12, i21, i22 = self.inv[i]
+                d2V, d2L = curvature_given_H(H, V, L, k, mL, i11, i12, i21, i22, w, ie)
+                x2 = (1.0 + k * k + V * d2V - dte * dte) / te  # d2T_e/dH2
+                self.d2V[i], self.d2L[i], self.Hxx[i] = d2V, d2L, -x2 * g * g * g
+            else:
+                self.d2V[i] = self.d2L[i] = self.Hxx[i] = 0.0
+            # Bounds on the largest tension T_l(x), linearised (exact slope: Newton on the bound too).
             vt = V + w * L
-            delta = math.hypot(H, vt if abs(vt) >= abs(V) else V) - te
-            lo = tmin - delta
+            if abs(vt) >= abs(V):
+                tl = math.hypot(H, vt)
+                slope = (H + vt * (k + w * mL)) / tl * g
+            else:
+                tl, slope = te, 1.0
+            if not slope > 1e-3:
+                slope = 1.0
+            lo = te + (tmin - tl) / slope
             hmin = te - (H - self.Hmin) / g  # keep H > 0
-            self._lb[i] = lo if lo > hmin else hmin
-            self._ub[i] = tmax - delta
+            lb[i] = lo if lo > hmin else hmin
+            ub[i] = te + (tmax - tl) / slope
+        b = self._b
         b[0], b[1], b[2] = bx, by, bz
-        r = self.ref if ref is None else ref
-        sol = self.allocator.solve(A, b, self._lb, self._ub, r)
+        # The Newton QP  min 1/2 (x - x_k)' P (x - x_k) + (x_k - ref)' (x - x_k), P = diag(p),
+        # is  min 1/2 (x - q)' P (x - q)  with q = x_k + (ref - x_k)/p; in y = sqrt(p) x it is the
+        # allocators' own  min 1/2 |y - sqrt(p) q|^2  s.t. (A / sqrt(p)) y = b, sqrt(p) lb <= y <= sqrt(p) ub.
+        sq = self._sq
+        refl = self._refl
+        if curv:
+            self._hessian(r)
+            for i in range(n):
+                p = self.p[i]
+                si = math.sqrt(p)
+                sq[i] = si
+                te = self.Te[i]
+                refl[i] = si * (te + ((0.0 if r is None else float(r[i])) - te) / p)
+        else:
+            for i in range(n):
+                sq[i] = 1.0
+                refl[i] = 0.0 if r is None else float(r[i])
+        As, lbs, ubs, refs = self._As, self._lbs, self._ubs, self._refs
+        As[0, :] = [a0[i] / sq[i] for i in range(n)]
+        As[1, :] = [a1[i] / sq[i] for i in range(n)]
+        As[2, :] = [a2[i] / sq[i] for i in range(n)]
+        lbs[:] = [lb[i] * sq[i] for i in range(n)]
+        ubs[:] = [ub[i] * sq[i] for i in range(n)]
+        refs[:] = refl
+        rs = refs if (curv or r is not None) else None
+        sol = self.allocator.solve(As, b, lbs, ubs, rs)
         if not sol.ok and self.fallback is not None and self.allocator_name != "pi":
-            fb = self.fallback.solve(A, b, self._lb, self._ub, r)
+            fb = self.fallback.solve(As, b, lbs, ubs, rs)
             if fb.ok or not np.all(np.isfinite(sol.x)):
                 fb.detail = f"fallback after {self.allocator_name}: {sol.status}"
                 sol = fb
+        if sol.code == INFEASIBLE or not np.all(np.isfinite(sol.x)):
+            sol = self._phase1(As, b, lbs, ubs, rs, sol)
+        elif sol.ok and sol.solver != "exact" and self.fallback is not None:
+            self._polish(sol, As, b, lbs, ubs, rs)
+        return self._unscale(sol, r)
+
+    def _polish(self, sol: Solution, As, b, lbs, ubs, rs) -> None:
+        """An interior-point QP leaves an active bound slightly inside (~1e-8 relative, ~1e-5 N,
+        ~1e-7 m in L at the fixed point). With one degree of redundancy the same QP has a closed
+        form: where a bound is (nearly) active, take its x (the Solution keeps its solver's status
+        and iterations; ``detail`` says so)."""
+        y = sol.x.tolist()
+        for i in range(self.n):
+            lo, hi = float(lbs[i]), float(ubs[i])
+            tol = 1e-6 * (1.0 + abs(y[i]))
+            if y[i] - lo <= tol or hi - y[i] <= tol:
+                break
+        else:
+            return
+        ex = self.fallback.solve(As, b, lbs, ubs, rs)
+        if ex.ok:
+            sol.x, sol.eq_residual, sol.bound_violation = ex.x, ex.eq_residual, ex.bound_violation
+            sol.detail = (sol.detail + "; " if sol.detail else "") + "active bound polished (exact)"
+
+    def _hessian(self, r) -> None:
+        """The Lagrangian Hessian's diagonal p (in x) from least-squares multipliers at x_k.
+
+        Stationarity (x - ref) + A' lam = 0 on the cables not at a bound gives lam; then
+        p_i = 1 + lam . c_i''(x_i) with c_i'' = (u_i H'', V'') (H'' = d2H/dx2, V'' = d2V/dx2).
+        At a solution with one bound active its cable's p does not matter (the step there is fixed
+        by the constraints), so a cable at a bound only leaves the estimate.
+        """
+        n = self.n
+        A0, A1, A2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
+        m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
+        free = 0
+        for sweep in (0, 1):
+            for i in range(n):
+                te = self.Te[i]
+                tol = 1e-7 * (1.0 + te)
+                if sweep == 0 and not (lb[i] + tol < te < ub[i] - tol):
+                    continue
+                a0, a1, a2 = A0[i], A1[i], A2[i]
+                gi = te - (0.0 if r is None else float(r[i]))
+                m00 += a0 * a0; m01 += a0 * a1; m02 += a0 * a2
+                m11 += a1 * a1; m12 += a1 * a2; m22 += a2 * a2
+                r0 -= a0 * gi; r1 -= a1 * gi; r2 -= a2 * gi
+                free += 1
+            if free >= 3:
+                break
+            # Fewer than 3 cables off their bounds (a far-off iterate): use them all.
+            m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
+            free = 0
+        lam = solve_sym3(m00, m01, m02, m11, m12, m22, r0, r1, r2)
+        if lam is None:
+            lam = (0.0, 0.0, 0.0)
+        self.lam[0], self.lam[1], self.lam[2] = lam
+        lx, ly, lz = lam
+        pmin, pmax = self.hess_min, self.hess_max
+        for i in range(n):
+            g, k, hxx = self.g[i], self.k[i], self.Hxx[i]
+            vxx = self.d2V[i] * g * g + k * hxx
+            p = 1.0 + (lx * self.ux[i] + ly * self.uy[i]) * hxx + lz * vxx
+            self.p[i] = pmin if not p > pmin else (pmax if p > pmax else p)
+
+    def _phase1(self, As, b, lbs, ubs, rs, sol: Solution) -> Solution:
+        """The linearised bounds leave no point: step to the allocation with the bounds relaxed
+        just enough (around the point of least worst violation on the equilibrium's solution set)."""
+        self.phase1_steps += 1
+        least = self._least.solve(As, b, lbs, ubs, rs)
+        y = least.x
+        if not np.all(np.isfinite(y)):
+            return sol
+        lo = np.minimum(lbs, y)
+        hi = np.maximum(ubs, y)
+        relax = max(max(float(lbs[i] - y[i]), float(y[i] - ubs[i])) for i in range(self.n))
+        step = self.allocator.solve(As, b, lo, hi, rs)
+        if not (step.ok and np.all(np.isfinite(step.x))):
+            step = least
+        step.code = INFEASIBLE
+        step.detail = f"linearised bounds infeasible (relaxed by {relax:.3g} N): phase-1 step"
+        return step
+
+    def _unscale(self, sol: Solution, r) -> Solution:
+        """Back from y = sqrt(p) x to x: the Solution's x, bound violation and objective in x."""
+        sq, lb, ub = self._sq, self._lb, self._ub
+        y = sol.x.tolist()
+        x = [y[i] / sq[i] for i in range(self.n)]
+        viol = 0.0
+        obj = 0.0
+        for i in range(self.n):
+            xi = x[i]
+            v = max(lb[i] - xi, xi - ub[i])
+            if v > viol:
+                viol = v
+            d = xi - (0.0 if r is None else float(r[i]))
+            obj += d * d
+        sol.x = np.array(x)
+        sol.bound_violation = viol if viol == viol else math.inf
+        sol.objective = obj
         return sol
 
     def finish(self, pose, allocation: Solution, warm: IPKResult | None = None) -> IPKResult:
         """H from the allocation, then each cable's exact catenary (V, L); the IPKResult."""
         w, ie = self.w, self.inv_EA
         x = allocation.x
+        n = self.n
+        # Safeguard for far-off iterates (cold starts at the workspace's edges, where the straight-line
+        # guess leaves long cables slack): scale the whole step so that no H more than doubles or
+        # falls below half. Near the solution the factor is 1 and the Newton step is taken whole.
+        alpha = 1.0
+        for i in range(n):
+            dH = (float(x[i]) - self.Te[i]) * self.g[i]
+            cap = self.H[i] if dH > 0.0 else 0.5 * self.H[i]
+            if abs(dH) * alpha > cap:
+                alpha = cap / abs(dH)
+        self.step_scale = alpha
         fx = fy = fz = 0.0
         span_res = 0.0
-        for i in range(self.n):
-            dH = (float(x[i]) - self.Te[i]) * self.g[i]
+        for i in range(n):
+            dx = (float(x[i]) - self.Te[i]) * alpha
+            # H(x) to second order (the first-order map alone would leave an O(dx^2) error), the
+            # second-order term only where it is a correction (it is not, far from the solution).
+            dH = dx * self.g[i]
+            d2 = 0.5 * self.Hxx[i] * dx * dx
+            if abs(d2) <= 0.25 * abs(dH):
+                dH += d2
             H = self.H[i] + dH
             if H < self.Hmin:
                 H = self.Hmin
                 dH = H - self.H[i]
-            V0 = self.V[i] + self.k[i] * dH
-            L0 = self.L[i] + self.mL[i] * dH
+            V0 = self.V[i] + (self.k[i] + 0.5 * self.d2V[i] * dH) * dH
+            L0 = self.L[i] + (self.mL[i] + 0.5 * self.d2L[i] * dH) * dH
             # One Newton step per cable per outer iteration: the outer loop is itself a Newton on the
             # whole system, and the span residual is part of its convergence test.
             V, L, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(H, self.s[i], self.h[i], w, ie, V0, L0,
@@ -233,7 +444,7 @@ class ConsistentIPK:
             fy += H * self.uy[i]
             fz += V
         bx, by, bz = self.target
-        resid = math.sqrt((fx - bx) ** 2 + (fy - by) ** 2 + (fz - bz) ** 2)
+        resid = math.hypot(fx - bx, fy - by, fz - bz)  # (hypot: no OverflowError on a diverged step)
         return self._result(pose, allocation, resid, span_res)
 
     def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
@@ -253,37 +464,33 @@ class ConsistentIPK:
         return IPKResult(np.array(pose, dtype=float), L, np.array(self.le), largest, te, tt, H, V,
                          np.array(self.iters), resid, status, converged, allocation=allocation,
                          method="consistent", outer_iterations=outer, span_residual_m=span_res,
-                         extra={"state": state})
+                         extra={"state": state, "multipliers": tuple(self.lam), "hessian_diag": tuple(self.p),
+                                "phase1_steps": self.phase1_steps})
 
     def solve(self, pose, warm: IPKResult | None = None, ref=None) -> IPKResult:
-        """Allocate + finish until the equilibrium residual is below tol_force (or max_iter)."""
+        """Newton (SQP) steps, allocate + finish, until converged (or max_iter).
+
+        Converged: the allocation is feasible, the equilibrium residual is below ``tol_force``,
+        the catenaries hold to ``tol_span`` and the last tension step was below ``tol_tension``.
+        Steps whose linearised bounds are infeasible are phase-1 steps (see :meth:`allocate`);
+        the pose is reported infeasible only if the bounds still cannot be met after max_iter.
+        """
         res = None
-        prev_dx = None
+        sol = None
         for outer in range(1, self.max_iter + 1):
             sol = self.allocate(pose, warm, ref, _keep_state=outer > 1)
-            if sol.code not in (SOLVED, 2) or not np.all(np.isfinite(sol.x)):
-                res = self.finish(pose, sol) if np.all(np.isfinite(sol.x)) else None
+            if not np.all(np.isfinite(sol.x)):
                 break
-            # The Gauss-Newton linearisation neglects the cables' curvature, so along the
-            # redundant direction the iteration converges linearly, and oscillates (rate r < 0)
-            # where long cables sag much. Aitken-style: when the tension step reverses, stretch
-            # it by 1/(1 - r), which removes that mode to first order; stay inside the bounds.
-            te = np.array(self.Te)
-            dx = sol.x - te
-            if prev_dx is not None:
-                den = float(np.dot(prev_dx, prev_dx))
-                r = float(np.dot(dx, prev_dx)) / den if den > 0.0 else 0.0
-                if r < -0.3:
-                    sol.x = np.clip(te + dx / (1.0 - r), self._lb, self._ub)
-            prev_dx = dx
+            te = self.Te
+            step = max(abs(float(sol.x[i]) - te[i]) for i in range(self.n))
             res = self.finish(pose, sol)
             res.outer_iterations = outer
-            # Converged: equilibrium and catenaries hold, and the tension step along the redundant
-            # direction (where the linearisation converges linearly) has become negligible.
-            if (res.equilibrium_residual_N <= self.tol_force and res.span_residual_m <= self.tol_span
-                    and float(np.max(np.abs(dx))) <= self.tol_tension):
-                res.converged = sol.ok
-                res.status = "solved" if sol.ok else "allocation " + sol.status
+            if not math.isfinite(res.equilibrium_residual_N):
+                break  # diverged (a pose without a solution, far outside the workspace): give up
+            if (sol.ok and res.equilibrium_residual_N <= self.tol_force and res.span_residual_m <= self.tol_span
+                    and step <= self.tol_tension):
+                res.converged = True
+                res.status = "solved"
                 return res
         if res is None:
             n = self.n

@@ -88,3 +88,30 @@ def test_exact_says_when_redundancy_is_more_than_one():
     A = np.hstack([wrench_matrix(MODEL, (1, 2, 1)), wrench_matrix(MODEL, (1, 2, 1))[:, :1]])
     sol = ExactAllocator().solve(A, B, np.full(5, 100.0), np.full(5, math.inf))
     assert sol.code == UNSUPPORTED and "redundancy" in sol.status
+
+
+def test_exact_math_path_equals_the_general_path():
+    """The 3 x 4 pure-`math` path against the numpy path on random problems: references, finite
+    and infinite upper bounds, infeasible intervals (same statuses, same x to rounding)."""
+    rng = np.random.default_rng(7)
+    ex = ExactAllocator(4, 3)
+    codes = set()
+    for _ in range(300):
+        A = wrench_matrix(MODEL, rng.uniform([-40, -25, -2], [40, 25, 6]))
+        A = A * rng.uniform(0.5, 2.0, 4)  # column scaling, as the consistent IPK hands it over
+        lb = rng.uniform(0, 7000, 4)
+        ub = np.where(rng.random(4) < 0.5, np.inf, lb + rng.uniform(0, 15000, 4))
+        ref = rng.uniform(0, 9000, 4) if rng.random() < 0.5 else None
+        a, g = ex.solve(A, B, lb, ub, ref), ex.solve_general(A, B, lb, ub, ref)
+        assert a.code == g.code and a.iterations == 0
+        codes.add(a.code)
+        assert np.abs(a.x - g.x).max() <= 1e-9 * (1 + np.abs(g.x).max())
+        assert a.eq_residual == pytest.approx(g.eq_residual, abs=1e-8)
+        assert a.bound_violation == pytest.approx(g.bound_violation, abs=1e-8)
+    assert codes == {SOLVED, INFEASIBLE}
+    # Plain lists work too, and a rank-deficient A is reported, not raised.
+    sol = ex.solve(wrench_matrix(MODEL, (0, 0, 0)).tolist(), list(B), list(LB), list(UB))
+    assert sol.ok and np.abs(sol.x - 4714.6).max() < 0.1
+    flat = np.zeros((3, 4))
+    flat[0] = 1.0
+    assert ex.solve(flat, B, LB, UB).code == UNSUPPORTED

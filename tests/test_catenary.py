@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from controller.catenary import (inextensible_given_H, solve_given_H, span, span_jac, tension_effector,
-                                 tension_tower)
+from controller.catenary import (curvature_given_H, inextensible_given_H, solve_given_H, span, span_jac,
+                                 tension_effector, tension_tower)
 
 W = 24.224  # N/m, the thesis cable
 S, HGT = math.hypot(46.55, 31.1), 7.6  # nominal pose, any cable
@@ -60,3 +60,21 @@ def test_weightless_limit_is_the_straight_line():
     assert V == pytest.approx(9700.0 * HGT / S, rel=1e-7)
     s, h = span(9700.0, V, L, w, 0.0)
     assert (s, h) == pytest.approx((S, HGT), abs=1e-9)
+
+
+@pytest.mark.parametrize("inv_EA", [0.0, 1 / 2e7])
+@pytest.mark.parametrize("H,s,h", [(9700.0, S, HGT), (3000.0, 80.0, 6.0), (800.0, 86.0, 7.0), (12000.0, 15.0, 2.0)])
+def test_curvature_matches_finite_differences_of_the_sensitivities(H, s, h, inv_EA):
+    """d2V/dH2 and d2L/dH2 at fixed (s, h) (the IPK's Hessian term) against central differences of
+    the analytic first derivatives, including a slack cable (H = 800 N over 86 m)."""
+    def sens(Hx):
+        r = solve_given_H(Hx, s, h, W, inv_EA, max_iter=30, rtol=1e-15)
+        return r
+
+    V, L, k, mL, i11, i12, i21, i22, _, _ = sens(H)
+    d2V, d2L = curvature_given_H(H, V, L, k, mL, i11, i12, i21, i22, W, inv_EA)
+    e = 1e-4 * H
+    fd_V = (sens(H + e)[2] - sens(H - e)[2]) / (2 * e)
+    fd_L = (sens(H + e)[3] - sens(H - e)[3]) / (2 * e)
+    assert d2V == pytest.approx(fd_V, rel=1e-6)
+    assert d2L == pytest.approx(fd_L, rel=1e-6)

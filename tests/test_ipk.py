@@ -78,8 +78,86 @@ def test_iterations_cold_and_warm_at_snapshot_poses(snap, model):
         for d in ([1e-3, 0, 0], [0, 1e-3, 0], [0, 0, 1e-3]):
             warm = ipk.solve(np.add(s["pose_m"], d), warm=cold)
             assert warm.converged and warm.iterations.max() <= 3
-            # Same pose, cold or warm: the same lengths (to the redundant direction's convergence, ~1 um).
-            assert np.abs(warm.lengths_m - ipk.solve(np.add(s["pose_m"], d)).lengths_m).max() < 2e-6
+            assert warm.equilibrium_residual_N < 1e-6
+            # Same pose, cold or warm: the same lengths (Newton has converged, not merely slowed).
+            assert np.abs(warm.lengths_m - ipk.solve(np.add(s["pose_m"], d)).lengths_m).max() < 1e-9
+
+
+@pytest.mark.parametrize("kind", ["elastic", "inextensible"])
+def test_agrees_with_the_plants_independent_solver(snap, kind):
+    """winch_emulator's Plant.rest_lengths solves the same problem its own way (SLSQP + a Newton
+    polish of the KKT conditions): the lengths agree to 1e-8 m at the five snapshot poses."""
+    from winch_emulator.plant import Plant
+
+    robot = load_robot(overrides=["cable.axial_stiffness_N=inf"] if kind == "inextensible" else [])
+    model = RobotModel.from_description(robot)
+    plant, ipk = Plant(robot), make_ipk(model)
+    for s in snap["snapshots"]:
+        r, ref = ipk.solve(s["pose_m"]), plant.rest_solution(s["pose_m"])
+        assert r.converged
+        assert np.abs(r.lengths_m - ref.lengths_m).max() < 1e-8
+        assert np.abs(r.H_N - ref.H_N).max() < 1e-3
+        assert np.abs(r.tensions_tower_N - ref.tensions_tower_N).max() < 1e-3
+
+
+def _newton_steps(ipk, pose, n_max=8):
+    """The largest end-effector tension step of each outer iteration of a cold solve, N."""
+    steps = []
+    for outer in range(n_max):
+        sol = ipk.allocate(pose, None, _keep_state=outer > 0)
+        steps.append(float(np.max(np.abs(sol.x - np.array(ipk.Te)))))
+        ipk.finish(pose, sol)
+    return steps
+
+
+@pytest.mark.parametrize("pose", [(-38.0, 20.0, 0.5), (39.0, -5.0, 0.0), (36.0, 22.0, 4.5), (-40.45, -25.0, 0.0)])
+def test_newton_converges_quadratically_where_long_cables_sag(pose):
+    """With the cables' curvature in the QP's Hessian each tension step is of the order of the
+    square of the previous one (a Gauss-Newton SQP only shrinks it by a constant factor there)."""
+    for model in (MODEL, INEXT):
+        steps = _newton_steps(make_ipk(model), pose)
+        # The last step above 1 mN (the asymptotic regime; earlier ones may switch active bounds):
+        # a Gauss-Newton rate of 0.1-0.9 would leave its successor at 10-90 % of it.
+        j = max(k for k, a in enumerate(steps[:-1]) if a > 1e-3)
+        assert steps[j] > 0.05, steps  # a step large enough for the comparison to mean something
+        assert steps[j + 1] <= 1e-3 * steps[j] ** 2 + 1e-6, steps
+        r = make_ipk(model).solve(pose)
+        assert r.converged and r.outer_iterations <= 5 and r.equilibrium_residual_N < 1e-6
+
+
+@pytest.mark.parametrize("pose", [(40.0, 0.0, 0.0), (-40.45, 0.0, 0.0), (40.45, -25.0, 0.0), (-40.45, 25.0, 5.0),
+                                  (0.0, 25.0, 0.0), (-20.23, -25.0, 1.67)])
+def test_edge_poses_are_feasible_and_found(pose):
+    """Poses the first straight-line linearisation used to call infeasible: the plant's
+    independent solver finds them feasible, and so must the IPK, cold, within 8 iterations."""
+    from winch_emulator.plant import Plant
+
+    ref = Plant(load_robot()).rest_solution(pose)
+    r = make_ipk(MODEL).solve(pose)
+    assert r.converged, r.status
+    assert r.iterations.max() <= 8 and r.equilibrium_residual_N < 1e-6
+    assert np.abs(r.lengths_m - ref.lengths_m).max() < 1e-8
+    assert r.tensions_N.min() >= MODEL.Tmin - 1e-6
+
+
+def test_phase1_steps_recover_from_a_poor_cold_guess():
+    """Without the cables' weight in the straight-line guess the long cables start tens of metres
+    slack and the first linearised bounds are infeasible: phase-1 steps (bounds relaxed just
+    enough) and the step safeguard still lead to the same solution."""
+    for pose in [(40.45, 0.0, 0.0), (-40.45, -8.33, 1.67), (-24.27, -25.0, 0.0)]:
+        poor = make_ipk(MODEL, max_iter=12)
+        poor.guess_weight_share = 0.0
+        r = poor.solve(pose)
+        assert r.extra["phase1_steps"] >= 1
+        assert r.converged and r.allocation.ok and r.equilibrium_residual_N < 1e-6
+        assert np.abs(r.lengths_m - make_ipk(MODEL).solve(pose).lengths_m).max() < 1e-9
+
+
+def test_truly_infeasible_pose_is_reported():
+    """A tension ceiling below what the pose needs: no step can meet it, and the result says so."""
+    low = MODEL.replace(Tmax=5000.0)  # the nominal pose needs ~9900 N at the towers
+    r = make_ipk(low).solve((0.0, 0.0, 0.0))
+    assert not r.converged and "infeasible" in r.status
 
 
 def test_one_step_per_cycle_along_a_1khz_trajectory(snap):
@@ -130,8 +208,9 @@ def test_consistent_is_the_optimum_of_the_team_objective():
     ref = minimize(lambda H: obj(H) / 1e8, r.H_N * 0.95, constraints=cons,
                    method="SLSQP", options={"ftol": 1e-16, "maxiter": 500})
     assert ref.success
-    # SLSQP stops loosely along the flat redundant direction: ours must be at least as good.
-    assert np.abs(ref.x - r.H_N).max() < 0.5
+    # SLSQP stops loosely along the flat redundant direction (a few N): ours must be at least as
+    # good. The tight cross-check is test_agrees_with_the_plants_independent_solver.
+    assert np.abs(ref.x - r.H_N).max() < 10.0
     assert obj(r.H_N) <= obj(ref.x) * (1 + 1e-12)
 
 

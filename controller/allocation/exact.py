@@ -32,6 +32,27 @@ def null_vector_3x4(A) -> tuple[float, float, float, float]:
     return out[0], out[1], out[2], out[3]
 
 
+def solve_sym3(a00, a01, a02, a11, a12, a22, b0, b1, b2):
+    """Solve the symmetric 3 x 3 system by cofactors; None if it is (nearly) singular."""
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    tr = abs(a00) + abs(a11) + abs(a22)
+    if not abs(det) > 1e-13 * tr * tr * tr:  # (products, not **: no OverflowError)
+        return None
+    c11 = a00 * a22 - a02 * a02
+    c12 = a01 * a02 - a00 * a12
+    c22 = a00 * a11 - a01 * a01
+    return ((c00 * b0 + c01 * b1 + c02 * b2) / det,
+            (c01 * b0 + c11 * b1 + c12 * b2) / det,
+            (c02 * b0 + c12 * b1 + c22 * b2) / det)
+
+
+def _floats(v) -> list[float]:
+    return v.tolist() if hasattr(v, "tolist") else [float(e) for e in v]
+
+
 class ExactAllocator:
     """min |x - ref| s.t. A x = b, lb <= x <= ub, exactly, for one degree of redundancy."""
 
@@ -50,7 +71,8 @@ class ExactAllocator:
         else:
             nv = np.linalg.svd(A)[2][-1]
         scale = np.linalg.norm(nv)
-        nv = nv / scale if scale > 1e-12 * max(1.0, float(np.abs(A).max())) ** 3 else np.full(n, math.nan)
+        amax = max(1.0, float(np.abs(A).max()))
+        nv = nv / scale if scale > 1e-12 * amax * amax * amax else np.full(n, math.nan)
         xp = A.T @ np.linalg.solve(A @ A.T, np.asarray(b, dtype=float))
         return xp, nv
 
@@ -69,6 +91,13 @@ class ExactAllocator:
         return lo, hi
 
     def solve(self, A, b, lb, ub, ref=None) -> Solution:
+        """min |x - ref| (ref None: |x|) s.t. A x = b, lb <= x <= ub. 3 x 4: pure `math` path."""
+        if len(A) == 3 and len(A[0]) == 4:
+            return self._solve_3x4(A, b, lb, ub, ref)
+        return self.solve_general(A, b, lb, ub, ref)
+
+    def solve_general(self, A, b, lb, ub, ref=None) -> Solution:
+        """The same on numpy, for any size (one degree of redundancy solved; more reported)."""
         A = np.asarray(A, dtype=float)
         b = np.asarray(b, dtype=float)
         lb = np.asarray(lb, dtype=float)
@@ -96,3 +125,57 @@ class ExactAllocator:
         eq, viol = residuals(A, x, b, lb, ub)
         r = np.zeros(n) if ref is None else np.asarray(ref, dtype=float)
         return Solution(x, code, 0, eq, viol, solver=self.name, objective=float(np.dot(x - r, x - r)), detail=detail)
+
+    def _solve_3x4(self, A, b, lb, ub, ref) -> Solution:
+        """The 4-cable, 3-DOF case on Python floats: a fixed number of operations, no numpy calls
+        but the final array of x (same results as the general path to rounding)."""
+        rows = A.tolist() if hasattr(A, "tolist") else [[float(e) for e in row] for row in A]
+        (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23) = rows
+        b0, b1, b2 = _floats(b)
+        lbl, ubl = _floats(lb), _floats(ub)
+        # Null vector by cofactors (null_vector_3x4, unrolled).
+        n0 = _det3(a01, a02, a03, a11, a12, a13, a21, a22, a23)
+        n1 = -_det3(a00, a02, a03, a10, a12, a13, a20, a22, a23)
+        n2 = _det3(a00, a01, a03, a10, a11, a13, a20, a21, a23)
+        n3 = -_det3(a00, a01, a02, a10, a11, a12, a20, a21, a22)
+        scale = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+        amax = max(1.0, abs(a00), abs(a01), abs(a02), abs(a03), abs(a10), abs(a11), abs(a12), abs(a13),
+                   abs(a20), abs(a21), abs(a22), abs(a23))
+        # Minimum-norm particular solution x_p = A' (A A')^-1 b.
+        y = None
+        if scale > 1e-12 * amax * amax * amax:
+            y = solve_sym3(a00 * a00 + a01 * a01 + a02 * a02 + a03 * a03,
+                            a00 * a10 + a01 * a11 + a02 * a12 + a03 * a13,
+                            a00 * a20 + a01 * a21 + a02 * a22 + a03 * a23,
+                            a10 * a10 + a11 * a11 + a12 * a12 + a13 * a13,
+                            a10 * a20 + a11 * a21 + a12 * a22 + a13 * a23,
+                            a20 * a20 + a21 * a21 + a22 * a22 + a23 * a23, b0, b1, b2)
+        if y is None or not all(math.isfinite(v) for v in y):
+            return Solution(np.full(4, math.nan), UNSUPPORTED, 0, math.inf, math.inf, solver=self.name,
+                            detail="A is rank deficient (cables in one plane through the end-effector?)")
+        y0, y1, y2 = y
+        xp = (a00 * y0 + a10 * y1 + a20 * y2, a01 * y0 + a11 * y1 + a21 * y2,
+              a02 * y0 + a12 * y1 + a22 * y2, a03 * y0 + a13 * y1 + a23 * y2)
+        nv = (n0 / scale, n1 / scale, n2 / scale, n3 / scale)
+        if ref is None:
+            lam = 0.0
+            r = (0.0, 0.0, 0.0, 0.0)
+        else:
+            r = _floats(ref)
+            lam = nv[0] * (r[0] - xp[0]) + nv[1] * (r[1] - xp[1]) + nv[2] * (r[2] - xp[2]) + nv[3] * (r[3] - xp[3])
+        lo, hi = self.interval(xp, nv, lbl, ubl)
+        code, detail = SOLVED, ""
+        if lo > hi:
+            code, detail = INFEASIBLE, "the tension bounds leave no point on the null-space line"
+            lam = 0.5 * (lo + hi) if math.isfinite(lo + hi) else lam
+        else:
+            lam = lo if lam < lo else (hi if lam > hi else lam)
+        x0, x1, x2, x3 = xp[0] + lam * nv[0], xp[1] + lam * nv[1], xp[2] + lam * nv[2], xp[3] + lam * nv[3]
+        e0 = a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 - b0
+        e1 = a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 - b1
+        e2 = a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 - b2
+        viol = max(0.0, lbl[0] - x0, lbl[1] - x1, lbl[2] - x2, lbl[3] - x3,
+                   x0 - ubl[0], x1 - ubl[1], x2 - ubl[2], x3 - ubl[3])
+        d0, d1, d2, d3 = x0 - r[0], x1 - r[1], x2 - r[2], x3 - r[3]
+        return Solution(np.array((x0, x1, x2, x3)), code, 0, math.sqrt(e0 * e0 + e1 * e1 + e2 * e2), viol,
+                        solver=self.name, objective=d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3, detail=detail)
