@@ -381,7 +381,7 @@ class ThesisFPK:
     method = "thesis"
 
     def __init__(self, model: RobotModel, allocator: str = "lp", max_iter: int = 30, fd_step_m: float = 1e-6,
-                 tol_step_m: float = 1e-9):
+                 tol_step_m: float = 1e-9, track_step_m: float = 0.01):
         self.model = model
         self.n = model.n
         self._ipk = ThesisIPK(model, allocator)
@@ -389,6 +389,7 @@ class ThesisFPK:
         self.max_iter = max_iter
         self.fd_step = fd_step_m
         self.tol_step = tol_step_m
+        self.track_step_m = track_step_m  # as ConsistentFPK.track_step_m
         self._warm_ipk = None
         self._model_ok = False
         self.evaluations = 0
@@ -416,7 +417,11 @@ class ThesisFPK:
             self._model_ok = ok
         return all(_isfinite(v) for v in out)
 
-    def solve(self, lengths, tensions=None, warm=None, max_iter: int | None = None) -> FPKResult:
+    def solve(self, lengths, tensions=None, warm=None, max_iter: int | None = None,
+              one_step: bool = False) -> FPKResult:
+        """Damped Gauss-Newton from ``warm`` (or the straight-line fit). ``one_step`` (the loop's
+        tracking, from the last cycle's pose): stop after the first accepted step when it is within
+        ``track_step_m`` (status "tracked"); the iteration continues otherwise."""
         n = self.n
         L = [float(v) for v in lengths]
         if len(L) != n:
@@ -462,34 +467,42 @@ class ThesisFPK:
             g2 = -sum(a * b for a, b in zip(cols[2], r))
             # Levenberg-Marquardt: grow the damping until the step gives a finite, smaller residual.
             accepted = False
-            for _ in range(24):  # mu up to ~1e17: the step shrinks toward a short gradient step
+            first = math.inf  # the undamped(-most) step's length
+            for _ in range(12):  # mu up to ~1e5: the step shrinks toward a short gradient step
                 d = _solve_sym3(a00 * (1.0 + mu), a01, a02, a11 * (1.0 + mu), a12, a22 * (1.0 + mu), g0, g1, g2)
                 if d is None:
                     mu = max(10.0 * mu, 1e-6)
                     continue
                 pt = [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
+                if first == math.inf:
+                    first = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
                 if self._residual(pt, tensions, L, rt):
                     nt = math.sqrt(sum(v * v for v in rt))
-                    if nt <= norm * (1.0 + 1e-12) + 1e-15:
+                    # (up to the rounding of the model lengths, ~1e-10 m: an IPK solve each)
+                    if nt <= norm * (1.0 + 1e-9) + 1e-10:
                         accepted = True
                         pt_ok = self._model_ok
                         break
                 mu = max(10.0 * mu, 1e-6)
             if not accepted:
                 why = "no damped step reduces the residual"
-                if norm < 1e-9 * (1.0 + max(L)):
-                    converged = True  # already at the rounding floor of the model lengths
+                if norm < 1e-9 * (1.0 + max(L)) or first < 1e3 * self.tol_step:
+                    converged = True  # stationary: at the model's rounding floor, or only a ~um step left
                 break
             mu *= 0.1 if mu > 1e-9 else 0.0
             p, r, rt = pt, rt, r
             norm, p_ok = nt, pt_ok
-            if math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) < self.tol_step:
+            dn = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            if dn < self.tol_step:
                 converged = True
+                break
+            if one_step and it == 1 and dn <= self.track_step_m:
+                converged, why = True, "tracked"
                 break
         if converged and not p_ok:
             converged, why = False, "the thesis IPK has no feasible allocation or catenary at the pose found"
         if converged:
-            status = "solved"
+            status = "tracked" if why == "tracked" else "solved"
         elif why:
             status = f"not converged: {why} (iteration {it}, residual {norm:.3g} m)"
         else:
@@ -500,8 +513,10 @@ class ThesisFPK:
         return FPKTrack(self.n)
 
     def track(self, lengths, tensions, state: FPKTrack, max_iter: int | None = None) -> FPKTrack:
-        """Warm-started solve under ``max_iter``; fills ``state``."""
-        return state.take(self.solve(lengths, tensions, state if state.valid else None, max_iter))
+        """One damped Gauss-Newton step from the last cycle's pose (the full iteration under
+        ``max_iter`` when the state is cold or the step is not accepted); fills ``state``."""
+        return state.take(self.solve(lengths, tensions, state if state.valid else None, max_iter,
+                                     one_step=state.valid))
 
 
 class StraightFPKSolver:

@@ -124,3 +124,4 @@ def test_thesis_fpk_with_the_loops_allocator_inverts_the_loops_ipk():
     fpk.track(r.lengths_m, None, st, 6)
     fpk.track(r2.lengths_m, None, st, 6)
     assert st.converged and np.abs(st.pose_m - (p + 0.002)).max() < 1e-6
+    assert st.iterations == 1 and st.status == "tracked"  # one damped step from the last pose
