@@ -55,7 +55,8 @@ def lateness_histogram(data: RunData, path: Path, machine: CyclictestResult | No
     fig, ax = _new()
     a = ax[0, 0]
     last = int(np.flatnonzero(late.histogram).max()) + 1 if late.histogram.any() else 1
-    a.bar(np.arange(last), late.histogram[:last], width=1.0, align="edge", color="tab:blue", label="loop")
+    # one filled step outline, not one bar per 1 us bucket: a loaded machine's lateness spans 1e5 buckets
+    a.stairs(late.histogram[:last], np.arange(last + 1), fill=True, color="tab:blue", label="loop")
     if machine is not None and machine.histogram.size:
         h = machine.histogram
         m_last = int(np.flatnonzero(h).max()) + 1 if h.any() else 1
