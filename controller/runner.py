@@ -21,7 +21,9 @@ Order of a run:
 from __future__ import annotations
 
 import math
+import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -40,7 +42,7 @@ from .loop import FixedRateLoop
 from .recorder import Recorder, machine_description, new_run_id
 from .records import cycle_columns
 from .supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits, configure_drives,
-                          cycles_of, drive_config_from_robot)
+                          cycles_of, drive_config_from_robot, tpdo_limits)
 from .trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
 
 PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
@@ -100,7 +102,7 @@ class Controller:
     """One run of the controller on ``bus`` (see the module docstring)."""
 
     def __init__(self, robot: Any, opts: RunOptions, bus: Any, truth: Callable[[int], Any] | None = None,
-                 versions: dict[str, str] | None = None) -> None:
+                 versions: dict[str, str] | None = None, t0_monotonic: float | None = None) -> None:
         if not (opts.rate_hz > 0 and opts.rate_hz <= 1000.0):
             raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
         if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
@@ -124,7 +126,15 @@ class Controller:
         self.summary: dict[str, Any] = {}
         self.recorder: Recorder | None = None
         self.grant: realtime.RealtimeGrant | None = None
+        # Threads the loop waits on besides the bus notifier (the embedded rig's emulator thread):
+        # they get the loop's scheduling class one priority below it (see _helpers_realtime).
+        self.helper_threads: list[threading.Thread] = []
+        self._rt_helpers: list[int] = []
         self.stop = StopRequest()
+        # Wall-clock marks (s since ``t0_monotonic``, the command's start; default: construction) of
+        # the phases: constructed, checked, configured, start_checked, first_cycle, run_end.
+        self._t0 = time.monotonic() if t0_monotonic is None else t0_monotonic
+        self.wall: dict[str, float] = {"constructed": self._lap()}
 
     # ---- checks before anything moves --------------------------------------------------------------------
     def check_trajectory(self, traj: Any) -> int:
@@ -137,6 +147,7 @@ class Controller:
     def run(self) -> dict[str, Any]:
         opts = self.opts
         self.check_trajectory(self.trajectory)   # InputError before any frame
+        self.wall["checked"] = self._lap()
         run_id = opts.run_id or new_run_id()
         run_dir = Path(opts.log_dir) / run_id
         rec = Recorder(run_dir, self.columns, keep=SUMMARY_COLUMNS,
@@ -160,6 +171,8 @@ class Controller:
             io = CanIO(self.bus, self.robot.node_ids, int(bus_cfg["master_node_id"]), recorder=rec)
             self.io = io
             network = canopen.Network(self.bus)
+            # The notifier thread's recv time-out bounds how long disconnect() waits for it (1 s default).
+            network.NOTIFIER_CYCLE = 0.1
             network.listeners.append(io.listener)
             network.connect()
             reason = self._run(network, io, rec)
@@ -173,16 +186,63 @@ class Controller:
             self.stop.restore()
             if self.grant is not None:
                 realtime.release_realtime(self.grant)
+                self._helpers_other()
             try:
                 if network is not None:
                     network.disconnect()
             except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
                 pass
             rec.close()
+            self.wall["run_end"] = self._lap()
             self.summary = self._summary(rec, reason)
             rec.closed = False  # run.json can still be rewritten after close
             rec.write_run_json(summary=self.summary, realtime=self.grant.to_dict() if self.grant else None)
         return self.summary
+
+    def _lap(self) -> float:
+        return time.monotonic() - self._t0
+
+    def _helpers_realtime(self, network: Any) -> None:
+        """SCHED_FIFO for the threads the loop depends on, one priority below the loop.
+
+        The loop waits every cycle for the TPDOs that the bus notifier thread decodes (and, on the
+        embedded rig, that the emulator thread answers to its SYNC). A real-time loop whose feedback
+        comes through an ordinary thread inherits that thread's latency: on a loaded machine a
+        SCHED_OTHER notifier waits hundreds of ms for a CPU while the loop keeps sending SYNCs
+        (priority inversion). Granted only when the loop itself got SCHED_FIFO; noted in run.json.
+        """
+        g = self.grant
+        if g is None or not g.sched_fifo:
+            return
+        lowest = os.sched_get_priority_min(os.SCHED_FIFO)
+        waits_on = list(getattr(getattr(network, "notifier", None), "_readers", []) or []) + list(self.helper_threads)
+        # The recorder's drainer gets the lowest real-time priority: it must never preempt the loop,
+        # but a Python thread that an ordinary process preempts while it holds the GIL stalls every
+        # other thread of this process until it runs again (the GIL passes no priority on).
+        drainer = getattr(self.recorder, "_thread", None)
+        for threads, prio in ((waits_on, max(lowest, g.priority - 1)), ([drainer], lowest)):
+            names = []
+            for t in threads:
+                tid = getattr(t, "native_id", None)
+                if not isinstance(t, threading.Thread) or tid is None or not t.is_alive():
+                    continue
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+                except OSError as exc:
+                    g.notes.append(f"SCHED_FIFO for thread {t.name!r}: {exc.strerror or exc}")
+                    continue
+                self._rt_helpers.append(tid)
+                names.append(t.name)
+            if names:
+                g.notes.append(f"SCHED_FIFO {prio} for {', '.join(names)}")
+
+    def _helpers_other(self) -> None:
+        for tid in self._rt_helpers:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass  # the thread has ended
+        self._rt_helpers.clear()
 
     def _sync_and_wait(self, io: CanIO, k: int, timeout: float) -> bool:
         io.begin_cycle(k)
@@ -202,6 +262,7 @@ class Controller:
             io.send_sync()
 
         configure_drives(network, io, cfg, log, pump=pump)
+        self.wall["configured"] = self._lap()
         # Drives are OPERATIONAL (NMT) and disabled: read their feedback, set the reference, estimate.
         wait = opts.tpdo_wait_lockstep_s if not opts.paced else max(0.05, 2 * period)
         for _ in range(3):
@@ -220,6 +281,7 @@ class Controller:
                                            "configured_m": list(robot.start_pose)})
         traj = self.trajectory.with_start(est)
         self.check_trajectory(traj)  # the move from the estimated start: still before any RPDO
+        self.wall["start_checked"] = self._lap()
         cyc.trajectory = traj
         cyc.estimator.reset(est)
         # Warm-up computes at the start pose (allocations, caches), then the real-time settings.
@@ -235,10 +297,16 @@ class Controller:
             io.hb_cycle[i] += shift
         if opts.realtime:
             self.grant = realtime.apply_realtime(cpus=opts.cpus)
+            self._helpers_realtime(network)
         else:
-            self.grant = realtime.RealtimeGrant(notes=["real-time settings not requested"])
-        # TPDO time-out: 3 cycles, but never under 50 ms (a shared 2-core VM stalls for tens of ms)
-        lim = Limits(tpdo_timeout_cycles=max(3, cycles_of(50, period)),
+            self.grant = realtime.RealtimeGrant(notes=["real-time settings not requested"],
+                                                switch_interval_s=sys.getswitchinterval())
+        # Time-outs (supervision.py): TPDO_TIMEOUT_PERIODS unanswered SYNCs and, paced, at least
+        # max(that many periods, TPDO_TIMEOUT_FLOOR_MS) of wall time; the heartbeat against
+        # bus.drive_heartbeat_timeout_ms. Paced, both the wall clock and the executed cycles must
+        # exceed a time-out; in lockstep the cycle count is the drives' only clock.
+        tpdo_cycles, tpdo_s = tpdo_limits(period)
+        lim = Limits(tpdo_timeout_cycles=tpdo_cycles, tpdo_timeout_s=tpdo_s, wall_clock=opts.paced,
                      heartbeat_timeout_ms=float(robot.section("bus")["drive_heartbeat_timeout_ms"]),
                      enable_timeout_cycles=cycles_of(2000, period), stop_timeout_cycles=cycles_of(2000, period))
         group = DriveGroup(robot.node_ids, lim, int(robot.section("drive")["quick_stop_option"]), period)
@@ -267,6 +335,7 @@ class Controller:
         perf = time.perf_counter_ns
         mono = time.monotonic
         realtime.freeze_gc(self.grant)
+        self.wall["first_cycle"] = self._lap()
         loop.start()
         rec.event(0.0, 0, "start", None, {"rate_hz": opts.rate_hz, "paced": opts.paced})
         k = 0
@@ -386,5 +455,6 @@ class Controller:
             "rate_hz": self.opts.rate_hz,
             "trajectory": self.trajectory.source,
             "trajectory_s": getattr(self, "trajectory_s", math.nan),
+            "wall_s": {k: round(v, 3) for k, v in self.wall.items()},
             "stop_after_s": getattr(self, "stop_after_s", math.nan),
         }

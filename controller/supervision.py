@@ -14,7 +14,16 @@ towards its target state with ros2_canopen's ``Op(set, reset)`` table applied to
 controlword (the fault-reset rising edge takes two cycles: bit 7 cleared, then set), and checks
 every drive: TPDO age, heartbeat age and NMT state (canopen has no heartbeat consumer timeout,
 #543), EMCY, FAULT / FAULT REACTION ACTIVE, the following-error bit 13, an unexpected exit from
-OPERATION ENABLED. On any of them **all** drives get the quick-stop command in the same cycle (so
+OPERATION ENABLED.
+
+Ages are kept on two clocks. The cycle count (SYNCs actually sent) is the only clock of a lockstep
+rig, whose drives live on SYNC time. Paced (``Limits.wall_clock``), a drive is lost only when its
+age exceeds the configured time-out on the wall clock (monotonic, sampled at each step, so one
+period of resolution) **and** in executed cycles: a stall of the controller's own process, during
+which it sent no SYNC and could read no frame, is not blamed on the drives, and an emulator or
+notifier thread that falls behind for less than the wall-clock time-out is not a lost drive either.
+For drives on their own clock the cycle age never exceeds the wall age, so the rule is the
+wall-clock time-out, counted over the periods in which the controller was actually listening. On any of them **all** drives get the quick-stop command in the same cycle (so
 no rope goes slack or overloads while the others keep pulling), and the group ends the run in a
 controlled stop: quick-stop until every drive has stopped (or a time-out), then disable voltage.
 
@@ -40,12 +49,32 @@ ENABLING, RUNNING, QUICK_STOP, SHUTDOWN, DONE = "enabling", "running", "quick_st
 _CW_FR = cia402.CW_FAULT_RESET
 
 
+#: TPDO time-out (paced runs): this many periods, but never less than the floor below.
+TPDO_TIMEOUT_PERIODS = 5
+TPDO_TIMEOUT_FLOOR_MS = 100.0
+
+
+def tpdo_limits(period_s: float) -> tuple[int, float]:
+    """(cycles, wall-clock s) of the TPDO time-out at a cycle period: ``TPDO_TIMEOUT_PERIODS`` periods
+    of SYNCs without an answer, and ``max(TPDO_TIMEOUT_PERIODS * period, TPDO_TIMEOUT_FLOOR_MS)`` of
+    wall time since the last TPDO (100 ms at 100 Hz..1 kHz: a bus or drive that stays silent that long
+    is lost; a shared machine's scheduling hiccups of tens of ms are not)."""
+    return TPDO_TIMEOUT_PERIODS, max(TPDO_TIMEOUT_PERIODS * period_s, TPDO_TIMEOUT_FLOOR_MS / 1000.0)
+
+
 @dataclass
 class Limits:
-    """Supervision thresholds, in cycles (converted from the robot description by the caller)."""
+    """Supervision thresholds (converted from the robot description by the caller).
+
+    ``tpdo_timeout_cycles``: SYNCs without an answer; ``tpdo_timeout_s``: wall-clock age of the last
+    TPDO (checked only with ``wall_clock``); ``heartbeat_timeout_ms``: bus.drive_heartbeat_timeout_ms,
+    on the cycle clock (executed cycles x period) and, with ``wall_clock``, on the wall clock too.
+    """
 
     tpdo_timeout_cycles: int = 3       # a drive whose TPDO is older is lost
     heartbeat_timeout_ms: float = 300.0  # bus.drive_heartbeat_timeout_ms
+    tpdo_timeout_s: float = 0.1
+    wall_clock: bool = False           # paced runs: both clocks must agree that a drive is lost
     enable_timeout_cycles: int = 200    # enabling must finish within this
     stop_timeout_cycles: int = 200      # quick stop / shutdown must finish within this
     fault_resets: int = 3               # fault-reset attempts per drive while enabling
@@ -89,6 +118,13 @@ class DriveGroup:
         self.quick_stop_cycle = -1    # cycle in which the quick stop was commanded
         self.enabled_cycle = -1       # cycle in which all drives reported OPERATION ENABLED
         self._started = False
+        # wall-clock arrival (monotonic s, at step resolution) of each drive's last TPDO / heartbeat,
+        # detected from the cycle stamps the cache keeps
+        self._tpdo_mark = [None] * self.n
+        self._tpdo_wall = [0.0] * self.n
+        self._hb_mark = [None] * self.n
+        self._hb_wall = [0.0] * self.n
+        self.now_s = 0.0
 
     # ---- phase control ---------------------------------------------------------------------------
     def _enter(self, phase: str, cycle: int) -> None:
@@ -131,13 +167,21 @@ class DriveGroup:
             self.events.append((cycle, "emcy", nid, {"code": f"0x{code:04X}", "register": register}))
             if code != obj.EMCY_NO_ERROR and self.phase != DONE:
                 self.quick_stop_all(cycle, f"drive {nid}: EMCY 0x{code:04X}", nid)
+        wall = lim.wall_clock
+        now = self.now_s
         for i in range(self.n):
             nid = self.node_ids[i]
-            if io.tpdo_age(i) > lim.tpdo_timeout_cycles:
-                self.quick_stop_all(cycle, f"drive {nid}: no TPDO for {io.tpdo_age(i)} cycles", nid)
-                continue
+            age_c = io.tpdo_age(i)
+            if age_c > lim.tpdo_timeout_cycles:
+                wall_ms = (now - self._tpdo_wall[i]) * 1000.0
+                if not wall or wall_ms > lim.tpdo_timeout_s * 1000.0:
+                    why = f" ({wall_ms:.0f} ms)" if wall else ""
+                    self.quick_stop_all(cycle, f"drive {nid}: no TPDO for {age_c} cycles{why}", nid)
+                    continue
             if io.hb_count[i] > 0:  # consumer monitoring starts at the first heartbeat (CiA 301 7.5.2.19)
                 age = io.hb_age_ms(i, self.period_s)
+                if wall:
+                    age = min(age, (now - self._hb_wall[i]) * 1000.0)  # both clocks must exceed
                 if age > lim.heartbeat_timeout_ms:
                     self.events.append((cycle, "heartbeat", nid, {"lost": True, "age_ms": round(age, 1)}))
                     self.quick_stop_all(cycle, f"drive {nid}: heartbeat lost ({age:.0f} ms)", nid)
@@ -155,9 +199,28 @@ class DriveGroup:
                 self.quick_stop_all(cycle, f"drive {nid}: left OPERATION ENABLED ({cia402.STATE_NAMES[st]})", nid)
 
     # ---- one cycle -----------------------------------------------------------------------------------
-    def step(self, cycle: int, io: Any) -> None:
-        """Decode, check, and compute this cycle's controlwords (no blocking, no allocation of note)."""
+    def _mark_arrivals(self, io: Any, now: float) -> None:
+        """Note the wall-clock time of every TPDO / heartbeat whose cycle stamp changed since the last step."""
+        for i in range(self.n):
+            t = io.tpdo_cycle[i]
+            if t != self._tpdo_mark[i]:
+                self._tpdo_mark[i] = t
+                self._tpdo_wall[i] = now
+            h = io.hb_cycle[i]
+            if h != self._hb_mark[i]:
+                self._hb_mark[i] = h
+                self._hb_wall[i] = now
+
+    def step(self, cycle: int, io: Any, now_s: float | None = None) -> None:
+        """Decode, check, and compute this cycle's controlwords (no blocking, no allocation of note).
+
+        ``now_s``: the wall clock (monotonic s) of this step; default ``time.monotonic()`` when the
+        limits use the wall clock.
+        """
         self.events.clear()
+        if self.limits.wall_clock:
+            self.now_s = time.monotonic() if now_s is None else float(now_s)
+            self._mark_arrivals(io, self.now_s)
         for i in range(self.n):
             st = cia402.decode_statusword(io.statusword[i])
             self.state[i] = st

@@ -141,3 +141,55 @@ def test_shutdown_is_a_controlled_end():
     io.at(k + 2)
     g.step(k + 2, io)
     assert g.phase == DONE and g.stop_reason == "finished" and g.faults == []
+
+
+def _paced_group():
+    io, g = FakeIO(), DriveGroup([1, 2, 3, 4], Limits(tpdo_timeout_cycles=5, tpdo_timeout_s=0.1, wall_clock=True,
+                                                      heartbeat_timeout_ms=300), period_s=0.01)
+    t = 0.0
+    for k in range(10):
+        io.at(k)
+        g.step(k, io, now_s=t)
+        drive_like_a_drive(io, g)
+        t += 0.01
+        if g.phase == RUNNING:
+            break
+    return io, g, k, t
+
+
+def test_paced_tpdo_timeout_needs_both_the_cycles_and_the_wall_clock_floor():
+    # A drive silent for 8 SYNCs sent 10 ms apart (80 ms): a late emulator thread, not a lost drive.
+    io, g, k, t = _paced_group()
+    for j in range(1, 9):
+        io.at(k + j, fresh=False)
+        io.tpdo_cycle = [k + j] * 3 + [k]
+        g.step(k + j, io, now_s=t + 0.01 * j)
+    assert g.phase == RUNNING and not g.faults
+    # ... but silent for 110 ms of wall time and more than 5 SYNCs: lost
+    io.at(k + 11, fresh=False)
+    io.tpdo_cycle = [k + 11] * 3 + [k]
+    g.step(k + 11, io, now_s=t + 0.11)
+    assert g.phase == QUICK_STOP and g.faults[0].node == 4 and "no TPDO for 11 cycles" in g.faults[0].reason
+
+
+def test_paced_tpdo_timeout_ignores_a_stall_of_the_controller_itself():
+    # 500 ms pass between two steps (the controller's process stalled) but only 2 SYNCs went out.
+    io, g, k, t = _paced_group()
+    io.at(k + 1, fresh=False)
+    io.at(k + 2, fresh=False)
+    g.step(k + 2, io, now_s=t + 0.5)
+    assert g.phase == RUNNING and not g.faults
+
+
+def test_paced_heartbeat_loss_on_the_wall_clock():
+    io, g, k, t = _paced_group()
+    hb = list(io.hb_cycle)
+    # heartbeats stop; TPDOs keep coming. 35 cycles, 350 ms later on both clocks: lost.
+    for j in range(1, 36):
+        io.at(k + j)
+        io.hb_cycle = list(hb)
+        g.step(k + j, io, now_s=t + 0.01 * j)
+        if g.faults:
+            break
+    assert g.faults and "heartbeat lost" in g.faults[0].reason
+    assert 300 < (j + k - hb[0]) * 10 <= 320

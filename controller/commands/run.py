@@ -19,6 +19,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
+import threading
+import time
 import uuid
 from importlib import metadata
 from typing import Any
@@ -50,6 +53,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.set_defaults(func=main)
 
 
+#: GIL switch interval while the embedded rig runs (the emulator shares the controller's process).
+EMBEDDED_SWITCH_INTERVAL_S = 0.0005
+
+
 def _versions() -> dict[str, str]:
     out = {}
     for name in ("cablebot", "python-can", "canopen", "numpy", "scipy", "piqp", "filterpy"):
@@ -60,7 +67,22 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None) -> tuple[dict[str, Any], Any]:
+def process_start_monotonic() -> float:
+    """time.monotonic() at this process's start (Linux /proc; else now), for the start-up figures."""
+    now = time.monotonic()
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        age = uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return now
+    return now - max(0.0, age)
+
+
+def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
+                 t0_monotonic: float | None = None) -> tuple[dict[str, Any], Any]:
     """The controller against the emulated drives + plant on an in-process virtual bus (lockstep).
 
     ``rig_hooks(rig, adapter, controller)`` (tests) is called once everything is wired, before the run.
@@ -91,15 +113,26 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None) -> tuple[dict[str
 
     period_s = 1.0 / opts.rate_hz
     opts.sync_time = True  # the lockstep plant's time is the SYNC count
+    # The emulator's notifier thread, the controller's notifier and the loop share one GIL. At the
+    # default switch interval (5 ms) a thread that wants it can wait that long for one that computes:
+    # the emulator's answer to a SYNC, or the loop's wake-up, would be late by up to 5 ms.
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch_interval, EMBEDDED_SWITCH_INTERVAL_S))
     channel = f"cablebot-{uuid.uuid4().hex[:8]}"
     emu_bus = can.Bus(interface="virtual", channel=channel)
     ctl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+    t0 = time.monotonic() if t0_monotonic is None else t0_monotonic
     rig = TruthRig(robot, period_s=period_s, mode=LOCKSTEP)
+    rig_built = time.monotonic() - t0
     adapter = CanAdapter(emu_bus, rig)
     ctl = None
     try:
         adapter.start()
-        ctl = Controller(robot, opts, ctl_bus, truth=truth, versions=_versions())
+        ctl = Controller(robot, opts, ctl_bus, truth=truth, versions=_versions(), t0_monotonic=t0)
+        ctl.wall["rig_built"] = rig_built
+        # The emulator's notifier thread answers every SYNC: the loop waits on it (real-time with it).
+        notifier = getattr(adapter, "_notifier", None)
+        ctl.helper_threads = [t for t in getattr(notifier, "_readers", []) if isinstance(t, threading.Thread)]
         if rig_hooks is not None:
             rig_hooks(rig, adapter, ctl)
         summary = ctl.run()
@@ -107,10 +140,11 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None) -> tuple[dict[str
         adapter.stop()
         ctl_bus.shutdown()
         emu_bus.shutdown()
+        sys.setswitchinterval(switch_interval)
     return summary, ctl
 
 
-def run_on_bus(robot: Any, opts: Any) -> tuple[dict[str, Any], Any]:
+def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None) -> tuple[dict[str, Any], Any]:
     import can
 
     from ..runner import Controller
@@ -123,7 +157,7 @@ def run_on_bus(robot: Any, opts: Any) -> tuple[dict[str, Any], Any]:
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         raise InputError(f"--interface {opts.interface} --channel {opts.channel}: cannot open the bus: {exc}") from None
     try:
-        ctl = Controller(robot, opts, bus, truth=None, versions=_versions())
+        ctl = Controller(robot, opts, bus, truth=None, versions=_versions(), t0_monotonic=t0_monotonic)
         summary = ctl.run()
     finally:
         bus.shutdown()
@@ -152,8 +186,6 @@ def write_report(run_dir: str) -> str | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    import sys
-
     from ..runner import RunOptions
 
     robot = load_robot_from_args(args)
@@ -163,8 +195,9 @@ def main(args: argparse.Namespace) -> int:
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
+    t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)
     if args.interface is None:
-        summary, ctl = run_embedded(robot, opts)
+        summary, ctl = run_embedded(robot, opts, t0_monotonic=t0)
     else:
         # Preflight (controller/preflight.py): refuse to move the robot when it fails (exit 3, as check).
         if not args.skip_preflight:
@@ -175,10 +208,11 @@ def main(args: argparse.Namespace) -> int:
                 sys.stderr.write(preflight.table() + "\ncablebot run: preflight failed, not moving the robot "
                                  "(--skip-preflight overrides)\n")
                 return 3
-        summary, ctl = run_on_bus(robot, opts)
+        summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0)
     report = write_report(summary["run_dir"])
     if report:
         summary["report"] = report
+    summary.setdefault("wall_s", {})["report_written"] = round(time.monotonic() - t0, 3)
     if args.json:
         print_json(summary)
     else:
