@@ -320,6 +320,8 @@ class Controller:
         loop = FixedRateLoop(opts.rate_hz, paced=opts.paced)
         self.loop = loop
         wait_s = period * opts.tpdo_wait_share if opts.paced else opts.tpdo_wait_lockstep_s
+        wait_lost_s = min(wait_s, 2.0 * period)
+        lost_any = False
         hb_cycles = cycles_of(float(self.robot.section("bus")["master_heartbeat_ms"]), period)
         hb_wall_s = float(self.robot.section("bus")["master_heartbeat_ms"]) / 1000.0
         last_hb = -1e9
@@ -349,11 +351,14 @@ class Controller:
             io.begin_cycle(k)
             io.send_sync()
             t0 = perf()
-            io.wait_tpdos(wait_s)
+            # A drive declared lost is not waited for (lockstep would spend 0.5 s per cycle on it
+            # until the controlled stop ends): the others answer within a period or two.
+            io.wait_tpdos(wait_lost_s if lost_any else wait_s)
             t_wait = (perf() - t0) / 1000.0
             # read (supervision first: a fault quick-stops every drive in this very cycle)
             group.step(k, io)
             phase = group.phase
+            lost_any = any(group.lost)
             if phase == RUNNING and not run_started:
                 run_started = True
                 cyc.start_motion(t_s, traj)

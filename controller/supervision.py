@@ -125,6 +125,7 @@ class DriveGroup:
         self._hb_mark = [None] * self.n
         self._hb_wall = [0.0] * self.n
         self.now_s = 0.0
+        self.lost = [False] * self.n  # declared lost (TPDO or heartbeat time-out): nothing to wait for
 
     # ---- phase control ---------------------------------------------------------------------------
     def _enter(self, phase: str, cycle: int) -> None:
@@ -176,6 +177,7 @@ class DriveGroup:
                 wall_ms = (now - self._tpdo_wall[i]) * 1000.0
                 if not wall or wall_ms > lim.tpdo_timeout_s * 1000.0:
                     why = f" ({wall_ms:.0f} ms)" if wall else ""
+                    self.lost[i] = True
                     self.quick_stop_all(cycle, f"drive {nid}: no TPDO for {age_c} cycles{why}", nid)
                     continue
             if io.hb_count[i] > 0:  # consumer monitoring starts at the first heartbeat (CiA 301 7.5.2.19)
@@ -184,6 +186,7 @@ class DriveGroup:
                     age = min(age, (now - self._hb_wall[i]) * 1000.0)  # both clocks must exceed
                 if age > lim.heartbeat_timeout_ms:
                     self.events.append((cycle, "heartbeat", nid, {"lost": True, "age_ms": round(age, 1)}))
+                    self.lost[i] = True
                     self.quick_stop_all(cycle, f"drive {nid}: heartbeat lost ({age:.0f} ms)", nid)
                     continue
                 if io.hb_state[i] not in (obj.NMT_STATE_OPERATIONAL,):

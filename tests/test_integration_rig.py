@@ -98,6 +98,18 @@ def test_heartbeat_loss_is_detected_within_its_timeout(tmp_path):
     assert {g["node"] for g in summary["faults"]} == {3}
 
 
+def test_a_silent_drive_is_lost_after_the_tpdo_timeout_and_alone_blamed(tmp_path):
+    from controller.supervision import TPDO_TIMEOUT_PERIODS
+
+    summary, ctl = run_embedded(ROBOT, _opts(tmp_path, duration_s=3.0),
+                                rig_hooks=_at_sync(100, lambda rig: rig.write_hook(1, obj.HOOK_TPDO_DROP_PER_MILLE, 1000)))
+    assert summary["stop_reason"] == "fault"
+    assert {f["node"] for f in summary["faults"]} == {2}
+    f = summary["faults"][0]
+    assert f"no TPDO for {TPDO_TIMEOUT_PERIODS + 1} cycles" in f["reason"]
+    assert f["cycle"] - ctl.io.tpdo_cycle[1] == TPDO_TIMEOUT_PERIODS + 1
+
+
 def test_an_infeasible_trajectory_is_refused_before_any_frame_moves_a_winch(tmp_path):
     wp = tmp_path / "bad.csv"
     wp.write_text("0,0,1\n10,5,1.5\n44,0,1.5\n")  # x = 44 lies beyond the pond (workspace |x| <= 40.45)
