@@ -36,6 +36,7 @@ the second order in the pose change (micro-newtons at 1 kHz rates) and is report
 from __future__ import annotations
 
 import math
+from operator import truediv as _truediv
 
 import numpy as np
 
@@ -51,6 +52,11 @@ from .straight import wrench_matrix
 from .thesis import ThesisIPK
 
 METHODS = ("consistent", "thesis", "straight")
+
+
+def _all_finite(x) -> bool:
+    """np.all(np.isfinite(x)) for a handful of floats, without numpy's per-call overhead."""
+    return all(map(math.isfinite, x.tolist() if hasattr(x, "tolist") else x))
 
 
 class StraightIPK:
@@ -148,13 +154,16 @@ class ConsistentIPK:
 
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
-        px, py, pz = float(pose[0]), float(pose[1]), float(pose[2])
+        px, py, pz = (pose.tolist() if hasattr(pose, "tolist") else (float(pose[0]), float(pose[1]), float(pose[2])))[:3]
+        px, py, pz = float(px), float(py), float(pz)
+        S, Hh, UX, UY, LE = self.s, self.h, self.ux, self.uy, self.le
+        hyp = math.hypot
         for i, (ax, ay, az) in enumerate(self.anchors):
             dx, dy = ax - px, ay - py
-            s = math.hypot(dx, dy)
-            self.s[i], self.h[i] = s, az - pz
-            self.ux[i], self.uy[i] = dx / s, dy / s
-            self.le[i] = math.hypot(s, az - pz)
+            s = hyp(dx, dy)
+            S[i], Hh[i] = s, az - pz
+            UX[i], UY[i] = dx / s, dy / s
+            LE[i] = hyp(s, az - pz)
 
     def _cold_state(self, pose) -> None:
         """The straight-line guess: min-norm straight-line tensions, then each cable's catenary.
@@ -191,17 +200,21 @@ class ConsistentIPK:
         # The first-order prediction is only good nearby; from farther away the cold start (3-4
         # Newton steps anywhere in the workspace) is as fast and cannot be led astray.
         rad = self.warm_radius
+        S, Hh = self.s, self.h
         for i in range(self.n):
-            if abs(self.s[i] - s0[i]) > rad or abs(self.h[i] - h0[i]) > rad:
+            if abs(S[i] - s0[i]) > rad or abs(Hh[i] - h0[i]) > rad:
                 return False
+        SV, SL = self.V, self.L
         for i in range(self.n):
             i11, i12, i21, i22 = inv[i]
-            ds, dh = self.s[i] - s0[i], self.h[i] - h0[i]
-            self.H[i] = H[i]
-            self.V[i] = V[i] + i11 * ds + i12 * dh
-            self.L[i] = L[i] + i21 * ds + i22 * dh
-            self.k[i], self.mL[i] = k[i], mL[i]
-            self.inv[i] = inv[i]
+            ds, dh = S[i] - s0[i], Hh[i] - h0[i]
+            SV[i] = V[i] + i11 * ds + i12 * dh
+            SL[i] = L[i] + i21 * ds + i22 * dh
+        # (slice assignment: the workspace lists keep their identity)
+        self.H[:] = H
+        self.k[:] = k
+        self.mL[:] = mL
+        self.inv[:] = inv
         return True
 
     # -- the two steps of a cycle ------------------------------------------------------------
@@ -223,11 +236,17 @@ class ConsistentIPK:
         a0, a1, a2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
         bx, by, bz = self.target
         tmin, tmax = self.model.Tmin, self.model.Tmax
+        hmin_H = self.Hmin
         curv = self.allocator_name in self._NORM_ALLOCATORS
         r = self.ref if ref is None else ref
+        # (the workspace lists bound to locals: the loop is scalar arithmetic, attribute look-ups
+        # were a good part of its cost)
+        SH, SV, SL, SK, SML, INV = self.H, self.V, self.L, self.k, self.mL, self.inv
+        TE, G, UX, UY, D2V, D2L, HXX = self.Te, self.g, self.ux, self.uy, self.d2V, self.d2L, self.Hxx
+        hyp = math.hypot
         for i in range(n):
-            H, V, L, k, mL = self.H[i], self.V[i], self.L[i], self.k[i], self.mL[i]
-            te = math.hypot(H, V)
+            H, V, L, k, mL = SH[i], SV[i], SL[i], SK[i], SML[i]
+            te = hyp(H, V)
             if not (0.0 < te < 1e300 and abs(V * k) < 1e300 and abs(L) < 1e300):
                 # A diverged iterate (only at poses without a solution, outside the workspace).
                 return Solution(np.full(n, math.nan), NUMERICS, 0, math.inf, math.inf, solver=self.allocator_name,
@@ -236,10 +255,10 @@ class ConsistentIPK:
             if dte < 1e-6:
                 dte = 1e-6  # T_e must grow with H on the branch we use; guard the division
             g = 1.0 / dte  # dH/dx
-            self.Te[i], self.g[i] = te, g
+            TE[i], G[i] = te, g
             c0 = H - te * g  # H = c0 + g x
             cz = V - k * te * g  # V = cz + k g x
-            ux, uy = self.ux[i], self.uy[i]
+            ux, uy = UX[i], UY[i]
             a0[i], a1[i], a2[i] = g * ux, g * uy, g * k
             bx -= c0 * ux
             by -= c0 * uy
@@ -247,23 +266,23 @@ class ConsistentIPK:
             if curv:
                 # Second derivatives of H(x) and V(x): the curvature of cable i's contribution
                 # c_i(x_i) = (H u, V) to the equilibrium (the problem is separable per cable).
-                i11, i12, i21, i22 = self.inv[i]
+                i11, i12, i21, i22 = INV[i]
                 d2V, d2L = curvature_given_H(H, V, L, k, mL, i11, i12, i21, i22, w, ie)
                 x2 = (1.0 + k * k + V * d2V - dte * dte) / te  # d2T_e/dH2
-                self.d2V[i], self.d2L[i], self.Hxx[i] = d2V, d2L, -x2 * g * g * g
+                D2V[i], D2L[i], HXX[i] = d2V, d2L, -x2 * g * g * g
             else:
-                self.d2V[i] = self.d2L[i] = self.Hxx[i] = 0.0
+                D2V[i] = D2L[i] = HXX[i] = 0.0
             # Bounds on the largest tension T_l(x), linearised (exact slope: Newton on the bound too).
             vt = V + w * L
             if abs(vt) >= abs(V):
-                tl = math.hypot(H, vt)
+                tl = hyp(H, vt)
                 slope = (H + vt * (k + w * mL)) / tl * g
             else:
                 tl, slope = te, 1.0
             if not slope > 1e-3:
                 slope = 1.0
             lo = te + (tmin - tl) / slope
-            hmin = te - (H - self.Hmin) / g  # keep H > 0
+            hmin = te - (H - hmin_H) / g  # keep H > 0
             lb[i] = lo if lo > hmin else hmin
             ub[i] = te + (tmax - tl) / slope
         b = self._b
@@ -272,36 +291,42 @@ class ConsistentIPK:
         # is  min 1/2 (x - q)' P (x - q)  with q = x_k + (ref - x_k)/p; in y = sqrt(p) x it is the
         # allocators' own  min 1/2 |y - sqrt(p) q|^2  s.t. (A / sqrt(p)) y = b, sqrt(p) lb <= y <= sqrt(p) ub.
         sq = self._sq
-        refl = self._refl
+        As, lbs, ubs, refs = self._As, self._lbs, self._ubs, self._refs
         if curv:
             self._hessian(r)
+            pd, Te = self.p, self.Te
             for i in range(n):
-                p = self.p[i]
+                p = pd[i]
                 si = math.sqrt(p)
                 sq[i] = si
-                te = self.Te[i]
-                refl[i] = si * (te + ((0.0 if r is None else float(r[i])) - te) / p)
+                te = Te[i]
+                refs[i] = si * (te + ((0.0 if r is None else float(r[i])) - te) / p)
+                As[0, i] = a0[i] / si
+                As[1, i] = a1[i] / si
+                As[2, i] = a2[i] / si
+                lbs[i] = lb[i] * si
+                ubs[i] = ub[i] * si
         else:
             for i in range(n):
                 sq[i] = 1.0
-                refl[i] = 0.0 if r is None else float(r[i])
-        As, lbs, ubs, refs = self._As, self._lbs, self._ubs, self._refs
-        As[0, :] = [a0[i] / sq[i] for i in range(n)]
-        As[1, :] = [a1[i] / sq[i] for i in range(n)]
-        As[2, :] = [a2[i] / sq[i] for i in range(n)]
-        lbs[:] = [lb[i] * sq[i] for i in range(n)]
-        ubs[:] = [ub[i] * sq[i] for i in range(n)]
-        refs[:] = refl
+                refs[i] = 0.0 if r is None else float(r[i])
+                As[0, i] = a0[i]
+                As[1, i] = a1[i]
+                As[2, i] = a2[i]
+                lbs[i] = lb[i]
+                ubs[i] = ub[i]
         rs = refs if (curv or r is not None) else None
         sol = self.allocator.solve(As, b, lbs, ubs, rs)
-        if not sol.ok and self.fallback is not None and self.allocator_name != "pi":
+        ok = sol.ok
+        if not ok and self.fallback is not None and self.allocator_name != "pi":
             fb = self.fallback.solve(As, b, lbs, ubs, rs)
-            if fb.ok or not np.all(np.isfinite(sol.x)):
+            if fb.ok or not _all_finite(sol.x):
                 fb.detail = f"fallback after {self.allocator_name}: {sol.status}"
                 sol = fb
-        if sol.code == INFEASIBLE or not np.all(np.isfinite(sol.x)):
+                ok = sol.ok
+        if sol.code == INFEASIBLE or not _all_finite(sol.x):
             sol = self._phase1(As, b, lbs, ubs, rs, sol)
-        elif sol.ok and sol.solver != "exact" and self.fallback is not None:
+        elif ok and sol.solver != "exact" and self.fallback is not None:
             self._polish(sol, As, b, lbs, ubs, rs)
         return self._unscale(sol, r)
 
@@ -335,9 +360,10 @@ class ConsistentIPK:
         A0, A1, A2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
         m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
         free = 0
+        TE = self.Te
         for sweep in (0, 1):
             for i in range(n):
-                te = self.Te[i]
+                te = TE[i]
                 tol = 1e-7 * (1.0 + te)
                 if sweep == 0 and not (lb[i] + tol < te < ub[i] - tol):
                     continue
@@ -358,11 +384,12 @@ class ConsistentIPK:
         self.lam[0], self.lam[1], self.lam[2] = lam
         lx, ly, lz = lam
         pmin, pmax = self.hess_min, self.hess_max
+        G, K, HXX, D2V, UX, UY, P = self.g, self.k, self.Hxx, self.d2V, self.ux, self.uy, self.p
         for i in range(n):
-            g, k, hxx = self.g[i], self.k[i], self.Hxx[i]
-            vxx = self.d2V[i] * g * g + k * hxx
-            p = 1.0 + (lx * self.ux[i] + ly * self.uy[i]) * hxx + lz * vxx
-            self.p[i] = pmin if not p > pmin else (pmax if p > pmax else p)
+            g, k, hxx = G[i], K[i], HXX[i]
+            vxx = D2V[i] * g * g + k * hxx
+            p = 1.0 + (lx * UX[i] + ly * UY[i]) * hxx + lz * vxx
+            P[i] = pmin if not p > pmin else (pmax if p > pmax else p)
 
     def _phase1(self, As, b, lbs, ubs, rs, sol: Solution) -> Solution:
         """The linearised bounds leave no point: step to the allocation with the bounds relaxed
@@ -370,13 +397,13 @@ class ConsistentIPK:
         self.phase1_steps += 1
         least = self._least.solve(As, b, lbs, ubs, rs)
         y = least.x
-        if not np.all(np.isfinite(y)):
+        if not _all_finite(y):
             return sol
         lo = np.minimum(lbs, y)
         hi = np.maximum(ubs, y)
         relax = max(max(float(lbs[i] - y[i]), float(y[i] - ubs[i])) for i in range(self.n))
         step = self.allocator.solve(As, b, lo, hi, rs)
-        if not (step.ok and np.all(np.isfinite(step.x))):
+        if not (step.ok and _all_finite(step.x)):
             step = least
         step.code = INFEASIBLE
         step.detail = f"linearised bounds infeasible (relaxed by {relax:.3g} N): phase-1 step"
@@ -385,12 +412,10 @@ class ConsistentIPK:
     def _unscale(self, sol: Solution, r) -> Solution:
         """Back from y = sqrt(p) x to x: the Solution's x, bound violation and objective in x."""
         sq, lb, ub = self._sq, self._lb, self._ub
-        y = sol.x.tolist()
-        x = [y[i] / sq[i] for i in range(self.n)]
+        x = list(map(_truediv, sol.x.tolist(), sq))
         viol = 0.0
         obj = 0.0
-        for i in range(self.n):
-            xi = x[i]
+        for i, xi in enumerate(x):
             v = max(lb[i] - xi, xi - ub[i])
             if v > viol:
                 viol = v
@@ -405,63 +430,75 @@ class ConsistentIPK:
         """H from the allocation, then each cable's exact catenary (V, L); the IPKResult."""
         w, ie = self.w, self.inv_EA
         x = allocation.x
+        x = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
         n = self.n
+        SH, SV, SL, SK, SML, INV = self.H, self.V, self.L, self.k, self.mL, self.inv
+        TE, G, HXX, D2V, D2L = self.Te, self.g, self.Hxx, self.d2V, self.d2L
+        S, Hh, UX, UY, ITERS = self.s, self.h, self.ux, self.uy, self.iters
         # Safeguard for far-off iterates (cold starts at the workspace's edges, where the straight-line
         # guess leaves long cables slack): scale the whole step so that no H more than doubles or
         # falls below half. Near the solution the factor is 1 and the Newton step is taken whole.
         alpha = 1.0
         for i in range(n):
-            dH = (float(x[i]) - self.Te[i]) * self.g[i]
-            cap = self.H[i] if dH > 0.0 else 0.5 * self.H[i]
+            dH = (x[i] - TE[i]) * G[i]
+            cap = SH[i] if dH > 0.0 else 0.5 * SH[i]
             if abs(dH) * alpha > cap:
                 alpha = cap / abs(dH)
         self.step_scale = alpha
         fx = fy = fz = 0.0
         span_res = 0.0
+        hmin_H, inner = self.Hmin, self.inner_iter
         for i in range(n):
-            dx = (float(x[i]) - self.Te[i]) * alpha
+            dx = (x[i] - TE[i]) * alpha
             # H(x) to second order (the first-order map alone would leave an O(dx^2) error), the
             # second-order term only where it is a correction (it is not, far from the solution).
-            dH = dx * self.g[i]
-            d2 = 0.5 * self.Hxx[i] * dx * dx
+            dH = dx * G[i]
+            d2 = 0.5 * HXX[i] * dx * dx
             if abs(d2) <= 0.25 * abs(dH):
                 dH += d2
-            H = self.H[i] + dH
-            if H < self.Hmin:
-                H = self.Hmin
-                dH = H - self.H[i]
-            V0 = self.V[i] + (self.k[i] + 0.5 * self.d2V[i] * dH) * dH
-            L0 = self.L[i] + (self.mL[i] + 0.5 * self.d2L[i] * dH) * dH
+            H0 = SH[i]
+            H = H0 + dH
+            if H < hmin_H:
+                H = hmin_H
+                dH = H - H0
+            V0 = SV[i] + (SK[i] + 0.5 * D2V[i] * dH) * dH
+            L0 = SL[i] + (SML[i] + 0.5 * D2L[i] * dH) * dH
             # One Newton step per cable per outer iteration: the outer loop is itself a Newton on the
             # whole system, and the span residual is part of its convergence test.
-            V, L, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(H, self.s[i], self.h[i], w, ie, V0, L0,
-                                                                    max_iter=self.inner_iter)
-            self.H[i], self.V[i], self.L[i], self.k[i], self.mL[i] = H, V, L, k, mL
-            self.inv[i] = (i11, i12, i21, i22)
-            self.iters[i] += it
-            span_res = max(span_res, sr)
-            fx += H * self.ux[i]
-            fy += H * self.uy[i]
+            V, L, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(H, S[i], Hh[i], w, ie, V0, L0,
+                                                                    max_iter=inner)
+            SH[i], SV[i], SL[i], SK[i], SML[i] = H, V, L, k, mL
+            INV[i] = (i11, i12, i21, i22)
+            ITERS[i] += it
+            if sr > span_res:  # (max(span_res, sr), NaN included)
+                span_res = sr
+            fx += H * UX[i]
+            fy += H * UY[i]
             fz += V
         bx, by, bz = self.target
         resid = math.hypot(fx - bx, fy - by, fz - bz)  # (hypot: no OverflowError on a diverged step)
         return self._result(pose, allocation, resid, span_res)
 
     def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
+        """The IPKResult of the current state: fresh arrays (a result stays valid after later calls;
+        the loop keeps the last one as its warm start), the per-cable tensions computed on floats."""
         w = self.w
-        H = np.array(self.H)
-        V = np.array(self.V)
-        L = np.array(self.L)
-        te = np.hypot(H, V)
-        vt = V + w * L
-        tt = np.hypot(H, vt)
-        largest = np.hypot(H, np.where(np.abs(vt) >= np.abs(V), vt, V))
+        Hl, Vl, Ll = self.H, self.V, self.L
+        te, tt, largest = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+        hyp = math.hypot
+        for i in range(self.n):
+            H, V = Hl[i], Vl[i]
+            vt = V + w * Ll[i]
+            te[i] = hyp(H, V)
+            tt[i] = hyp(H, vt)
+            largest[i] = hyp(H, vt if abs(vt) >= abs(V) else V)
         ok_alloc = allocation.ok
         converged = ok_alloc and resid <= self.tol_force * (1.0 + self.model.weight / 1000.0) * 10.0
         status = "solved" if converged else ("allocation " + allocation.status if not ok_alloc else "not converged")
-        state = (list(self.H), list(self.V), list(self.L), list(self.k), list(self.mL), list(self.inv),
+        state = (list(Hl), list(Vl), list(Ll), list(self.k), list(self.mL), list(self.inv),
                  list(self.s), list(self.h))
-        return IPKResult(np.array(pose, dtype=float), L, np.array(self.le), largest, te, tt, H, V,
+        return IPKResult(np.array(pose, dtype=float), np.array(Ll), np.array(self.le), np.array(largest),
+                         np.array(te), np.array(tt), np.array(Hl), np.array(Vl),
                          np.array(self.iters), resid, status, converged, allocation=allocation,
                          method="consistent", outer_iterations=outer, span_residual_m=span_res,
                          extra={"state": state, "multipliers": tuple(self.lam), "hessian_diag": tuple(self.p),
@@ -479,7 +516,7 @@ class ConsistentIPK:
         sol = None
         for outer in range(1, self.max_iter + 1):
             sol = self.allocate(pose, warm, ref, _keep_state=outer > 1)
-            if not np.all(np.isfinite(sol.x)):
+            if not _all_finite(sol.x):
                 break
             te = self.Te
             step = max(abs(float(sol.x[i]) - te[i]) for i in range(self.n))

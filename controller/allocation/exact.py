@@ -133,11 +133,12 @@ class ExactAllocator:
         (a00, a01, a02, a03), (a10, a11, a12, a13), (a20, a21, a22, a23) = rows
         b0, b1, b2 = _floats(b)
         lbl, ubl = _floats(lb), _floats(ub)
-        # Null vector by cofactors (null_vector_3x4, unrolled).
-        n0 = _det3(a01, a02, a03, a11, a12, a13, a21, a22, a23)
-        n1 = -_det3(a00, a02, a03, a10, a12, a13, a20, a22, a23)
-        n2 = _det3(a00, a01, a03, a10, a11, a13, a20, a21, a23)
-        n3 = -_det3(a00, a01, a02, a10, a11, a12, a20, a21, a22)
+        # Null vector by cofactors (null_vector_3x4 and _det3, unrolled: the same operations in the
+        # same order, without four calls).
+        n0 = a01 * (a12 * a23 - a13 * a22) - a02 * (a11 * a23 - a13 * a21) + a03 * (a11 * a22 - a12 * a21)
+        n1 = -(a00 * (a12 * a23 - a13 * a22) - a02 * (a10 * a23 - a13 * a20) + a03 * (a10 * a22 - a12 * a20))
+        n2 = a00 * (a11 * a23 - a13 * a21) - a01 * (a10 * a23 - a13 * a20) + a03 * (a10 * a21 - a11 * a20)
+        n3 = -(a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20) + a02 * (a10 * a21 - a11 * a20))
         scale = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
         amax = max(1.0, abs(a00), abs(a01), abs(a02), abs(a03), abs(a10), abs(a11), abs(a12), abs(a13),
                    abs(a20), abs(a21), abs(a22), abs(a23))
@@ -150,7 +151,7 @@ class ExactAllocator:
                             a10 * a10 + a11 * a11 + a12 * a12 + a13 * a13,
                             a10 * a20 + a11 * a21 + a12 * a22 + a13 * a23,
                             a20 * a20 + a21 * a21 + a22 * a22 + a23 * a23, b0, b1, b2)
-        if y is None or not all(math.isfinite(v) for v in y):
+        if y is None or not (math.isfinite(y[0]) and math.isfinite(y[1]) and math.isfinite(y[2])):
             return Solution(np.full(4, math.nan), UNSUPPORTED, 0, math.inf, math.inf, solver=self.name,
                             detail="A is rank deficient (cables in one plane through the end-effector?)")
         y0, y1, y2 = y
@@ -163,7 +164,21 @@ class ExactAllocator:
         else:
             r = _floats(ref)
             lam = nv[0] * (r[0] - xp[0]) + nv[1] * (r[1] - xp[1]) + nv[2] * (r[2] - xp[2]) + nv[3] * (r[3] - xp[3])
-        lo, hi = self.interval(xp, nv, lbl, ubl)
+        # The feasible interval of lambda (:meth:`interval`, inline).
+        lo, hi = -math.inf, math.inf
+        for xi, ni, l, u in zip(xp, nv, lbl, ubl):
+            if abs(ni) < 1e-14:
+                if xi < l or xi > u:
+                    lo, hi = math.inf, -math.inf
+                    break
+                continue
+            a, c = (l - xi) / ni, (u - xi) / ni
+            if ni < 0:
+                a, c = c, a
+            if a > lo:  # (max(lo, a), min(hi, c) exactly, NaN included)
+                lo = a
+            if c < hi:
+                hi = c
         code, detail = SOLVED, ""
         if lo > hi:
             code, detail = INFEASIBLE, "the tension bounds leave no point on the null-space line"

@@ -11,12 +11,13 @@ Solution carries |A x - b| and callers must check ``ok`` (and fall back to Exact
 from __future__ import annotations
 
 import math
+from operator import add as _add, mul as _mul
 
 import numpy as np
 import piqp
 
 from .solution import (DUAL_INFEASIBLE, INFEASIBLE, MAX_ITER_REACHED, NUMERICS, SOLVED, Solution,
-                       residuals)
+                       residuals_floats)
 
 _CODES = {
     piqp.PIQP_SOLVED: SOLVED,
@@ -27,6 +28,19 @@ _CODES = {
 }
 # piqp treats bounds beyond this magnitude as absent; inf is mapped onto it.
 _BIG = 1e30
+
+
+def _clip_list(v: list) -> bool:
+    """Clip the floats of v to [-_BIG, _BIG] in place (NaN kept); True if any changed."""
+    changed = False
+    for i, e in enumerate(v):
+        if e > _BIG:
+            v[i] = _BIG
+            changed = True
+        elif e < -_BIG:
+            v[i] = -_BIG
+            changed = True
+    return changed
 
 
 class QPAllocator:
@@ -56,20 +70,41 @@ class QPAllocator:
         self.solver.setup(self._P, self._c, self._A, self._b, None, None, None, self._lb, self._ub)
 
     def solve(self, A, b, lb, ub, ref=None) -> Solution:
-        self._A[:, :] = A
-        self._b[:] = b
-        np.clip(lb, -_BIG, _BIG, out=self._lb)
-        np.clip(ub, -_BIG, _BIG, out=self._ub)
+        # The problem's data go into the buffers piqp was set up with (no new arrays), and the
+        # Solution's residuals are computed on Python floats: for 4 tensions numpy's per-call
+        # overhead was twice piqp's own update + solve.
+        Ab, bb, lbv, ubv, c = self._A, self._b, self._lb, self._ub, self._c
+        Ab[:, :] = A
+        bb[:] = b
+        lbv[:] = lb
+        ubv[:] = ub
+        lbl, ubl = lbv.tolist(), ubv.tolist()
+        # Clip to [-_BIG, _BIG] as np.clip would (NaN passes through; piqp then reports it). An
+        # infinite Tmax makes every upper bound inf: fixed here on floats, no numpy call.
+        if _clip_list(lbl):
+            lbv[:] = lbl
+        if _clip_list(ubl):
+            ubv[:] = ubl
         if ref is None:
-            self._c[:] = 0.0
+            c[:] = 0.0
         else:
-            np.negative(ref, out=self._c)
-        self.solver.update(c=self._c, A=self._A, b=self._b, x_l=self._lb, x_u=self._ub)
-        code = _CODES.get(int(self.solver.solve()), NUMERICS)
-        res = self.solver.result
-        x = np.array(res.x)
-        eq, viol = residuals(self._A, x, self._b, self._lb, self._ub)
-        r = 0.0 if ref is None else np.asarray(ref, dtype=float)
-        obj = float(np.dot(x - r, x - r)) if np.all(np.isfinite(x)) else math.nan
-        return Solution(x, code, int(res.info.iter), eq, viol, solver=self.name, objective=obj,
-                        detail="" if code == SOLVED else f"piqp status {res.info.status}")
+            np.negative(ref, out=c)
+        solver = self.solver
+        # update(P, c, A, b, G, h_l, h_u, x_l, x_u), positional (keywords cost ~1 us in pybind11).
+        solver.update(None, c, Ab, bb, None, None, None, lbv, ubv)
+        code = _CODES.get(int(solver.solve()), NUMERICS)
+        res = solver.result
+        x = np.array(res.x)  # (a copy: res.x views piqp's own buffer)
+        xl = x.tolist()
+        eq, viol = residuals_floats(Ab.tolist(), xl, bb.tolist(), lbl, ubl)
+        if all(map(math.isfinite, xl)):
+            if ref is None:
+                obj = sum(map(_mul, xl, xl))
+            else:
+                d = list(map(_add, xl, c.tolist()))  # x + (-ref): exactly x - ref
+                obj = sum(map(_mul, d, d))
+        else:
+            obj = math.nan
+        info = res.info
+        return Solution(x, code, int(info.iter), eq, viol, solver=self.name, objective=obj,
+                        detail="" if code == SOLVED else f"piqp status {info.status}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from operator import mul as _mul, sub as _sub
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,10 +53,15 @@ class Solution:
 
     @property
     def ok(self) -> bool:
-        """Usable: equalities hold and the bounds are respected, within the tolerances."""
-        return (self.code in (SOLVED, SOLVED_IGNORING_BOUNDS)
-                and self.eq_residual <= self.tol_eq * (1.0 + float(np.max(np.abs(self.x), initial=0.0)))
-                and self.bound_violation <= self.tol_bounds * (1.0 + float(np.max(np.abs(self.x), initial=0.0))))
+        """Usable: equalities hold and the bounds are respected, within the tolerances.
+
+        Evaluated on each access (x and the residuals may be replaced, e.g. by the IPK's unscaling)
+        with `math` on the few tensions: the cycle asks two or three times per step."""
+        code = self.code
+        if code != SOLVED and code != SOLVED_IGNORING_BOUNDS:
+            return False
+        scale = 1.0 + abs_max(self.x)
+        return self.eq_residual <= self.tol_eq * scale and self.bound_violation <= self.tol_bounds * scale
 
     @property
     def is_optimal(self) -> bool:
@@ -63,8 +69,60 @@ class Solution:
         return self.ok
 
 
+def _floats(v):
+    """A list of the values of an ndarray or sequence (a scalar stays a scalar)."""
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    return list(v) if isinstance(v, (list, tuple)) else v
+
+
+def abs_max(x) -> float:
+    """max |x_i| (0 for an empty x), NaN if any x_i is NaN: numpy's ``max(abs(x), initial=0)``
+    written for a handful of floats (numpy's per-call overhead is most of the cost there)."""
+    if getattr(x, "ndim", 1) != 1:
+        return float(np.max(np.abs(x), initial=0.0))
+    m = 0.0
+    for v in _floats(x):
+        a = abs(v)
+        if a > m:
+            m = a
+        elif a != a:
+            return a
+    return m
+
+
 def residuals(A: np.ndarray, x: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> tuple[float, float]:
     """(|A x - b|, max bound violation) of a candidate x."""
-    eq = float(np.linalg.norm(A @ x - b))
-    viol = float(max(0.0, np.max(lb - x, initial=0.0), np.max(x - ub, initial=0.0)))
-    return eq, viol
+    xl = _floats(x)
+    lbl, ubl = _floats(lb), _floats(ub)
+    if getattr(A, "size", 0) > 64 or not (isinstance(lbl, list) and isinstance(ubl, list)
+                                          and len(xl) == len(lbl) == len(ubl)):
+        eq = float(np.linalg.norm(A @ x - b))
+        viol = float(max(0.0, np.max(lb - x, initial=0.0), np.max(x - ub, initial=0.0)))
+        return eq, viol
+    return residuals_floats(_floats(A), xl, _floats(b), lbl, ubl)
+
+
+def residuals_floats(A: list, x: list, b: list, lb: list, ub: list) -> tuple[float, float]:
+    """:func:`residuals` of a small problem given as Python lists (A: list of rows): plain floats,
+    no temporary arrays (for 4 tensions numpy's per-call overhead is most of the cost)."""
+    sq = 0.0
+    for row, bi in zip(A, b):
+        e = sum(map(_mul, row, x)) - bi
+        sq += e * e
+    below = list(map(_sub, lb, x))
+    above = list(map(_sub, x, ub))
+    t = sum(below) + sum(above)
+    if t == t:  # no NaN anywhere (the common case): plain maxima
+        viol = max(0.0, *below, *above)
+    else:
+        # max(0, max(lb - x), max(x - ub)) with numpy's NaN propagation inside each max.
+        m1 = m2 = 0.0
+        for v in below:
+            if v > m1 or v != v:
+                m1 = v if m1 == m1 else m1
+        for v in above:
+            if v > m2 or v != v:
+                m2 = v if m2 == m2 else m2
+        viol = max(0.0, m1, m2)
+    return math.sqrt(sq), viol
