@@ -280,7 +280,8 @@ class Controller:
         rec.event(0.0, -1, "config", None, {"step": "start pose estimated", "pose_m": est.tolist(),
                                            "configured_m": list(robot.start_pose)})
         traj = self.trajectory.with_start(est)
-        self.check_trajectory(traj)  # the move from the estimated start: still before any RPDO
+        # the move from the estimated start (the path itself was checked above): still before any RPDO
+        self.check_trajectory(self.trajectory.start_move_only(est))
         self.wall["start_checked"] = self._lap()
         cyc.trajectory = traj
         cyc.estimator.reset(est)

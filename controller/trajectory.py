@@ -181,6 +181,14 @@ class Trajectory:
 
     start_move = False
 
+    def start_move_only(self, start_pose: Sequence[float]) -> "Trajectory":
+        """Only the move from ``start_pose`` to this path's first waypoint (labelled as in
+        :meth:`with_start`): what remains to check once the path itself has been checked."""
+        wp = np.vstack([np.asarray(start_pose, dtype=float)[None, :], self.waypoints[:1]])
+        t = Trajectory(self.name, wp, self.v_max, self.a_max, self.source)
+        t.start_move = True
+        return t
+
     def waypoint_label(self, i: int) -> str:
         """The waypoint's name as a user knows it (1-based, in the file or named path)."""
         if self.start_move:

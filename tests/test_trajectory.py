@@ -128,3 +128,13 @@ def test_default_limits_cover_the_thesis_path_from_the_configured_start_within_3
     assert 20.0 < ts.duration_s < 30.0
     v_drive = float(robot.section("drive")["max_speed_m_s"])
     assert max(ts.speed_at(x) for x in np.arange(0.0, ts.duration_s, 0.01)) <= min(t.v_max, v_drive) + 1e-9
+
+
+def test_start_move_only_is_the_leg_from_the_estimate_to_the_first_waypoint():
+    t = load_trajectory("thesis")
+    m = t.start_move_only([-3.0, -4.0, 0.5])
+    assert m.waypoints.shape == (2, 3) and np.allclose(m.waypoints[1], t.waypoints[0])
+    assert m.length_m == pytest.approx(0.5)
+    labels = [label for _, label in m.samples(0.25)]
+    assert labels[0].startswith("the start pose") and labels[1].startswith("waypoint 1 ")
+    assert any(label.startswith("the segment from the start pose to waypoint 1") for label in labels)
