@@ -206,6 +206,11 @@ class ConsistentFPK:
             return np.concatenate([warm.pose_m, warm.H_N, warm.V_N]).astype(float)
         p0, *_ = self._straight.solve(L)
         p0 = np.asarray(p0, dtype=float)
+        if self.model.workspace is not None and np.all(np.isfinite(p0)):
+            # Sagging cables are longer than their chords, so the chord fit lands low and, at the
+            # pond's x ends, outside the box where no consistent solution starts well: clip it in.
+            for k, (lo, hi) in enumerate(self.model.workspace):
+                p0[k] = min(max(p0[k], lo), hi)
         if not np.all(np.isfinite(p0)) or self.model.pose_problem(p0) is not None:
             p0 = np.array([*self.model.anchors[:, :2].mean(axis=0), self.model.anchors[:, 2].min() - 5.0])
         res = self._ipk.solve(p0)

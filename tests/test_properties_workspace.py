@@ -73,8 +73,6 @@ def test_circular_check_cold_fpk(p, kind):
     assert f.converged and np.abs(f.pose_m - p).max() < 1e-6
 
 
-@pytest.mark.xfail(reason="FPK cold start at the x ends, low z (controller/fpk.py _start): chord-fit pose "
-                          "outside the box; clipping it into the workspace box fixes it", strict=False)
 def test_circular_check_cold_fpk_at_the_x_ends():
     rng = np.random.default_rng(3)
     for _ in range(40):
