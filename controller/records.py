@@ -38,7 +38,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "ipk_iterations_max",   # largest per-cable Newton iteration count this cycle
         "ipk_iterations_sum",   # sum over cables
         "ipk_residual",         # equilibrium residual of the IPK solution, N
-        "ipk_status",           # 0 converged, else failed / capped (the previous lengths were held)
+        "ipk_status",           # 0 accepted (equilibrium residual within the loop's CycleConfig.ipk_tol_N), else failed / capped (the previous lengths were held)
         "fpk_iterations",
         "fpk_residual",
         "qp_iterations",
