@@ -20,6 +20,8 @@ import math
 _asinh = math.asinh
 _sqrt = math.sqrt
 
+SPAN_RTOL = 1e-7  # solve_given_H's default relative Newton step tolerance
+
 
 def inv_stiffness(EA: float) -> float:
     """1/EA, 0 for an inextensible cable (EA = inf)."""
@@ -61,7 +63,11 @@ def span_jac(H: float, V: float, L: float, w: float, inv_EA: float):
     rb = _sqrt(1.0 + b * b)
     te = H * rb  # tension at the end-effector
     tt = H * ra  # tension at the tower
-    ad = _asinh_diff(a, b, ra, rb, w * L / H)
+    # _asinh_diff(a, b, ra, rb, w L/H), inline (this function runs twice per cable per cycle)
+    if a * b > 0.0:
+        ad = _asinh(w * L / H * (a + b) / (a * rb + b * ra))
+    else:
+        ad = _asinh(a) - _asinh(b)
     s = H * L * inv_EA + (H / w) * ad
     h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
     # These differences lose relative accuracy only as w L/H -> 0, where they vanish themselves.
@@ -72,6 +78,26 @@ def span_jac(H: float, V: float, L: float, w: float, inv_EA: float):
     dh_dV = L * inv_EA + (vt / tt - V / te) / w
     dh_dL = vt * inv_EA + vt / tt
     return s, h, ds_dH, ds_dV, ds_dL, dh_dH, dh_dV, dh_dL
+
+
+def _span_jac_VL(H: float, V: float, L: float, w: float, inv_EA: float):
+    """(s, h, ds_dV, ds_dL, dh_dV, dh_dL): :func:`span_jac` without the H derivatives, for the
+    Newton steps on (V, L) at fixed H (the same expressions, so the same rounding)."""
+    vt = V + w * L
+    a = vt / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    te = H * rb
+    tt = H * ra
+    if a * b > 0.0:
+        ad = _asinh(w * L / H * (a + b) / (a * rb + b * ra))
+    else:
+        ad = _asinh(a) - _asinh(b)
+    s = H * L * inv_EA + (H / w) * ad
+    h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
+    return (s, h, (1.0 / ra - 1.0 / rb) / w, H * inv_EA + 1.0 / ra,
+            L * inv_EA + (vt / tt - V / te) / w, vt * inv_EA + vt / tt)
 
 
 def inextensible_given_H(H: float, s: float, h: float, w: float) -> tuple[float, float]:
@@ -92,7 +118,7 @@ def inextensible_given_H(H: float, s: float, h: float, w: float) -> tuple[float,
 
 def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
                   V0: float = math.nan, L0: float = math.nan,
-                  rtol: float = 1e-7, max_iter: int = 8):
+                  rtol: float = SPAN_RTOL, max_iter: int = 8):
     """The cable through (s, h) with horizontal tension H: its (V, L) and their sensitivities.
 
     Inextensible (inv_EA = 0): closed form, counted as one iteration. Elastic: Newton on (V, L)
@@ -115,7 +141,7 @@ def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
             L = L / (1.0 + _sqrt(H * H + V * V) * inv_EA)
         it = 0
         while it < max_iter:
-            ss, hh, _, sv, sl, _, hv, hl = span_jac(H, V, L, w, inv_EA)
+            ss, hh, sv, sl, hv, hl = _span_jac_VL(H, V, L, w, inv_EA)
             rs = ss - s
             rh = hh - h
             det = sv * hl - sl * hv
@@ -133,6 +159,61 @@ def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
     dV_dH = -(i11 * sh + i12 * hH)
     dL_dH = -(i21 * sh + i22 * hH)
     return V, L, dV_dH, dL_dH, i11, i12, i21, i22, it, math.hypot(ss - s, hh - h)
+
+
+def newton_step_given_H(H: float, s: float, h: float, w: float, inv_EA: float, V: float, L: float):
+    """:func:`solve_given_H` with ``max_iter=1`` from (V, L) on an elastic cable (inv_EA > 0): one
+    Newton step on (V, L), then the sensitivities at the new point; the same values, bit for bit.
+
+    The controller loop's per-cycle call (one step per cable per cycle), written out in one body:
+    the two span evaluations of :func:`span_jac` inline, without four calls and tuple round trips.
+    Returns what :func:`solve_given_H` returns (iterations: 1).
+    """
+    # Span and its (V, L) Jacobian at the starting point (as _span_jac_VL).
+    vt = V + w * L
+    a = vt / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    te = H * rb
+    tt = H * ra
+    if a * b > 0.0:
+        ad = _asinh(w * L / H * (a + b) / (a * rb + b * ra))
+    else:
+        ad = _asinh(a) - _asinh(b)
+    rs = H * L * inv_EA + (H / w) * ad - s
+    rh = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te) - h
+    sv = (1.0 / ra - 1.0 / rb) / w
+    sl = H * inv_EA + 1.0 / ra
+    hv = L * inv_EA + (vt / tt - V / te) / w
+    hl = vt * inv_EA + vt / tt
+    det = sv * hl - sl * hv
+    V += -(hl * rs - sl * rh) / det
+    L += -(-hv * rs + sv * rh) / det
+    # Span and its full Jacobian at the new point (as span_jac).
+    vt = V + w * L
+    a = vt / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    te = H * rb
+    tt = H * ra
+    if a * b > 0.0:
+        ad = _asinh(w * L / H * (a + b) / (a * rb + b * ra))
+    else:
+        ad = _asinh(a) - _asinh(b)
+    ss = H * L * inv_EA + (H / w) * ad
+    hh = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
+    sh = L * inv_EA + (ad - (a / ra - b / rb)) / w
+    sv = (1.0 / ra - 1.0 / rb) / w
+    sl = H * inv_EA + 1.0 / ra
+    hH = (H / tt - H / te) / w
+    hv = L * inv_EA + (vt / tt - V / te) / w
+    hl = vt * inv_EA + vt / tt
+    det = sv * hl - sl * hv
+    i11, i12, i21, i22 = hl / det, -sl / det, -hv / det, sv / det
+    return (V, L, -(i11 * sh + i12 * hH), -(i21 * sh + i22 * hH), i11, i12, i21, i22, 1,
+            math.hypot(ss - s, hh - h))
 
 
 def curvature_given_H(H: float, V: float, L: float, k: float, mL: float,
@@ -158,11 +239,16 @@ def curvature_given_H(H: float, V: float, L: float, k: float, mL: float,
     # Along d = (1, k, mL) the tower end's v = V + w L moves by dvt = k + w mL, the end-effector's
     # by k; each end contributes X_HH + 2 X_Hv dv + X_vv dv^2 (times w, the 1/w applied once).
     dvt = k + w * mL
+    # Common subexpressions, each evaluated in the order the formulas below would (same rounding).
+    t_vv = vt * vt / rt3
+    t_ee = V * V / re3
+    t_vd = vt / rt3 * dvt
+    t_ek = V / re3 * k
     qs = ((-vt * vt * vt / rt3 + V * V * V / re3) / H
-          + 2.0 * (vt * vt / rt3 * dvt - V * V / re3 * k)
-          - H * (vt / rt3 * dvt * dvt - V / re3 * k * k)) / w + 2.0 * mL * inv_EA
-    qh = ((vt * vt / rt3 - V * V / re3)
-          - 2.0 * H * (vt / rt3 * dvt - V / re3 * k)
+          + 2.0 * (t_vv * dvt - t_ee * k)
+          - H * (t_vd * dvt - t_ek * k)) / w + 2.0 * mL * inv_EA
+    qh = ((t_vv - t_ee)
+          - 2.0 * H * (t_vd - t_ek)
           + H * H * (dvt * dvt / rt3 - k * k / re3)) / w + (2.0 * k * mL + w * mL * mL) * inv_EA
     return -(i11 * qs + i12 * qh), -(i21 * qs + i22 * qh)
 

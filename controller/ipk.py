@@ -45,7 +45,7 @@ from protocol.errors import InputError
 from .allocation import ExactAllocator, Solution, make_allocator
 from .allocation.exact import solve_sym3
 from .allocation.solution import INFEASIBLE, NUMERICS, SOLVED
-from .catenary import curvature_given_H, inv_stiffness, solve_given_H
+from .catenary import SPAN_RTOL, curvature_given_H, inv_stiffness, newton_step_given_H, solve_given_H
 from .model import RobotModel
 from .results import IPKResult
 from .straight import wrench_matrix
@@ -154,8 +154,9 @@ class ConsistentIPK:
 
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
-        px, py, pz = (pose.tolist() if hasattr(pose, "tolist") else (float(pose[0]), float(pose[1]), float(pose[2])))[:3]
-        px, py, pz = float(px), float(py), float(pz)
+        if hasattr(pose, "tolist"):
+            pose = pose.tolist()  # (indexing an ndarray costs more than the conversion)
+        px, py, pz = float(pose[0]), float(pose[1]), float(pose[2])
         S, Hh, UX, UY, LE = self.s, self.h, self.ux, self.uy, self.le
         hyp = math.hypot
         for i, (ax, ay, az) in enumerate(self.anchors):
@@ -336,10 +337,9 @@ class ConsistentIPK:
         form: where a bound is (nearly) active, take its x (the Solution keeps its solver's status
         and iterations; ``detail`` says so)."""
         y = sol.x.tolist()
-        for i in range(self.n):
-            lo, hi = float(lbs[i]), float(ubs[i])
-            tol = 1e-6 * (1.0 + abs(y[i]))
-            if y[i] - lo <= tol or hi - y[i] <= tol:
+        for yi, lo, hi in zip(y, lbs.tolist(), ubs.tolist()):
+            tol = 1e-6 * (1.0 + abs(yi))
+            if yi - lo <= tol or hi - yi <= tol:
                 break
         else:
             return
@@ -414,13 +414,22 @@ class ConsistentIPK:
         sq, lb, ub = self._sq, self._lb, self._ub
         x = list(map(_truediv, sol.x.tolist(), sq))
         viol = 0.0
-        obj = 0.0
-        for i, xi in enumerate(x):
-            v = max(lb[i] - xi, xi - ub[i])
+        for xi, lo, hi in zip(x, lb, ub):
+            v = lo - xi
+            v2 = xi - hi
+            if v2 > v:  # (max(v, v2) exactly)
+                v = v2
             if v > viol:
                 viol = v
-            d = xi - (0.0 if r is None else float(r[i]))
-            obj += d * d
+        if r is None:
+            obj = 0.0
+            for xi in x:
+                obj += xi * xi
+        else:
+            obj = 0.0
+            for i, xi in enumerate(x):
+                d = xi - float(r[i])
+                obj += d * d
         sol.x = np.array(x)
         sol.bound_violation = viol if viol == viol else math.inf
         sol.objective = obj
@@ -447,7 +456,9 @@ class ConsistentIPK:
         self.step_scale = alpha
         fx = fy = fz = 0.0
         span_res = 0.0
-        hmin_H, inner = self.Hmin, self.inner_iter
+        hmin_H, inner, rtol = self.Hmin, self.inner_iter, SPAN_RTOL  # (positional: cheaper)
+        one_step = inner == 1 and ie != 0.0  # the loop's case: one elastic Newton step, in one body
+        TEn, TT, TLG, hyp = [0.0] * n, [0.0] * n, [0.0] * n, math.hypot
         for i in range(n):
             dx = (x[i] - TE[i]) * alpha
             # H(x) to second order (the first-order map alone would leave an O(dx^2) error), the
@@ -465,8 +476,10 @@ class ConsistentIPK:
             L0 = SL[i] + (SML[i] + 0.5 * D2L[i] * dH) * dH
             # One Newton step per cable per outer iteration: the outer loop is itself a Newton on the
             # whole system, and the span residual is part of its convergence test.
-            V, L, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(H, S[i], Hh[i], w, ie, V0, L0,
-                                                                    max_iter=inner)
+            if one_step:
+                V, L, k, mL, i11, i12, i21, i22, it, sr = newton_step_given_H(H, S[i], Hh[i], w, ie, V0, L0)
+            else:
+                V, L, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(H, S[i], Hh[i], w, ie, V0, L0, rtol, inner)
             SH[i], SV[i], SL[i], SK[i], SML[i] = H, V, L, k, mL
             INV[i] = (i11, i12, i21, i22)
             ITERS[i] += it
@@ -475,23 +488,31 @@ class ConsistentIPK:
             fx += H * UX[i]
             fy += H * UY[i]
             fz += V
+            # The tensions at both ends and the largest along the cable (V(sigma) = V + w sigma).
+            vt = V + w * L
+            TEn[i] = hyp(H, V)
+            TT[i] = hyp(H, vt)
+            TLG[i] = hyp(H, vt if abs(vt) >= abs(V) else V)
         bx, by, bz = self.target
         resid = math.hypot(fx - bx, fy - by, fz - bz)  # (hypot: no OverflowError on a diverged step)
-        return self._result(pose, allocation, resid, span_res)
+        return self._result(pose, allocation, resid, span_res, te=TEn, tt=TT, largest=TLG)
 
-    def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
+    def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1,
+                te: list | None = None, tt: list | None = None, largest: list | None = None) -> IPKResult:
         """The IPKResult of the current state: fresh arrays (a result stays valid after later calls;
-        the loop keeps the last one as its warm start), the per-cable tensions computed on floats."""
-        w = self.w
+        the loop keeps the last one as its warm start), the per-cable tensions on floats (given by
+        :meth:`finish`, which has them at hand, or computed here)."""
         Hl, Vl, Ll = self.H, self.V, self.L
-        te, tt, largest = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
-        hyp = math.hypot
-        for i in range(self.n):
-            H, V = Hl[i], Vl[i]
-            vt = V + w * Ll[i]
-            te[i] = hyp(H, V)
-            tt[i] = hyp(H, vt)
-            largest[i] = hyp(H, vt if abs(vt) >= abs(V) else V)
+        if te is None:
+            w = self.w
+            te, tt, largest = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
+            hyp = math.hypot
+            for i in range(self.n):
+                H, V = Hl[i], Vl[i]
+                vt = V + w * Ll[i]
+                te[i] = hyp(H, V)
+                tt[i] = hyp(H, vt)
+                largest[i] = hyp(H, vt if abs(vt) >= abs(V) else V)
         ok_alloc = allocation.ok
         converged = ok_alloc and resid <= self.tol_force * (1.0 + self.model.weight / 1000.0) * 10.0
         status = "solved" if converged else ("allocation " + allocation.status if not ok_alloc else "not converged")

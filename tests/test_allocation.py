@@ -115,3 +115,34 @@ def test_exact_math_path_equals_the_general_path():
     flat = np.zeros((3, 4))
     flat[0] = 1.0
     assert ex.solve(flat, B, LB, UB).code == UNSUPPORTED
+
+
+def test_residuals_and_ok_on_floats_match_numpy_including_nan_and_inf():
+    """The float-path residuals/abs_max (the loop's) give numpy's values: NaN propagates as numpy's
+    max does, an infinite bound is no violation, and a Solution with NaN in x is not ok."""
+    from controller.allocation.solution import Solution, abs_max, residuals
+
+    rng = np.random.default_rng(7)
+    for t in range(300):
+        A = rng.normal(size=(3, 4)) * 50.0
+        x = rng.normal(size=4) * 1e3
+        b = rng.normal(size=3) * 1e3
+        lb = rng.normal(size=4) * 1e3 - 500.0
+        ub = lb + rng.uniform(0.0, 2e3, size=4)
+        if t % 5 == 0:
+            x[t % 4] = (math.nan, math.inf, -math.inf, math.nan)[t % 4]
+        if t % 7 == 0:
+            ub[(t + 1) % 4] = math.inf
+            lb[(t + 2) % 4] = -math.inf
+        with np.errstate(invalid="ignore"):
+            eq_np = float(np.linalg.norm(A @ x - b))
+            viol_np = float(max(0.0, np.max(lb - x, initial=0.0), np.max(x - ub, initial=0.0)))
+        eq, viol = residuals(A, x, b, lb, ub)
+        assert (viol == viol_np) or (math.isnan(viol) and math.isnan(viol_np))
+        assert eq == pytest.approx(eq_np, rel=1e-12, abs=1e-9) or (math.isnan(eq) and math.isnan(eq_np))
+        am = float(np.max(np.abs(x), initial=0.0))
+        assert abs_max(x) == am or (math.isnan(abs_max(x)) and math.isnan(am))
+    bad = Solution(np.array([1.0, math.nan, 2.0, 3.0]), SOLVED, 0, 0.0, 0.0)
+    assert not bad.ok
+    assert Solution(np.array([1.0, 2.0, 3.0, 4.0]), SOLVED, 0, 1e-7, 0.0).ok
+    assert not Solution(np.array([1.0, 2.0, 3.0, 4.0]), SOLVED, 0, 1e-5, 0.0).ok

@@ -92,7 +92,7 @@ class QPAllocator:
         solver = self.solver
         # update(P, c, A, b, G, h_l, h_u, x_l, x_u), positional (keywords cost ~1 us in pybind11).
         solver.update(None, c, Ab, bb, None, None, None, lbv, ubv)
-        code = _CODES.get(int(solver.solve()), NUMERICS)
+        code = _CODES.get(solver.solve().value, NUMERICS)  # (.value: cheaper than int() on a pybind11 enum)
         res = solver.result
         x = np.array(res.x)  # (a copy: res.x views piqp's own buffer)
         xl = x.tolist()
