@@ -22,13 +22,43 @@ from controller.report.load import load_run
 from controller.report.machine import machine_info
 from protocol.errors import InputError
 
+# Recorded embedded runs (tests/fixtures/record_run_small.py re-records them): run_small is 250 Hz
+# paced with one TPDO of drive 3 dropped through the rig's fault hook at cycle DROP_CYCLE; run_lost is
+# 100 Hz lockstep where drive 3 stops sending TPDOs and supervision faults the run.
 FIXTURE = Path(__file__).parent / "fixtures" / "run_small"
+FIXTURE_LOST = Path(__file__).parent / "fixtures" / "run_lost"
+DROP_CYCLE, LOST_NODE = 100, 3
 PYTHON = sys.executable
 
 
-def _copy(tmp_path: Path, name: str = "run") -> Path:
+def _run_json(run: Path) -> dict:
+    return json.loads((run / "run.json").read_text())
+
+
+def _events(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines() if line]
+
+
+def _pdo_counts(run: Path, cob_base: int, node: int) -> tuple[int, int, int]:
+    """(PDOs logged, SYNC periods without the node's PDO, PDOs fewer than periods) between its first
+    and last PDO, from can.log parsed here (candump -l lines), not by the report's loader."""
+    sync, pdo = [], []
+    for line in (run / "can.log").read_text().splitlines():
+        ts, _ch, frame = line.split()[:3]
+        can_id = int(frame.split("#")[0], 16)
+        if can_id == 0x080:
+            sync.append(float(ts.strip("()")))
+        elif can_id == cob_base + node:
+            pdo.append(float(ts.strip("()")))
+    k = np.searchsorted(np.array(sync), np.array(pdo), side="right") - 1
+    k = k[k >= 0]
+    span = k.max() - k.min() + 1
+    return len(pdo), int(span - np.unique(k).size), int(span - k.size)
+
+
+def _copy(tmp_path: Path, name: str = "run", src: Path = FIXTURE) -> Path:
     dst = tmp_path / name
-    shutil.copytree(FIXTURE, dst)
+    shutil.copytree(src, dst)
     for p in dst.glob("report.*"):
         p.unlink()
     for p in dst.glob("fig_*.png"):
@@ -88,7 +118,9 @@ def test_budget_table_matches_the_records(report):
     run, _result, md, _html = report
     cycles = _read_csv_independently(run / "cycles.csv")
     rows = _table_rows(_section(md, "Budget"))
-    budgets = json.loads((run / "run.json").read_text())["budgets_us"]
+    meta = _run_json(run)
+    budgets = meta["budgets_us"] | {"cycle": meta["budgets_us"].get("cycle", meta["period_us"])}
+    assert cycles["t_cycle_us"].size > 100 and np.ptp(cycles["t_cycle_us"]) > 0  # a real, varied recording
     for stage in STAGES + ("cycle",):
         v = cycles[f"t_{stage}_us"]
         n, vmin, p50, p99, p999, vmax, budget, over = rows[stage][:8]
@@ -109,14 +141,23 @@ def test_lateness_summary_histogram_and_overruns(report):
                      sec, flags=re.M)
     assert line, sec[:400]
     prio, interval, c, vmin, act, avg, vmax = line.groups()
-    assert (prio, int(interval), int(c)) == ("50", 4000, late.size)
+    rt = _run_json(run)["realtime"]
+    assert (prio, int(interval), int(c)) == (str(rt["priority"]) if rt["sched_fifo"] else "0", 4000, late.size)
+    assert late.max() > 0  # paced: the machine's own lateness, not lockstep zeros
     assert (int(vmin), int(act), int(avg), int(vmax)) == tuple(round(x) for x in (late.min(), late[-1], late.mean(), late.max()))
     # the cyclictest-style histogram: 1 us buckets of floor(lateness)
     hist = dict(re.findall(r"^(\d{6}) (\d{6})$", (run / "lateness_histogram.txt").read_text(), flags=re.M))
+    # buckets up to the period (4000 us); later wake-ups count as overflows, as in cyclictest -h
     counts = np.bincount(np.floor(late).astype(int))
-    assert {int(k): int(v) for k, v in hist.items()} == {k: int(n) for k, n in enumerate(counts) if n}
+    assert {int(k): int(v) for k, v in hist.items()} == {k: int(n) for k, n in enumerate(counts[:4000]) if n}
+    overflows = int(np.sum(late >= 4000))
+    assert f"# Histogram Overflows: {overflows:05d}" in (run / "lateness_histogram.txt").read_text()
     over = _table_rows(_section(md, "Lateness"))
-    assert over["periods skipped"] == [str(int(np.nansum(cycles["skipped"])))]
+    skipped = int(np.nansum(cycles["skipped"]))
+    assert skipped > 0  # the recording keeps only runs with an overrun (record_run_small.py)
+    assert over["periods skipped"] == [str(skipped)]
+    assert over["cycles after skipped periods"] == [str(int(np.sum(cycles["skipped"] > 0)))]
+    assert over["overrun events"] == [str(sum(e["kind"] == "overrun" for e in _events(run)))]
     assert over["cycles whose compute time exceeded the period"] == [str(int(np.sum(cycles["t_cycle_us"] > 4000)))]
     assert "**Not available**" in sec
 
@@ -124,28 +165,89 @@ def test_lateness_summary_histogram_and_overruns(report):
 def test_iterations_can_motion_events_machine(report):
     run, _result, md, _html = report
     cycles = _read_csv_independently(run / "cycles.csv")
+    caps = _run_json(run)["iteration_caps"]
     it = _table_rows(_section(md, "Iteration budgets"))
-    assert it["QP"][2:5] == [str(int(cycles["qp_iterations"].max())), "25", str(int(np.sum(cycles["qp_iterations"] >= 25)))]
+    qp = cycles["qp_iterations"][np.isfinite(cycles["qp_iterations"])]
+    assert it["QP"][2:5] == [str(int(qp.max())), str(caps["qp"]), str(int(np.sum(qp >= caps["qp"])))]
     # the IPK's cap is on its allocate+finish rounds (ipk_outer), not on the per-cable Newton count
-    assert it["IPK rounds (allocate+finish)"][3:5] == ["3", str(int(np.sum(cycles["ipk_outer"] >= 3)))]
+    outer = cycles["ipk_outer"][np.isfinite(cycles["ipk_outer"])]
+    assert it["IPK rounds (allocate+finish)"][3:5] == [str(caps["ipk_outer"]), str(int(np.sum(outer >= caps["ipk_outer"])))]
     assert it["IPK Newton (largest per cable)"][3] == "-"
+    assert it["FPK"][3] == str(caps["fpk"])
     fb = int(np.sum(cycles["qp_fallback"] > 0))
     assert f"**{fb}** cycles" in _section(md, "Iteration budgets")
     can = _section(md, "CAN")
     rows = _table_rows(can)
     # SYNC + 4 RPDO (6 B) + 4 TPDO (8 B), worst case: 55 + 4 (55 + 60) + 4 (55 + 80) = 1055 bits at 250 Hz
     assert rows["worst-case stuffing"][1] == "26.4"
-    # the fixture lost one TPDO of drive 3: its age went to 2 and one SYNC period holds none
-    assert rows["3"][3] == "2" and rows["3"][6] == "1"
-    assert rows["1"][3] == "1" and rows["1"][6] == "0"
-    assert "Frames lost: **1** TPDOs and **0** RPDOs missing from their periods; **0** frames refused" in can
+    # drive 3 dropped its TPDO of cycle DROP_CYCLE (the rig's fault hook): the loop saw it one cycle old
+    age = {i: cycles[f"tpdo_age_{i}"][cycles["cycle"] == DROP_CYCLE][0] for i in range(1, 5)}
+    assert age[LOST_NODE] >= 1
+    lost_total = 0
+    for node in range(1, 5):
+        a = cycles[f"tpdo_age_{node}"]
+        logged, missing, lost = _pdo_counts(run, 0x180, node)
+        lost_total += lost
+        # age max, stale cycles (age > 0: no fresh TPDO that cycle), TPDOs logged, periods missing, lost
+        assert rows[str(node)][3:8] == [str(int(np.nanmax(a))), str(int(np.sum(a > 0))), str(logged),
+                                        str(missing), str(lost)]
+    assert _pdo_counts(run, 0x180, LOST_NODE)[2] >= 1 and lost_total >= 1
+    assert f"Frames lost: **{lost_total}** TPDOs and **0** RPDOs never logged; **0** frames refused" in can
     motion = _table_rows(_section(md, "Motion"))
     err = np.sqrt(sum((cycles[f"true_{a}"] - cycles[f"desired_{a}"]) ** 2 for a in "xyz")) * 1e3
-    assert float(motion["tracking (true - desired)"][2]) == pytest.approx(err.max(), abs=0.006)
+    assert float(motion["tracking (true - desired)"][2]) == pytest.approx(np.nanmax(err), abs=0.006)
     ev = _table_rows(_section(md, "Events"))
-    assert ev["state"] == ["12"] and ev["overrun"] == ["1"]
+    kinds = [e["kind"] for e in _events(run)]
+    assert ev["state"] == [str(kinds.count("state"))] and ev["overrun"] == [str(kinds.count("overrun"))]
     mach = _section(md, "Machine and software")
-    assert "**PREEMPT_RT**" in mach and "SCHED_FIFO" in mach and "algae harvesting robot" in mach
+    meta = _run_json(run)
+    assert ("**PREEMPT_RT**" in mach) == meta["realtime"]["preempt_rt"]
+    assert ("**SCHED_FIFO**" in mach) == meta["realtime"]["sched_fifo"]
+    assert meta["machine"]["cpu"] in mach and "algae harvesting robot" in mach
+
+
+def test_a_fallback_is_reported_with_its_time(tmp_path):
+    """No recorded run falls back (the rig cannot make the QP fail): a documented minimal edit of the
+    recorded files marks one cycle as a QP fallback at its cap, with the loop's fallback event."""
+    run = _copy(tmp_path)
+    with open(run / "cycles.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cap = _run_json(run)["iteration_caps"]["qp"]
+    row = rows[50]
+    row |= {"qp_fallback": "1", "qp_iterations": str(cap)}
+    with open(run / "cycles.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    with open(run / "events.jsonl", "a") as fh:
+        fh.write(json.dumps({"t_s": float(row["t_s"]), "cycle": int(row["cycle"]), "kind": "fallback", "node": None,
+                             "detail": {"status": "max iterations"}}) + "\n")
+    md, _ = _report_md(run)
+    sec = _section(md, "Iteration budgets")
+    assert f"**1** cycles, at {float(row['t_s']):.3f} s (cycle {row['cycle']}); 1 fallback events." in sec
+    assert _table_rows(sec)["QP"][3:5] == [str(cap), "1"]
+
+
+def test_report_of_a_run_stopped_by_a_lost_drive(tmp_path):
+    """run_lost: drive 3 stopped sending TPDOs; supervision faulted the run and quick-stopped all drives."""
+    run = _copy(tmp_path, src=FIXTURE_LOST)
+    result = write_report(run)
+    md = result.markdown.read_text()
+    assert result.problems == [] and "fig_events.png" in result.figures
+    faults = [e for e in _events(run) if e["kind"] == "fault"]
+    assert len(faults) == 1 and faults[0]["node"] == LOST_NODE
+    ev = _section(md, "Events")
+    assert _table_rows(ev)["fault"] == ["1"] and _table_rows(ev)["quick_stop"] == ["1"]
+    assert faults[0]["detail"]["reason"] in ev
+    assert "| stop_reason | fault |" in _section(md, "Run")
+    cycles = _read_csv_independently(run / "cycles.csv")
+    rows = _table_rows(_section(md, "CAN"))
+    # drive 3's TPDOs end at the fault, the others' go on through the controlled stop
+    logged = {n: _pdo_counts(run, 0x180, n)[0] for n in range(1, 5)}
+    assert all(rows[str(n)][5] == str(logged[n]) for n in logged)
+    assert logged[LOST_NODE] < min(v for n, v in logged.items() if n != LOST_NODE)
+    assert rows[str(LOST_NODE)][3] == str(int(np.nanmax(cycles[f"tpdo_age_{LOST_NODE}"])))
+    assert int(rows[str(LOST_NODE)][3]) > 100 and int(rows["1"][3]) <= 1
 
 
 def _report_md(run: Path) -> tuple[str, object]:
@@ -171,7 +273,8 @@ def test_truncated_cycles_csv_drops_the_partial_row(tmp_path):
     md, result = _report_md(run)
     assert any("cycles.csv is truncated" in p for p in result.problems)
     assert "cycles.csv is truncated" in _section(md, "Missing or damaged files")
-    assert _table_rows(_section(md, "Budget"))["cycle"][0] == "199"
+    n = len(_read_csv_independently(FIXTURE / "cycles.csv")["cycle"])
+    assert _table_rows(_section(md, "Budget"))["cycle"][0] == str(n - 1)
 
 
 def test_missing_events_and_can_log_are_reported(tmp_path):
@@ -234,7 +337,7 @@ def test_cli_exit_codes(tmp_path):
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["problems"] == ["can.log is missing"]
-    assert out["budget"]["stages"]["cycle"]["n"] == 200
+    assert out["budget"]["stages"]["cycle"]["n"] == len(_read_csv_independently(FIXTURE / "cycles.csv")["cycle"])
 
 
 CYCLICTEST_OUTPUT = """# /dev/cpu_dma_latency set to 0us

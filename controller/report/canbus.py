@@ -1,7 +1,7 @@
 """CAN traffic of a run: bus load per cycle from the frames actually logged, TPDO age, lost frames.
 
 Bus load (can-protocol.md, section 4) is the bits the frames of one period put on the wire over the
-bits the configured bitrate carries in that period. It is computed twice with
+bits the configured bitrate carries in that period. It is computed (once per run folder) with
 :mod:`protocol.busload`: with the stuff bits of each frame's real content (``frame_bits_exact``) and
 with worst-case stuffing (``frame_bits``). Periods are cut at the SYNC frames (COB-ID 0x080) the
 controller sends at each cycle start; a log without SYNC is cut into periods from its first frame.
@@ -95,8 +95,34 @@ def period_edges(data: RunData) -> tuple[np.ndarray, bool]:
     return fr.t_s[0] + np.arange(n) * p * 1e-6, False
 
 
+def exact_bits(fr: Any) -> np.ndarray:
+    """Bits on the wire of each frame of ``fr`` with its real stuff bits (``frame_bits_exact``).
+
+    Computed once per distinct (id, payload, extended): a run repeats the same SYNC, heartbeat and
+    many equal PDO payloads, and the bit-level stuffing count is the costly part of the report.
+    """
+    memo: dict[tuple[int, bytes, bool], int] = {}
+    out = np.empty(len(fr), dtype=float)
+    for j, (i, d, e) in enumerate(zip(fr.can_id.tolist(), fr.data, fr.extended.tolist())):
+        key = (i, d, e)
+        b = memo.get(key)
+        if b is None:
+            b = memo[key] = frame_bits_exact(i, d, e)
+        out[j] = b
+    return out
+
+
 def bus_load(data: RunData) -> BusLoad | None:
-    """Bus load per period from can.log; None when there is no can.log with frames."""
+    """Bus load per period from can.log; None when there is no can.log with frames.
+
+    Computed once per RunData (the CAN section, its figure and the JSON summary share it).
+    """
+    if "bus_load" not in data.derived:
+        data.derived["bus_load"] = _bus_load(data)
+    return data.derived["bus_load"]
+
+
+def _bus_load(data: RunData) -> BusLoad | None:
     fr = data.frames
     p = period_us(data)
     rate, source = bitrate(data)
@@ -104,8 +130,7 @@ def bus_load(data: RunData) -> BusLoad | None:
     recorded = bits_col / (p * 1e-6 * rate) if math.isfinite(p) else np.full(data.n_cycles, np.nan)
     if fr is None or len(fr) == 0 or not math.isfinite(p):
         return None
-    exact = np.fromiter((frame_bits_exact(int(i), d, bool(e)) for i, d, e in zip(fr.can_id, fr.data, fr.extended)),
-                        dtype=float, count=len(fr))
+    exact = exact_bits(fr)
     worst = np.fromiter((frame_bits(len(d), bool(e)) for d, e in zip(fr.data, fr.extended)),
                         dtype=float, count=len(fr))
     edges, at_sync = period_edges(data)
@@ -135,43 +160,58 @@ class DriveTraffic:
 
     cable: int
     node_id: int
-    tpdo_age: Stats | None          # cycles since the last TPDO, per cycle
-    stale_cycles: int               # cycles whose TPDO age was above 1 (feedback older than a period)
+    tpdo_age: Stats | None          # cycles since the last TPDO, per cycle (0 = it arrived in this cycle)
+    stale_cycles: int               # cycles whose TPDO age was above 0 (no fresh feedback that cycle)
     tpdos_logged: int
     tpdo_periods_missing: int       # SYNC periods (while the drive was sending) without its TPDO
     rpdos_logged: int
     rpdo_periods_missing: int       # SYNC periods (while the controller was sending) without its RPDO
+    tpdos_lost: int = 0             # TPDOs fewer than SYNC periods in that span (never sent / lost)
+    rpdos_lost: int = 0
 
 
-def _missing_periods(edges: np.ndarray, times: np.ndarray) -> int:
-    """Periods between the first and the last frame of a series that hold none of its frames."""
+def _missing_periods(edges: np.ndarray, times: np.ndarray) -> tuple[int, int]:
+    """(periods, frames short) of a once-per-period series between its first and last frame.
+
+    periods: SYNC periods that hold none of its frames; frames short: how many fewer frames than
+    periods that span holds, i.e. frames that never came. A frame that arrives after the next SYNC
+    (a late answer) empties one period and doubles the next: it counts in the first, not the second.
+    """
     if times.size == 0 or edges.size < 2:
-        return 0
+        return 0, 0
     k = np.searchsorted(edges, times, side="right") - 1
     k = k[k >= 0]
     if k.size == 0:
-        return 0
+        return 0, 0
     span = np.arange(k.min(), k.max() + 1)
-    return int(np.setdiff1d(span, k).size)
+    return int(np.setdiff1d(span, k).size), max(0, int(span.size - k.size))
 
 
 def drive_traffic(data: RunData) -> list[DriveTraffic]:
+    """Per drive, in cable order; computed once per RunData."""
+    if "drive_traffic" not in data.derived:
+        data.derived["drive_traffic"] = _drive_traffic(data)
+    return data.derived["drive_traffic"]
+
+
+def _drive_traffic(data: RunData) -> list[DriveTraffic]:
     fr = data.frames
     edges, at_sync = period_edges(data)
     out: list[DriveTraffic] = []
     for cable, node in enumerate(node_ids(data), start=1):
         age = data.col(f"tpdo_age_{cable}")
         st = stats(age)
-        stale = int(np.sum(age[np.isfinite(age)] > 1))
+        stale = int(np.sum(age[np.isfinite(age)] > 0))
         if fr is not None and len(fr):
             std = ~fr.extended
             t_tpdo = fr.t_s[std & (fr.can_id == TPDO1_BASE + node)]
             t_rpdo = fr.t_s[std & (fr.can_id == RPDO1_BASE + node)]
         else:
             t_tpdo = t_rpdo = np.zeros(0)
-        miss_t = _missing_periods(edges, t_tpdo) if at_sync else 0
-        miss_r = _missing_periods(edges, t_rpdo) if at_sync else 0
-        out.append(DriveTraffic(cable, node, st, stale, int(t_tpdo.size), miss_t, int(t_rpdo.size), miss_r))
+        miss_t, lost_t = _missing_periods(edges, t_tpdo) if at_sync else (0, 0)
+        miss_r, lost_r = _missing_periods(edges, t_rpdo) if at_sync else (0, 0)
+        out.append(DriveTraffic(cable, node, st, stale, int(t_tpdo.size), miss_t, int(t_rpdo.size), miss_r,
+                                lost_t, lost_r))
     return out
 
 
@@ -212,5 +252,6 @@ def summary_dict(data: RunData) -> dict[str, Any]:
         out["drives"].append({"cable": d.cable, "node_id": d.node_id,
                               "tpdo_age_max": d.tpdo_age.max if d.tpdo_age else None,
                               "stale_cycles": d.stale_cycles, "tpdo_periods_missing": d.tpdo_periods_missing,
-                              "rpdo_periods_missing": d.rpdo_periods_missing})
+                              "rpdo_periods_missing": d.rpdo_periods_missing, "tpdos_lost": d.tpdos_lost,
+                              "rpdos_lost": d.rpdos_lost})
     return out

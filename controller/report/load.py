@@ -62,6 +62,9 @@ class RunData:
     frames: CanFrames | None = None
     problems: list[str] = field(default_factory=list)
     present: dict[str, bool] = field(default_factory=dict)
+    # Results derived from the data once and shared by the sections, figures and summary (e.g.
+    # the bus load); the report never changes a RunData after loading it.
+    derived: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def has(self, column: str) -> bool:
         """Whether ``cycles.csv`` had this column and it holds at least one finite value."""

@@ -239,22 +239,28 @@ def can_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
         a = d.tpdo_age
         rows.append([str(d.cable), str(d.node_id), fmt(a.mean if a else math.nan, 2), fmt(a.p99 if a else math.nan, 1),
                      fmt(a.max if a else math.nan, 0), str(d.stale_cycles), str(d.tpdos_logged),
-                     str(d.tpdo_periods_missing), str(d.rpdos_logged), str(d.rpdo_periods_missing)])
-    doc.add(Para("TPDO age: cycles since the drive's last TPDO as the loop saw it (1 = fresh). Missing: SYNC "
-                 "periods, between a drive's first and last PDO in can.log, that hold none."),
+                     str(d.tpdo_periods_missing), str(d.tpdos_lost), str(d.rpdos_logged),
+                     str(d.rpdo_periods_missing), str(d.rpdos_lost)])
+    doc.add(Para("TPDO age: cycles since the drive's last TPDO as the loop saw it when it read the feedback "
+                 "(0 = it arrived in this cycle; stale cycles: age above 0). Periods missing: SYNC periods, "
+                 "between a drive's first and last PDO in can.log, that hold none of its PDOs (a late PDO "
+                 "lands in the next period and empties one); lost: PDOs fewer than those periods (never sent)."),
             Table(["cable", "node", "age mean", "age p99", "age max", "stale cycles", "TPDOs logged",
-                   "TPDO periods missing", "RPDOs logged", "RPDO periods missing"], rows))
+                   "TPDO periods missing", "TPDOs lost", "RPDOs logged", "RPDO periods missing", "RPDOs lost"],
+                  rows))
     fc = canbus.frame_counts(data)
     doc.add(Table(["frames", "loop (cycles.csv)", "can.log"], [
         ["sent by the controller", fmt(fc.loop_tx), str(fc.log_tx) if fc.log_has_direction else "- (no direction)"],
         ["received by the controller", fmt(fc.loop_rx), str(fc.log_rx) if fc.log_has_direction else "-"],
     ]))
-    lost_t = sum(d.tpdo_periods_missing for d in canbus.drive_traffic(data))
-    lost_r = sum(d.rpdo_periods_missing for d in canbus.drive_traffic(data))
+    traffic = canbus.drive_traffic(data)
+    lost_t, lost_r = sum(d.tpdos_lost for d in traffic), sum(d.rpdos_lost for d in traffic)
+    late_t = sum(d.tpdo_periods_missing for d in traffic) - lost_t
     drops = data.col("tx_drops")
     refused = f"; **{int(np.nansum(drops))}** frames refused by the bus at send (cycles.csv tx_drops)" \
         if data.has("tx_drops") else ""
-    doc.add(Para(f"Frames lost: **{lost_t}** TPDOs and **{lost_r}** RPDOs missing from their periods{refused}."))
+    doc.add(Para(f"Frames lost: **{lost_t}** TPDOs and **{lost_r}** RPDOs never logged{refused}; "
+                 f"**{late_t}** TPDO periods empty because the answer came after the next SYNC."))
 
 
 def _err_row(label: str, e: np.ndarray) -> list[str]:
