@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controller.records import STAGES
 from controller.report import SECTION_TITLES, write_report
@@ -431,3 +433,19 @@ def test_loader_reads_what_the_recorder_writes(tmp_path):
     assert np.isnan(data.col("est_x")).all()
     assert len(data.frames) == 20 and int((~data.frames.rx).sum()) == 10
     assert data.events[0]["kind"] == "start"
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, (1 << 29) - 1), st.binary(min_size=0, max_size=8)),
+                min_size=1, max_size=40))
+def test_batched_exact_stuffing_equals_the_per_frame_count(frames):
+    """The report's batched bit count is protocol.busload.frame_bits_exact, frame by frame."""
+    from controller.report.canbus import exact_bits
+    from controller.report.load import CanFrames
+    from protocol.busload import frame_bits_exact
+
+    ids = [i if ext else i & 0x7FF for ext, i, _ in frames]
+    fr = CanFrames(t_s=np.arange(len(frames), dtype=float), can_id=np.array(ids), data=[d for _, _, d in frames],
+                   extended=np.array([ext for ext, _, _ in frames]), rx=np.zeros(len(frames), dtype=bool))
+    expected = [frame_bits_exact(i, d, ext) for i, (ext, _, d) in zip(ids, frames)]
+    assert exact_bits(fr).tolist() == expected

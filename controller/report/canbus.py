@@ -95,20 +95,65 @@ def period_edges(data: RunData) -> tuple[np.ndarray, bool]:
     return fr.t_s[0] + np.arange(n) * p * 1e-6, False
 
 
-def exact_bits(fr: Any) -> np.ndarray:
-    """Bits on the wire of each frame of ``fr`` with its real stuff bits (``frame_bits_exact``).
+def _bits_msb(values: np.ndarray, width: int) -> np.ndarray:
+    """(n, width) bits of ``values``, most significant first (the order CAN sends them)."""
+    shifts = np.arange(width - 1, -1, -1, dtype=np.int64)
+    return ((values.astype(np.int64)[:, None] >> shifts) & 1).astype(np.int8)
 
-    Computed once per distinct (id, payload, extended): a run repeats the same SYNC, heartbeat and
-    many equal PDO payloads, and the bit-level stuffing count is the costly part of the report.
+
+def exact_bits_batch(can_id: np.ndarray, payload: np.ndarray, extended: bool) -> np.ndarray:
+    """:func:`protocol.busload.frame_bits_exact` of n frames of one length and id format at once.
+
+    ``payload``: (n, dlc) uint8. The same bit stream (SOF .. CRC, CRC-15 over it) and the same stuff
+    rule, column by column over all frames: a 30 s run's 27,000 frames take milliseconds instead of
+    the second the per-frame Python loop took.
     """
-    memo: dict[tuple[int, bytes, bool], int] = {}
+    n, dlc = payload.shape
+    ids = can_id.astype(np.int64)
+    cols = [np.zeros((n, 1), dtype=np.int8)]  # SOF
+    if extended:
+        cols += [_bits_msb((ids >> 18) & 0x7FF, 11), np.ones((n, 2), dtype=np.int8),  # SRR, IDE
+                 _bits_msb(ids & 0x3FFFF, 18), np.zeros((n, 3), dtype=np.int8)]      # RTR, r1, r0
+    else:
+        cols += [_bits_msb(ids & 0x7FF, 11), np.zeros((n, 3), dtype=np.int8)]        # RTR, IDE, r0
+    cols.append(_bits_msb(np.full(n, dlc), 4))
+    if dlc:
+        cols.append(np.unpackbits(payload.astype(np.uint8), axis=1).astype(np.int8))
+    bits = np.concatenate(cols, axis=1)
+    crc = np.zeros(n, dtype=np.int64)
+    for j in range(bits.shape[1]):
+        nxt = bits[:, j] ^ ((crc >> 14) & 1)
+        crc = ((crc << 1) & 0x7FFF) ^ (nxt * 0x4599)
+    bits = np.concatenate([bits, _bits_msb(crc, 15)], axis=1)
+    stuff = np.zeros(n, dtype=np.int64)
+    last = np.full(n, -1, dtype=np.int8)
+    run = np.zeros(n, dtype=np.int64)
+    for j in range(bits.shape[1]):
+        b = bits[:, j]
+        same = b == last
+        hit = same & (run == 4)   # the fifth equal bit: a stuff bit of the opposite level follows
+        stuff += hit
+        run = np.where(same & ~hit, run + 1, 1)
+        last = np.where(hit, 1 - b, b).astype(np.int8)
+    # + CRC delimiter, ACK slot, ACK delimiter, 7 EOF, 3 interframe space
+    return (bits.shape[1] + stuff + 1 + 2 + 7 + 3).astype(float)
+
+
+def exact_bits(fr: Any) -> np.ndarray:
+    """Bits on the wire of each frame of ``fr`` with its real stuff bits (as ``frame_bits_exact``),
+    computed in batches of frames with the same length and id format."""
     out = np.empty(len(fr), dtype=float)
-    for j, (i, d, e) in enumerate(zip(fr.can_id.tolist(), fr.data, fr.extended.tolist())):
-        key = (i, d, e)
-        b = memo.get(key)
-        if b is None:
-            b = memo[key] = frame_bits_exact(i, d, e)
-        out[j] = b
+    lengths = np.fromiter((len(d) for d in fr.data), dtype=np.int64, count=len(fr))
+    ext = np.asarray(fr.extended, dtype=bool)
+    for dlc in np.unique(lengths):
+        for e in (False, True):
+            idx = np.flatnonzero((lengths == dlc) & (ext == e))
+            if idx.size == 0:
+                continue
+            if dlc > 8:
+                raise ValueError(f"dlc {dlc} outside 0..8")
+            payload = np.frombuffer(b"".join(fr.data[i] for i in idx), dtype=np.uint8).reshape(idx.size, int(dlc))
+            out[idx] = exact_bits_batch(fr.can_id[idx], payload, e)
     return out
 
 
