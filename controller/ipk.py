@@ -31,6 +31,9 @@ Real-time use (the controller loop times "allocate" and "IPK" separately): per c
 previous cycle's IPKResult. The warm state carries each cable's sensitivities, so allocate
 predicts (V, L) at the new pose to first order; the equilibrium residual left by one step is of
 the second order in the pose change (micro-newtons at 1 kHz rates) and is reported in the result.
+The per-cycle path is scalar ``math`` on the workspace's Python lists (numpy's per-call overhead
+dominates 4-element arrays); numpy only where the QP needs arrays and for the result's fresh
+arrays (a result stays valid after later calls: the loop keeps it as its warm start).
 """
 
 from __future__ import annotations
@@ -201,14 +204,12 @@ class ConsistentIPK:
         # The first-order prediction is only good nearby; from farther away the cold start (3-4
         # Newton steps anywhere in the workspace) is as fast and cannot be led astray.
         rad = self.warm_radius
-        S, Hh = self.s, self.h
+        S, Hh, SV, SL = self.s, self.h, self.V, self.L
         for i in range(self.n):
-            if abs(S[i] - s0[i]) > rad or abs(Hh[i] - h0[i]) > rad:
-                return False
-        SV, SL = self.V, self.L
-        for i in range(self.n):
-            i11, i12, i21, i22 = inv[i]
             ds, dh = S[i] - s0[i], Hh[i] - h0[i]
+            if abs(ds) > rad or abs(dh) > rad:
+                return False  # (the cold state then overwrites every cable's V and L)
+            i11, i12, i21, i22 = inv[i]
             SV[i] = V[i] + i11 * ds + i12 * dh
             SL[i] = L[i] + i21 * ds + i22 * dh
         # (slice assignment: the workspace lists keep their identity)
