@@ -250,6 +250,16 @@ def test_report_of_a_run_stopped_by_a_lost_drive(tmp_path):
     assert logged[LOST_NODE] < min(v for n, v in logged.items() if n != LOST_NODE)
     assert rows[str(LOST_NODE)][3] == str(int(np.nanmax(cycles[f"tpdo_age_{LOST_NODE}"])))
     assert int(rows[str(LOST_NODE)][3]) > 100 and int(rows["1"][3]) <= 1
+    # a lockstep run: no lateness to speak of, and no load over can.log's (faster than real) clock
+    assert "**Lockstep run**" in _section(md, "Lateness")
+    assert "Mean over the whole log" not in _section(md, "CAN") and result.summary["can"]["bus_load"]["mean_percent_exact"] is None
+
+
+def test_a_paced_run_has_no_lockstep_notes(report):
+    _run, result, md, _html = report
+    assert "Lockstep" not in _section(md, "Lateness")
+    assert "Mean over the whole log's span (exact)" in _section(md, "CAN")
+    assert result.summary["can"]["bus_load"]["mean_percent_exact"] > 0
 
 
 def _report_md(run: Path) -> tuple[str, object]:

@@ -291,7 +291,8 @@ def summary_dict(data: RunData) -> dict[str, Any]:
         out["bus_load"] = {
             "bitrate_bit_s": bl.bitrate_bit_s, "frames": bl.frames, "periods": bl.periods,
             "percent_exact": se.to_dict() if se else None, "percent_worst": sw.to_dict() if sw else None,
-            "mean_percent_exact": bl.mean_load_exact * 100,
+            # over can.log's wall-clock span: meaningless in lockstep (the log runs faster than the run)
+            "mean_percent_exact": bl.mean_load_exact * 100 if data.paced is not False else None,
         }
     for d in drives:
         out["drives"].append({"cable": d.cable, "node_id": d.node_id,

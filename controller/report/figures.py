@@ -68,6 +68,8 @@ def lateness_histogram(data: RunData, path: Path, machine: CyclictestResult | No
     a.set_xlabel("cycle-start lateness, us (1 us buckets)")
     a.set_ylabel("cycles")
     title = f"lateness: p50 {late.stats.p50:.1f} us, p99 {late.stats.p99:.1f} us, max {late.stats.max:.0f} us"
+    if data.paced is False:
+        title = "lockstep run (not paced): no lateness measured, 0 by construction"
     if late.overflows:
         title += f", {late.overflows} beyond {len(late.histogram)} us"
     a.set_title(title)
@@ -145,16 +147,19 @@ def iterations(data: RunData, path: Path) -> Path | None:
         cap = caps.get(name, math.nan)
         top = int(max(v.max(initial=0), cap if math.isfinite(cap) else 0)) + 2
         a.hist(v, bins=np.arange(-0.5, top + 0.5), color="tab:blue")
+        a.set_yscale("log")  # the rare cycles near the cap are the point: a linear axis hides them
         if math.isfinite(cap):
             a.axvline(cap, color="tab:red", label=f"cap {cap:.0f}")
             a.legend(fontsize="small")
         a.set_title(label)
         a.set_xlabel("iterations")
+    ax[0, 0].set_ylabel("cycles")
     a = ax[0, -1]
     t = _time(data)
     fb = data.col("qp_fallback")
     hit = np.isfinite(fb) & (fb > 0)
     a.plot(t, np.cumsum(hit), drawstyle="steps-post", color="tab:orange")
+    a.set_ylim(0, max(1, int(hit.sum())) * 1.1)  # a count: no negative axis when there is none
     a.set_title(f"QP fallbacks: {int(hit.sum())}")
     a.set_xlabel("t, s")
     a.set_ylabel("cumulative")
@@ -167,14 +172,19 @@ def bus_load(data: RunData, path: Path) -> Path | None:
         return None
     fig, ax = _new()
     a = ax[0, 0]
-    a.plot(bl.t_s, bl.load_worst * 100, lw=0.7, color="tab:red", label="worst-case stuffing")
-    a.plot(bl.t_s, bl.load_exact * 100, lw=0.7, color="tab:blue", label="exact stuffing")
+    if data.paced is False:
+        # lockstep: can.log's clock runs faster than the run; the period count is the run's time
+        t, xlabel = np.arange(bl.periods) * bl.period_us * 1e-6, "t, s (SYNC periods x period; lockstep run)"
+    else:
+        t, xlabel = bl.t_s, "t, s (can.log clock, from the first frame)"
+    a.plot(t, bl.load_worst * 100, lw=0.7, color="tab:red", label="worst-case stuffing")
+    a.plot(t, bl.load_exact * 100, lw=0.7, color="tab:blue", label="exact stuffing")
     robot = data.run.get("robot")
     max_load = robot.get("bus", {}).get("max_load") if isinstance(robot, dict) and isinstance(robot.get("bus"), dict) else None
     if isinstance(max_load, (int, float)):
         a.axhline(max_load * 100, color="k", ls="--", lw=0.8, label=f"max_load {max_load:.0%}")
     a.set_ylim(0, max(100.0, float(np.nanmax(bl.load_worst)) * 110))
-    a.set_xlabel("t, s (from the first frame)")
+    a.set_xlabel(xlabel)
     a.set_ylabel(f"% of {bl.bitrate_bit_s / 1e3:.0f} kbit/s")
     a.set_title("bus load per period (from can.log)")
     a.legend(fontsize="small")

@@ -89,6 +89,20 @@ class RunData:
             return len(robot["winch"])
         return 4
 
+    @property
+    def paced(self) -> bool | None:
+        """Whether the loop was paced in real time: the loop's start event, else ``--lockstep`` in
+        run.json's command; None when neither says. A lockstep run has no lateness (its deadlines
+        are virtual) and its can.log timestamps run faster than the run's own time."""
+        for e in self.events:
+            d = e.get("detail")
+            if e.get("kind") == "start" and isinstance(d, dict) and isinstance(d.get("paced"), bool):
+                return d["paced"]
+        cmd = self.run.get("command")
+        if isinstance(cmd, str) and cmd.startswith("cablebot"):
+            return "--lockstep" not in cmd.split()
+        return None
+
     def number(self, key: str, default: float = math.nan) -> float:
         """A numeric top-level value of run.json, or ``default`` when absent or not a number."""
         v = self.run.get(key)

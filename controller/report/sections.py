@@ -128,6 +128,10 @@ def lateness_section(doc: Document, data: RunData, machine: CyclictestResult | N
     doc.add(Para("Cycle-start lateness as cyclictest defines it: wake-up time minus the absolute deadline, us. "
                  "Summary line in cyclictest's form (Act = last cycle):"),
             Code(late.summary_line(pid, prio, period)))
+    if data.paced is False:
+        doc.add(Para("**Lockstep run**: the loop was not paced in real time (its deadlines are virtual), so "
+                     "lateness, overruns and skipped periods are 0 by construction; a paced run (without "
+                     "`--lockstep`) measures them."))
     if late.stats is not None:
         s = late.stats
         doc.add(Table(["", "min", "p50", "p99", "p99.9", "max", "mean"],
@@ -228,7 +232,12 @@ def can_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
                 rows.append([label, fmt(s.min), fmt(s.p50), fmt(s.p99), fmt(s.max), fmt(s.mean)])
         bits = budget.stats(bl.bits_worst)
         doc.add(Table(["bus load per period, %", "min", "p50", "p99", "max", "mean"], rows))
-        doc.add(Para(f"Mean over the whole log (exact): {fmt(bl.mean_load_exact * 100)} %; "
+        if data.paced is False:
+            span = ("Lockstep run: can.log's timestamps run faster than real time, so the load over the log's "
+                    "wall-clock span would overstate it; the loads above are per nominal period")
+        else:
+            span = f"Mean over the whole log's span (exact): {fmt(bl.mean_load_exact * 100)} %"
+        doc.add(Para(f"{span}; "
                      f"worst-case bits per period p50 {fmt(bits.p50 if bits else math.nan, 0)}, "
                      f"max {fmt(bits.max if bits else math.nan, 0)}."))
         doc.add(Table(["service", "frames"], [[k, str(v)] for k, v in sorted(bl.by_service.items())]))
@@ -301,6 +310,8 @@ def motion_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
                      fmt(np.nanmax(cmd) if np.isfinite(cmd).any() else math.nan, 4),
                      fmt(np.nanmax(diff) * 1e3 if np.isfinite(diff).any() else math.nan, 2)])
     doc.add(Table(["cable", "commanded min, m", "commanded max, m", "max |commanded - encoder|, mm"], rows))
+    doc.add(Para("Commanded - encoder is not a tracking error: in CSP a target sent after SYNC k is reached at "
+                 "SYNC k+2 (can-protocol.md 1.7), so at cable speed v it leads the encoder by about 2 v T."))
     for name in ("fig_pose.png", "fig_plan.png", "fig_errors.png", "fig_tensions.png", "fig_lengths.png"):
         _fig(doc, figs, name)
 
