@@ -84,11 +84,9 @@ class Proc:
         return self.out_dir / f"{self.name}.stderr"
 
     def stdout(self) -> str:
-        self._out.flush()
-        return self.stdout_path.read_text(errors="replace")
+        return self.stdout_path.read_text(errors="replace")  # the child writes the file itself
 
     def stderr(self) -> str:
-        self._err.flush()
         return self.stderr_path.read_text(errors="replace")
 
     def wait(self, timeout: float) -> int:

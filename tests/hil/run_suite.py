@@ -38,6 +38,7 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -173,6 +174,8 @@ def pytest_argv(results: Path, extra: list[str], basetemp: Path | None = None) -
             "-o", "console_output_style=classic",
             "-rA", "-v",
             f"--junitxml={results / 'junit.xml'}",
+            # the tests' folders (run folders, captures, process output) go straight to the shared
+            # folder: visible while the guest runs, and kept even if it is stopped by the time-out
             f"--basetemp={basetemp or results / 'tmp'}"]
     return argv + extra
 
@@ -185,6 +188,13 @@ def precompile() -> None:
                    check=False, stdout=subprocess.DEVNULL)
 
 
+def matplotlib_cache() -> str:
+    """The host's matplotlib cache folder, with its font list built (cheap here, slow in the guest)."""
+    r = subprocess.run([sys.executable, "-c", "import matplotlib, matplotlib.font_manager; print(matplotlib.get_cachedir())"],
+                       capture_output=True, text=True)
+    return r.stdout.strip().splitlines()[-1] if r.returncode == 0 and r.stdout.strip() else "/nonexistent"
+
+
 def run_native(results: Path, selftest_fail: bool, extra: list[str]) -> int:
     env = dict(os.environ, CABLEBOT_HIL_MODE="native")
     if selftest_fail:
@@ -195,7 +205,6 @@ def run_native(results: Path, selftest_fail: bool, extra: list[str]) -> int:
     return rc
 
 
-GUEST_TMP = "/tmp/cablebot-hil"
 GUEST_SCRIPT = r"""#!/bin/sh
 # Runs inside the virtme-ng guest (written by tests/hil/run_suite.py).
 R={results}
@@ -208,12 +217,13 @@ ip -details link show vcan0 >>$R/guest.log 2>&1
 # Python start-up cost under software emulation (reported in timings.json; --measure-imports).
 {measure} && {py} -c "import time; t=time.perf_counter(); import numpy; a=time.perf_counter(); import scipy.optimize, scipy.linalg; b=time.perf_counter(); import can, canopen; c=time.perf_counter(); print('{{\"numpy_s\": %.2f, \"scipy_s\": %.2f, \"can_canopen_s\": %.2f}}' % (a-t, b-a, c-b))" > $R/guest_imports.json 2>>$R/guest.log
 cd {repo}
-export CABLEBOT_HIL_MODE=vm PYTHONDONTWRITEBYTECODE=1 HOME=/tmp {selftest_env}
+export CABLEBOT_HIL_MODE=vm PYTHONDONTWRITEBYTECODE=1 HOME=/tmp {selftest_env} {passthrough}
+# matplotlib (the run reports) needs a writable cache; without the host's font list it rebuilds it,
+# which takes minutes under emulation.
+mkdir -p /tmp/mplconfig && cp -r {mpl_cache}/. /tmp/mplconfig/ 2>/dev/null
+export MPLCONFIGDIR=/tmp/mplconfig
 {pytest} > $R/pytest.out 2>&1
 rc=$?
-# The tests' folders (run folders, captures, process logs) were written in the guest's RAM-backed
-# /tmp, away from the slow shared folder while the loops ran; bring them back now.
-cp -r {guest_tmp} $R/tmp 2>>$R/guest.log
 echo $rc > $R/rc
 echo "guest: pytest exit $rc after $(echo "$(date +%s.%N) - $t0" | bc 2>/dev/null || echo '?') s" >>$R/guest.log
 exit $rc
@@ -231,8 +241,12 @@ def run_vm(results: Path, selftest_fail: bool, extra: list[str], timings: dict,
         results=shlex.quote(str(results)), repo=shlex.quote(str(REPO)), py=shlex.quote(sys.executable),
         selftest_env="CABLEBOT_HIL_SELFTEST_FAIL=1" if selftest_fail else "",
         measure="true" if measure_imports else "false",
-        guest_tmp=GUEST_TMP,
-        pytest=" ".join(shlex.quote(a) for a in pytest_argv(results, extra, Path(GUEST_TMP)))))
+        mpl_cache=shlex.quote(matplotlib_cache()),
+        # The suite's own settings (CABLEBOT_HIL_RATE, ...) and PYTHONPATH reach the guest as set here.
+        passthrough=" ".join(f"{k}={shlex.quote(v)}" for k, v in sorted(os.environ.items())
+                             if (k.startswith("CABLEBOT_") and k not in ("CABLEBOT_HIL_MODE", "CABLEBOT_HIL_SELFTEST_FAIL"))
+                             or k == "PYTHONPATH"),
+        pytest=" ".join(shlex.quote(a) for a in pytest_argv(results, extra))))
     script.chmod(0o755)
     (results / "rc").unlink(missing_ok=True)
     cmd = [str(vng_path()), "--run", str(kernel), "--disable-kvm", "--cpus", "2", "--memory", "2G",
@@ -240,15 +254,27 @@ def run_vm(results: Path, selftest_fail: bool, extra: list[str], timings: dict,
     log(f"booting {kernel.name} under qemu (TCG): {' '.join(shlex.quote(c) for c in cmd)}")
     timeout = float(os.environ.get("CABLEBOT_HIL_VM_TIMEOUT", "1500"))
     t0 = time.monotonic()
-    try:
-        # vng calls virtme-run and friends by name: its venv's bin must be on PATH.
-        env = dict(os.environ, PATH=f"{vng_path().parent}{os.pathsep}{os.environ.get('PATH', '')}")
-        proc = subprocess.run(cmd, cwd=REPO, stdin=subprocess.DEVNULL, timeout=timeout, env=env,
-                              stdout=open(results / "vng.log", "w"), stderr=subprocess.STDOUT)
-        vng_rc = proc.returncode
-    except subprocess.TimeoutExpired:
-        log(f"the guest did not finish within {timeout:.0f} s (CABLEBOT_HIL_VM_TIMEOUT)")
-        vng_rc = 124
+    # vng calls virtme-run and friends by name: its venv's bin must be on PATH.
+    env = dict(os.environ, PATH=f"{vng_path().parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    # Its own process group, so that a time-out ends qemu too (vng's child), not only vng.
+    with open(results / "vng.log", "w") as vng_log:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdin=subprocess.DEVNULL, env=env, stdout=vng_log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            vng_rc = proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            log(f"the guest did not finish within {timeout:.0f} s (CABLEBOT_HIL_VM_TIMEOUT): stopping it")
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                try:
+                    os.killpg(proc.pid, sig)
+                except ProcessLookupError:
+                    break
+                try:
+                    proc.wait(timeout=10)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            vng_rc = 124
     timings["vm_total_s"] = round(time.monotonic() - t0, 1)
     rc_file = results / "rc"
     guest_rc = int(rc_file.read_text().strip()) if rc_file.exists() else None
