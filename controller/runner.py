@@ -349,6 +349,8 @@ class Controller:
             # embedded lockstep rig whose plant advances one period per SYNC, the SYNC count.
             k = loop.cycles
             t_s = k * period if opts.sync_time else loop.t_s
+            # Events carry the same clock as cycles.csv's t_s (the phase grid), whatever the motion time.
+            t_rec = loop.t_s
             io.begin_cycle(k)
             io.send_sync()
             t0 = perf()
@@ -363,7 +365,7 @@ class Controller:
             if phase == RUNNING and not run_started:
                 run_started = True
                 cyc.start_motion(t_s, traj)
-                rec.event(t_s, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
+                rec.event(t_rec, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
             us = cyc.compute(t_s, io.position, io.tension)
             if phase == ENABLING:
                 cyc.hold_actual(io.position)
@@ -404,9 +406,9 @@ class Controller:
                 row[col["pose_error_mm"]] = 1000.0 * math.sqrt((p[0] - e[0]) ** 2 + (p[1] - e[1]) ** 2 + (p[2] - e[2]) ** 2)
             rec.push(row)
             for (c, kind, node, detail) in group.events:
-                rec.event(t_s, c, kind, node, detail)
+                rec.event(t_rec, c, kind, node, detail)
             if cyc.qp_fallback:
-                rec.event(t_s, k, "fallback", None, {"status": getattr(cyc.last_sol, "detail", "")})
+                rec.event(t_rec, k, "fallback", None, {"status": getattr(cyc.last_sol, "detail", "")})
             if group.done:
                 return group.stop_reason or "finished"
             if self.stop.reason and group.phase in (ENABLING, RUNNING):
@@ -417,7 +419,7 @@ class Controller:
                 group.quick_stop_all(k, "the drives never reached OPERATION ENABLED")
             skipped = loop.finish_cycle()
             if skipped:
-                rec.event(t_s, k, "overrun", None, {"skipped": skipped})
+                rec.event(t_rec, k, "overrun", None, {"skipped": skipped})
 
     def _summary(self, rec: Recorder, reason: str) -> dict[str, Any]:
         kept = rec.kept()
