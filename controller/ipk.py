@@ -31,14 +31,21 @@ Real-time use (the controller loop times "allocate" and "IPK" separately): per c
 previous cycle's IPKResult. The warm state carries each cable's sensitivities, so allocate
 predicts (V, L) at the new pose to first order; the equilibrium residual left by one step is of
 the second order in the pose change (micro-newtons at 1 kHz rates) and is reported in the result.
-The per-cycle path is scalar ``math`` on the workspace's Python lists (numpy's per-call overhead
-dominates 4-element arrays); numpy only where the QP needs arrays and for the result's fresh
-arrays (a result stays valid after later calls: the loop keeps it as its warm start).
+The per-cycle per-cable arithmetic (geometry, warm prediction, linearisation, Hessian diagonal,
+scaling, unscaling, the catenary steps and tensions) runs in numba kernels (controller/kernels.py)
+on a float64 workspace allocated once here, compiled (or loaded from numba's cache) when the
+solver is constructed; piqp's DenseSolver call stays in Python. The pure-Python path (scalar
+``math`` on the workspace's Python lists: numpy's per-call overhead dominates 4-element arrays)
+is the fallback, used when numba cannot be imported, when CABLEBOT_NO_JIT=1, or with
+``jit=False``; both evaluate the same expressions in the same order (tests/test_kernels.py).
+A result's arrays are fresh (a result stays valid after later calls: the loop keeps it as its
+warm start).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from operator import truediv as _truediv
 
 import numpy as np
@@ -55,6 +62,18 @@ from .straight import wrench_matrix
 from .thesis import ThesisIPK
 
 METHODS = ("consistent", "thesis", "straight")
+
+
+def _load_kernels():
+    """controller.kernels (numba) when the JIT is enabled, else None: numba not importable, or
+    CABLEBOT_NO_JIT=1 (e.g. inside a slow emulated guest where compiling would take a minute)."""
+    if os.environ.get("CABLEBOT_NO_JIT", "") == "1":
+        return None
+    try:
+        from . import kernels
+    except ImportError:
+        return None
+    return kernels
 
 
 def _all_finite(x) -> bool:
@@ -100,7 +119,11 @@ class ConsistentIPK:
     _NORM_ALLOCATORS = ("qp", "exact", "pi")
 
     def __init__(self, model: RobotModel, allocator: str = "qp", max_iter: int = 8,
-                 tol_force: float = 1e-7, ref=None):
+                 tol_force: float = 1e-7, ref=None, *, jit: bool | None = None):
+        """jit: run the per-cable arithmetic in controller.kernels' compiled kernels (None: when
+        numba is importable and CABLEBOT_NO_JIT is not 1; False: the pure-Python path; True:
+        require the kernels). The kernels are compiled (or loaded from cache) here, never on a
+        cycle. Both paths compute the same expressions in the same order."""
         self.model = model
         n = model.n
         self.n = n
@@ -154,12 +177,48 @@ class ConsistentIPK:
         self._step_iters = [0] * n
         self.step_scale = 1.0  # the last finish()'s step factor (1: the full Newton step)
         self.phase1_steps = 0  # allocations since the last cold/warm start that needed phase 1
+        kern = _load_kernels() if jit is None or jit else None
+        if jit and kern is None:
+            raise RuntimeError("ConsistentIPK(jit=True): numba kernels unavailable (numba missing or CABLEBOT_NO_JIT=1)")
+        self._kern = kern
+        self.jit = kern is not None
+        if kern is not None:
+            self._init_jit_workspace(kern)
+
+    def _init_jit_workspace(self, kern) -> None:
+        """The compiled path's workspace: one float64 row per per-cable quantity (the attributes
+        above become views of its rows, so every other method reads the same names)."""
+        n = self.n
+        kern.warm_up(n)
+        W = np.zeros((kern.NROWS, n))
+        self._W = W
+        self.s, self.h, self.ux, self.uy, self.le = W[kern.S], W[kern.HH], W[kern.UX], W[kern.UY], W[kern.LE]
+        self.H, self.V, self.L, self.k, self.mL = W[kern.H], W[kern.V], W[kern.L], W[kern.K], W[kern.ML]
+        self.Te, self.g = W[kern.TE], W[kern.G]
+        self.d2V, self.d2L, self.Hxx = W[kern.D2V], W[kern.D2L], W[kern.HXX]
+        self.p = W[kern.P]
+        self.p[:] = 1.0
+        self._a0, self._a1, self._a2 = W[kern.A0], W[kern.A1], W[kern.A2]
+        self._lb, self._ub = W[kern.LB], W[kern.UB]
+        self._sq = W[kern.SQ]
+        self._sq[:] = 1.0
+        self._refrow = W[kern.REF]
+        self._lbs, self._ubs, self._refs = W[kern.LBS], W[kern.UBS], W[kern.REFS]
+        self.lam = np.zeros(3)
+        self.inv = np.zeros((n, 4))
+        self.iters = np.zeros(n, dtype=np.int64)
+        self._anchors_arr = np.ascontiguousarray(self.model.anchors, dtype=float)
+        self._tmin, self._tmax = float(self.model.Tmin), float(self.model.Tmax)
+        self._target = tuple(float(v) for v in self.target)
 
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
         if hasattr(pose, "tolist"):
             pose = pose.tolist()  # (indexing an ndarray costs more than the conversion)
         px, py, pz = float(pose[0]), float(pose[1]), float(pose[2])
+        if self._kern is not None:
+            self._kern.geometry(self._W, self._anchors_arr, px, py, pz)
+            return
         S, Hh, UX, UY, LE = self.s, self.h, self.ux, self.uy, self.le
         hyp = math.hypot
         for i, (ax, ay, az) in enumerate(self.anchors):
@@ -201,6 +260,10 @@ class ConsistentIPK:
         if st is None or warm.method != "consistent" or len(st[0]) != self.n:
             return False
         H, V, L, k, mL, inv, s0, h0 = st[:8]
+        if self._kern is not None:
+            f = _as_f64
+            return self._kern.warm_state(self._W, self.inv, f(H), f(V), f(L), f(k), f(mL),
+                                         _as_f64_2d(inv), f(s0), f(h0), float(self.warm_radius))
         # The first-order prediction is only good nearby; from farther away the cold start (3-4
         # Newton steps anywhere in the workspace) is as fast and cannot be led astray.
         rad = self.warm_radius
@@ -229,11 +292,16 @@ class ConsistentIPK:
         enough, status infeasible) that :meth:`solve` follows toward the feasible set.
         """
         if not _keep_state:
-            self.iters = [0] * self.n
+            if self._kern is not None:
+                self.iters[:] = 0
+            else:
+                self.iters = [0] * self.n
             self.phase1_steps = 0
             self._geometry(pose)
             if warm is None or not self._warm_state(warm):
                 self._cold_state(pose)
+        if self._kern is not None:
+            return self._allocate_jit(ref)
         n, w, ie = self.n, self.w, self.inv_EA
         a0, a1, a2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
         bx, by, bz = self.target
@@ -318,6 +386,28 @@ class ConsistentIPK:
                 lbs[i] = lb[i]
                 ubs[i] = ub[i]
         rs = refs if (curv or r is not None) else None
+        return self._allocate_solve(As, b, lbs, ubs, rs, r)
+
+    def _allocate_jit(self, ref) -> Solution:
+        """allocate()'s linearisation, Hessian and scaling in one compiled kernel (same arithmetic)."""
+        kern, W = self._kern, self._W
+        curv = self.allocator_name in self._NORM_ALLOCATORS
+        r = self.ref if ref is None else ref
+        has_ref = r is not None
+        if has_ref:
+            self._refrow[:] = r
+        bx, by, bz = self._target
+        bad = kern.linearise(W, self.inv, self._As, self._b, self.lam, self.w, self.inv_EA, bx, by, bz,
+                             self._tmin, self._tmax, self.Hmin, curv, has_ref, self.hess_min, self.hess_max)
+        if bad >= 0:
+            H, V = float(self.H[bad]), float(self.V[bad])
+            return Solution(np.full(self.n, math.nan), NUMERICS, 0, math.inf, math.inf, solver=self.allocator_name,
+                            detail=f"cable {bad + 1}'s state is not finite (H = {H:.3g} N, V = {V:.3g} N)")
+        rs = self._refs if (curv or has_ref) else None
+        return self._allocate_solve(self._As, self._b, self._lbs, self._ubs, rs, r)
+
+    def _allocate_solve(self, As, b, lbs, ubs, rs, r) -> Solution:
+        """The scaled QP's solve, its fallback, phase-1 step and polish, back in x."""
         sol = self.allocator.solve(As, b, lbs, ubs, rs)
         ok = sol.ok
         if not ok and self.fallback is not None and self.allocator_name != "pi":
@@ -412,6 +502,12 @@ class ConsistentIPK:
 
     def _unscale(self, sol: Solution, r) -> Solution:
         """Back from y = sqrt(p) x to x: the Solution's x, bound violation and objective in x."""
+        if self._kern is not None:
+            x, viol, obj = self._kern.unscale(self._W, _as_f64(sol.x), r is not None)
+            sol.x = x
+            sol.bound_violation = viol if viol == viol else math.inf
+            sol.objective = obj
+            return sol
         sq, lb, ub = self._sq, self._lb, self._ub
         x = list(map(_truediv, sol.x.tolist(), sq))
         viol = 0.0
@@ -438,6 +534,14 @@ class ConsistentIPK:
 
     def finish(self, pose, allocation: Solution, warm: IPKResult | None = None) -> IPKResult:
         """H from the allocation, then each cable's exact catenary (V, L); the IPKResult."""
+        if self._kern is not None:
+            alpha, span_res, fx, fy, fz = self._kern.finish(
+                self._W, self.inv, self.iters, _as_f64(allocation.x), self.w, self.inv_EA, self.Hmin,
+                int(self.inner_iter), SPAN_RTOL)
+            self.step_scale = alpha
+            bx, by, bz = self.target
+            resid = math.hypot(fx - bx, fy - by, fz - bz)
+            return self._result_jit(pose, allocation, resid, span_res)
         w, ie = self.w, self.inv_EA
         x = allocation.x
         x = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
@@ -497,6 +601,22 @@ class ConsistentIPK:
         bx, by, bz = self.target
         resid = math.hypot(fx - bx, fy - by, fz - bz)  # (hypot: no OverflowError on a diverged step)
         return self._result(pose, allocation, resid, span_res, te=TEn, tt=TT, largest=TLG)
+
+    def _result_jit(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
+        """:meth:`_result` of the compiled path: one copy of the workspace, the result's arrays and
+        warm state are rows of it (fresh: the result stays valid after later calls)."""
+        kern = self._kern
+        C = self._W.copy()
+        ok_alloc = allocation.ok
+        converged = ok_alloc and resid <= self.tol_force * (1.0 + self.model.weight / 1000.0) * 10.0
+        status = "solved" if converged else ("allocation " + allocation.status if not ok_alloc else "not converged")
+        state = (C[kern.H], C[kern.V], C[kern.L], C[kern.K], C[kern.ML], self.inv.copy(), C[kern.S], C[kern.HH])
+        return IPKResult(np.array(pose, dtype=float), C[kern.L], C[kern.LE], C[kern.TLG],
+                         C[kern.TEN], C[kern.TT], C[kern.H], C[kern.V],
+                         self.iters.copy(), resid, status, converged, allocation=allocation,
+                         method="consistent", outer_iterations=outer, span_residual_m=span_res,
+                         extra={"state": state, "multipliers": tuple(self.lam.tolist()),
+                                "hessian_diag": tuple(self.p.tolist()), "phase1_steps": self.phase1_steps})
 
     def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1,
                 te: list | None = None, tt: list | None = None, largest: list | None = None) -> IPKResult:
@@ -563,6 +683,20 @@ class ConsistentIPK:
         else:
             res.status = f"not converged after {self.max_iter} iterations"
         return res
+
+
+def _as_f64(v) -> np.ndarray:
+    """v as a contiguous float64 array (no copy when it already is one)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.flags.c_contiguous:
+        return v
+    return np.ascontiguousarray(v, dtype=np.float64)
+
+
+def _as_f64_2d(v) -> np.ndarray:
+    """The (n, 4) inverse Jacobians of a warm state as a contiguous float64 array."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == 2 and v.flags.c_contiguous:
+        return v
+    return np.ascontiguousarray(np.array([list(r) for r in v], dtype=np.float64))
 
 
 def make_ipk(model: RobotModel, method: str = "consistent", allocator: str | None = None, max_iter: int | None = None):
