@@ -105,6 +105,7 @@ def _wait_bound(proc: Proc, before: int, what: str) -> None:
 
 def _emulator(out: Path, *extra: str) -> Proc:
     before = receivers()
+    assert before == 0, f"{before} CAN sockets already bound to {CHANNEL}: a process of an earlier test is still there"
     proc = start_emulator(out, ["--period-ms", f"{1000 * PERIOD_S:g}", *extra])
     _wait_bound(proc, before, "the emulator")
     return proc
@@ -184,9 +185,10 @@ def full_run(vcan0, tmp_path_factory):
             ctl.stop(signal.SIGKILL)
         _settle_capture()
         capture = dump.stop()
-    info = {"out": out, "ctl": ctl, "rc": rc, "capture": capture, "duration_s": duration, "emulator": emulator}
-    yield info
-    emulator.stop(signal.SIGINT)
+        # The drives are not needed after the capture, and a second emulator on the bus would answer
+        # for the same node ids in the next test.
+        emulator.stop(signal.SIGINT)
+    return {"out": out, "ctl": ctl, "rc": rc, "capture": capture, "duration_s": duration, "emulator": emulator}
 
 
 def _summary(run) -> tuple[dict, Path]:
