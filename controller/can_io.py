@@ -50,7 +50,10 @@ class FrameListener(can.Listener):
         io = self.io
         if io.recorder is not None:
             io.recorder.can_frame(msg)
-        if not msg.is_rx:  # our own frame echoed back (receive_own_messages): logged, not decoded
+        # Our own frames echoed back (receive_own_messages) are logged, not decoded. They are told by
+        # COB-ID, not by msg.is_rx: python-can's socketcan sets is_rx from MSG_DONTROUTE, and on vcan
+        # every frame is local, so is_rx is False for the drives' frames too (python-can #1274).
+        if msg.arbitration_id in io.own_ids and not msg.is_extended_id:
             return
         io.frames_rx += 1
         dlc = len(msg.data)
@@ -110,6 +113,10 @@ class CanIO:
             self.dispatch[obj.COB_TPDO1 + nid] = (_K_TPDO, i)
             self.dispatch[obj.COB_HEARTBEAT + nid] = (_K_HB, i)
             self.dispatch[obj.COB_EMCY + nid] = (_K_EMCY, i)
+        # COB-IDs this master transmits: SYNC, NMT, its heartbeat, each drive's RPDO1 and SDO request.
+        self.own_ids: frozenset[int] = frozenset(
+            [obj.COB_SYNC, obj.COB_NMT, obj.COB_HEARTBEAT + self.master_node_id]
+            + [obj.COB_RPDO1 + nid for nid in self.node_ids] + [0x600 + nid for nid in self.node_ids])
         # caches (notifier thread writes, cycle thread reads)
         self.cycle = -1
         self.statusword = [0] * n

@@ -107,6 +107,15 @@ class Controller:
             raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
         if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
             raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
+        # The master's heartbeat goes out at most once per cycle, so the drives' consumer timeout
+        # (0x1016, written from bus.master_heartbeat_timeout_ms) must cover two heartbeat intervals
+        # at this rate, or the drives would see a healthy master as lost in a normal run.
+        bus_cfg = robot.section("bus")
+        hb_interval_ms = max(float(bus_cfg["master_heartbeat_ms"]), 1000.0 / opts.rate_hz)
+        if float(bus_cfg["master_heartbeat_timeout_ms"]) < 2.0 * hb_interval_ms:
+            raise InputError(
+                f"--rate {opts.rate_hz:g}: bus.master_heartbeat_timeout_ms = {bus_cfg['master_heartbeat_timeout_ms']} "
+                f"is below two heartbeat intervals ({2.0 * hb_interval_ms:g} ms) at this rate; raise it or the rate")
         self.robot = robot
         self.opts = opts
         self.bus = bus

@@ -50,6 +50,8 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--run-id", default=None, help="name of the run folder (default: UTC time and pid)")
     p.add_argument("--skip-preflight", action="store_true",
                    help="with --interface: move the robot even if the preflight (cablebot check) fails")
+    p.add_argument("--no-report", action="store_true",
+                   help="write the run folder only; `cablebot report RUN_DIR` writes the report later")
     p.set_defaults(func=main)
 
 
@@ -164,25 +166,14 @@ def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None) -> tupl
     return summary, ctl
 
 
-def write_report(run_dir: str) -> str | None:
-    """The report engineer's report of the run folder, when controller.report offers one."""
+def write_report(run_dir: str) -> str:
+    """Write the run folder's report; returns the HTML path, or why it could not be written."""
+    from ..report import write_report as write
+
     try:
-        from .. import report
-    except ImportError:
-        return None
-    fn = getattr(report, "write_report", None)
-    if fn is None:
-        return None
-    try:
-        out = fn(run_dir)
+        return str(write(run_dir).html)
     except Exception as exc:  # noqa: BLE001 - the run itself succeeded; say why the report did not
         return f"report failed: {type(exc).__name__}: {exc}"
-    if out is None:
-        return None
-    for attr in ("html", "markdown"):
-        if getattr(out, attr, None) is not None:
-            return str(getattr(out, attr))
-    return str(out)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -209,9 +200,8 @@ def main(args: argparse.Namespace) -> int:
                                  "(--skip-preflight overrides)\n")
                 return 3
         summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0)
-    report = write_report(summary["run_dir"])
-    if report:
-        summary["report"] = report
+    if not args.no_report:
+        summary["report"] = write_report(summary["run_dir"])
     summary.setdefault("wall_s", {})["report_written"] = round(time.monotonic() - t0, 3)
     if args.json:
         print_json(summary)

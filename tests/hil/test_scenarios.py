@@ -63,6 +63,10 @@ TRACKING_BOUND_MM = 2.0
 #: Generous limits for one process under software emulation (behaviour, not speed).
 PROC_TIMEOUT_S = 600.0 if SLOW > 1 else 180.0
 RUNNING = "1"  # cycles.csv phase code of RUNNING (controller/records.py)
+#: The drives' consumer timeout of the master's heartbeat (0x1016), written by the controller: the
+#: heartbeat goes out at most once per cycle, so at the guest's slow rate it must span several
+#: periods (cablebot run refuses less than two).
+MASTER_HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["master_heartbeat_timeout_ms"]), 4000.0 * PERIOD_S)
 
 
 #: Path speed of the scenarios: the thesis path's own waypoints, slower. A late cycle makes the
@@ -114,15 +118,14 @@ def _emulator(out: Path, *extra: str) -> Proc:
 def _controller(out: Path, run_id: str, duration_s: float, *extra: str) -> Proc:
     out.mkdir(parents=True, exist_ok=True)
     return start_controller(out, RATE_HZ, duration_s, out / "logs",
-                            ["--run-id", run_id, "--no-realtime", "--trajectory", str(_thesis_path(out)), *extra])
+                            ["--run-id", run_id, "--no-realtime", "--no-report", "--trajectory", str(_thesis_path(out)),
+                             "--set", f"bus.master_heartbeat_timeout_ms={MASTER_HB_TIMEOUT_MS:.0f}", *extra])
 
 
 def _wait_running_rows(run_csv: Path, proc: Proc, n_running: int) -> None:
     """Wait until the controller has recorded ``n_running`` cycles in RUNNING (motion under way)."""
     deadline = time.monotonic() + PROC_TIMEOUT_S
     while True:
-        if proc.popen.poll() is not None:
-            _xfail_on_known_rx_defect(proc)
         assert proc.popen.poll() is None, f"the controller ended before the kill:\n{proc.describe()}"
         assert time.monotonic() < deadline, f"no {n_running} RUNNING cycles in time:\n{proc.describe()}"
         if run_csv.exists():
@@ -140,26 +143,6 @@ def _settle_capture() -> None:
     # candump writes through stdio and reads its socket in a loop: give it time to drain what the
     # kernel queued before asking it to stop.
     time.sleep(1.0 + 0.1 * SLOW)
-
-
-#: A known defect the suite found, reported to the controller's owner: controller/can_io.py
-#: (FrameListener) takes ``msg.is_rx == False`` for "our own echoed frame" and drops it, but
-#: python-can's socketcan sets is_rx from MSG_DONTROUTE, "created on the local host"
-#: (python-can issue #1274), so on vcan *every* frame, the drives' too, is is_rx=False. The
-#: controller then never sees a boot-up. Only this exact symptom is expected to fail; any other
-#: failure fails the test.
-RX_DEFECT = ("controller/can_io.py drops every frame whose is_rx is False; on vcan python-can marks all "
-             "frames so (python-can #1274), so the controller never sees the drives' boot-ups")
-
-
-def _xfail_on_known_rx_defect(proc: Proc, capture: Path | None = None) -> None:
-    if proc.popen.poll() is None or "no boot-up from drive(s)" not in proc.stderr():
-        return
-    if capture is not None:
-        frames = read_candump_log(capture)
-        booted = {f.can_id - 0x700 for f in frames if 0x701 <= f.can_id <= 0x77E and f.data == b"\x00"}
-        assert set(NODES) <= booted, f"the drives really sent no boot-up: {sorted(booted)}"
-    pytest.xfail(RX_DEFECT)
 
 
 def _no_traceback(proc: Proc) -> None:
@@ -192,7 +175,6 @@ def full_run(vcan0, tmp_path_factory):
 
 
 def _summary(run) -> tuple[dict, Path]:
-    _xfail_on_known_rx_defect(run["ctl"], run["capture"])
     assert run["rc"] == 0, run["ctl"].describe()
     return run_dir_from_json(run["ctl"].stdout())
 
@@ -440,7 +422,7 @@ def test_c_controller_killed_drives_quick_stop(vcan0, tmp_path):
         _wait_running_rows(tmp_path / "logs" / "ctl_killed" / "cycles.csv", ctl, 20)
         ctl.stop(signal.SIGKILL)
         t_kill = time.time()
-        consumer_s = float(ROBOT.section("bus")["master_heartbeat_timeout_ms"]) / 1000.0
+        consumer_s = MASTER_HB_TIMEOUT_MS / 1000.0
         time.sleep(consumer_s + 2.0 + 0.2 * SLOW)  # let the drives' consumer timeout expire and react
         with can.Bus(interface="socketcan", channel=vcan0,
                      can_filters=[{"can_id": 0x580, "can_mask": 0x780, "extended": False}]) as bus:

@@ -1,0 +1,18 @@
+"""`cablebot run` refuses option combinations that could not work, before anything is sent."""
+
+from controller.cli import main
+
+
+def test_a_rate_too_low_for_the_master_heartbeat_timeout_is_refused(capsys, tmp_path):
+    # At 4 Hz the master's heartbeat (sent at most once per cycle) is 250 ms apart: the drives'
+    # 250 ms consumer timeout would declare a healthy master lost.
+    code = main(["run", "--rate", "4", "--lockstep", "--duration", "1", "--log-dir", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "bus.master_heartbeat_timeout_ms" in err[0]
+    assert not any(tmp_path.iterdir())  # no run folder: nothing ran
+
+
+def test_the_same_rate_runs_with_a_longer_timeout(capsys, tmp_path):
+    code = main(["run", "--rate", "4", "--lockstep", "--duration", "1", "--log-dir", str(tmp_path),
+                 "--set", "bus.master_heartbeat_timeout_ms=1000", "--json"])
+    assert code == 0
