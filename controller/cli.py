@@ -71,12 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     common = common_parser()
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"controller.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"controller.commands.{name}":
-                continue  # a command not built yet is simply not offered
-            raise
+        module = importlib.import_module(f"controller.commands.{name}")
         module.register(sub, common)
     return parser
 
