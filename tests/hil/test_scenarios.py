@@ -30,6 +30,7 @@ is exactly the truth the embedded rig compares with ``desired_now``.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import os
@@ -286,19 +287,32 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
 
 def test_d_candump_capture_agrees_with_the_controllers_can_log(full_run):
     _summary_, run_dir = _summary(full_run)
-    mine = read_candump_log(run_dir / "can.log")
-    dump = read_candump_log(full_run["capture"])
+    # Each frame keeps the one kernel timestamp in both logs, but two sockets can be handed
+    # near-simultaneous frames in different orders (seen: a drive's heartbeat and the master's
+    # within 0.5 ms), so both logs are put in timestamp order and each frame of can.log is paired with
+    # the capture's frame of the same content within the timestamps' rounding.
+    mine = sorted(read_candump_log(run_dir / "can.log"), key=lambda f: f.t)
+    dump = sorted(read_candump_log(full_run["capture"]), key=lambda f: f.t)
     assert mine, "the controller's can.log is empty"
     t0, t1 = mine[0].t, mine[-1].t
-    # The same interval of the bus as candump saw it: both sockets read the kernel's receive
-    # timestamp of each frame, so the interval is bounded by the controller's own first and last.
+    # The same interval of the bus as candump saw it: bounded by the controller's own first and last.
     tol = 5e-6  # candump truncates to the microsecond, python-can rounds a float
     window = [f for f in dump if t0 - tol <= f.t <= t1 + tol]
     assert len(window) == len(mine), (len(window), len(mine))
-    for k, (a, b) in enumerate(zip(mine, window)):
-        assert (a.can_id, a.data, a.extended) == (b.can_id, b.data, b.extended), \
-            f"frame {k}: can.log {a.can_id:03X}#{a.data.hex()} vs candump {b.can_id:03X}#{b.data.hex()}"
-        assert abs(a.t - b.t) <= tol, f"frame {k}: timestamps {a.t} vs {b.t}"
+    times = [f.t for f in window]
+    used = [False] * len(window)
+    for k, a in enumerate(mine):
+        j = bisect.bisect_left(times, a.t - tol)
+        while j < len(window) and window[j].t <= a.t + tol:
+            b = window[j]
+            if not used[j] and (a.can_id, a.data, a.extended) == (b.can_id, b.data, b.extended):
+                used[j] = True
+                break
+            j += 1
+        else:
+            raise AssertionError(f"frame {k}: can.log {a.can_id:03X}#{a.data.hex()} at {a.t:.6f} has no "
+                                 f"twin in the candump capture within {tol * 1e6:.0f} us")
+    assert all(used)
 
 
 def test_e_bus_load_from_the_capture_is_below_the_limit(full_run):
