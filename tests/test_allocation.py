@@ -12,9 +12,9 @@ from controller.allocation.solution import INFEASIBLE, SOLVED, SOLVED_IGNORING_B
 from controller.model import RobotModel
 from controller.straight import wrench_matrix
 from protocol.robot import load_robot
+from reference import SNAPSHOT_FILE
 
-SNAP = json.loads(Path("/work/shared/data/thesis_snapshot.json").read_text()) if Path(
-    "/work/shared/data/thesis_snapshot.json").exists() else None
+SNAP = json.loads(SNAPSHOT_FILE.read_text()) if SNAPSHOT_FILE.exists() else None
 MODEL = RobotModel.from_description(load_robot())
 B = np.array(MODEL.wrench_target)
 LB = np.full(4, MODEL.Tmin)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from controller.cli import main
+from reference import SNAPSHOT_FILE
 
-SNAP_PATH = Path("/work/shared/data/thesis_snapshot.json")
+SNAP_PATH = SNAPSHOT_FILE
 
 
 def run(capsys, *argv):

@@ -12,8 +12,9 @@ from controller.catenary import inextensible_given_H
 from controller.ipk import make_ipk
 from controller.model import RobotModel
 from protocol.robot import load_robot
+from reference import SNAPSHOT_FILE
 
-SNAP_PATH = Path("/work/shared/data/thesis_snapshot.json")
+SNAP_PATH = SNAPSHOT_FILE
 MODEL = RobotModel.from_description(load_robot())
 INEXT = MODEL.replace(EA=math.inf)
 

@@ -11,10 +11,9 @@ from hypothesis import strategies as st
 
 from protocol.robot import load_robot
 from winch_emulator.plant import Plant
+from reference import SNAPSHOT_FILE
 
-SNAPSHOT = json.loads(Path("/work/shared/data/thesis_snapshot.json").read_text()) if Path(
-    "/work/shared/data/thesis_snapshot.json"
-).exists() else None
+SNAPSHOT = json.loads(SNAPSHOT_FILE.read_text()) if SNAPSHOT_FILE.exists() else None
 PLANT_CHECKS = [
     # (lengths, settles at), from thesis_snapshot.json plant_checks (inextensible cables)
     ([56.704] * 4, (0.0, 0.0, -1.04)),
