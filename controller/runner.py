@@ -98,24 +98,29 @@ class StopRequest:
         self._old.clear()
 
 
+def check_options(robot: Any, opts: RunOptions) -> None:
+    """Refuse (InputError, exit 2) options that could not work, before anything is built or sent."""
+    if not (opts.rate_hz > 0 and opts.rate_hz <= 1000.0):
+        raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
+    if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
+        raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
+    # The master's heartbeat goes out at most once per cycle, so the drives' consumer timeout
+    # (0x1016, written from bus.master_heartbeat_timeout_ms) must cover two heartbeat intervals
+    # at this rate, or the drives would see a healthy master as lost in a normal run.
+    bus_cfg = robot.section("bus")
+    hb_interval_ms = max(float(bus_cfg["master_heartbeat_ms"]), 1000.0 / opts.rate_hz)
+    if float(bus_cfg["master_heartbeat_timeout_ms"]) < 2.0 * hb_interval_ms:
+        raise InputError(
+            f"--rate {opts.rate_hz:g}: bus.master_heartbeat_timeout_ms = {bus_cfg['master_heartbeat_timeout_ms']} "
+            f"is below two heartbeat intervals ({2.0 * hb_interval_ms:g} ms) at this rate; raise it or the rate")
+
+
 class Controller:
     """One run of the controller on ``bus`` (see the module docstring)."""
 
     def __init__(self, robot: Any, opts: RunOptions, bus: Any, truth: Callable[[int], Any] | None = None,
                  versions: dict[str, str] | None = None, t0_monotonic: float | None = None) -> None:
-        if not (opts.rate_hz > 0 and opts.rate_hz <= 1000.0):
-            raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
-        if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
-            raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
-        # The master's heartbeat goes out at most once per cycle, so the drives' consumer timeout
-        # (0x1016, written from bus.master_heartbeat_timeout_ms) must cover two heartbeat intervals
-        # at this rate, or the drives would see a healthy master as lost in a normal run.
-        bus_cfg = robot.section("bus")
-        hb_interval_ms = max(float(bus_cfg["master_heartbeat_ms"]), 1000.0 / opts.rate_hz)
-        if float(bus_cfg["master_heartbeat_timeout_ms"]) < 2.0 * hb_interval_ms:
-            raise InputError(
-                f"--rate {opts.rate_hz:g}: bus.master_heartbeat_timeout_ms = {bus_cfg['master_heartbeat_timeout_ms']} "
-                f"is below two heartbeat intervals ({2.0 * hb_interval_ms:g} ms) at this rate; raise it or the rate")
+        check_options(robot, opts)
         self.robot = robot
         self.opts = opts
         self.bus = bus

@@ -16,3 +16,10 @@ def test_the_same_rate_runs_with_a_longer_timeout(capsys, tmp_path):
     code = main(["run", "--rate", "4", "--lockstep", "--duration", "1", "--log-dir", str(tmp_path),
                  "--set", "bus.master_heartbeat_timeout_ms=1000", "--json"])
     assert code == 0
+
+
+def test_a_non_positive_rate_or_duration_is_bad_input(capsys, tmp_path):
+    for argv in (["--rate", "0"], ["--rate", "nan"], ["--rate", "2000"], ["--duration", "-1"]):
+        code = main(["run", "--lockstep", "--log-dir", str(tmp_path), *argv])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and argv[0] in err[0], (argv, err)

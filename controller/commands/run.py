@@ -177,7 +177,7 @@ def write_report(run_dir: str) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..runner import RunOptions
+    from ..runner import RunOptions, check_options
 
     robot = load_robot_from_args(args)
     if (args.interface is None) != (args.channel is None):
@@ -186,6 +186,7 @@ def main(args: argparse.Namespace) -> int:
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
+    check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)
     if args.interface is None:
         summary, ctl = run_embedded(robot, opts, t0_monotonic=t0)
