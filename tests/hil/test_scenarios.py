@@ -68,6 +68,10 @@ RUNNING = "1"  # cycles.csv phase code of RUNNING (controller/records.py)
 #: heartbeat goes out at most once per cycle, so at the guest's slow rate it must span several
 #: periods (cablebot run refuses less than two).
 MASTER_HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["master_heartbeat_timeout_ms"]), 4000.0 * PERIOD_S)
+#: The controller's consumer timeout of each drive's heartbeat (100 ms period): under software
+#: emulation a free-running emulator process is starved for a few hundred ms now and then (seen: a
+#: 376 ms gap against the packaged 300 ms, which ended a healthy run), so it spans several periods too.
+DRIVE_HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["drive_heartbeat_timeout_ms"]), 4000.0 * PERIOD_S)
 
 
 #: Path speed of the scenarios: the thesis path's own waypoints, slower. A late cycle makes the
@@ -120,7 +124,8 @@ def _controller(out: Path, run_id: str, duration_s: float, *extra: str) -> Proc:
     out.mkdir(parents=True, exist_ok=True)
     return start_controller(out, RATE_HZ, duration_s, out / "logs",
                             ["--run-id", run_id, "--no-realtime", "--no-report", "--trajectory", str(_thesis_path(out)),
-                             "--set", f"bus.master_heartbeat_timeout_ms={MASTER_HB_TIMEOUT_MS:.0f}", *extra])
+                             "--set", f"bus.master_heartbeat_timeout_ms={MASTER_HB_TIMEOUT_MS:.0f}",
+                             "--set", f"bus.drive_heartbeat_timeout_ms={DRIVE_HB_TIMEOUT_MS:.0f}", *extra])
 
 
 def _wait_running_rows(run_csv: Path, proc: Proc, n_running: int) -> None:
@@ -390,7 +395,7 @@ def test_b_emulator_killed_controller_detects_and_stops(vcan0, tmp_path):
     syncs = _cyclic_syncs(frames, len(rows))
     k_fault = min(int(e["cycle"]) for e in faults)
     t_fault = frames[syncs[k_fault]].t
-    timeout_s = float(ROBOT.section("bus")["drive_heartbeat_timeout_ms"]) / 1000.0
+    timeout_s = DRIVE_HB_TIMEOUT_MS / 1000.0
     latency = t_fault - t_last_drive
     print(f"emulator killed: fault '{faults[0]['detail']}' {latency * 1000:.0f} ms after the drives' last frame "
           f"(timeout {timeout_s * 1000:.0f} ms, period {PERIOD_S * 1000:.0f} ms)")
