@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
-from controller.allocation.solution import INFEASIBLE, SOLVED, SOLVED_IGNORING_BOUNDS, UNSUPPORTED
-from controller.model import RobotModel
-from controller.straight import wrench_matrix
+from controller.mechanics.allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
+from controller.mechanics.allocation.solution import INFEASIBLE, SOLVED, SOLVED_IGNORING_BOUNDS, UNSUPPORTED
+from controller.mechanics.model import RobotModel
+from controller.mechanics.straight import wrench_matrix
 from protocol.robot import load_robot
 from reference import SNAPSHOT_FILE
 
@@ -120,7 +120,7 @@ def test_exact_math_path_equals_the_general_path():
 def test_residuals_and_ok_on_floats_match_numpy_including_nan_and_inf():
     """The float-path residuals/abs_max (the loop's) give numpy's values: NaN propagates as numpy's
     max does, an infinite bound is no violation, and a Solution with NaN in x is not ok."""
-    from controller.allocation.solution import Solution, abs_max, residuals
+    from controller.mechanics.allocation.solution import Solution, abs_max, residuals
 
     rng = np.random.default_rng(7)
     for t in range(300):

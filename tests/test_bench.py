@@ -8,7 +8,7 @@ import gc
 import numpy as np
 import pytest
 
-from controller.bench import gc_frozen, sample_path, time_call
+from controller.offline.bench import gc_frozen, sample_path, time_call
 
 
 def test_time_call_counts_iterations_and_repetitions():

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from controller.catenary import (curvature_given_H, inextensible_given_H, newton_step_given_H, solve_given_H, span,
+from controller.mechanics.catenary import (curvature_given_H, inextensible_given_H, newton_step_given_H, solve_given_H, span,
                                  span_jac, tension_effector, tension_tower)
 
 W = 24.224  # N/m, the thesis cable

@@ -6,8 +6,8 @@ import sys
 
 import numpy as np
 
-from controller.cycle import ControlCycle, CycleConfig
-from controller.trajectory import load_trajectory
+from controller.loop.cycle import ControlCycle, CycleConfig
+from controller.loop.trajectory import load_trajectory
 from protocol.robot import load_robot
 
 ROBOT = load_robot()

@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 
-from controller.estimator import PoseEstimator
-from controller.fpk import make_fpk
-from controller.ipk import make_ipk
-from controller.model import RobotModel
+from controller.loop.estimator import PoseEstimator
+from controller.mechanics.fpk import make_fpk
+from controller.mechanics.ipk import make_ipk
+from controller.mechanics.model import RobotModel
 from protocol.robot import load_robot
 
 MODEL = RobotModel.from_description(load_robot())

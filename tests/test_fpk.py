@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.fpk import make_fpk
-from controller.ipk import make_ipk
-from controller.model import RobotModel
+from controller.mechanics.fpk import make_fpk
+from controller.mechanics.ipk import make_ipk
+from controller.mechanics.model import RobotModel
 from protocol.robot import load_robot
 from reference import SNAPSHOT_FILE
 

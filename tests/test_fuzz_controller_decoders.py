@@ -3,7 +3,7 @@
 import can
 from hypothesis import given, settings, strategies as st
 
-from controller.can_io import CanIO
+from controller.loop.can_io import CanIO
 
 
 class NullBus:

@@ -13,7 +13,7 @@ import can
 import pytest
 
 from controller.commands.run import run_embedded
-from controller.runner import RunOptions
+from controller.loop.runner import RunOptions
 from protocol import objects as obj
 from protocol.cia402 import CW_QUICK_STOP, STATUSWORD_DECODE, State, decode_statusword
 from protocol.errors import InputError
@@ -99,7 +99,7 @@ def test_heartbeat_loss_is_detected_within_its_timeout(tmp_path):
 
 
 def test_a_silent_drive_is_lost_after_the_tpdo_timeout_and_alone_blamed(tmp_path):
-    from controller.supervision import TPDO_TIMEOUT_PERIODS
+    from controller.loop.supervision import TPDO_TIMEOUT_PERIODS
 
     summary, ctl = run_embedded(ROBOT, _opts(tmp_path, duration_s=3.0),
                                 rig_hooks=_at_sync(100, lambda rig: rig.write_hook(1, obj.HOOK_TPDO_DROP_PER_MILLE, 1000)))

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from controller.catenary import inextensible_given_H
-from controller.ipk import make_ipk
-from controller.model import RobotModel
+from controller.mechanics.catenary import inextensible_given_H
+from controller.mechanics.ipk import make_ipk
+from controller.mechanics.model import RobotModel
 from protocol.robot import load_robot
 from reference import SNAPSHOT_FILE
 

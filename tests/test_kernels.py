@@ -13,13 +13,13 @@ import pytest
 
 pytest.importorskip("numba")
 
-from controller import catenary  # noqa: E402
-from controller import kernels  # noqa: E402
-from controller.allocation.exact import solve_sym3  # noqa: E402
-from controller.bench import _DEFAULT_EA_N, loop_ipk, loop_rounds, sample_path  # noqa: E402
-from controller.ipk import ConsistentIPK  # noqa: E402
-from controller.model import RobotModel  # noqa: E402
-from controller.trajectories_data import THESIS_POSES_M  # noqa: E402
+from controller.mechanics import catenary  # noqa: E402
+from controller.mechanics import kernels  # noqa: E402
+from controller.mechanics.allocation.exact import solve_sym3  # noqa: E402
+from controller.offline.bench import _DEFAULT_EA_N, loop_ipk, loop_rounds, sample_path  # noqa: E402
+from controller.mechanics.ipk import ConsistentIPK  # noqa: E402
+from controller.mechanics.model import RobotModel  # noqa: E402
+from controller.loop.trajectories_data import THESIS_POSES_M  # noqa: E402
 from protocol.robot import load_robot  # noqa: E402
 
 RTOL = 1e-12

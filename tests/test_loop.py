@@ -2,7 +2,7 @@
 
 import pytest
 
-from controller.loop import FixedRateLoop, RunningStats, StageClock
+from controller.loop.clock import FixedRateLoop, RunningStats, StageClock
 
 
 class SimClock:

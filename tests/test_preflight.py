@@ -1,4 +1,4 @@
-"""Preflight (controller/preflight.py, `cablebot check`): interface, bus load, real time, kernel, drives.
+"""Preflight (controller/deploy/preflight.py, `cablebot check`): interface, bus load, real time, kernel, drives.
 
 The interface rows are tested on `ip -details -statistics -json link show` output in iproute2's
 format (keys of iplink_can.c); the drive rows against the emulated drives on python-can's in-process
@@ -15,7 +15,7 @@ import pytest
 
 from controller.cli import main
 from controller.commands.check import EXIT_PREFLIGHT_FAILED
-from controller.preflight import (CheckRow, PreflightReport, check_bus_load, check_interface, kernel_rows,
+from controller.deploy.preflight import (CheckRow, PreflightReport, check_bus_load, check_interface, kernel_rows,
                                   link_rows, parse_ip_link, probe_realtime, read_ip_link, realtime_rows,
                                   run_preflight)
 from protocol.robot import load_robot

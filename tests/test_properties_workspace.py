@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings, strategies as st
 
-from controller.fpk import make_fpk
-from controller.ipk import make_ipk
-from controller.model import RobotModel
-from controller.results import FPKResult
+from controller.mechanics.fpk import make_fpk
+from controller.mechanics.ipk import make_ipk
+from controller.mechanics.model import RobotModel
+from controller.mechanics.results import FPKResult
 from protocol.robot import load_robot
 from winch_emulator.plant import Plant
 

@@ -7,8 +7,8 @@ import math
 import can
 import numpy as np
 
-from controller.records import CYCLE_COLUMNS, EVENT_KEYS
-from controller.recorder import Recorder
+from controller.loop.records import CYCLE_COLUMNS, EVENT_KEYS
+from controller.loop.recorder import Recorder
 
 
 def _row(rec, k):

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.records import STAGES
+from controller.loop.records import STAGES
 from controller.report import SECTION_TITLES, write_report
 from controller.report.cyclictest import (cyclictest_path, finish_cyclictest, parse_cyclictest,
                                           start_cyclictest)
@@ -417,11 +417,11 @@ def test_machine_info_records_kernel_and_versions():
 
 
 def test_loader_reads_what_the_recorder_writes(tmp_path):
-    """The report's loader against controller.recorder's own files (not the fixture generator's)."""
+    """The report's loader against controller.loop.recorder's own files (not the fixture generator's)."""
     import can
 
-    from controller.records import CYCLE_COLUMNS, RUN_JSON_KEYS
-    from controller.recorder import Recorder
+    from controller.loop.records import CYCLE_COLUMNS, RUN_JSON_KEYS
+    from controller.loop.recorder import Recorder
 
     rec = Recorder(tmp_path / "run", capacity=64)
     idx = {c: i for i, c in enumerate(CYCLE_COLUMNS)}

@@ -1,5 +1,5 @@
 """The thesis' studies: numbers against ../shared/data/thesis_snapshot.json and the thesis method's own
-recomputation (SciPy fsolve + linprog, controller/baseline_scipy.py); every study writes CSV and PNG."""
+recomputation (SciPy fsolve + linprog, controller/offline/baseline_scipy.py); every study writes CSV and PNG."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
+from controller.offline.baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
 from protocol.robot import load_robot
 
 SNAPSHOT_FILE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "thesis_snapshot.json"
@@ -61,7 +61,7 @@ def test_thesis_code_guess_lands_on_a_wrong_branch(params):
 
 # --- the studies -------------------------------------------------------------------------------------
 
-from controller.studies import MATERIALS, SNAPSHOT_POSES, STUDIES, StudyContext, run_study  # noqa: E402
+from controller.offline.studies import MATERIALS, SNAPSHOT_POSES, STUDIES, StudyContext, run_study  # noqa: E402
 
 
 def _plant(robot):
@@ -188,7 +188,7 @@ def test_every_study_writes_csv_and_png(name, tmp_path):
 
 
 def test_trajectory_poses_are_the_thesis_trajectory(snapshot):
-    from controller.studies import TRAJECTORY_POSES
+    from controller.offline.studies import TRAJECTORY_POSES
 
     assert [list(p) for p in TRAJECTORY_POSES] == snapshot["trajectory_poses_m"]
 

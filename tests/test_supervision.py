@@ -2,7 +2,7 @@
 
 from collections import deque
 
-from controller.supervision import DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits
+from controller.loop.supervision import DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits
 from protocol.cia402 import CW_FAULT_RESET, CW_QUICK_STOP, STATE_STATUSWORD, State
 from protocol import objects as obj
 

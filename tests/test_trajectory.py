@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.trajectory import Trajectory, check_feasible, load_trajectory
+from controller.loop.trajectory import Trajectory, check_feasible, load_trajectory
 from protocol.errors import InputError
 
 SNAPSHOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "thesis_snapshot.json"

@@ -24,7 +24,7 @@ def register(subparsers, common) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.bench import run_bench
+    from controller.offline.bench import run_bench
 
     robot = load_robot_from_args(args)
     result = run_bench(robot, quick=args.quick, max_samples=args.samples)

@@ -1,6 +1,6 @@
 """`cablebot check --interface IF --channel CH [--rate HZ] [--json]`: the preflight of a deployment.
 
-Prints a pass/fail table (one JSON object with ``--json``) of :func:`controller.preflight.run_preflight`.
+Prints a pass/fail table (one JSON object with ``--json``) of :func:`controller.deploy.preflight.run_preflight`.
 
 Exit codes: 0 every check passed (warnings allowed; with ``--strict`` warnings fail too);
 3 a check failed that would make a run unsafe (a drive missing, a wrong PDO mapping, a bus load over
@@ -48,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
 
 def main(args: argparse.Namespace) -> int:
     from controller.cli import load_robot_from_args, print_json
-    from controller.preflight import run_preflight
+    from controller.deploy.preflight import run_preflight
     from protocol.errors import InputError
 
     # canopen logs every SDO timeout of a missing drive as a warning; the table already says it.

@@ -19,8 +19,8 @@ def register(subparsers, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from controller.cli import load_robot_from_args, print_json
-    from controller.fpk import make_fpk
-    from controller.model import RobotModel
+    from controller.mechanics.fpk import make_fpk
+    from controller.mechanics.model import RobotModel
 
     model = RobotModel.from_description(load_robot_from_args(args))
     if len(args.lengths) != model.n:

@@ -21,8 +21,8 @@ def register(subparsers, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from controller.cli import load_robot_from_args, print_json
-    from controller.ipk import make_ipk
-    from controller.model import RobotModel
+    from controller.mechanics.ipk import make_ipk
+    from controller.mechanics.model import RobotModel
 
     model = RobotModel.from_description(load_robot_from_args(args))
     pose = (args.x, args.y, args.z)

@@ -4,7 +4,7 @@ Without ``--interface`` it runs the **embedded rig**: the emulated drives and th
 :mod:`winch_emulator` on python-can's in-process ``virtual`` bus, in lockstep (the drives and the
 plant advance one period per SYNC), with the controller on a second bus object of the same channel.
 This module is the only place that imports both ``controller`` and ``winch_emulator``: the controller
-itself (:mod:`controller.runner`) sees a bus and, here, a ``truth`` callable (the plant's pose at the
+itself (:mod:`controller.loop.runner`) sees a bus and, here, a ``truth`` callable (the plant's pose at the
 last SYNC) for the tracking and estimation errors.
 
 With ``--interface socketcan --channel vcan0`` (or any python-can interface) it drives whatever
@@ -28,7 +28,7 @@ from typing import Any
 
 from protocol.errors import InputError
 
-from ..cli import load_robot_from_args, print_json
+from controller.cli import load_robot_from_args, print_json
 
 
 def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
@@ -95,7 +95,7 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     from winch_emulator.node import CanAdapter
     from winch_emulator.rig import LOCKSTEP, Rig
 
-    from ..runner import Controller
+    from controller.loop.runner import Controller
 
     class TruthRig(Rig):
         """The rig, with the plant's pose captured at each SYNC (the instant the TPDOs sample)."""
@@ -149,7 +149,7 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
 def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None) -> tuple[dict[str, Any], Any]:
     import can
 
-    from ..runner import Controller
+    from controller.loop.runner import Controller
 
     kwargs: dict[str, Any] = {"receive_own_messages": True}
     if opts.interface not in ("virtual", "socketcan", "vcan"):
@@ -168,7 +168,7 @@ def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None) -> tupl
 
 def write_report(run_dir: str) -> str:
     """Write the run folder's report; returns the HTML path, or why it could not be written."""
-    from ..report import write_report as write
+    from controller.report import write_report as write
 
     try:
         return str(write(run_dir).html)
@@ -177,7 +177,7 @@ def write_report(run_dir: str) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..runner import RunOptions, check_options
+    from controller.loop.runner import RunOptions, check_options
 
     robot = load_robot_from_args(args)
     if (args.interface is None) != (args.channel is None):
@@ -191,9 +191,9 @@ def main(args: argparse.Namespace) -> int:
     if args.interface is None:
         summary, ctl = run_embedded(robot, opts, t0_monotonic=t0)
     else:
-        # Preflight (controller/preflight.py): refuse to move the robot when it fails (exit 3, as check).
+        # Preflight (controller/deploy/preflight.py): refuse to move the robot when it fails (exit 3, as check).
         if not args.skip_preflight:
-            from ..preflight import run_preflight
+            from controller.deploy.preflight import run_preflight
 
             preflight = run_preflight(robot, args.interface, args.channel, args.rate, cpus=args.cpu)
             if not preflight.ok:

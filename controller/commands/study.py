@@ -34,7 +34,7 @@ def make_plant(robot):
 
 
 def run(args: argparse.Namespace) -> int:
-    from controller.studies import STUDIES, StudyContext, run_study
+    from controller.offline.studies import STUDIES, StudyContext, run_study
 
     names = list(STUDIES) if args.name == "all" else [args.name]
     for n in names:

@@ -1,6 +1,6 @@
 """The run report: ``report.md`` and a self-contained ``report.html`` with PNG figures, in the run folder.
 
-:func:`write_report` reads a run folder (schema: :mod:`controller.records`) with
+:func:`write_report` reads a run folder (schema: :mod:`controller.loop.records`) with
 :func:`controller.report.load.load_run`, which tolerates missing, empty, truncated and corrupt files
 and lists what it could not read; the report has a section saying so. Only a path that is not a run
 folder at all raises :class:`protocol.errors.InputError`.

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.records import STAGES
+from controller.loop.records import STAGES
 
 from .load import RunData
 

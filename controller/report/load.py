@@ -1,4 +1,4 @@
-"""Reading a run folder (schema: :mod:`controller.records`) robustly.
+"""Reading a run folder (schema: :mod:`controller.loop.records`) robustly.
 
 Every file of the folder may be missing, empty, truncated or corrupt (a run killed mid-write, a
 disk that filled up). The loader never raises for that: it keeps what it could read and lists each
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.records import CYCLE_COLUMNS, EVENT_KEYS, EVENT_KINDS, RUN_JSON_KEYS
+from controller.loop.records import CYCLE_COLUMNS, EVENT_KEYS, EVENT_KINDS, RUN_JSON_KEYS
 from protocol.errors import InputError
 
 RUN_FILES = ("run.json", "cycles.csv", "events.jsonl", "can.log")

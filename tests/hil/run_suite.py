@@ -222,7 +222,7 @@ export CABLEBOT_HIL_MODE=vm PYTHONDONTWRITEBYTECODE=1 HOME=/tmp {selftest_env} {
 # which takes minutes under emulation.
 mkdir -p /tmp/mplconfig && cp -r {mpl_cache}/. /tmp/mplconfig/ 2>/dev/null
 export MPLCONFIGDIR=/tmp/mplconfig
-# numba's JIT (controller/kernels.py) would compile for about a minute per process under TCG, and
+# numba's JIT (controller/mechanics/kernels.py) would compile for about a minute per process under TCG, and
 # the host's cache does not match the emulated CPU: run the IPK's pure-Python path (same results).
 export CABLEBOT_NO_JIT=1
 {pytest} > $R/pytest.out 2>&1

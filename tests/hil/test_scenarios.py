@@ -63,7 +63,7 @@ MAX_LOAD = float(ROBOT.section("bus")["max_load"])
 TRACKING_BOUND_MM = 2.0
 #: Generous limits for one process under software emulation (behaviour, not speed).
 PROC_TIMEOUT_S = 600.0 if SLOW > 1 else 180.0
-RUNNING = "1"  # cycles.csv phase code of RUNNING (controller/records.py)
+RUNNING = "1"  # cycles.csv phase code of RUNNING (controller/loop/records.py)
 #: The drives' consumer timeout of the master's heartbeat (0x1016), written by the controller: the
 #: heartbeat goes out at most once per cycle, so at the guest's slow rate it must span several
 #: periods (cablebot run refuses less than two).
@@ -84,7 +84,7 @@ PATH_SPEED_M_S = float(os.environ.get("CABLEBOT_HIL_PATH_SPEED", "0.2"))
 
 def _thesis_path(out: Path) -> Path:
     """The thesis trajectory's waypoints as a trajectory file with the scenarios' path speed."""
-    from controller.trajectories_data import THESIS_POSES_M
+    from controller.loop.trajectories_data import THESIS_POSES_M
 
     lines = [f"name = \"thesis\"", f"max_speed_m_s = {PATH_SPEED_M_S}"]
     for p in THESIS_POSES_M:
@@ -96,8 +96,8 @@ def _thesis_path(out: Path) -> Path:
 
 def _thesis_duration_s(path: Path) -> float:
     """Length of the whole trajectory from the configured start pose, as the controller times it."""
-    from controller.runner import RunOptions
-    from controller.trajectory import load_trajectory
+    from controller.loop.runner import RunOptions
+    from controller.loop.trajectory import load_trajectory
 
     o = RunOptions()
     return float(load_trajectory(str(path), v_max=o.v_max, a_max=o.a_max).with_start(ROBOT.start_pose).duration_s)
@@ -277,7 +277,7 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
     # The whole trajectory ran: the motion lasted its full duration and ended at its last waypoint.
     last = rows[-1]
     end = [float(last["desired_x"]), float(last["desired_y"]), float(last["desired_z"])]
-    from controller.trajectories_data import THESIS_POSES_M
+    from controller.loop.trajectories_data import THESIS_POSES_M
 
     assert np.allclose(end, THESIS_POSES_M[-1], atol=1e-6), end
     assert n_running >= 0.9 * full_run["duration_s"] * RATE_HZ - summary.get("skipped_periods", 0)

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from .model import RobotModel
+from controller.mechanics.model import RobotModel
 
 
 def straight_lengths(model: RobotModel, pose, out: np.ndarray | None = None) -> np.ndarray:

@@ -1,8 +1,8 @@
 """The main job on any python-can bus: configure the drives, enable them, run the fixed-rate cycle.
 
-:class:`Controller` composes the pieces: :class:`~controller.can_io.CanIO` (bus side),
-:class:`~controller.supervision.DriveGroup` (CiA 402 master), :class:`~controller.cycle.ControlCycle`
-(compute), :class:`~controller.loop.FixedRateLoop` (timing) and :class:`~controller.recorder.Recorder`
+:class:`Controller` composes the pieces: :class:`~controller.loop.can_io.CanIO` (bus side),
+:class:`~controller.loop.supervision.DriveGroup` (CiA 402 master), :class:`~controller.loop.cycle.ControlCycle`
+(compute), :class:`~controller.loop.clock.FixedRateLoop` (timing) and :class:`~controller.loop.recorder.Recorder`
 (run folder). It knows nothing about the emulator: the embedded rig of ``cablebot run`` passes a
 ``truth`` callable (the plant's pose at the last SYNC) and nothing else.
 
@@ -35,15 +35,15 @@ import numpy as np
 from protocol import objects as obj
 from protocol.errors import InputError
 
-from . import realtime
-from .can_io import CanIO
-from .cycle import ControlCycle, CycleConfig
-from .loop import FixedRateLoop
-from .recorder import Recorder, machine_description, new_run_id
-from .records import cycle_columns
-from .supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits, configure_drives,
+from controller.loop import realtime
+from controller.loop.can_io import CanIO
+from controller.loop.cycle import ControlCycle, CycleConfig
+from controller.loop.clock import FixedRateLoop
+from controller.loop.recorder import Recorder, machine_description, new_run_id
+from controller.loop.records import cycle_columns
+from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits, configure_drives,
                           cycles_of, drive_config_from_robot, tpdo_limits)
-from .trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
+from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
 
 PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
 SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iterations_max", "ipk_iterations_sum",
@@ -152,7 +152,7 @@ class Controller:
 
     # ---- checks before anything moves --------------------------------------------------------------------
     def check_trajectory(self, traj: Any) -> int:
-        from .ipk import make_ipk
+        from controller.mechanics.ipk import make_ipk
 
         checker = make_ipk(self.cycle.model, self.opts.method)
         return check_feasible(traj, ipk_pose_check(checker, self.cycle.model))

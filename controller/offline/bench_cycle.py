@@ -1,73 +1,77 @@
 """Benchmark (not a test): the cycle's compute time, read -> write, along a trajectory without a bus.
 
-    python -m controller.bench_cycle [--rate 250] [--cycles 5000] [--method consistent] [--trajectory thesis] [--json]
-    python -m controller.bench_cycle --baseline REV [--blocks 5] [--cycles 1500]   # before/after, one run
+    python -m controller.offline.bench_cycle [--rate 250] [--cycles 5000] [--method consistent] [--trajectory thesis] [--json]
+    python -m controller.offline.bench_cycle --baseline REV [--blocks 5] [--cycles 1500]   # before/after, one run
 
-Uses :func:`controller.cycle.time_cycle_compute` (the function ``cablebot bench`` can call too): the
+Uses :func:`controller.loop.cycle.time_cycle_compute` (the function ``cablebot bench`` can call too): the
 feedback of each cycle is what the previous one commanded, the garbage collector is frozen after a
 warm-up, and the result gives p50 / p99 / max of the whole compute and the p50 of every stage, plus
 the IPK iterations per cable per cycle and the QP fallbacks. Medians on a shared VM are usable; its
 tails are the hypervisor's.
 
-``--baseline REV`` times the cycle of git revision REV (its ``controller/cycle.py``, ``estimator.py``
-and ``fpk.py``; everything else, IPK and allocation included, from the working tree) against the
-working tree's, in alternating blocks in one process, so that both see the same machine load; it
+``--baseline REV`` times the cycle of git revision REV (its whole tree, extracted with ``git
+archive`` into a temporary folder) against the working tree's, in alternating blocks, each block in a
+fresh interpreter whose ``sys.path`` starts at that tree, so that both see the same machine load and
+an old revision's layout (the flat ``controller/`` before the rooms) works as well as today's; it
 reports the median over blocks of each block's p50 / p99 and the ratio after / before.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
+import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 
 from protocol.robot import load_robot
 
-from .cycle import time_cycle_compute
-from .recorder import machine_description
+from controller.loop.cycle import time_cycle_compute
+from controller.loop.recorder import machine_description
 
-_REPO = Path(__file__).resolve().parents[1]
+_REPO = Path(__file__).resolve().parents[2]
+
+# One block, run in a fresh interpreter: the cycle module of whichever layout the tree on sys.path has.
+_BLOCK = """
+import json, sys
+try:
+    from controller.loop.cycle import time_cycle_compute
+except ImportError:
+    from controller.cycle import time_cycle_compute
+from protocol.robot import load_robot
+rate, cycles, method, trajectory = float(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+json.dump(time_cycle_compute(load_robot(), rate, cycles, method, trajectory), sys.stdout)
+"""
 
 
-def _module_from_source(name: str, src: str, origin: str) -> ModuleType:
-    """Execute ``src`` as ``controller.<name>`` (relative imports resolve inside ``controller``)."""
-    spec = importlib.util.spec_from_loader(f"controller.{name}", loader=None, origin=origin)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "controller"
-    mod.__file__ = origin
-    sys.modules[spec.name] = mod
-    exec(compile(src, origin, "exec"), mod.__dict__)
-    return mod
+def extract_revision(rev: str, dest: Path) -> Path:
+    """The tree of git revision ``rev`` (protocol/ and controller/) extracted under ``dest``."""
+    archive = subprocess.run(["git", "-C", str(_REPO), "archive", "--format=tar", rev, "protocol", "controller"],
+                             check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return dest
 
 
-def load_baseline_cycle(rev: str) -> ModuleType:
-    """controller/cycle.py of git revision ``rev``, with that revision's estimator.py and fpk.py."""
-    def show(path: str) -> str:
-        return subprocess.run(["git", "-C", str(_REPO), "show", f"{rev}:{path}"], check=True,
-                              capture_output=True, text=True).stdout
-    tag = "".join(c for c in rev if c.isalnum())[:12]
-    _module_from_source(f"_base_{tag}_fpk", show("controller/fpk.py"), f"{rev}:controller/fpk.py")
-    est = show("controller/estimator.py").replace("from .fpk import", f"from ._base_{tag}_fpk import")
-    _module_from_source(f"_base_{tag}_estimator", est, f"{rev}:controller/estimator.py")
-    cyc = (show("controller/cycle.py").replace("from .estimator import", f"from ._base_{tag}_estimator import")
-           .replace("from .fpk import", f"from ._base_{tag}_fpk import"))
-    return _module_from_source(f"_base_{tag}_cycle", cyc, f"{rev}:controller/cycle.py")
+def time_block(tree: Path, rate: float, cycles: int, method: str, trajectory: str) -> dict:
+    """One block of :func:`time_cycle_compute` in a fresh interpreter importing from ``tree``."""
+    env = dict(os.environ, PYTHONPATH=str(tree) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.run([sys.executable, "-c", _BLOCK, str(rate), str(cycles), method, trajectory],
+                         cwd=str(tree), env=env, check=True, capture_output=True, text=True).stdout
+    return json.loads(out)
 
 
 def compare(rev: str, rate: float, cycles: int, blocks: int, method: str, trajectory: str) -> dict:
     """Interleaved blocks of the baseline's and the working tree's cycle; medians over blocks."""
-    base = load_baseline_cycle(rev)
-    robot = load_robot()
     runs: dict[str, list] = {"before": [], "after": []}
-    for _ in range(blocks):
-        runs["before"].append(base.time_cycle_compute(robot, rate, cycles, method, trajectory))
-        runs["after"].append(time_cycle_compute(robot, rate, cycles, method, trajectory))
+    with tempfile.TemporaryDirectory(prefix="cablebot-baseline-") as tmp:
+        base = extract_revision(rev, Path(tmp))
+        for _ in range(blocks):
+            runs["before"].append(time_block(base, rate, cycles, method, trajectory))
+            runs["after"].append(time_block(_REPO, rate, cycles, method, trajectory))
     out: dict = {"baseline": rev, "rate_hz": rate, "cycles_per_block": cycles, "blocks": blocks,
                  "method": method, "trajectory": trajectory}
     for name, rs in runs.items():
@@ -85,7 +89,7 @@ def compare(rev: str, rate: float, cycles: int, blocks: int, method: str, trajec
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m controller.bench_cycle", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m controller.offline.bench_cycle", description=__doc__.splitlines()[0])
     p.add_argument("--rate", type=float, default=250.0)
     p.add_argument("--cycles", type=int, default=5000)
     p.add_argument("--method", default="consistent", choices=("consistent", "thesis", "straight"))

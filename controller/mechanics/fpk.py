@@ -35,12 +35,12 @@ from scipy.linalg import lapack
 
 from protocol.errors import InputError
 
-from .catenary import inv_stiffness, span, span_jac
-from .ipk import ConsistentIPK
-from .model import RobotModel
-from .results import FPKResult
-from .straight import StraightFPK
-from .thesis import ThesisIPK, thesis_cable
+from controller.mechanics.catenary import inv_stiffness, span, span_jac
+from controller.mechanics.ipk import ConsistentIPK
+from controller.mechanics.model import RobotModel
+from controller.mechanics.results import FPKResult
+from controller.mechanics.straight import StraightFPK
+from controller.mechanics.thesis import ThesisIPK, thesis_cable
 
 METHODS = ("consistent", "thesis", "straight")
 

@@ -18,10 +18,10 @@ import math
 
 import numpy as np
 
-from .allocation import make_allocator
-from .model import RobotModel
-from .results import IPKResult
-from .straight import wrench_matrix
+from controller.mechanics.allocation import make_allocator
+from controller.mechanics.model import RobotModel
+from controller.mechanics.results import IPKResult
+from controller.mechanics.straight import wrench_matrix
 
 _asinh = math.asinh
 _sqrt = math.sqrt

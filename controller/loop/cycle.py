@@ -2,13 +2,13 @@
 
 :class:`ControlCycle` holds everything the cycle needs, built once: the IPK and FPK of the chosen
 method, the estimator, the trajectory, the scaling, the encoder reference, the preallocated record
-row. The bus side (:mod:`controller.can_io`) and the drive state machines (:mod:`controller.supervision`)
+row. The bus side (:mod:`controller.loop.can_io`) and the drive state machines (:mod:`controller.loop.supervision`)
 are outside it, so the compute can be timed alone (:func:`time_cycle_compute`, for ``cablebot bench``).
 
 Stages and their budgets (``CycleConfig.budgets_us``):
 
 - read:     encoder counts -> lengths (m) with the start-pose reference, load-cell units -> N;
-- estimate: FPK (warm-started, capped) + Kalman filter (:class:`controller.estimator.PoseEstimator`);
+- estimate: FPK (warm-started, capped) + Kalman filter (:class:`controller.loop.estimator.PoseEstimator`);
 - plan:     the desired pose ``t_{k+1} + lead`` (the CSP pipeline: the target sent after SYNC_k is
             latched at SYNC_{k+1} and the drive interpolates to it over the next period 0x60C2, so it
             is reached at SYNC_{k+2}; with ``lead`` = one period the plant's pose at t matches
@@ -38,14 +38,14 @@ import numpy as np
 
 from protocol.units import scaling_from_robot
 
-from .allocation import make_allocator
-from .allocation.solution import MAX_ITER_REACHED, SOLVED
-from .estimator import PoseEstimator
-from .fpk import make_fpk
-from .ipk import make_ipk
-from .loop import StageClock
-from .model import RobotModel
-from .records import STAGES, cycle_columns
+from controller.mechanics.allocation import make_allocator
+from controller.mechanics.allocation.solution import MAX_ITER_REACHED, SOLVED
+from controller.loop.estimator import PoseEstimator
+from controller.mechanics.fpk import make_fpk
+from controller.mechanics.ipk import make_ipk
+from controller.loop.clock import StageClock
+from controller.mechanics.model import RobotModel
+from controller.loop.records import STAGES, cycle_columns
 
 ST_READ, ST_EST, ST_PLAN, ST_ALLOC, ST_IPK, ST_WRITE = range(6)
 
@@ -334,7 +334,7 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
     """
     import gc
 
-    from .trajectory import load_trajectory
+    from controller.loop.trajectory import load_trajectory
 
     cfg = cfg or CycleConfig(rate_hz=rate_hz, method=method)
     cyc = ControlCycle(robot, cfg)

@@ -1,6 +1,6 @@
 """Compiled (numba) kernels of the consistent IPK's per-cycle per-cable arithmetic.
 
-The same expressions as the pure-Python path (controller/ipk.py, controller/catenary.py), in the
+The same expressions as the pure-Python path (controller/mechanics/ipk.py, controller/mechanics/catenary.py), in the
 same order, compiled with ``fastmath=False`` (no reassociation, no FMA contraction), so the results
 agree with the Python path to the last bits (libm's hypot may differ from Python's by an ulp).
 
@@ -8,7 +8,7 @@ Pinocchio-style data: the kernels fill a workspace allocated once by ConsistentI
 float64 row per per-cable quantity, see the row indices below; ``INV`` (n, 4) the inverse span
 Jacobians; ``ITERS`` int64 iteration counts). piqp's DenseSolver call stays in Python.
 
-Importing this module imports numba; controller/ipk.py imports it only when the JIT is enabled
+Importing this module imports numba; controller/mechanics/ipk.py imports it only when the JIT is enabled
 (numba importable and CABLEBOT_NO_JIT not set to 1). ``cache=True``: the first process compiles
 (and writes numba's cache beside this file), later processes load the cache.
 """
@@ -32,7 +32,7 @@ TEN, TT, TLG = 26, 27, 28
 NROWS = 29
 
 
-# -- catenary (controller/catenary.py, the same expressions) -------------------------------------
+# -- catenary (controller/mechanics/catenary.py, the same expressions) -------------------------------------
 @_jit
 def inextensible_given_H(Hc, s, h, w):
     a = Hc / w
@@ -209,7 +209,7 @@ def solve_sym3(a00, a01, a02, a11, a12, a22, b0, b1, b2):
             (c02 * b0 + c12 * b1 + c22 * b2) / det)
 
 
-# -- the IPK's per-cycle steps (controller/ipk.py, ConsistentIPK) --------------------------------
+# -- the IPK's per-cycle steps (controller/mechanics/ipk.py, ConsistentIPK) --------------------------------
 @_jit
 def geometry(W, anchors, px, py, pz):
     """ConsistentIPK._geometry: spans s, heights h, horizontal unit vectors, chords."""

@@ -30,7 +30,7 @@ import numpy as np
 
 from protocol.errors import InputError
 
-from .trajectories_data import SWEEP_POSES_M, THESIS_POSES_M
+from controller.loop.trajectories_data import SWEEP_POSES_M, THESIS_POSES_M
 
 NAMED = {"thesis": THESIS_POSES_M, "sweep": SWEEP_POSES_M}
 

@@ -228,9 +228,9 @@ _DEFAULT_EA_N = 2.0e7
 
 
 def _kalman(dt: float, pose0):
-    """The estimator's Kalman filter: controller.estimator.PoseEstimator's filterpy KalmanFilter
+    """The estimator's Kalman filter: controller.loop.estimator.PoseEstimator's filterpy KalmanFilter
     (constant velocity in x, y, z: 6 states, 3 position measurements from the FPK)."""
-    from .estimator import PoseEstimator
+    from controller.loop.estimator import PoseEstimator
 
     return PoseEstimator(None, dt, pose0).kf
 
@@ -242,13 +242,13 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     ``quick`` shortens the repetitions; the 1 kHz trajectory pass stays complete (``ipk_warm_iterations``
     is defined over it) unless ``max_samples`` cuts the path to its first samples (smoke tests).
     """
-    from .allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
-    from .baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
-    from .fpk import make_fpk
-    from .ipk import make_ipk
-    from .model import RobotModel
-    from .straight import wrench_matrix
-    from .trajectories_data import THESIS_POSES_M
+    from controller.mechanics.allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
+    from controller.offline.baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
+    from controller.mechanics.fpk import make_fpk
+    from controller.mechanics.ipk import make_ipk
+    from controller.mechanics.model import RobotModel
+    from controller.mechanics.straight import wrench_matrix
+    from controller.loop.trajectories_data import THESIS_POSES_M
 
     profile = "quick" if quick else "full"
     dt = 1.0 / rate_hz
@@ -438,7 +438,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "speedup_measurement": {k: v.as_json() for k, v in side.items()},
         "machine_detail": machine_description(),
         "cycle_compute_detail": cycle_info,
-        "kalman": "controller.estimator.PoseEstimator's filterpy KalmanFilter (constant velocity, 6 states, "
+        "kalman": "controller.loop.estimator.PoseEstimator's filterpy KalmanFilter (constant velocity, 6 states, "
                   "3 position measurements): predict + update + symmetrise P",
         "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
                        "complete": max_samples is None},
@@ -465,7 +465,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
 def loop_rounds() -> tuple[int, float, float]:
     """(rounds cap, equilibrium tolerance N, catenary span tolerance m) of the controller loop's IPK
     stage, read from its CycleConfig so that the bench always times what the loop runs."""
-    from .cycle import CycleConfig
+    from controller.loop.cycle import CycleConfig
 
     cfg = CycleConfig(rate_hz=1000.0)
     return int(cfg.ipk_outer_cap), float(cfg.ipk_tol_N), float(getattr(cfg, "ipk_tol_span_m", 1e-9))
@@ -474,7 +474,7 @@ def loop_rounds() -> tuple[int, float, float]:
 def loop_ipk(ipk, pose, prev, cap: int, tol: float, span_tol: float = 1e-9):
     """The consistent IPK as the controller loop runs it: allocate + finish warm from the previous
     cycle's result, repeated (at most ``cap`` rounds) while the equilibrium residual exceeds ``tol``
-    N or the catenaries' own residual exceeds ``span_tol`` m (controller/cycle.py, allocate_and_ipk)."""
+    N or the catenaries' own residual exceeds ``span_tol`` m (controller/loop/cycle.py, allocate_and_ipk)."""
     sol = ipk.allocate(pose, prev)
     res = ipk.finish(pose, sol)
     rounds = 1
@@ -547,9 +547,9 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
 
 def _time_cycle(robot, dt: float, profile: str) -> tuple[Timing, dict]:
     """One whole cycle's compute at the bench's rate: the controller loop's own
-    :func:`controller.cycle.time_cycle_compute` (read -> estimate -> plan -> allocate -> IPK -> write
+    :func:`controller.loop.cycle.time_cycle_compute` (read -> estimate -> plan -> allocate -> IPK -> write
     along the thesis trajectory, no bus). Returns the timing and the loop's stage medians."""
-    from .cycle import time_cycle_compute
+    from controller.loop.cycle import time_cycle_compute
 
     n = 300 if profile == "quick" else 3000
     r = time_cycle_compute(robot, rate_hz=1.0 / dt, n_cycles=n, trajectory="thesis",
@@ -557,5 +557,5 @@ def _time_cycle(robot, dt: float, profile: str) -> tuple[Timing, dict]:
     it = r["ipk_iterations"]
     t = Timing("cycle_compute", float(r["p50_us"]), float(r["p99_us"]), int(r["cycles"]), float(it["mean"]),
                int(it["max"]))
-    return t, {"source": "controller.cycle.time_cycle_compute", "stages_p50_us": r.get("stages_p50_us"),
+    return t, {"source": "controller.loop.cycle.time_cycle_compute", "stages_p50_us": r.get("stages_p50_us"),
                "qp_fallbacks": r.get("qp_fallbacks"), "max_us": r.get("max_us")}

@@ -298,7 +298,7 @@ def check_bus_load(robot: RobotDescription, rate_hz: float, bitrate_bit_s: int) 
 
 _PROBE = r"""
 import json, sys
-from controller.realtime import apply_realtime
+from controller.loop.realtime import apply_realtime
 args = json.loads(sys.argv[1])
 g = apply_realtime(sched_fifo=True, priority=args["priority"], cpus=args["cpus"], lock_memory=True,
                    switch_interval_s=None)
@@ -307,7 +307,7 @@ print(json.dumps(g.to_dict()))
 
 
 def probe_realtime(priority: int = 50, cpus: Sequence[int] | None = None) -> dict[str, Any]:
-    """What :func:`controller.realtime.apply_realtime` is granted here, asked in a child process.
+    """What :func:`controller.loop.realtime.apply_realtime` is granted here, asked in a child process.
 
     A child, so that the caller's scheduling policy, affinity and memory locks stay as they are.
     """
@@ -320,7 +320,7 @@ def probe_realtime(priority: int = 50, cpus: Sequence[int] | None = None) -> dic
 
 
 def realtime_rows(grant: dict[str, Any], cpus: Sequence[int] | None) -> list[CheckRow]:
-    """Rows from a grant dict (the fields of controller.realtime.RealtimeGrant)."""
+    """Rows from a grant dict (the fields of controller.loop.realtime.RealtimeGrant)."""
     notes = " ".join(grant.get("notes", []))
     rows = [CheckRow("SCHED_FIFO", bool(grant.get("sched_fifo")), "warn",
                      f"granted, priority {grant.get('priority')}" if grant.get("sched_fifo") else

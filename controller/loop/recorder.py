@@ -2,7 +2,7 @@
 
 The loop only copies one row of floats into a slot of a preallocated array (:meth:`Recorder.push`)
 and, rarely, appends an event tuple; it never formats, opens or writes a file. A drainer thread
-empties the ring every ``drain_period_s`` into ``logs/<run id>/`` (schema: :mod:`controller.records`):
+empties the ring every ``drain_period_s`` into ``logs/<run id>/`` (schema: :mod:`controller.loop.records`):
 
 - ``cycles.csv``  one row per executed cycle (header first; NaN -> empty cell),
 - ``events.jsonl`` one JSON object per line,
@@ -32,7 +32,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .records import CYCLE_COLUMNS, EVENT_KEYS, EVENT_KINDS, RUN_JSON_KEYS
+from controller.loop.records import CYCLE_COLUMNS, EVENT_KEYS, EVENT_KINDS, RUN_JSON_KEYS
 
 #: Columns written as integers (counts, states, indices).
 INT_PREFIXES = ("cycle", "period_index", "skipped", "ipk_iterations", "ipk_status", "fpk_iterations",
@@ -80,7 +80,7 @@ def _json_safe(obj: Any) -> Any:
 class Recorder:
     """Ring buffer + drainer thread + run-folder writer.
 
-    ``columns``: the cycles.csv columns (default :data:`controller.records.CYCLE_COLUMNS`).
+    ``columns``: the cycles.csv columns (default :data:`controller.loop.records.CYCLE_COLUMNS`).
     ``keep``: columns kept in memory for the end-of-run summary (:meth:`kept`).
     """
 

@@ -91,7 +91,7 @@ class Fault:
 
 
 class DriveGroup:
-    """State machines of ``n`` drives, driven from the cached statuswords of a :class:`controller.can_io.CanIO`.
+    """State machines of ``n`` drives, driven from the cached statuswords of a :class:`controller.loop.can_io.CanIO`.
 
     After :meth:`step`, ``controlword[i]`` is what drive i gets this cycle, ``phase`` what the group is
     doing, ``state[i]`` the decoded CiA 402 state, ``faults`` every reason found (first = the cause),
@@ -336,7 +336,7 @@ def configure_drives(network: Any, io: Any, cfg: DriveConfig, log: Callable[[str
                      pump: Callable[[], None] | None = None) -> list[Any]:
     """NMT reset communication, boot-ups, SDO configuration, mode 8, NMT start. Returns the RemoteNodes.
 
-    ``io`` is the :class:`~controller.can_io.CanIO` whose listener counts boot-ups. ``log(kind, node,
+    ``io`` is the :class:`~controller.loop.can_io.CanIO` whose listener counts boot-ups. ``log(kind, node,
     detail)`` records each step. ``pump`` is called while waiting for the mode echo (the embedded rig
     in lockstep advances its drives on SYNC, so the caller sends one). Raises ConfigurationError.
     """

@@ -32,7 +32,7 @@ previous cycle's IPKResult. The warm state carries each cable's sensitivities, s
 predicts (V, L) at the new pose to first order; the equilibrium residual left by one step is of
 the second order in the pose change (micro-newtons at 1 kHz rates) and is reported in the result.
 The per-cycle per-cable arithmetic (geometry, warm prediction, linearisation, Hessian diagonal,
-scaling, unscaling, the catenary steps and tensions) runs in numba kernels (controller/kernels.py)
+scaling, unscaling, the catenary steps and tensions) runs in numba kernels (controller/mechanics/kernels.py)
 on a float64 workspace allocated once here, compiled (or loaded from numba's cache) when the
 solver is constructed; piqp's DenseSolver call stays in Python. The pure-Python path (scalar
 ``math`` on the workspace's Python lists: numpy's per-call overhead dominates 4-element arrays)
@@ -52,25 +52,25 @@ import numpy as np
 
 from protocol.errors import InputError
 
-from .allocation import ExactAllocator, Solution, make_allocator
-from .allocation.exact import solve_sym3
-from .allocation.solution import INFEASIBLE, NUMERICS, SOLVED
-from .catenary import SPAN_RTOL, curvature_given_H, inv_stiffness, newton_step_given_H, solve_given_H
-from .model import RobotModel
-from .results import IPKResult
-from .straight import wrench_matrix
-from .thesis import ThesisIPK
+from controller.mechanics.allocation import ExactAllocator, Solution, make_allocator
+from controller.mechanics.allocation.exact import solve_sym3
+from controller.mechanics.allocation.solution import INFEASIBLE, NUMERICS, SOLVED
+from controller.mechanics.catenary import SPAN_RTOL, curvature_given_H, inv_stiffness, newton_step_given_H, solve_given_H
+from controller.mechanics.model import RobotModel
+from controller.mechanics.results import IPKResult
+from controller.mechanics.straight import wrench_matrix
+from controller.mechanics.thesis import ThesisIPK
 
 METHODS = ("consistent", "thesis", "straight")
 
 
 def _load_kernels():
-    """controller.kernels (numba) when the JIT is enabled, else None: numba not importable, or
+    """controller.mechanics.kernels (numba) when the JIT is enabled, else None: numba not importable, or
     CABLEBOT_NO_JIT=1 (e.g. inside a slow emulated guest where compiling would take a minute)."""
     if os.environ.get("CABLEBOT_NO_JIT", "") == "1":
         return None
     try:
-        from . import kernels
+        from controller.mechanics import kernels
     except ImportError:
         return None
     return kernels
@@ -120,7 +120,7 @@ class ConsistentIPK:
 
     def __init__(self, model: RobotModel, allocator: str = "qp", max_iter: int = 8,
                  tol_force: float = 1e-7, ref=None, *, jit: bool | None = None):
-        """jit: run the per-cable arithmetic in controller.kernels' compiled kernels (None: when
+        """jit: run the per-cable arithmetic in controller.mechanics.kernels' compiled kernels (None: when
         numba is importable and CABLEBOT_NO_JIT is not 1; False: the pure-Python path; True:
         require the kernels). The kernels are compiled (or loaded from cache) here, never on a
         cycle. Both paths compute the same expressions in the same order."""

@@ -2,7 +2,7 @@
 
 Each cycle:
 
-1. FPK (:func:`controller.fpk.make_fpk` of the controller's method) from the encoder lengths and the
+1. FPK (:func:`controller.mechanics.fpk.make_fpk` of the controller's method) from the encoder lengths and the
    tower tensions, warm-started from the previous cycle's FPK pose, under an iteration cap. Its pose
    is the measurement ``z`` (frame {A}, m).
 2. filterpy :class:`~filterpy.kalman.KalmanFilter` with a constant-velocity model: state
@@ -90,8 +90,8 @@ class PoseEstimator:
     def measure(self, lengths: np.ndarray, tensions: np.ndarray | None) -> bool:
         """Run the FPK only (warm-started); sets ``measured_pose``. Returns whether it converged.
 
-        An FPK with ``track`` (the loop's warm step, :meth:`controller.fpk.ConsistentFPK.track`) fills
-        the estimator's preallocated :class:`~controller.fpk.FPKTrack`; any other FPK is called
+        An FPK with ``track`` (the loop's warm step, :meth:`controller.mechanics.fpk.ConsistentFPK.track`) fills
+        the estimator's preallocated :class:`~controller.mechanics.fpk.FPKTrack`; any other FPK is called
         through ``solve`` with the previous result as its warm start."""
         try:
             if self._track is not None:

@@ -9,7 +9,7 @@ one CSV (one row per pose or parameter value and cable) and one PNG (matplotlib,
 For each method the study records where the plant settles when commanded that method's lengths and
 the distance from the pose the lengths were computed for: the pose error a user would see. The thesis
 method's lengths are computed twice: with this project's Newton (``make_ipk(method="thesis")``) and
-with SciPy ``fsolve`` + ``linprog`` as the thesis ran it (:mod:`controller.baseline_scipy`), so the
+with SciPy ``fsolve`` + ``linprog`` as the thesis ran it (:mod:`controller.offline.baseline_scipy`), so the
 two recomputations check each other.
 
 Units in the CSVs: metres for poses and lengths, millimetres for D and pose errors, newtons for
@@ -31,8 +31,8 @@ import numpy as np
 from protocol.errors import InputError
 from protocol.robot import RobotDescription
 
-from .trajectories_data import THESIS_POSES_M
-from .baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
+from controller.loop.trajectories_data import THESIS_POSES_M
+from controller.offline.baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
 
 # The thesis' poses (its inputs, not its results): the five snapshot poses of Tables 3-4 and the 25
 # poses of its harvesting trajectory (a pick-and-place path in 0.5 m steps; controller/trajectories_data),
@@ -57,8 +57,8 @@ class SolverSet:
     """The controller's solvers for one robot: thesis (LP and PI), consistent (QP), straight (LP)."""
 
     def __init__(self, robot: RobotDescription):
-        from .ipk import make_ipk
-        from .model import RobotModel
+        from controller.mechanics.ipk import make_ipk
+        from controller.mechanics.model import RobotModel
 
         self.robot = robot
         self.model = RobotModel.from_description(robot)
@@ -468,10 +468,10 @@ def study_iterations(ctx: StudyContext) -> StudyResult:
     (straight-line start) and, along the trajectory, warm from the previous trajectory pose (0.5 m
     away). Rows of group ``1kHz`` (one per trajectory segment and cable): the consistent IPK as the
     controller runs it -- allocate + finish warm from the previous cycle, a further round only while
-    the residual exceeds the loop's tolerance (:func:`controller.bench.loop_ipk`) -- along the
+    the residual exceeds the loop's tolerance (:func:`controller.offline.bench.loop_ipk`) -- along the
     trajectory at 0.5 m/s sampled at 1 kHz: mean and max iterations per cable per cycle.
     """
-    from .bench import loop_rounds, loop_ipk, sample_path
+    from controller.offline.bench import loop_rounds, loop_ipk, sample_path
 
     s = ctx.solvers()
     rows: list[dict[str, Any]] = []
