@@ -57,7 +57,10 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "quick_stop_decel_m_s2": ("float", "pos"),
         "fault_reaction_cycles": ("int", "nonneg"),
     },
-    "load_cell": {"noise_N": ("float", "nonneg"), "resolution_N": ("float", "pos")},
+    # gain and offset_N: the real load cell's calibration error (reading = gain * tension + offset_N
+    # + noise); the controller's model keeps 1 and 0, a --plant-set makes the plant's differ.
+    "load_cell": {"noise_N": ("float", "nonneg"), "resolution_N": ("float", "pos"), "gain": ("float", "pos"),
+                  "offset_N": ("float", "finite")},
     "bus": {
         "bitrate_bit_s": ("int", "pos"),
         "max_load": ("float", "pos"),
@@ -68,7 +71,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
     },
 }
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
-_OPTIONAL = {("", "name"), ("effector", "external_force_N")}
+_OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N")}
 
 
 @dataclass(frozen=True)
@@ -161,11 +164,11 @@ class RobotDescription:
         """One TOML table (``drum``, ``drive``, ``bus``, ...), as a dict."""
         return self.raw[name]
 
-    def with_overrides(self, overrides: Iterable[str]) -> "RobotDescription":
-        """A new validated description with ``KEY=VALUE`` overrides applied."""
+    def with_overrides(self, overrides: Iterable[str], flag: str = "--set") -> "RobotDescription":
+        """A new validated description with ``KEY=VALUE`` overrides applied (``flag`` names them in errors)."""
         raw = copy.deepcopy(self.raw)
         for item in overrides:
-            apply_override(raw, item)
+            apply_override(raw, item, flag)
         validate(raw)
         return RobotDescription(raw, self.source)
 
@@ -178,23 +181,23 @@ def _parse_value(text: str) -> Any:
         return text  # a bare string
 
 
-def apply_override(raw: dict[str, Any], item: str) -> None:
-    """Apply one ``KEY=VALUE`` to a raw description in place. Unknown keys are refused."""
+def apply_override(raw: dict[str, Any], item: str, flag: str = "--set") -> None:
+    """Apply one ``KEY=VALUE`` to a raw description in place. Unknown keys are refused (named with ``flag``)."""
     if "=" not in item:
-        raise InputError(f"--set {item!r}: expected KEY=VALUE")
+        raise InputError(f"{flag} {item!r}: expected KEY=VALUE")
     key, text = item.split("=", 1)
     key = key.strip()
     parts = key.split(".")
     value = _parse_value(text.strip())
     if parts[0] == "winch":
         if len(parts) != 3 or not parts[1].isdigit():
-            raise InputError(f"--set {key}: winch keys are winch.N.KEY with N the cable number from 1")
+            raise InputError(f"{flag} {key}: winch keys are winch.N.KEY with N the cable number from 1")
         n = int(parts[1])
         winches = raw.get("winch", [])
         if not 1 <= n <= len(winches):
-            raise InputError(f"--set {key}: there is no winch {n} (cables are numbered 1..{len(winches)})")
+            raise InputError(f"{flag} {key}: there is no winch {n} (cables are numbered 1..{len(winches)})")
         if parts[2] not in _WINCH_SCHEMA:
-            raise InputError(f"--set {key}: unknown key {parts[2]!r} of a winch")
+            raise InputError(f"{flag} {key}: unknown key {parts[2]!r} of a winch")
         winches[n - 1][parts[2]] = value
         return
     if len(parts) == 1:
@@ -202,9 +205,9 @@ def apply_override(raw: dict[str, Any], item: str) -> None:
     elif len(parts) == 2:
         section, name = parts
     else:
-        raise InputError(f"--set {key}: unknown key")
+        raise InputError(f"{flag} {key}: unknown key")
     if section not in _SCHEMA or name not in _SCHEMA[section]:
-        raise InputError(f"--set {key}: unknown key")
+        raise InputError(f"{flag} {key}: unknown key")
     if section:
         raw.setdefault(section, {})[name] = value
     else:

@@ -47,10 +47,67 @@ def test_enable_sequence_and_mode_echo():
     assert d.transitions[-3:] == [2, 3, 4]
 
 
-def test_mode_change_refused_when_enabled_and_unsupported_modes():
-    d = enabled()
-    assert d.request_mode(obj.MODE_NONE) == obj.ABORT_DEVICE_STATE
+def test_unsupported_modes_are_refused_in_every_state():
+    d = Drive402(DriveParams(), 0.0)
     assert d.request_mode(obj.MODE_PP) == obj.ABORT_VALUE_RANGE
+    d = enabled()
+    assert d.request_mode(obj.MODE_PP) == obj.ABORT_VALUE_RANGE
+    assert d.mode_requested == obj.MODE_CSP
+
+
+def test_a_mode_change_while_enabled_is_accepted_and_echoed_at_the_next_sync():
+    """CiA 402 lets the master switch 0x6060 in OPERATION ENABLED (canopen's BaseNode402 does)."""
+    d = enabled()
+    assert d.request_mode(obj.MODE_NONE) == 0
+    assert d.mode_display == obj.MODE_CSP          # 0x6061 follows only at the next SYNC
+    sw = cycle(d, 0x0F)
+    assert d.mode_display == obj.MODE_NONE and d.state == State.OPERATION_ENABLED
+    assert not sw & cia402.SW_FOLLOWS_COMMAND       # bit 12: no longer follows the CSP target
+    assert d.request_mode(obj.MODE_CSP) == 0
+    sw = cycle(d, 0x0F)
+    assert d.mode_display == obj.MODE_CSP and sw & cia402.SW_FOLLOWS_COMMAND
+
+
+def test_leaving_csp_while_moving_ramps_down_and_reentering_follows_from_where_it_stands():
+    d = enabled(x=0.0)
+    target = 0
+    for _ in range(60):  # cruise at 10000 counts/s
+        target += 100
+        cycle(d, 0x0F, target)
+    assert d.state == State.OPERATION_ENABLED and d.v > 9_000
+    d.request_mode(obj.MODE_NONE)
+    for _ in range(40):
+        target += 100  # the master keeps streaming targets: a drive out of CSP ignores them
+        cycle(d, 0x0F, target)
+    assert d.v == 0.0 and d.state == State.OPERATION_ENABLED
+    stood = d.x
+    d.request_mode(obj.MODE_CSP)
+    cycle(d, 0x0F, int(stood) + 100)  # the first CSP target near where it stands: no jump, no fault
+    assert abs(d.x - stood) < 100
+    for _ in range(20):
+        cycle(d, 0x0F, int(stood) + 200)
+    assert d.state == State.OPERATION_ENABLED and not d.fe_flag
+    assert abs(d.x - (stood + 200)) < 2
+
+
+@pytest.mark.parametrize("path", [[], [0x06], [0x06, 0x07], [0x06, 0x07, 0x0F, 0x02]])
+def test_a_mode_change_is_accepted_in_the_other_states(path):
+    d = Drive402(DriveParams(quick_stop_option=6), 0.0)
+    d.request_mode(obj.MODE_CSP)
+    for cw in path:
+        cycle(d, cw)
+    assert d.request_mode(obj.MODE_NONE) == 0
+    d.sync()
+    assert d.mode_display == obj.MODE_NONE
+
+
+def test_a_mode_change_is_accepted_in_fault():
+    d = enabled()
+    d.raise_fault(obj.EMCY_OVERCURRENT)
+    for _ in range(5):
+        cycle(d, 0x0F)
+    assert d.state == State.FAULT
+    assert d.request_mode(obj.MODE_NONE) == 0
 
 
 @pytest.mark.parametrize(

@@ -145,10 +145,12 @@ def test_enable_sequence_and_mode_echo(rig_factory):
     f = master.cycle()
     sw = master.tpdos(f, 1)[-1].statusword
     assert sw & cia402.SW_FOLLOWS_COMMAND and sw & cia402.SW_TARGET_REACHED
-    # mode change while enabled is refused with "not possible in the present device state"
-    with pytest.raises(canopen.SdoAbortedError) as e:
-        node.sdo[obj.MODES_OF_OPERATION].raw = 0
-    assert e.value.code == obj.ABORT_DEVICE_STATE
+    # a mode change while enabled is accepted (CiA 402) and echoed at the next SYNC
+    node.sdo[obj.MODES_OF_OPERATION].raw = 0
+    assert node.sdo[obj.MODES_OF_OPERATION_DISPLAY].raw == obj.MODE_CSP
+    f = master.cycle()
+    assert node.sdo[obj.MODES_OF_OPERATION_DISPLAY].raw == 0
+    assert not master.tpdos(f, 1)[-1].statusword & cia402.SW_FOLLOWS_COMMAND
 
 
 def test_csp_motion_reaches_the_position_feedback_one_cycle_later(rig_factory):

@@ -167,11 +167,18 @@ class Drive402:
         return True
 
     def request_mode(self, mode: int) -> int:
-        """0x6060 written: 0 if accepted (0x6061 echoes it at the next SYNC), else an SDO abort code."""
+        """0x6060 written: 0 if accepted (0x6061 echoes it at the next SYNC), else an SDO abort code.
+
+        Accepted in every state, OPERATION ENABLED included: CiA 402 lets the master switch the mode
+        of operation at any time and the drive reports the mode it runs in 0x6061 (canopen's
+        ``BaseNode402`` relies on this: its homing switches to mode 6 and back while enabled). The
+        switch takes effect at the next SYNC: leaving CSP while enabled, the motor ramps down at
+        0x6084 and holds (statusword bit 12 clears); entering CSP, it follows the targets from
+        where it stands (the demand restarts at the motor position). Only unsupported modes are
+        refused (0x06090030, value range).
+        """
         if mode not in self.SUPPORTED_MODES:
             return obj.ABORT_VALUE_RANGE
-        if mode != self.mode_requested and self.state not in cia402.MODE_CHANGE_STATES:
-            return obj.ABORT_DEVICE_STATE
         self.mode_requested = int(mode)
         return 0
 

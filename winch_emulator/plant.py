@@ -60,6 +60,8 @@ from scipy.optimize import minimize
 
 from protocol.robot import RobotDescription
 
+from .plant_truth import PlantTruth
+
 # Inner (per-cable) tolerance on the span residual, m. The axial stiffness EA/L of a 56 m cable of
 # EA 2e7 N is ~3.6e5 N/m, so 1e-12 m keeps the force error of one cable near 4e-7 N.
 _INNER_TOL_M = 1e-12
@@ -293,15 +295,75 @@ class Plant:
         self.c = 0.0 if math.isinf(ea) else 1.0 / ea
         self.mass = robot.mass
         self.g = robot.gravity
-        fx, fy, fz = robot.external_force
+        self._payload_kg = 0.0
+        self._external = np.array(robot.external_force, dtype=float)
         # Applied load on the end-effector besides the cables: external force plus weight, N.
-        self._load = (fx, fy, fz - self.mass * self.g)
+        self._load = (0.0, 0.0, 0.0)
+        self._update_load()
+        # The truth (see truth()): the last equilibrium settle() found and the pose before it.
+        self._last: PlantState | None = None
+        self._prev_pose: np.ndarray | None = None
+        #: Interval between two settle() calls, s (set by whoever steps the plant at a fixed period,
+        #: e.g. the rig); None: truth() reports zero velocity.
+        self.velocity_dt_s: float | None = None
         self.ground_z = float(robot.section("workspace")["ground_z_m"])
         self.tension_min = robot.tension_min
         self.tension_max = robot.tension_max
         self.broken = [False] * self.n
         self._cold_counts = [0, 0]
         self._energy_noise = 0.0
+
+    # --- loads ----------------------------------------------------------------------------------------
+    @property
+    def payload_kg(self) -> float:
+        """Mass added at the end-effector, kg (default 0; negative removes mass). Settable any time:
+        the next :meth:`settle` finds the equilibrium of the effector's weight (mass + payload) g."""
+        return self._payload_kg
+
+    @payload_kg.setter
+    def payload_kg(self, value: float) -> None:
+        value = float(value)
+        if not math.isfinite(value) or self.mass + value <= 0.0:
+            raise ValueError(f"payload {value} kg: the end-effector's mass {self.mass} kg + payload must stay > 0")
+        self._payload_kg = value
+        self._update_load()
+
+    @property
+    def external_force_N(self) -> np.ndarray:
+        """External force on the end-effector besides gravity (wind), N, frame {A} (a copy; assign a
+        new vector to change it). Default: the description's ``effector.external_force_N``."""
+        return self._external.copy()
+
+    @external_force_N.setter
+    def external_force_N(self, value) -> None:
+        f = np.asarray(value, dtype=float).reshape(3)
+        if not np.all(np.isfinite(f)):
+            raise ValueError(f"external force {f.tolist()} N must be finite")
+        self._external = f
+        self._update_load()
+
+    @property
+    def mass_total_kg(self) -> float:
+        """The mass hanging at the end-effector: the effector's plus the payload, kg."""
+        return self.mass + self._payload_kg
+
+    def _update_load(self) -> None:
+        fx, fy, fz = (float(v) for v in self._external)
+        self._load = (fx, fy, fz - self.mass_total_kg * self.g)
+
+    def truth(self) -> PlantTruth:
+        """The plant's state at its last equilibrium (NaN pose before the first one; see PlantTruth).
+
+        Velocity: the finite difference of the last two settled poses over ``velocity_dt_s`` (zero
+        when that is not set or only one pose is known): a static plant has no velocity of its own.
+        """
+        st = self._last
+        if st is None:
+            return PlantTruth(np.full(3, np.nan), np.zeros(3), np.zeros(self.n), self.mass_total_kg)
+        v = np.zeros(3)
+        if self.velocity_dt_s and self._prev_pose is not None:
+            v = (st.pose_m - self._prev_pose) / self.velocity_dt_s
+        return PlantTruth(st.pose_m.copy(), v, np.array(st.tensions_tower_N, dtype=float), self.mass_total_kg)
 
     # --- faults -------------------------------------------------------------------------------------
     def break_cable(self, i: int) -> None:
@@ -350,7 +412,7 @@ class Plant:
         h = d[:, 2]
         u = d[:, :2] / s[:, None]
         fx, fy, fz = self._load
-        mg = self.mass * self.g
+        mg = self.mass_total_kg * self.g
         scale = mg  # variables are H / mg, the objective is sum T_e^2 / mg^2
         tmin, tmax = self.tension_min, self.tension_max
 
@@ -463,7 +525,7 @@ class Plant:
         r, cv, Jc, V, dV, T, dT = system(H, lam)
         # Initial multipliers: least squares on stationarity.
         lam = np.linalg.lstsq(Jc.T, 2.0 * (H + V * dV), rcond=None)[0]
-        mg = self.mass * self.g
+        mg = self.mass_total_kg * self.g
         it = 0
         for it in range(1, 40):
             r, cv, Jc, V, dV, T, dT = system(H, lam)
@@ -654,8 +716,17 @@ class Plant:
         """Static equilibrium for the paid-out unstretched lengths (m), warm-started from ``warm``.
 
         A converged ``warm`` state (the previous SYNC's) supplies the pose, the cable forces and the
-        slack set, so a small change of lengths costs a few Newton iterations.
+        slack set, so a small change of lengths costs a few Newton iterations. The weight is
+        (mass + :attr:`payload_kg`) g, the external force :attr:`external_force_N`, as they are now.
+        A converged equilibrium becomes the plant's :meth:`truth`.
         """
+        state = self._settle(lengths, warm)
+        if state.converged and state.status in ("ok", "slack"):
+            self._prev_pose = None if self._last is None else self._last.pose_m
+            self._last = state
+        return state
+
+    def _settle(self, lengths, warm: PlantState | None) -> PlantState:
         n = self.n
         L = [float(x) for x in lengths]
         if len(L) != n:

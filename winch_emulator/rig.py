@@ -66,8 +66,40 @@ def default_plant(robot: RobotDescription) -> Any:
     return Plant(robot)
 
 
+PLANT_KINDS = ("static", "dynamic")
+
+
+def default_plant_kind() -> str:
+    """The command lines' default ``--plant``: ``"dynamic"`` (cli.md), ``"static"`` only in a build
+    without winch_emulator/dynamic_plant.py (the run records which one it got)."""
+    import importlib.util
+
+    return "dynamic" if importlib.util.find_spec("winch_emulator.dynamic_plant") is not None else "static"
+
+
+def make_plant(robot: RobotDescription, plant: Any) -> Any:
+    """``"static"`` / ``"default"``: :class:`winch_emulator.plant.Plant`; ``"dynamic"``: the MoorDyn
+    plant of :mod:`winch_emulator.dynamic_plant`; None: no plant; anything else is used as given."""
+    if plant in ("default", "static"):
+        return default_plant(robot)
+    if plant == "dynamic":
+        try:
+            from .dynamic_plant import DynamicPlant
+        except ImportError:
+            raise ValueError("the dynamic plant (winch_emulator/dynamic_plant.py) is not in this build; "
+                             "use --plant static") from None
+        return DynamicPlant(robot)
+    return plant
+
+
 class Rig:
-    """All drives + plant + sensors + hooks of one robot. Not thread-safe: the adapter holds one lock."""
+    """All drives + plant + sensors + hooks of one robot. Not thread-safe: the adapter holds one lock.
+
+    ``scenario``: a :class:`winch_emulator.scenario.ScenarioPlayer` (or None), stepped once per
+    :meth:`advance` before the drives move, so its events act on the period that follows.
+    """
+
+    scenario: Any = None
 
     def __init__(self, robot: RobotDescription, plant: Any = "default", seed: int = 0, period_s: float = 0.01,
                  mode: str = LOCKSTEP) -> None:
@@ -81,7 +113,7 @@ class Rig:
         self.scaling = scaling_from_robot(robot)
         self.node_ids = list(robot.node_ids)
         self.n = len(self.node_ids)
-        self.plant = default_plant(robot) if plant == "default" else plant
+        self.plant = make_plant(robot, plant)
         start = np.asarray(robot.start_pose, dtype=float)
         if self.plant is not None and hasattr(self.plant, "rest_lengths"):
             lengths0 = np.asarray(self.plant.rest_lengths(start), dtype=float)
@@ -90,8 +122,7 @@ class Rig:
         params = drive_params_from_robot(robot, self.scaling, period_s)
         self.drives = [Drive402(params, float(self.scaling.metres_to_counts(L))) for L in lengths0]
         self.encoders = [Encoder() for _ in range(self.n)]
-        noise = float(robot.section("load_cell")["noise_N"])
-        self.load_cells = [LoadCell(noise, self.scaling, make_rng(seed, i)) for i in range(self.n)]
+        self.load_cells = [LoadCell.from_robot(robot, self.scaling, make_rng(seed, i)) for i in range(self.n)]
         self.hooks = [FaultHooks(seed=seed, stream=i) for i in range(self.n)]
         self.plant_state: Any = None
         self.tensions_N = np.zeros(self.n)
@@ -121,6 +152,8 @@ class Rig:
     def advance(self, dt: float | None = None) -> None:
         """One period (``dt`` s, default the configured period): drives move, then the plant settles."""
         dt = self.period_s if dt is None else dt
+        if self.scenario is not None:
+            self.scenario.step(self, dt)
         for d in self.drives:
             d.advance(dt)
         self.time_s += dt

@@ -1,5 +1,9 @@
 """`python -m winch_emulator --interface IF --channel CH [...]`: run every drive of the robot on a CAN bus.
 
+The drives, sensors and plant are built from the *plant's* description: the robot (``--robot``,
+``--set``) with the ``--plant-set`` overrides. ``--plant static|dynamic`` chooses the plant,
+``--scenario FILE`` a timeline of events (winch_emulator/scenario.py).
+
 Runs until SIGINT or SIGTERM (or ``--duration`` seconds), then stops the notifier and shuts the bus
 down. Bad input (robot file, --set, fault flags, an interface python-can cannot open) gives a one-line
 error on stderr and exit code 2.
@@ -16,7 +20,8 @@ from protocol.errors import InputError
 from protocol.robot import load_robot
 
 from .faults import parse_fault_flags
-from .rig import FREE_RUNNING, LOCKSTEP, Rig
+from .rig import FREE_RUNNING, LOCKSTEP, PLANT_KINDS, Rig, default_plant_kind
+from .scenario import ScenarioPlayer, load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,6 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bitrate", type=int, default=None, help="bit/s for interfaces that need it (default bus.bitrate_bit_s)")
     p.add_argument("--robot", default=None, help="robot description TOML (default: the packaged thesis robot)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override one robot key")
+    p.add_argument("--plant-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one key of the plant's description only (the real robot differs from the model)")
+    p.add_argument("--plant", choices=PLANT_KINDS, default=None,
+                   help="static: in equilibrium at every SYNC; dynamic (default): MoorDyn cables and the effector's mass")
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="timeline of events (TOML [[event]] tables: payload, force, fault hooks), timed from OPERATION ENABLED")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", dest="mode", action="store_const", const=LOCKSTEP,
                       help="time advances only on SYNC (deterministic; default)")
@@ -72,12 +83,22 @@ def main(argv: list[str] | None = None) -> int:
                                      args.freeze_encoder, args.break_cable)
         if args.duration is not None and not args.duration > 0:
             raise InputError(f"--duration {args.duration}: must be positive")
-        rig = Rig(robot, plant=None if args.no_plant else "default", seed=args.seed,
-                  period_s=args.period_ms / 1000.0, mode=args.mode)
+        # The emulated robot is the plant's description: the model's (--robot, --set) with --plant-set.
         try:
+            robot = robot.with_overrides(args.plant_set, flag="--plant-set")
+        except InputError as exc:
+            raise InputError(f"the plant's description: {exc}") from None
+        scenario = load_scenario(args.scenario, robot) if args.scenario is not None else None
+        if args.no_plant and (args.plant is not None or (scenario is not None and scenario.needs_plant)):
+            raise InputError("--no-plant: there is no plant for --plant or a payload/force scenario event")
+        kind = None if args.no_plant else (args.plant or default_plant_kind())
+        try:
+            rig = Rig(robot, plant=kind, seed=args.seed, period_s=args.period_ms / 1000.0, mode=args.mode)
             rig.apply_settings(settings)
         except ValueError as exc:
             raise InputError(str(exc)) from None
+        if scenario is not None:
+            rig.scenario = ScenarioPlayer(scenario)
     except InputError as exc:
         print(f"winch_emulator: error: {exc}", file=sys.stderr)
         return 2

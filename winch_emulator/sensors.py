@@ -33,13 +33,28 @@ class Encoder:
 
 
 class LoadCell:
-    """Tower load cell: tension + N(0, noise_N^2), quantised to ``resolution_N`` in the U16 of 0x2100."""
+    """Tower load cell: gain * tension + offset_N + N(0, noise_N^2), quantised to ``resolution_N`` in the
+    U16 of 0x2100 (N).
 
-    def __init__(self, noise_N: float, scaling: Scaling, rng: np.random.Generator) -> None:
+    ``gain`` and ``offset_N`` are the real cell's calibration error (``load_cell.gain``,
+    ``load_cell.offset_N`` of the plant's description; 1 and 0 by default): the controller, which
+    reads the model's description, does not know them.
+    """
+
+    def __init__(self, noise_N: float, scaling: Scaling, rng: np.random.Generator, gain: float = 1.0,
+                 offset_N: float = 0.0) -> None:
         self.noise_N = float(noise_N)
         self.scaling = scaling
         self.rng = rng
+        self.gain = float(gain)
+        self.offset_N = float(offset_N)
+
+    @classmethod
+    def from_robot(cls, robot, scaling: Scaling, rng: np.random.Generator) -> "LoadCell":
+        """The load cell of a robot description's ``load_cell`` table."""
+        cell = robot.section("load_cell")
+        return cls(float(cell["noise_N"]), scaling, rng, float(cell.get("gain", 1.0)), float(cell.get("offset_N", 0.0)))
 
     def read(self, tension_N: float) -> int:
         noise = self.rng.normal(0.0, self.noise_N) if self.noise_N > 0 else 0.0
-        return self.scaling.tension_to_units(float(tension_N) + noise)
+        return self.scaling.tension_to_units(self.gain * float(tension_N) + self.offset_N + noise)

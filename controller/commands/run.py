@@ -4,8 +4,13 @@ Without ``--interface`` it runs the **embedded rig**: the emulated drives and th
 :mod:`winch_emulator` on python-can's in-process ``virtual`` bus, in lockstep (the drives and the
 plant advance one period per SYNC), with the controller on a second bus object of the same channel.
 This module is the only place that imports both ``controller`` and ``winch_emulator``: the controller
-itself (:mod:`controller.loop.runner`) sees a bus and, here, a ``truth`` callable (the plant's pose at the
-last SYNC) for the tracking and estimation errors.
+itself (:mod:`controller.loop.runner`) sees a bus and, here, a ``truth`` callable (the plant's
+:class:`~winch_emulator.plant_truth.PlantTruth` at the last SYNC: pose, velocity, tower tensions, mass)
+for the tracking and estimation errors and cycles.csv's truth columns.
+
+The rig is built from the *plant's* description: the model's (``--robot``, ``--set``) with the
+``--plant-set`` overrides, so the real robot can differ from the controller's model; ``--plant``
+chooses the static twin or the dynamic (MoorDyn) plant, ``--scenario`` plays a timeline of events.
 
 With ``--interface socketcan --channel vcan0`` (or any python-can interface) it drives whatever
 answers on that bus, e.g. ``python -m winch_emulator --interface socketcan --channel vcan0
@@ -23,6 +28,7 @@ import sys
 import threading
 import time
 import uuid
+from dataclasses import asdict
 from importlib import metadata
 from typing import Any
 
@@ -52,6 +58,13 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
                    help="with --interface: move the robot even if the preflight (cablebot check) fails")
     p.add_argument("--no-report", action="store_true",
                    help="write the run folder only; `cablebot report RUN_DIR` writes the report later")
+    g = p.add_argument_group("the embedded rig's robot (without --interface; on a bus give them to python -m winch_emulator)")
+    g.add_argument("--plant", choices=("static", "dynamic"), default=None,
+                   help="static: in equilibrium at every SYNC; dynamic (default): MoorDyn cables and the effector's mass")
+    g.add_argument("--plant-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one key of the plant's description only (the real robot differs from the model; repeatable)")
+    g.add_argument("--scenario", default=None, metavar="FILE",
+                   help="timeline of events (TOML [[event]]: payload, force, fault hooks), timed from OPERATION ENABLED")
     p.set_defaults(func=main)
 
 
@@ -84,9 +97,14 @@ def process_start_monotonic() -> float:
 
 
 def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
-                 t0_monotonic: float | None = None) -> tuple[dict[str, Any], Any]:
+                 t0_monotonic: float | None = None, plant_robot: Any = None, plant: str = "static",
+                 scenario: Any = None) -> tuple[dict[str, Any], Any]:
     """The controller against the emulated drives + plant on an in-process virtual bus (lockstep).
 
+    ``robot`` is the controller's model; the rig (drives' scaling, sensors, plant) is built from
+    ``plant_robot`` (default: the same description), with the plant ``plant`` ("static" or
+    "dynamic"; the default stays the static twin for the tests that measure against it).
+    ``scenario``: a validated :class:`winch_emulator.scenario.Scenario`, played on the rig.
     ``rig_hooks(rig, adapter, controller)`` (tests) is called once everything is wired, before the run.
     Returns (summary, controller).
     """
@@ -94,24 +112,29 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
 
     from winch_emulator.node import CanAdapter
     from winch_emulator.rig import LOCKSTEP, Rig
+    from winch_emulator.scenario import ScenarioPlayer
 
     from controller.loop.runner import Controller
 
     class TruthRig(Rig):
-        """The rig, with the plant's pose captured at each SYNC (the instant the TPDOs sample)."""
+        """The rig, with the plant's truth captured at each SYNC (the instant the TPDOs sample)."""
 
-        truth_pose = None
+        truth_now = None
         syncs = 0
 
         def sync(self) -> None:
-            st = self.plant_state
-            self.truth_pose = None if st is None else [float(v) for v in st.pose_m]
+            truth_of = getattr(self.plant, "truth", None)
+            if truth_of is not None:
+                self.truth_now = truth_of()
+            else:  # a plant without truth(): its last state's pose only
+                st = self.plant_state
+                self.truth_now = None if st is None else [float(v) for v in st.pose_m]
             self.syncs += 1
             super().sync()
 
     def truth(syncs_sent: int):
         # Only the truth of this very SYNC counts (a late rig would give the previous one).
-        return rig.truth_pose if rig.syncs == syncs_sent else None
+        return rig.truth_now if rig.syncs == syncs_sent else None
 
     period_s = 1.0 / opts.rate_hz
     opts.sync_time = True  # the lockstep plant's time is the SYNC count
@@ -124,7 +147,19 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     emu_bus = can.Bus(interface="virtual", channel=channel)
     ctl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
     t0 = time.monotonic() if t0_monotonic is None else t0_monotonic
-    rig = TruthRig(robot, period_s=period_s, mode=LOCKSTEP)
+    plant_robot = robot if plant_robot is None else plant_robot
+    opts.plant = plant
+    opts.plant_robot = plant_robot.raw
+    opts.scenario = None if scenario is None else {
+        "source": scenario.source, "events": [asdict(e) for e in scenario.events]}
+    try:
+        rig = TruthRig(plant_robot, plant=plant, period_s=period_s, mode=LOCKSTEP)
+    except ValueError as exc:  # e.g. the dynamic plant missing from this build
+        raise InputError(f"--plant {plant}: {exc}") from None
+    if hasattr(rig.plant, "velocity_dt_s"):  # the static plant's velocity: its poses' finite difference
+        rig.plant.velocity_dt_s = period_s
+    if scenario is not None:
+        rig.scenario = ScenarioPlayer(scenario)
     rig_built = time.monotonic() - t0
     adapter = CanAdapter(emu_bus, rig)
     ctl = None
@@ -182,6 +217,21 @@ def main(args: argparse.Namespace) -> int:
     robot = load_robot_from_args(args)
     if (args.interface is None) != (args.channel is None):
         raise InputError("--interface and --channel go together")
+    if args.interface is not None and (args.plant is not None or args.plant_set or args.scenario is not None):
+        raise InputError("--plant, --plant-set and --scenario shape the embedded rig's robot; on a bus give them "
+                         "to the emulator (python -m winch_emulator ...)")
+    plant_robot = scenario = None
+    plant = args.plant
+    if args.interface is None:
+        from winch_emulator.rig import default_plant_kind
+        from winch_emulator.scenario import load_scenario
+
+        try:
+            plant_robot = robot.with_overrides(args.plant_set, flag="--plant-set")
+        except InputError as exc:
+            raise InputError(f"the plant's description: {exc}") from None
+        scenario = load_scenario(args.scenario, plant_robot) if args.scenario is not None else None
+        plant = plant or default_plant_kind()
     opts = RunOptions(rate_hz=args.rate, duration_s=args.duration, trajectory=args.trajectory, method=args.method,
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
@@ -189,7 +239,8 @@ def main(args: argparse.Namespace) -> int:
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)
     if args.interface is None:
-        summary, ctl = run_embedded(robot, opts, t0_monotonic=t0)
+        summary, ctl = run_embedded(robot, opts, t0_monotonic=t0, plant_robot=plant_robot, plant=plant,
+                                    scenario=scenario)
     else:
         # Preflight (controller/deploy/preflight.py): refuse to move the robot when it fails (exit 3, as check).
         if not args.skip_preflight:

@@ -2,8 +2,9 @@
 
 A run folder ``logs/<run id>/`` holds:
 
-- ``run.json``: one object with the keys of :data:`RUN_JSON_KEYS` (configuration, budgets, robot
-  description, versions, machine, real-time settings granted, summary).
+- ``run.json``: one object with the keys of :data:`RUN_JSON_KEYS` (configuration, budgets, the
+  controller's robot description and, on the embedded rig, the plant's, versions, machine, real-time
+  settings granted, summary).
 - ``cycles.csv``: one row per executed control cycle, columns :data:`CYCLE_COLUMNS` (header row first).
   Times are microseconds of ``time.perf_counter_ns`` differences; poses are metres in frame {A};
   tensions newtons; lengths metres (unstretched, paid-out). Missing values are empty cells (NaN).
@@ -51,8 +52,10 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
     cols += ["desired_x", "desired_y", "desired_z"]
     cols += ["est_x", "est_y", "est_z"]
     cols += ["true_x", "true_y", "true_z"]  # plant truth when known (embedded rig), else empty
+    cols += ["true_vx", "true_vy", "true_vz"]  # the plant's velocity, m/s (embedded rig), else empty
     cols += _per_cable("tension_cmd_", n_cables)   # allocated (largest along the cable), N
     cols += _per_cable("tension_meas_", n_cables)  # load-cell reading at the tower, N
+    cols += _per_cable("tension_true_", n_cables)  # the plant's true tension at the tower, N (embedded rig)
     cols += _per_cable("length_cmd_", n_cables)    # commanded unstretched length, m
     cols += _per_cable("length_meas_", n_cables)   # length from the encoder, m
     cols += _per_cable("tpdo_age_", n_cables)      # cycles since the drive's last TPDO
@@ -64,11 +67,17 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "ipk_outer",            # allocate+finish rounds of the IPK this cycle
         "tx_drops",             # frames the bus refused this cycle (never retried)
         "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
+        "mass_true_kg",         # the plant's mass at the end-effector (effector + payload), kg (embedded rig)
     ]
     return cols
 
 
 CYCLE_COLUMNS = cycle_columns(4)
+
+#: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
+#: lacks them and is still complete (the report shows what they hold when they are there).
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg")
+ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
 
@@ -89,4 +98,7 @@ RUN_JSON_KEYS = (
     "run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory", "method",
     "interface", "channel", "bitrate_bit_s", "budgets_us", "iteration_caps", "robot", "versions",
     "machine", "realtime", "summary",
+    "plant",        # the embedded rig's plant: "static" or "dynamic" (null on a bus)
+    "plant_robot",  # the plant's description (the model's with --plant-set), null on a bus
+    "scenario",     # {"source", "events"} of --scenario, else null
 )

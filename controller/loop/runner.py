@@ -4,7 +4,8 @@
 :class:`~controller.loop.supervision.DriveGroup` (CiA 402 master), :class:`~controller.loop.cycle.ControlCycle`
 (compute), :class:`~controller.loop.clock.FixedRateLoop` (timing) and :class:`~controller.loop.recorder.Recorder`
 (run folder). It knows nothing about the emulator: the embedded rig of ``cablebot run`` passes a
-``truth`` callable (the plant's pose at the last SYNC) and nothing else.
+``truth`` callable (the plant's truth at the last SYNC: an object with ``pose_m``, ``velocity_m_s``,
+``tensions_tower_N`` and ``mass_kg``, or a bare pose) and nothing else.
 
 Order of a run:
 1. the trajectory is checked against the workspace and tension bounds with the IPK (refused with an
@@ -71,6 +72,9 @@ class RunOptions:
     sync_time: bool = False         # motion time = SYNC count x period (the embedded lockstep rig)
     run_id: str | None = None
     command: str = "cablebot run"
+    plant: str | None = None        # the embedded rig's plant kind (recorded; None on a bus)
+    plant_robot: dict[str, Any] | None = None  # the plant's raw description (recorded)
+    scenario: dict[str, Any] | None = None     # the scenario played on the rig (recorded)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -138,6 +142,7 @@ class Controller:
         self.columns = cycle_columns(self.cycle.n)
         self.col = {c: i for i, c in enumerate(self.columns)}
         self.summary: dict[str, Any] = {}
+        self.mass_true_final: float | None = None  # the plant's mass at the last cycle with truth (embedded rig)
         self.recorder: Recorder | None = None
         self.grant: realtime.RealtimeGrant | None = None
         # Threads the loop waits on besides the bus notifier (the embedded rig's emulator thread):
@@ -174,7 +179,8 @@ class Controller:
             trajectory=self.trajectory.source, method=opts.method, interface=opts.interface or "virtual (embedded rig)",
             channel=opts.channel, bitrate_bit_s=int(bus_cfg["bitrate_bit_s"]), budgets_us=self.cfg.budgets_us,
             iteration_caps=self.cfg.iteration_caps, robot=self.robot.raw, versions=self.versions,
-            machine=machine_description(), realtime=None, summary=None)
+            machine=machine_description(), realtime=None, summary=None, plant=opts.plant,
+            plant_robot=opts.plant_robot, scenario=opts.scenario)
         rec.start()
         self.stop.install()
         network = None
@@ -343,6 +349,10 @@ class Controller:
         n = cyc.n
         hold = list(cyc.target_counts)
         truth = self.truth
+        col_tt = [col[f"tension_true_{i + 1}"] for i in range(n)]
+        # every truth-derived cell: emptied in a cycle without truth (the row is reused)
+        col_truth = np.array([col[c] for c in ("true_x", "true_y", "true_z", "true_vx", "true_vy", "true_vz",
+                                               "mass_true_kg", "tracking_error_mm", "pose_error_mm")] + col_tt)
         # The run ends when the trajectory has ended and the plant has settled, or at --duration.
         stop_t = traj.duration_s + opts.settle_s
         if opts.duration_s is not None:
@@ -411,9 +421,19 @@ class Controller:
             for i in range(n):
                 row[col[f"tpdo_age_{i + 1}"]] = io.tpdo_age(i)
                 row[col[f"state_{i + 1}"]] = int(group.state[i])
-            p = truth(io.syncs_sent) if truth is not None else None
-            if p is not None:
+            tr = truth(io.syncs_sent) if truth is not None else None
+            row[col_truth] = math.nan
+            if tr is not None:
+                # PlantTruth-like (pose_m, velocity_m_s, tensions_tower_N, mass_kg), or a bare pose
+                p = getattr(tr, "pose_m", tr)
                 row[col["true_x"]], row[col["true_y"]], row[col["true_z"]] = p[0], p[1], p[2]
+                if hasattr(tr, "pose_m"):
+                    v, tt = tr.velocity_m_s, tr.tensions_tower_N
+                    row[col["true_vx"]], row[col["true_vy"]], row[col["true_vz"]] = v[0], v[1], v[2]
+                    for i in range(n):
+                        row[col_tt[i]] = tt[i]
+                    row[col["mass_true_kg"]] = tr.mass_kg
+                    self.mass_true_final = float(tr.mass_kg)
                 dn = cyc.desired_now
                 row[col["tracking_error_mm"]] = 1000.0 * math.sqrt((p[0] - dn[0]) ** 2 + (p[1] - dn[1]) ** 2 + (p[2] - dn[2]) ** 2)
                 e = cyc.estimator.pose
@@ -479,4 +499,6 @@ class Controller:
             "trajectory_s": getattr(self, "trajectory_s", math.nan),
             "wall_s": {k: round(v, 3) for k, v in self.wall.items()},
             "stop_after_s": getattr(self, "stop_after_s", math.nan),
+            "plant": self.opts.plant,
+            "mass_true_kg": {"final": self.mass_true_final},
         }

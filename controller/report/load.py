@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.loop.records import CYCLE_COLUMNS, EVENT_KEYS, EVENT_KINDS, RUN_JSON_KEYS
+from controller.loop.records import (ADDED_COLUMN_PREFIXES, ADDED_RUN_JSON_KEYS, CYCLE_COLUMNS, EVENT_KEYS,
+                                     EVENT_KINDS, RUN_JSON_KEYS)
 from protocol.errors import InputError
 
 RUN_FILES = ("run.json", "cycles.csv", "events.jsonl", "can.log")
@@ -154,7 +155,7 @@ def _load_run_json(file: Path, data: RunData) -> None:
         data.problems.append(f"run.json holds a {type(obj).__name__}, not an object")
         return
     data.run = obj
-    missing = [k for k in RUN_JSON_KEYS if k not in obj]
+    missing = [k for k in RUN_JSON_KEYS if k not in obj and k not in ADDED_RUN_JSON_KEYS]
     if missing:
         data.problems.append(f"run.json lacks the keys {', '.join(missing)}")
 
@@ -220,7 +221,8 @@ def _load_cycles(file: Path, data: RunData) -> None:
     if unparsable:
         data.problems.append(f"cycles.csv has non-numeric cells in {', '.join(unparsable[:8])} (read as empty)")
     # The schema's fixed columns (the per-cable ones depend on the robot: checked for the first cable).
-    expected = [c for c in CYCLE_COLUMNS if not c[-1].isdigit() or c.endswith("_1")]
+    expected = [c for c in CYCLE_COLUMNS if (not c[-1].isdigit() or c.endswith("_1"))
+                and not c.startswith(ADDED_COLUMN_PREFIXES)]
     missing = [c for c in expected if c not in data.cycles]
     if missing:
         data.problems.append(f"cycles.csv lacks the columns {', '.join(missing)}")
