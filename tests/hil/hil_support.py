@@ -121,8 +121,17 @@ class Proc:
                 f"  stdout:\n{self.stdout()[-3000:]}\n  stderr:\n{self.stderr()[-3000:]}")
 
 
-def start_emulator(out_dir: Path, extra: list[str] | None = None) -> Proc:
-    argv = [sys.executable, "-m", "winch_emulator", "--interface", "socketcan", "--channel", CHANNEL]
+#: The emulator's plant in the HIL scenarios unless a test asks for another: the static plant. In the
+#: software-emulated guest Python runs ~18x slower and a 20-segment MoorDyn plant costs more than a
+#: 4 Hz period (issue 12); scenario (a) also computes its truth with the static plant's own solver.
+#: ``CABLEBOT_HIL_PLANT=dynamic`` runs every scenario on the dynamic plant (a fast host).
+HIL_PLANT = os.environ.get("CABLEBOT_HIL_PLANT", "static")
+
+
+def start_emulator(out_dir: Path, extra: list[str] | None = None, plant: str | None = None) -> Proc:
+    """``python -m winch_emulator`` on vcan0 with ``--plant`` (default :data:`HIL_PLANT`) and ``extra``."""
+    argv = [sys.executable, "-m", "winch_emulator", "--interface", "socketcan", "--channel", CHANNEL,
+            "--plant", plant or HIL_PLANT]
     return Proc("emulator", argv + list(extra or []), out_dir)
 
 

@@ -18,6 +18,11 @@ Scenarios (issue 6):
 * (e) :func:`test_e_bus_load_from_the_capture_is_below_the_limit`: same run.
 * (b) :func:`test_b_emulator_killed_controller_detects_and_stops`.
 * (c) :func:`test_c_controller_killed_drives_quick_stop`.
+* (f) :func:`test_f_a_scenario_fault_on_the_emulator_process_stops_the_run`: ``python -m winch_emulator
+  --scenario FILE`` as its own process raises a drive fault at its time.
+
+The emulator runs ``--plant static`` here (hil_support.HIL_PLANT; ``CABLEBOT_HIL_PLANT=dynamic``
+overrides it): under the guest's software emulation the dynamic plant costs more than a period.
 
 The plant's truth for (a): the emulator does not publish its plant state, and with an external
 emulator the controller reports null tracking errors (cli.md: "when the plant is known"). The
@@ -480,3 +485,39 @@ def test_c_controller_killed_drives_quick_stop(vcan0, tmp_path):
         report[nid] = {"emcy": [hex(c) for c in codes], "state": state.name, "0x6007": option,
                        "first_loss_emcy_after_ms": round(1000 * (loss[0][0] - t_master_last))}
     print("controller killed:", json.dumps(report))
+
+
+# ----------------------------------------------------------------------------------------------
+# (f) a scenario played by the emulator process (python -m winch_emulator --scenario)
+# ----------------------------------------------------------------------------------------------
+
+#: When the scenario's fault is raised, s after every drive is in OPERATION ENABLED (a few periods in).
+SCENARIO_FAULT_AT_S = 6.0 * PERIOD_S
+SCENARIO_NODE = NODES[2]
+
+
+def test_f_a_scenario_fault_on_the_emulator_process_stops_the_run(vcan0, tmp_path):
+    scenario = tmp_path / "fault.toml"
+    scenario.write_text(f'[[event]]\nat_s = {SCENARIO_FAULT_AT_S!r}\nkind = "raise-fault"\n'
+                        f'node = {SCENARIO_NODE}\ncode = 0x2310\n')
+    emulator = _emulator(tmp_path / "emulator", "--scenario", str(scenario))
+    ctl = _controller(tmp_path, "scenario", 120.0, "--skip-preflight")
+    try:
+        rc = ctl.wait(PROC_TIMEOUT_S)
+    finally:
+        if ctl.popen.poll() is None:
+            ctl.stop(signal.SIGKILL)
+        emulator.stop(signal.SIGINT)
+    _no_traceback(ctl)
+    _no_traceback(emulator)
+    assert rc == 1, ctl.describe()
+    summary, run_dir = run_dir_from_json(ctl.stdout())
+    assert summary["stop_reason"] == "fault" and summary["faults"][0]["node"] == SCENARIO_NODE, summary
+    rows = read_cycles(run_dir)
+    k0 = next(int(r["cycle"]) for r in rows if r["phase"] == RUNNING)
+    # Lockstep emulator: its time is the SYNC count, so the fault is seen a fixed number of cycles
+    # after the enable (+- the enabling cycle and the TPDO's one-cycle delay).
+    n = round(SCENARIO_FAULT_AT_S / PERIOD_S)
+    assert n - 2 <= summary["faults"][0]["cycle"] - k0 <= n + 3, (summary["faults"][0], k0)
+    events = read_events(run_dir)
+    assert any(e["kind"] == "emcy" and e["node"] == SCENARIO_NODE for e in events)
