@@ -108,3 +108,30 @@ def test_a_load_cell_gain_on_the_plant_reaches_the_controllers_readings(tmp_path
         rows = [r for r in csv.DictReader(f) if r["phase"] == "1"]
     ratio = np.median([float(r["tension_meas_1"]) / float(r["tension_true_1"]) for r in rows])
     assert ratio == pytest.approx(1.1, abs=2e-3)
+
+
+def test_the_report_shows_the_plants_truth_beside_the_estimate(tmp_path, capsys):
+    from controller.report import write_report
+
+    sc = tmp_path / "payload.toml"
+    sc.write_text('[[event]]\nat_s = 0.5\nkind = "payload"\nmass_kg = 50\nramp_s = 0.2\n')
+    summary, run_dir = _run(tmp_path, capsys, "--plant", "static", "--plant-set", HEAVY, "--scenario", str(sc))
+    result = write_report(run_dir)
+    md = result.markdown.read_text()
+    motion = md.split("## Motion", 1)[1].split("\n## ", 1)[0]
+    assert "the static plant" in motion
+    assert "differs from the controller's model" in motion
+    assert "| effector.mass_kg | 258.6 | 358.6 |" in motion
+    assert "true min, N" in motion and "measured - true rms, N" in motion
+    assert "| 258.6 | 358.6 | 408.6 | 408.6 |" in motion  # model | true min | true max | true final
+    assert "payload" in motion and "50.0 kg over 0.20 s" in motion
+    assert "fig_mass.png" in result.figures and "](fig_mass.png)" in md
+    assert result.problems == []
+
+
+def test_a_twin_plant_is_called_one_in_the_report(tmp_path, capsys):
+    from controller.report import write_report
+
+    _summary, run_dir = _run(tmp_path, capsys, "--plant", "static")
+    motion = write_report(run_dir).markdown.read_text().split("## Motion", 1)[1]
+    assert "a twin" in motion

@@ -19,7 +19,7 @@ from controller.loop.records import STAGES
 from controller.report import SECTION_TITLES, write_report
 from controller.report.cyclictest import (cyclictest_path, finish_cyclictest, parse_cyclictest,
                                           start_cyclictest)
-from controller.report.figures import FIGURES
+from controller.report.figures import FIGURES, TRUTH_FIGURES
 from controller.report.load import load_run
 from controller.report.machine import machine_info
 from protocol.errors import InputError
@@ -107,12 +107,13 @@ def test_every_section_is_in_both_reports(report):
 
 def test_figures_are_png_files_and_embedded_in_the_html(report):
     run, result, md, html = report
-    assert set(result.figures) == {name for name, _, _ in FIGURES}
+    # the fixture predates the plant's truth columns (mass_true_kg): the truth figures are absent
+    assert set(result.figures) == {name for name, _, _ in FIGURES} - TRUTH_FIGURES
     for name in result.figures:
         data = (run / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n", name
         assert f"]({name})" in md
-    assert html.count('src="data:image/png;base64,') == len(FIGURES)
+    assert html.count('src="data:image/png;base64,') == len(FIGURES) - len(TRUTH_FIGURES)
     assert "<img" in html and 'src="fig_' not in html  # self-contained: no file references
 
 

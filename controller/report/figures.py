@@ -260,7 +260,7 @@ def tension_bounds(data: RunData) -> tuple[float, float]:
 
 
 def _per_cable(data: RunData, path: Path, cmd: str, meas: str, ylabel: str, title: str,
-               bounds: tuple[float, float] | None = None) -> Path | None:
+               bounds: tuple[float, float] | None = None, true: str | None = None) -> Path | None:
     n = data.n_cables
     if not any(data.has(f"{cmd}{i}") or data.has(f"{meas}{i}") for i in range(1, n + 1)):
         return None
@@ -274,6 +274,8 @@ def _per_cable(data: RunData, path: Path, cmd: str, meas: str, ylabel: str, titl
             a.plot(t, data.col(f"{cmd}{i}"), color=c, lw=0.9, label=f"{i} command")
         if data.has(f"{meas}{i}"):
             a.plot(t, data.col(f"{meas}{i}"), color=c, lw=0.6, ls=":", label=f"{i} measured")
+        if true is not None and data.has(f"{true}{i}"):
+            a.plot(t, data.col(f"{true}{i}"), color=c, lw=0.7, ls="-.", label=f"{i} true")
     if bounds is not None:
         lo, hi = bounds
         if math.isfinite(lo):
@@ -288,8 +290,32 @@ def _per_cable(data: RunData, path: Path, cmd: str, meas: str, ylabel: str, titl
 
 
 def tensions(data: RunData, path: Path) -> Path | None:
+    has_true = any(data.has(f"tension_true_{i}") for i in range(1, data.n_cables + 1))
     return _per_cable(data, path, "tension_cmd_", "tension_meas_", "tension, N",
-                      "cable tensions (allocated, load cell) and their bounds", tension_bounds(data))
+                      "cable tensions (allocated, load cell" + (", true at the tower" if has_true else "")
+                      + ") and their bounds", tension_bounds(data), true="tension_true_" if has_true else None)
+
+
+def mass(data: RunData, path: Path) -> Path | None:
+    """The end-effector's mass against time: the model's, the plant's truth, the estimate (when recorded)."""
+    if not (data.has("mass_true_kg") or data.has("mass_est_kg")):
+        return None
+    fig, ax = _new(h=2.6)
+    a = ax[0, 0]
+    t = _time(data)
+    robot = data.run.get("robot")
+    model = robot.get("effector", {}).get("mass_kg") if isinstance(robot, dict) else None
+    if isinstance(model, (int, float)):
+        a.axhline(float(model), color="k", ls="--", lw=0.8, label="model")
+    if data.has("mass_true_kg"):
+        a.plot(t, data.col("mass_true_kg"), lw=1.2, ls=":", label="true (plant)")
+    if data.has("mass_est_kg"):
+        a.plot(t, data.col("mass_est_kg"), lw=0.9, ls="--", label="estimated")
+    a.set_xlabel("t, s")
+    a.set_ylabel("mass, kg")
+    a.set_title("end-effector mass (effector + payload)")
+    a.legend(fontsize="small")
+    return _save(fig, path)
 
 
 def lengths(data: RunData, path: Path) -> Path | None:
@@ -338,6 +364,10 @@ def events_timeline(data: RunData, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+#: Figures drawn only when the run recorded what they show (the plant's truth of the embedded rig, added
+#: after the first recorded runs): a run folder without it has none of them.
+TRUTH_FIGURES = frozenset({"fig_mass.png"})
+
 #: (file name, caption, drawing function) of every figure, in report order.
 FIGURES: tuple[tuple[str, str, Callable[..., Path | None]], ...] = (
     ("fig_lateness.png", "Cycle-start lateness histogram", lateness_histogram),
@@ -348,6 +378,7 @@ FIGURES: tuple[tuple[str, str, Callable[..., Path | None]], ...] = (
     ("fig_plan.png", "Plan view", plan_view),
     ("fig_errors.png", "Tracking and estimation errors", errors),
     ("fig_tensions.png", "Cable tensions and their bounds", tensions),
+    ("fig_mass.png", "End-effector mass: model, plant's truth, estimate", mass),
     ("fig_lengths.png", "Cable lengths", lengths),
     ("fig_events.png", "Drive events timeline", events_timeline),
 )

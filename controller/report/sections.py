@@ -289,19 +289,29 @@ def motion_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
     if not data.has("true_x"):
         doc.add(Para("No plant truth in this run (a deployment): tracking and estimation errors against the "
                      "truth are unknown."))
+    else:
+        _truth_paragraphs(doc, data)
     lo, hi = figures.tension_bounds(data)
     rows = []
+    has_true = any(data.has(f"tension_true_{i}") for i in range(1, data.n_cables + 1))
     for i in range(1, data.n_cables + 1):
         cmd, meas = data.col(f"tension_cmd_{i}"), data.col(f"tension_meas_{i}")
         below = int(np.sum(cmd[np.isfinite(cmd)] < lo - 1e-6)) if math.isfinite(lo) else 0
         above = int(np.sum(cmd[np.isfinite(cmd)] > hi + 1e-6)) if math.isfinite(hi) else 0
-        rows.append([str(i), fmt(np.nanmin(cmd) if np.isfinite(cmd).any() else math.nan),
-                     fmt(np.nanmax(cmd) if np.isfinite(cmd).any() else math.nan),
-                     fmt(np.nanmin(meas) if np.isfinite(meas).any() else math.nan),
-                     fmt(np.nanmax(meas) if np.isfinite(meas).any() else math.nan), str(below), str(above)])
-    doc.add(Para(f"Tension bounds: Tmin {fmt(lo)} N, Tmax {fmt(hi)} N."),
-            Table(["cable", "allocated min, N", "allocated max, N", "measured min, N", "measured max, N",
-                   "cycles below Tmin", "cycles above Tmax"], rows))
+        row = [str(i), _nanmin(cmd), _nanmax(cmd), _nanmin(meas), _nanmax(meas)]
+        if has_true:
+            true = data.col(f"tension_true_{i}")
+            d = meas - true
+            d = d[np.isfinite(d)]
+            row += [_nanmin(true), _nanmax(true), fmt(np.sqrt(np.mean(d * d)) if d.size else math.nan)]
+        rows.append(row + [str(below), str(above)])
+    head = ["cable", "allocated min, N", "allocated max, N", "measured min, N", "measured max, N"]
+    if has_true:
+        head += ["true min, N", "true max, N", "measured - true rms, N"]
+    doc.add(Para(f"Tension bounds: Tmin {fmt(lo)} N, Tmax {fmt(hi)} N."
+                 + (" Measured = the load cell at the tower; true = the plant's tension at the tower (the "
+                    "load cell's input before its gain, offset and noise)." if has_true else "")),
+            Table(head + ["cycles below Tmin", "cycles above Tmax"], rows))
     rows = []
     for i in range(1, data.n_cables + 1):
         cmd, meas = data.col(f"length_cmd_{i}"), data.col(f"length_meas_{i}")
@@ -312,8 +322,65 @@ def motion_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
     doc.add(Table(["cable", "commanded min, m", "commanded max, m", "max |commanded - encoder|, mm"], rows))
     doc.add(Para("Commanded - encoder is not a tracking error: in CSP a target sent after SYNC k is reached at "
                  "SYNC k+2 (can-protocol.md 1.7), so at cable speed v it leads the encoder by about 2 v T."))
-    for name in ("fig_pose.png", "fig_plan.png", "fig_errors.png", "fig_tensions.png", "fig_lengths.png"):
+    for name in ("fig_pose.png", "fig_plan.png", "fig_errors.png", "fig_tensions.png", "fig_mass.png",
+                 "fig_lengths.png"):
         _fig(doc, figs, name)
+
+
+def _nanmin(a: np.ndarray) -> str:
+    return fmt(np.nanmin(a) if np.isfinite(a).any() else math.nan)
+
+
+def _nanmax(a: np.ndarray) -> str:
+    return fmt(np.nanmax(a) if np.isfinite(a).any() else math.nan)
+
+
+def _description_differences(model: Any, plant: Any) -> list[list[str]]:
+    """[key, model value, plant value] of every key where the plant's description differs from the model's."""
+    a, b = dict(_flatten(model or {})), dict(_flatten(plant or {}))
+    return [[k, a.get(k, "-"), b.get(k, "-")] for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def _truth_paragraphs(doc: Document, data: RunData) -> None:
+    """What the truth is: which plant, how the real robot differs from the model, its mass, the scenario."""
+    run = data.run
+    kind = run.get("plant")
+    plant_txt = {"static": "the static plant (in equilibrium at every SYNC: no inertia, no rope dynamics)",
+                 "dynamic": "the dynamic plant (MoorDyn lumped-mass cables, the end-effector's inertia)"}
+    doc.add(Para(f"The truth is the embedded rig's plant: {plant_txt.get(kind, 'of unrecorded kind')}."))
+    if isinstance(run.get("plant_robot"), dict):
+        diff = _description_differences(run.get("robot"), run.get("plant_robot"))
+        if diff:
+            doc.add(Para("The real robot (the plant's description) differs from the controller's model in:"),
+                    Table(["key", "model", "plant"], diff))
+        else:
+            doc.add(Para("The plant's description is the model's: a twin, the truth proves the solvers, not the "
+                         "robot."))
+    if data.has("mass_true_kg"):
+        m = data.col("mass_true_kg")
+        model = (run.get("robot") or {}).get("effector", {}).get("mass_kg") if isinstance(run.get("robot"), dict) else None
+        fin = m[np.isfinite(m)]
+        row = [fmt(model), _nanmin(m), _nanmax(m), fmt(fin[-1] if fin.size else math.nan)]
+        head = ["model, kg", "true min, kg", "true max, kg", "true final, kg"]
+        if data.has("mass_est_kg"):
+            e = data.col("mass_est_kg")
+            fe = e[np.isfinite(e)]
+            row.append(fmt(fe[-1] if fe.size else math.nan))
+            head.append("estimated final, kg")
+        doc.add(Para("End-effector mass (effector + payload):"), Table(head, [row]))
+    sc = run.get("scenario")
+    if isinstance(sc, dict) and isinstance(sc.get("events"), list):
+        rows = []
+        for e in sc["events"]:
+            if not isinstance(e, dict):
+                continue
+            kind_e = str(e.get("kind", "?"))
+            what = {"payload": lambda: f"{fmt(e.get('mass_kg'))} kg over {fmt(e.get('ramp_s'), 2)} s",
+                    "force": lambda: f"{e.get('force_N')} N for {fmt(e.get('duration_s'), 2)} s"}.get(
+                kind_e, lambda: f"hook value {e.get('value')}")()
+            rows.append([fmt(e.get("at_s"), 2), kind_e, "all" if e.get("node") is None else str(e.get("node")), what])
+        doc.add(Para(f"Scenario {sc.get('source', '')} (s from the moment every drive was in OPERATION ENABLED, "
+                     "about the start of the motion):"), Table(["at, s", "kind", "node", "what"], rows))
 
 
 def _state_name(code: Any) -> str:
