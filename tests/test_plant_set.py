@@ -124,7 +124,7 @@ def test_the_report_shows_the_plants_truth_beside_the_estimate(tmp_path, capsys)
     assert "| effector.mass_kg | 258.6 | 358.6 |" in motion
     assert "true min, N" in motion and "measured - true rms, N" in motion
     assert "| 258.6 | 358.6 | 408.6 | 408.6 |" in motion  # model | true min | true max | true final
-    assert "payload" in motion and "50.0 kg over 0.20 s" in motion
+    assert "| 0.50 | payload | all | 50.0 kg over 0.20 s | 0.50 |" in motion  # ... and when it took effect
     assert "fig_mass.png" in result.figures and "](fig_mass.png)" in md
     assert result.problems == []
 

@@ -87,6 +87,17 @@ class Event:
     def describe(self) -> str:
         return f"event {self.index} ({self.kind} at {self.at_s:g} s)"
 
+    def to_dict(self) -> dict[str, Any]:
+        """The event's own keys (for run.json): index, at_s, kind, node and those of its kind."""
+        d: dict[str, Any] = {"index": self.index, "at_s": self.at_s, "kind": self.kind, "node": self.node}
+        if self.kind == "payload":
+            d.update(mass_kg=self.mass_kg, ramp_s=self.ramp_s)
+        elif self.kind == "force":
+            d.update(force_N=list(self.force_N), duration_s=self.duration_s)
+        else:
+            d.update(hook=HOOK_OF_KIND[self.kind], value=self.value)
+        return d
+
 
 @dataclass
 class Scenario:

@@ -28,7 +28,6 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import asdict
 from importlib import metadata
 from typing import Any
 
@@ -151,7 +150,7 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     opts.plant = plant
     opts.plant_robot = plant_robot.raw
     opts.scenario = None if scenario is None else {
-        "source": scenario.source, "events": [asdict(e) for e in scenario.events]}
+        "source": scenario.source, "events": [e.to_dict() for e in scenario.events]}
     try:
         rig = TruthRig(plant_robot, plant=plant, period_s=period_s, mode=LOCKSTEP)
     except ValueError as exc:  # e.g. the dynamic plant missing from this build
@@ -178,6 +177,13 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
         ctl_bus.shutdown()
         emu_bus.shutdown()
         sys.setswitchinterval(switch_interval)
+    player = rig.scenario
+    if player is not None and ctl is not None and ctl.recorder is not None:
+        # When each event took effect (scenario time, s), and the rig time of the enable it counts from.
+        opts.scenario["enabled_at_rig_s"] = player.t_enabled_s
+        opts.scenario["fired"] = [{"index": f.event.index, "kind": f.event.kind, "t_s": f.t_s,
+                                   "aborts": {str(k): v for k, v in f.aborts.items()}} for f in player.fired]
+        ctl.recorder.write_run_json(scenario=opts.scenario)
     return summary, ctl
 
 

@@ -371,16 +371,20 @@ def _truth_paragraphs(doc: Document, data: RunData) -> None:
     sc = run.get("scenario")
     if isinstance(sc, dict) and isinstance(sc.get("events"), list):
         rows = []
-        for e in sc["events"]:
+        fired = {f.get("index"): f.get("t_s") for f in sc.get("fired") or [] if isinstance(f, dict)}
+        for n, e in enumerate(sc["events"], start=1):
             if not isinstance(e, dict):
                 continue
             kind_e = str(e.get("kind", "?"))
             what = {"payload": lambda: f"{fmt(e.get('mass_kg'))} kg over {fmt(e.get('ramp_s'), 2)} s",
                     "force": lambda: f"{e.get('force_N')} N for {fmt(e.get('duration_s'), 2)} s"}.get(
-                kind_e, lambda: f"hook value {e.get('value')}")()
-            rows.append([fmt(e.get("at_s"), 2), kind_e, "all" if e.get("node") is None else str(e.get("node")), what])
+                kind_e, lambda: f"hook 0x2000:{e.get('hook')} = {e.get('value')}")()
+            took = fired.get(e.get("index", n))
+            rows.append([fmt(e.get("at_s"), 2), kind_e, "all" if e.get("node") is None else str(e.get("node")), what,
+                         fmt(took, 2) if took is not None else ("never" if "fired" in sc else "-")])
         doc.add(Para(f"Scenario {sc.get('source', '')} (s from the moment every drive was in OPERATION ENABLED, "
-                     "about the start of the motion):"), Table(["at, s", "kind", "node", "what"], rows))
+                     "about the start of the motion; 'took effect' is the end of the period it acted in):"),
+                Table(["at, s", "kind", "node", "what", "took effect, s"], rows))
 
 
 def _state_name(code: Any) -> str:
