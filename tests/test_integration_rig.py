@@ -133,7 +133,7 @@ def test_an_infeasible_trajectory_is_refused_before_any_frame_moves_a_winch(tmp_
 
 @pytest.mark.parametrize("rate", [100.0, 250.0, 1000.0])
 def test_warm_started_ipk_needs_at_most_3_iterations_per_cable_per_cycle(tmp_path, rate):
-    summary, _ = run_embedded(ROBOT, _opts(tmp_path, rate_hz=rate, duration_s=1.5))
+    summary, _ = run_embedded(ROBOT, _opts(tmp_path, rate_hz=rate, duration_s=1.5), plant="static")  # the static twin's bound
     assert summary["stop_reason"] == "finished"
     rows = [r for r in _rows(summary["run_dir"]) if r["phase"] == "1"]
     assert len(rows) >= 1.5 * rate - 2
