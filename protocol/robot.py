@@ -58,6 +58,16 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "fault_reaction_cycles": ("int", "nonneg"),
     },
     "load_cell": {"noise_N": ("float", "nonneg"), "resolution_N": ("float", "pos")},
+    # The emulated robot's plant (winch_emulator): optional table, every key has a default (_DEFAULTS).
+    "plant": {
+        "model": ("str", None),
+        "segments": ("int", "pos"),
+        "damping_ratio": ("float", "nonneg"),
+        "drag_coefficient": ("float", "nonneg"),
+        "axial_damping_ratio": ("float", "nonneg"),
+        "air_density_kg_m3": ("float", "nonneg"),
+        "substep_s": ("float", "pos"),
+    },
     "bus": {
         "bitrate_bit_s": ("int", "pos"),
         "max_load": ("float", "pos"),
@@ -69,6 +79,19 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
 }
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N")}
+# Optional tables and the defaults of their keys (a missing key takes its default).
+_DEFAULTS: dict[str, dict[str, Any]] = {
+    "plant": {
+        "model": "dynamic",            # the emulator's plant when no --plant is given: "dynamic" | "static"
+        "segments": 20,                # MoorDyn segments per cable (static offset ~0.5 mm at 20, 1/N^2)
+        "damping_ratio": 0.02,         # viscous damping of the effector, fraction of critical, vertical mode
+        "drag_coefficient": 1.2,       # transverse drag coefficient of the rope in air
+        "axial_damping_ratio": 0.0,    # structural damping of each segment's axial mode (MoorDyn BA/-zeta)
+        "air_density_kg_m3": 1.225,
+        "substep_s": 0.001,            # the plant's largest integration sub-step per SYNC
+    },
+}
+PLANT_MODELS = ("dynamic", "static")
 
 
 @dataclass(frozen=True)
@@ -264,14 +287,17 @@ def validate(raw: dict[str, Any]) -> None:
     for section, keys in _SCHEMA.items():
         table = raw if section == "" else raw.get(section)
         if table is None:
+            if section in _DEFAULTS:
+                continue
             raise InputError(f"{section}: missing table")
         for name, (kind, constraint) in keys.items():
             key = f"{section}.{name}" if section else name
             if name not in table:
-                if (section, name) in _OPTIONAL:
+                if (section, name) in _OPTIONAL or name in _DEFAULTS.get(section, {}):
                     continue
                 raise InputError(f"{key}: missing")
             _check_value(key, table[name], kind, constraint)
+    _check_plant(raw)
 
     winches = raw.get("winch")
     if not isinstance(winches, list) or not all(isinstance(w, dict) for w in winches):
@@ -322,6 +348,26 @@ def validate(raw: dict[str, Any]) -> None:
         raise InputError("bus.drive_heartbeat_timeout_ms: must exceed drive.heartbeat_ms")
     if raw["drive"]["quick_stop_option"] not in (-1, 0, 1, 2, 3, 4, 5, 6, 7, 8):
         raise InputError("drive.quick_stop_option: 0x605A must be one of -1, 0..8")
+
+
+def _check_plant(raw: dict[str, Any]) -> None:
+    """The [plant] table's ranges (its types were checked with the schema)."""
+    p = {**_DEFAULTS["plant"], **raw.get("plant", {})}
+    if p["model"] not in PLANT_MODELS:
+        raise InputError(f"plant.model: must be one of {', '.join(PLANT_MODELS)}, got {p['model']!r}")
+    if not 2 <= p["segments"] <= 200:
+        raise InputError(f"plant.segments: must be 2..200 segments per cable, got {p['segments']}")
+    if not p["damping_ratio"] < 1.0:
+        raise InputError(f"plant.damping_ratio: must be below 1 (critical damping), got {p['damping_ratio']}")
+    if not p["axial_damping_ratio"] <= 2.0:
+        raise InputError(f"plant.axial_damping_ratio: must be 0..2, got {p['axial_damping_ratio']}")
+    if not p["substep_s"] <= 0.01:
+        raise InputError(f"plant.substep_s: must be > 0 and at most 0.01 s, got {p['substep_s']}")
+
+
+def plant_parameters(robot: "RobotDescription") -> dict[str, Any]:
+    """The robot's [plant] table with every missing key at its default (units in the key names)."""
+    return {**_DEFAULTS["plant"], **robot.raw.get("plant", {})}
 
 
 def load_robot(path: str | Path | None = None, overrides: Iterable[str] = ()) -> RobotDescription:

@@ -1,4 +1,5 @@
-"""`python -m winch_emulator settle L1 L2 L3 L4 [--json]` or `python -m winch_emulator --interface IF --channel CH`."""
+"""`python -m winch_emulator settle L1 L2 L3 L4 [--json]`, `... modes X Y Z [--json]`,
+`... plant-bench [--rate HZ]... [--json]` or `python -m winch_emulator --interface IF --channel CH`."""
 
 import sys
 
@@ -9,6 +10,14 @@ def main(argv: list[str] | None = None) -> int:
         from winch_emulator.settle_cli import main as settle_main
 
         return settle_main(argv[1:])
+    if argv and argv[0] == "modes":
+        from winch_emulator.modes_cli import main as modes_main
+
+        return modes_main(argv[1:])
+    if argv and argv[0] == "plant-bench":
+        from winch_emulator.plant_bench import main as bench_main
+
+        return bench_main(argv[1:])
     from winch_emulator.run_cli import main as run_main
 
     return run_main(argv)

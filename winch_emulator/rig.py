@@ -32,11 +32,14 @@ from protocol.robot import RobotDescription
 from protocol.units import Scaling, scaling_from_robot
 from protocol import pdo
 
+from protocol.cia402 import State
+
 from .drive import Drive402, DriveParams
 from .faults import HOOK_RANGES, FaultHooks, HookSetting
 from .sensors import Encoder, LoadCell, make_rng
 
 LOCKSTEP = "lockstep"
+_FAULT_REACTION = State.FAULT_REACTION_ACTIVE
 FREE_RUNNING = "free-running"
 
 
@@ -60,16 +63,38 @@ def drive_params_from_robot(robot: RobotDescription, scaling: Scaling, period_s:
 
 
 def default_plant(robot: RobotDescription) -> Any:
-    """The plant of engineer C's :mod:`winch_emulator.plant` (imported lazily: the drives do not need it)."""
+    """The static plant of :mod:`winch_emulator.plant` (imported lazily: the drives do not need it)."""
     from .plant import Plant
 
     return Plant(robot)
 
 
+def make_plant(robot: RobotDescription, plant: Any) -> Any:
+    """The plant a :class:`Rig` is given: ``"static"`` (or ``"default"``), ``"dynamic"``, None, or an object.
+
+    ``"static"``: :class:`winch_emulator.plant.Plant`, in equilibrium at every SYNC. ``"dynamic"``:
+    :class:`winch_emulator.dynamic_plant.DynamicPlant` (MoorDyn lines, the effector's inertia).
+    """
+    if isinstance(plant, str):
+        if plant in ("static", "default"):
+            return default_plant(robot)
+        if plant == "dynamic":
+            from .dynamic_plant import DynamicPlant
+
+            return DynamicPlant(robot)
+        raise ValueError(f"plant {plant!r}: expected 'static' or 'dynamic'")
+    return plant
+
+
+def is_dynamic(plant: Any) -> bool:
+    """True for a plant stepped in time (``step(lengths, rates, dt)``), False for a settling one."""
+    return plant is not None and hasattr(plant, "step") and hasattr(plant, "substep_s")
+
+
 class Rig:
     """All drives + plant + sensors + hooks of one robot. Not thread-safe: the adapter holds one lock."""
 
-    def __init__(self, robot: RobotDescription, plant: Any = "default", seed: int = 0, period_s: float = 0.01,
+    def __init__(self, robot: RobotDescription, plant: Any = "static", seed: int = 0, period_s: float = 0.01,
                  mode: str = LOCKSTEP) -> None:
         if mode not in (LOCKSTEP, FREE_RUNNING):
             raise ValueError(f"mode {mode!r}: expected {LOCKSTEP!r} or {FREE_RUNNING!r}")
@@ -81,7 +106,8 @@ class Rig:
         self.scaling = scaling_from_robot(robot)
         self.node_ids = list(robot.node_ids)
         self.n = len(self.node_ids)
-        self.plant = default_plant(robot) if plant == "default" else plant
+        self.plant = make_plant(robot, plant)
+        self.dynamic = is_dynamic(self.plant)
         start = np.asarray(robot.start_pose, dtype=float)
         if self.plant is not None and hasattr(self.plant, "rest_lengths"):
             lengths0 = np.asarray(self.plant.rest_lengths(start), dtype=float)
@@ -99,7 +125,15 @@ class Rig:
         self.time_s = 0.0
         self.cycles = 0
         self._lengths = np.array(lengths0, dtype=float)
-        if self.plant is not None:
+        # buffers of the dynamic plant's sub-steps (allocated once)
+        self._sub_L0 = np.zeros(self.n)
+        self._sub_L1 = np.zeros(self.n)
+        self._sub_rates = np.zeros(self.n)
+        self._sub_react: list = [None] * self.n
+        self._plant_dead = False
+        if self.dynamic:
+            self._start_dynamic()
+        elif self.plant is not None:
             self._settle()
 
     # --- the cycle ---------------------------------------------------------------------------------
@@ -119,14 +153,68 @@ class Rig:
         return self.hooks[i].pass_tpdo(pdo.encode_tpdo1(d.statusword, pos, tension))
 
     def advance(self, dt: float | None = None) -> None:
-        """One period (``dt`` s, default the configured period): drives move, then the plant settles."""
+        """One period (``dt`` s, default the configured period): drives move, then the plant follows.
+
+        Static plant: the drives move over the whole period, then the plant settles at the new lengths.
+        Dynamic plant: drives and plant advance together in sub-steps of at most ``plant.substep_s``
+        (each sub-step the plant is given the drums' lengths at its start and their rates over it), and
+        the load cells see the tower tensions at the end of the period.
+        """
         dt = self.period_s if dt is None else dt
-        for d in self.drives:
-            d.advance(dt)
+        if self.dynamic:
+            self._advance_dynamic(dt)
+        else:
+            for d in self.drives:
+                d.advance(dt)
         self.time_s += dt
         self.cycles += 1
         if self.plant is not None:
             self._settle()
+
+    def _advance_dynamic(self, dt: float) -> None:
+        """Sub-step the drives and the dynamic plant over ``dt`` seconds.
+
+        A drive's advance(h) in sub-steps gives the same motion as one advance(dt) (its CSP
+        interpolation runs on the time elapsed since the SYNC, its servo on <= 1 ms steps), except for
+        FAULT REACTION ACTIVE, whose length counts advance calls (cycles): a drive in that state is
+        advanced once over what is left of the period, and the plant sees its position interpolated.
+        """
+        if not dt > 0:
+            return
+        n_sub = max(1, int(math.ceil(dt / self.plant.substep_s - 1e-9)))
+        h = dt / n_sub
+        mpc = self.scaling.metres_per_count
+        drives = self.drives
+        n = self.n
+        L0 = self._sub_L0
+        L1 = self._sub_L1
+        rates = self._sub_rates
+        react = self._sub_react  # per drive: None, or (x_from, x_to, t_from, t_to) of a reaction in this period
+        for i in range(n):
+            react[i] = None
+            L0[i] = drives[i].x * mpc
+        for k in range(n_sub):
+            t0 = k * h
+            for i in range(n):
+                d = drives[i]
+                r = react[i]
+                if r is None and d.state == _FAULT_REACTION:
+                    x_from = d.x
+                    d.advance(dt - t0)  # once for the rest of the period (see the docstring)
+                    r = react[i] = (x_from, d.x, t0, dt)
+                if r is None:
+                    d.advance(h)
+                    L1[i] = d.x * mpc
+                else:
+                    frac = (t0 + h - r[2]) / (r[3] - r[2])
+                    L1[i] = (r[0] + (r[1] - r[0]) * min(1.0, frac)) * mpc
+                rates[i] = (L1[i] - L0[i]) / h
+            try:
+                self.plant.step(L0, rates, h)
+            except Exception:  # the plant must never take the bus down; count and keep the last tensions
+                self.plant_failures += 1
+                self._plant_dead = True
+            L0[:] = L1
 
     def lengths_m(self) -> np.ndarray:
         """Paid-out unstretched cable lengths now, m (true motor positions)."""
@@ -136,6 +224,9 @@ class Rig:
         return self._lengths
 
     def _settle(self) -> None:
+        if self.dynamic:
+            self._read_dynamic()
+            return
         try:
             state = self.plant.settle(self.lengths_m(), warm=self.plant_state)
         except Exception:  # the plant must never take the bus down; count and keep the last tensions
@@ -147,6 +238,22 @@ class Rig:
         else:
             self.plant_failures += 1
             self.plant_state = None  # cold start next time
+        for i, h in enumerate(self.hooks):
+            if h.cable_broken:
+                self.tensions_N[i] = 0.0
+
+    def _start_dynamic(self) -> None:
+        """Start the dynamic plant at rest in its own equilibrium for the drives' power-up lengths."""
+        self.plant.start(np.array(self.lengths_m(), dtype=float))
+        self._read_dynamic()
+
+    def _read_dynamic(self) -> None:
+        """The load cells' tensions and the truth from the dynamic plant, at the end of a period."""
+        if self._plant_dead:
+            return
+        truth = self.plant.truth()
+        self.plant_state = truth
+        self.tensions_N[:] = np.asarray(truth.tensions_tower_N, dtype=float)
         for i, h in enumerate(self.hooks):
             if h.cable_broken:
                 self.tensions_N[i] = 0.0
