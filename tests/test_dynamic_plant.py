@@ -379,23 +379,16 @@ def test_rig_break_cable_hook_breaks_the_moordyn_line():
 
 def test_lockstep_run_on_the_dynamic_plant(tmp_path, monkeypatch):
     """A `cablebot run` on the embedded rig (lockstep) with the dynamic plant under it."""
-    import winch_emulator.rig as rig_module
     from controller.commands.run import run_embedded
     from controller.loop.runner import RunOptions
 
-    class DynamicRig(rig_module.Rig):
-        def __init__(self, robot, *args, **kw):
-            kw.setdefault("plant", "dynamic")
-            super().__init__(robot, *args, **kw)
-
-    monkeypatch.setattr(rig_module, "Rig", DynamicRig)
     seen = {}
 
     def hooks(rig, adapter, ctl):
         seen["plant"] = rig.plant
 
     opts = RunOptions(rate_hz=100.0, duration_s=4.0, paced=False, realtime=False, log_dir=str(tmp_path), run_id="dyn")
-    summary, ctl = run_embedded(ROBOT, opts, rig_hooks=hooks)
+    summary, ctl = run_embedded(ROBOT, opts, rig_hooks=hooks, plant="dynamic")
     assert isinstance(seen["plant"], DynamicPlant)
     assert summary["stop_reason"] == "finished", summary.get("stop_reason")
     assert seen["plant"].time_s > 3.9

@@ -201,3 +201,62 @@ def test_a_broken_cable_reads_zero_from_its_time(tmp_path):
     assert all(m > 1000 for t, m, _ in meas if t < 0.4 - 0.03)
     later = [(m, tr) for t, m, tr in meas if t > 0.4 + 0.03 and m == m]
     assert later and all(m == 0.0 and tr == 0.0 for m, tr in later)
+
+
+# --- the dynamic plant (MoorDyn): the same events through the same rig --------------------------------
+
+
+def _hold(rig: Rig, seconds: float) -> None:
+    for _ in range(int(round(seconds / DT))):
+        _cycle(rig, 0x0F)
+
+
+def test_dynamic_plant_payload_reaches_the_truth_at_its_time_and_the_platform_sinks():
+    rig = _rig(_event("payload", 0.2, mass_kg=100.0), plant="dynamic")
+    _enable(rig)
+    z0 = rig.plant.truth().pose_m[2]
+    _run_to(rig, 0.19)
+    assert rig.plant.truth().mass_kg == pytest.approx(258.6)
+    _cycle(rig, 0x0F)
+    assert rig.plant.truth().mass_kg == pytest.approx(358.6)
+    _hold(rig, 1.0)
+    assert rig.plant.truth().pose_m[2] < z0 - 0.05  # the static plant's sag is 123 mm: on its way there
+
+
+def test_dynamic_plant_force_pushes_the_platform():
+    rig = _rig(_event("force", 0.2, force_N=[3000.0, 0.0, 0.0], duration_s=0.5), plant="dynamic")
+    _enable(rig)
+    x0 = rig.plant.truth().pose_m[0]
+    _run_to(rig, 0.19)
+    assert abs(rig.plant.truth().pose_m[0] - x0) < 1e-4  # at rest before
+    _run_to(rig, 0.7)
+    assert rig.plant.truth().pose_m[0] > x0 + 0.005  # F/k = 3000 N / 2.26e5 N/m = 13 mm, with inertia
+    assert np.allclose(rig.plant.external_force_N, 0.0)  # and released at 0.7 s
+
+
+def test_dynamic_plant_cable_break_is_the_plants_line_break():
+    rig = _rig(_event("break-cable", 0.1, node=4), plant="dynamic")
+    _enable(rig)
+    p0 = rig.plant.truth().pose_m
+    _run_to(rig, 0.09)
+    assert rig.plant.truth().tensions_tower_N[3] > 10_000
+    _run_to(rig, 0.1)
+    for _ in range(30):
+        _cycle(rig, 0x0F)
+        t = rig.plant.truth()
+        assert rig.hooks[3].cable_broken and rig.tensions_N[3] == 0.0
+        assert t.tensions_tower_N[3] == pytest.approx(0.0, abs=1e-6)
+        assert t.tensions_tower_N[:3].sum() > 10_000  # it hangs on the other three (one may go slack as it swings)
+    assert np.linalg.norm(rig.plant.truth().pose_m - p0) > 0.1  # and swings away (0.17 m after 0.3 s)
+
+
+def test_cablebot_run_json_on_the_dynamic_plant(tmp_path, capsys):
+    import json
+
+    from controller.cli import main
+
+    code = main(["run", "--lockstep", "--duration", "1", "--json", "--no-report", "--log-dir", str(tmp_path)])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    summary = json.loads(out.out)  # nothing of MoorDyn on stdout
+    assert summary["plant"] == "dynamic" and summary["mass_true_kg"]["final"] == pytest.approx(258.6)
