@@ -22,7 +22,9 @@ Scenarios (issue 6):
   --scenario FILE`` as its own process raises a drive fault at its time.
 
 The emulator runs ``--plant static`` here (hil_support.HIL_PLANT; ``CABLEBOT_HIL_PLANT=dynamic``
-overrides it): under the guest's software emulation the dynamic plant costs more than a period.
+overrides it): under the guest's software emulation the default dynamic plant (20 segments, 1 ms
+sub-steps) costs more than a 4 Hz period. Scenario (b) runs the dynamic plant with 5 segments and
+10 ms sub-steps (:data:`DYNAMIC_HIL_PLANT`), which fits.
 
 The plant's truth for (a): the emulator does not publish its plant state, and with an external
 emulator the controller reports null tracking errors (cli.md: "when the plant is known"). The
@@ -117,10 +119,19 @@ def _wait_bound(proc: Proc, before: int, what: str) -> None:
         time.sleep(0.1)
 
 
-def _emulator(out: Path, *extra: str) -> Proc:
+#: The one scenario on the dynamic plant, (b): MoorDyn with 5 segments per cable and 10 ms sub-steps
+#: costs 1.5 ms per 4 Hz SYNC on the (loaded) development VM (p99 63 ms; `python -m winch_emulator
+#: plant-bench --rate 4 --segments 5 --set plant.substep_s=0.01`), about 27 ms at the guest's ~18x:
+#: within its 250 ms period, where the default 20 segments at 1 ms (27.6 ms p50 here) would not be.
+DYNAMIC_HIL_PLANT = ["--plant-set", "plant.segments=5", "--plant-set", "plant.substep_s=0.01"]
+
+
+def _emulator(out: Path, *extra: str, plant: str | None = None) -> Proc:
     before = receivers()
     assert before == 0, f"{before} CAN sockets already bound to {CHANNEL}: a process of an earlier test is still there"
-    proc = start_emulator(out, ["--period-ms", f"{1000 * PERIOD_S:g}", *extra])
+    if plant == "dynamic":
+        extra = (*DYNAMIC_HIL_PLANT, *extra)
+    proc = start_emulator(out, ["--period-ms", f"{1000 * PERIOD_S:g}", *extra], plant=plant)
     _wait_bound(proc, before, "the emulator")
     return proc
 
@@ -363,7 +374,7 @@ def test_e_bus_load_from_the_capture_is_below_the_limit(full_run):
 # ----------------------------------------------------------------------------------------------
 
 def test_b_emulator_killed_controller_detects_and_stops(vcan0, tmp_path):
-    emulator = _emulator(tmp_path / "emulator")
+    emulator = _emulator(tmp_path / "emulator", plant="dynamic")  # the HIL scenario on the dynamic plant
     dump = Candump(tmp_path)
     # The preflight (cablebot check) runs in the full run; here it would only cost a process start.
     ctl = _controller(tmp_path, "emu_killed", 120.0, "--skip-preflight")
