@@ -68,6 +68,9 @@ from .plant_truth import PlantTruth
 # its highest axial mode near 2 omega_seg, so h < 1.41 / omega_seg = 0.225 T_seg. CFL below as a
 # fraction of a segment's axial period T_seg = 2 pi sqrt(m_seg / k_seg), with margin.
 _CFL = 0.2
+# MoorDyn's Step runs without the GIL (ctypes.CDLL), so the controller's thread can run meanwhile on
+# the other core; False calls it holding the GIL, as moordyn's own wrapper does.
+RELEASE_GIL_IN_STEP = True
 # The lumped lines' chord correction (lumped_statics.chord_defect) is a function of the configuration:
 # the drums' lengths and the loads (mass, external force), through the static rope's tensions. It is
 # re-evaluated every _DEFECT_EVERY_S of plant time when the lengths moved by more than _DEFECT_DL_M or
@@ -95,8 +98,10 @@ class _Lib:
         if not paths:
             raise RuntimeError(f"libmoordyn not found beside {cmoordyn.__file__} (moordyn wheel layout changed?)")
         lib = ctypes.CDLL(paths[0])  # the same file cmoordyn loaded: dlopen returns that handle
+        # Step through CDLL releases the GIL while MoorDyn computes; PyDLL (same library) keeps it.
+        step_lib = lib if RELEASE_GIL_IN_STEP else ctypes.PyDLL(paths[0])
         vp, d, dp = ctypes.c_void_p, ctypes.c_double, ctypes.POINTER(ctypes.c_double)
-        self.step = lib.MoorDyn_Step
+        self.step = step_lib.MoorDyn_Step
         self.step.argtypes = [vp, dp, dp, dp, dp, dp]
         self.step.restype = ctypes.c_int
         self.set_ulen = lib.MoorDyn_SetLineUnstretchedLength
