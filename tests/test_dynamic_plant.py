@@ -122,6 +122,30 @@ def test_starts_at_rest_in_its_own_equilibrium_without_a_transient():
     assert np.all(truth.tensions_tower_N > 0.5 * ROBOT.mass * ROBOT.gravity / 4)
 
 
+def test_lumped_lines_hang_like_the_rope_once_their_chord_defect_is_taken_off():
+    from winch_emulator.lumped_statics import chord_defect, solve_rest
+    from winch_emulator.modes import stiffness
+
+    static = Plant(ROBOT)
+    pose = np.array([-29.4, 10.2, 1.5])
+    L = static.rest_lengths(pose)
+    st = static.settle(L)
+    K, _, H, V = stiffness(ROBOT, st.pose_m, L, st.H_N, st.V_N)
+    load = [0.0, 0.0, -ROBOT.mass * ROBOT.gravity]
+    w, ea = ROBOT.cable_weight, ROBOT.axial_stiffness
+
+    def rest_error(N, corrected):
+        d = np.array([chord_defect(H[i], V[i], L[i], N, w) for i in range(4)]) if corrected else 0.0
+        r = solve_rest(ROBOT.anchors, L - d, N, w, ea, load, st.pose_m, K, list(zip(H, V)))
+        assert r.residual_N < 1e-4
+        return np.linalg.norm(r.pose_m - pose)
+
+    e10, e20, e40 = (rest_error(N, False) for N in (10, 20, 40))
+    assert 1.0e-3 < e20 < 2.0e-3  # the chain of straight segments hangs 1.5 mm low at 20 segments
+    assert 3.5 < e10 / e20 < 4.5 and 3.5 < e20 / e40 < 4.5  # O(1/N^2)
+    assert rest_error(20, True) < 0.05 * e20  # measured 0.01 mm: the defect was the chords'
+
+
 def _snapshot_poses():
     if not SNAPSHOT_FILE.exists():
         pytest.skip("thesis_snapshot.json not available")

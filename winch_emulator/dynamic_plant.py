@@ -201,7 +201,7 @@ class DynamicPlant:
             raise ValueError("the dynamic plant needs elastic cables: cable.axial_stiffness_N must be finite")
         self.EA = float(ea)
         self.g = robot.gravity
-        self.static = Plant(robot)  # the independent static solver: rest lengths, first guess, modes
+        self.static = Plant(robot)  # the independent static solver, for rest_lengths
         self.anchors = np.array(robot.anchors, dtype=float)
         ground = float(robot.section("workspace")["ground_z_m"])
         self._z_offset = float(self.anchors[:, 2].max()) + 1.0
@@ -606,8 +606,7 @@ class DynamicPlant:
         if self._defect_static is None or loads != self._defect_loads:
             m, fx, fy, fz = loads
             robot = self.robot.with_overrides([f"effector.mass_kg={m!r}", f"effector.external_force_N=[{fx!r}, {fy!r}, {fz!r}]"])
-            self._defect_static = Plant(robot)
-            self._defect_warm = None
+            self._defect_static = Plant(robot)  # (the previous state stays a good warm start)
             for i, b in enumerate(self.broken):
                 if b:
                     self._defect_static.break_cable(i)

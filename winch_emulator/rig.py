@@ -175,9 +175,11 @@ class Rig:
         """Sub-step the drives and the dynamic plant over ``dt`` seconds.
 
         A drive's advance(h) in sub-steps gives the same motion as one advance(dt) (its CSP
-        interpolation runs on the time elapsed since the SYNC, its servo on <= 1 ms steps), except for
-        FAULT REACTION ACTIVE, whose length counts advance calls (cycles): a drive in that state is
-        advanced once over what is left of the period, and the plant sees its position interpolated.
+        interpolation runs on the time elapsed since the SYNC, its servo on <= 1 ms steps; the test
+        compares them), with two differences: the following-error monitor looks at every sub-step, so
+        a following-error fault can come up to a period earlier; and FAULT REACTION ACTIVE, whose
+        length counts advance calls (cycles), is advanced once over what is left of the period, the
+        plant seeing the drive's position interpolated over it.
         """
         if not dt > 0:
             return
@@ -209,11 +211,12 @@ class Rig:
                     frac = (t0 + h - r[2]) / (r[3] - r[2])
                     L1[i] = (r[0] + (r[1] - r[0]) * min(1.0, frac)) * mpc
                 rates[i] = (L1[i] - L0[i]) / h
-            try:
-                self.plant.step(L0, rates, h)
-            except Exception:  # the plant must never take the bus down; count and keep the last tensions
-                self.plant_failures += 1
-                self._plant_dead = True
+            if not self._plant_dead:
+                try:
+                    self.plant.step(L0, rates, h)
+                except Exception:  # the plant must never take the bus down: count it, keep the last tensions
+                    self.plant_failures += 1
+                    self._plant_dead = True  # a MoorDyn that failed (NaN) does not recover: stop stepping it
             L0[:] = L1
 
     def lengths_m(self) -> np.ndarray:
