@@ -58,7 +58,7 @@ def _text(m) -> str:
     lines += ["  " + " ".join(f"{v:13.6e}" for v in row) for row in m.stiffness_N_m]
     lines.append(f"mass_kg: {m.mass_kg:.3f}")
     for f, shape in zip(m.frequencies_hz, m.mode_shapes):
-        lines.append(f"mode {f:8.4f} Hz  shape " + " ".join(f"{v:+.4f}" for v in shape))
+        lines.append(f"mode {f:8.4f} Hz  shape " + " ".join(f"{(v if abs(v) >= 5e-5 else 0.0):+.4f}" for v in shape))
     return "\n".join(lines)
 
 

@@ -1,8 +1,10 @@
-"""`python -m winch_emulator plant-bench [--rate HZ]... [--seconds S] [--segments N] [--static] [--json]`.
+"""`python -m winch_emulator plant-bench [--rate HZ]... [--seconds S] [--segments N] [--pose X Y Z] [--static] [--json]`.
 
 The emulated robot's cost per SYNC: wall time of :meth:`winch_emulator.rig.Rig.advance` (drives and
 plant over one period: MoorDyn sub-steps and the load cells for the dynamic plant, the equilibrium
-solve for the static one) at each rate, with the thesis robot resting at its start pose and the
+solve for the static one) at each rate, with the robot resting at its start pose (``--pose``: the
+description's ``effector.start_pose_m`` replaced; MoorDyn's time step shrinks with the shortest
+cable, so the cost grows near the towers) and the
 winches paying out and hauling in 5 cm at 0.2 Hz (the plant's cost does not depend on the motion
 otherwise; the drives' servo runs in either case). Reports p50, p99 and max in ms, and the share of
 the period at p99. Measures the machine it runs on: quote it with the machine's load.
@@ -67,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate", dest="rates", type=float, action="append", default=None, metavar="HZ")
     parser.add_argument("--seconds", type=float, default=10.0, help="emulated seconds per rate (default 10)")
     parser.add_argument("--segments", type=int, default=None, help="MoorDyn segments per cable (plant.segments)")
+    parser.add_argument("--pose", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                        help="rest pose of the robot while measuring, m (default: effector.start_pose_m)")
     parser.add_argument("--static", action="store_true", help="also measure the static plant, side by side")
     parser.add_argument("--robot", default=None)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -82,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         overrides = list(args.overrides)
         if args.segments is not None:
             overrides.append(f"plant.segments={args.segments}")
+        if args.pose is not None:
+            overrides.append("effector.start_pose_m=[" + ", ".join(repr(float(v)) for v in args.pose) + "]")
         robot = load_robot(args.robot, overrides)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
