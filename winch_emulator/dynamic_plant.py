@@ -227,6 +227,7 @@ class DynamicPlant:
         self._p = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._f = [0.0, 0.0, 0.0]
+        self._vh = [0.0, 0.0, 0.0]  # the mid-step velocity (buffer)
         self._m_end = 0.0
         self._dtm = 0.0
         self._lengths = np.zeros(self.n)  # the drums' unstretched lengths, m (MoorDyn's: less _defect)
@@ -562,7 +563,7 @@ class DynamicPlant:
         p, v, f = self._p, self._v, self._f
         half = 0.5 * h / meff
         x, xd = self._x, self._xd
-        vh = [0.0, 0.0, 0.0]
+        vh = self._vh
         load = (ldx, ldy, ldz)
         for k in range(3):
             vh[k] = v[k] + half * (f[k] + load[k] - c * v[k])
