@@ -30,14 +30,24 @@ Start-up: :meth:`start` solves the statics of MoorDyn's own lumped lines and eff
 lengths exactly (:mod:`winch_emulator.lumped_statics`) and loads that state into MoorDyn
 (``SaveState``/``LoadState``): a run begins at rest, without a transient. (MoorDyn's own
 initial-condition solver, a pseudo-time relaxation, left 2-6 N unbalanced at the thesis' start pose
-after 1.5 s of CPU, i.e. a 0.1-1 mm start transient; it is cut short here.) Cable break: ``moordyn.BreakLine`` detaches the
-line from the end-effector (it then hangs from its tower; the effector swings on the others).
+after 1.5 s of CPU, i.e. a 0.1-1 mm start transient; it is cut short here.)
+
+Chord correction: a chain of straight segments of length l hangs lower than the continuous rope of
+the same length (0.75-1.74 mm at the effector at the thesis' snapshot poses with 20 segments, O(1/N^2)).
+Each MoorDyn line is given the drum's length less its chord defect
+(:func:`winch_emulator.lumped_statics.chord_defect`), evaluated from the static rope's tensions for
+the current lengths and loads (never from the dynamic state, so the free motion stays conservative);
+the lumped plant then rests within 0.02 mm of the continuous rope.
+
+Cable break: ``moordyn.BreakLine`` detaches the line from the end-effector (it then hangs from its
+tower; the effector swings on the others).
 
 The moordyn 2.7.2 Python wrapper returns None from ``SetLineUnstretchedLength`` and
-``SetLineUnstretchedLengthVel`` without taking a reference to it (every call lowers None's
-reference count by one; CPython 3.11 aborts with "none_dealloc" after some tens of thousands of calls).
-This module therefore calls those setters, ``SetDt`` and ``Step`` (the per-sub-step calls) in the C
-library libmoordyn shipped in the wheel, through ctypes, on the handles the Python API created.
+``SetLineUnstretchedLengthVel`` (and ``SetDt``, ``SaveState``, ``LoadState``) without taking a
+reference to it (every call lowers None's reference count by one; CPython 3.11 aborts with
+"none_dealloc" after some tens of thousands of calls). This module therefore calls those functions and
+``Step`` in the C library libmoordyn shipped in the wheel, through ctypes, on the handles the Python
+API created.
 ctypes releases the GIL during the call, so a Step no longer blocks the controller's thread.
 Everything else goes through the Python API. MoorDyn's console output is silenced: its verbosity is
 set to none, per-step output is disabled in the input file, and its construction runs with the
