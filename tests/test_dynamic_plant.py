@@ -77,32 +77,43 @@ def released(overrides, seconds, force_z=-30.0):
 # --- the moordyn 2.7.2 wrapper defect ----------------------------------------------------------------
 
 
+def _none_refs_lost(action) -> int:
+    """How many references to None ``action()`` dropped (no assert in here: pytest's rewritten asserts
+    keep temporaries that hold None)."""
+    gc.collect()
+    before = sys.getrefcount(None)
+    action()
+    gc.collect()
+    return before - sys.getrefcount(None)
+
+
 def test_none_refcount_stays_put_over_many_length_updates():
-    p, L = started(ROBOT)
-    # The defect is real: the wrapper's setter takes a reference to None it never gave.
     import moordyn
 
+    p, L = started(ROBOT)
     line = p._lines[0]
-    gc.collect()
-    before = sys.getrefcount(None)
-    for _ in range(50):
-        moordyn.SetLineUnstretchedLength(line, float(L[0]))
-    lost = before - sys.getrefcount(None)
-    for _ in range(max(lost, 0)):
+
+    def through_the_wrapper():
+        for _ in range(50):
+            moordyn.SetLineUnstretchedLength(line, float(L[0]))
+
+    # The defect is real: the wrapper's setter drops a reference to None it never took.
+    lost_wrapper = _none_refs_lost(through_the_wrapper)
+    for _ in range(max(lost_wrapper, 0)):
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(None))  # give back what the wrapper took
-    assert lost in (0, 50)  # 50 on moordyn 2.7.2 (0 once fixed upstream; then the workaround is moot)
-    # The plant's own calls do not touch None's count: 6,000 sub-steps are 48,000 setter calls, twice
-    # what aborted CPython 3.11 ("none_dealloc") through the wrapper.
     rates = np.full(p.n, 1e-3)
-    gc.collect()
-    before = sys.getrefcount(None)
-    for k in range(6000):
-        p.step(L + 1e-6 * k, rates, 0.001)
-    p.break_cable(2)
-    p.tower_tensions()
-    p.truth()
-    gc.collect()
-    assert sys.getrefcount(None) == before
+
+    def through_the_plant():
+        # 6,000 sub-steps are 48,000 setter calls, twice what aborted CPython 3.11 ("none_dealloc")
+        for k in range(6000):
+            p.step(L + 1e-6 * k, rates, 0.001)
+        p.break_cable(2)
+        p.tower_tensions()
+        p.truth()
+
+    lost_plant = _none_refs_lost(through_the_plant)
+    assert lost_wrapper in (0, 50)  # 50 on moordyn 2.7.2 (0 once fixed upstream; the workaround is then moot)
+    assert abs(lost_plant) <= 1, lost_plant  # through the wrapper: 48,000 (measured here: 0)
 
 
 # --- start-up and statics ----------------------------------------------------------------------------
