@@ -280,6 +280,21 @@ def test_break_cable_swings_on_three_lines():
         p.break_cable(4)
 
 
+def test_paid_out_far_the_effector_lands_on_the_pond_bottom():
+    p, L0 = started(ROBOT, pose=(0.0, 0.0, 1.0))
+    ground = float(ROBOT.section("workspace")["ground_z_m"])
+    z = []
+    for k in range(6000):  # pay out 3 m at 1 m/s, then hold
+        t = k * 0.001
+        p.step(L0 + min(t, 3.0), np.full(p.n, 1.0 if t < 3.0 else 0.0), 0.001)
+        z.append(p.pose_m[2])
+    z = np.array(z)
+    assert np.all(np.isfinite(z))
+    assert z.min() > ground - 0.05  # it does not fall through
+    assert abs(z[-1000:].mean() - ground) < 0.01  # it rests on it
+    assert abs(p.velocity_m_s[2]) < 0.01  # (the pad is frictionless: the slack ropes may drag it sideways)
+
+
 def test_moordyn_prints_nothing():
     code = (
         "import numpy as np\n"

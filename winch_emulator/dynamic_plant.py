@@ -81,6 +81,12 @@ _CFL = 0.2
 # MoorDyn's Step runs without the GIL (ctypes.CDLL), so the controller's thread can run meanwhile on
 # the other core; False calls it holding the GIL, as moordyn's own wrapper does.
 RELEASE_GIL_IN_STEP = True
+# The effector lands on the pond bottom (workspace.ground_z_m) as on a stiff, well-damped, frictionless pad (a
+# penalty contact: 1 cm under the weight of the thesis robot's platform and 1 t of payload; the
+# contact mode at ~10 Hz is far inside the 1 ms sub-step's stability). The lines' nodes rest on
+# MoorDyn's own seabed at the same height.
+_GROUND_STIFFNESS_N_M = 1.0e6
+_GROUND_DAMPING_N_S_M = 2.0e4
 # The lumped lines' chord correction (lumped_statics.chord_defect) is a function of the configuration:
 # the drums' lengths and the loads (mass, external force), through the static rope's tensions. It is
 # re-evaluated every _DEFECT_EVERY_S of plant time when the lengths moved by more than _DEFECT_DL_M or
@@ -216,6 +222,7 @@ class DynamicPlant:
         ground = float(robot.section("workspace")["ground_z_m"])
         self._z_offset = float(self.anchors[:, 2].max()) + 1.0
         self._depth = self._z_offset - ground
+        self._ground_md = ground - self._z_offset  # the pond bottom in MoorDyn's frame
         area = math.pi / 4.0 * robot.cable_diameter**2
         self._mass_per_m = robot.linear_density + self.air_density * area  # see the module docstring
         self.effector_mass = robot.mass
@@ -579,6 +586,10 @@ class DynamicPlant:
             vh[k] = v[k] + half * (f[k] + load[k] - c * v[k])
             x[k] = p[k]
             xd[k] = vh[k]
+        zg = self._ground_md
+        if p[2] < zg:  # resting on the pond bottom (see _GROUND_*)
+            vh[2] += half * self._ground_force(p[2], v[2])
+            xd[2] = vh[2]
         self._dt.value = h
         rc = lib.step(self._sys_ptr, x, xd, self._fo, ctypes.byref(self._t), ctypes.byref(self._dt))
         if rc != 0:
@@ -589,10 +600,17 @@ class DynamicPlant:
             p[k] += h * vh[k]
             f[k] = fo[k]
             v[k] = (vh[k] + half * (f[k] + load[k])) / denom
+        if p[2] < zg:
+            v[2] += half * self._ground_force(p[2], vh[2]) / denom
         self.time_s += h
         self._since_defect += h
         if self._since_defect >= _DEFECT_EVERY_S:
             self._update_defect_rate(lengths_m, rates_m_s, h)
+
+    def _ground_force(self, z: float, vz: float) -> float:
+        """The pond bottom's push on the effector below ``workspace.ground_z_m``, N (never a pull)."""
+        pen = self._ground_md - z
+        return max(0.0, _GROUND_STIFFNESS_N_M * pen - _GROUND_DAMPING_N_S_M * vz)
 
     def _update_defect_rate(self, lengths_m, rates_m_s, h: float) -> None:
         """Ramp each line's chord correction toward its value for the configuration now."""
