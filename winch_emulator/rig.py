@@ -28,11 +28,10 @@ from typing import Any, Callable
 import numpy as np
 
 from protocol import objects as obj
+from protocol.cia402 import State
 from protocol.robot import RobotDescription
 from protocol.units import Scaling, scaling_from_robot
 from protocol import pdo
-
-from protocol.cia402 import State
 
 from .drive import Drive402, DriveParams
 from .faults import HOOK_RANGES, FaultHooks, HookSetting
