@@ -77,32 +77,43 @@ def released(overrides, seconds, force_z=-30.0):
 # --- the moordyn 2.7.2 wrapper defect ----------------------------------------------------------------
 
 
+def _none_refs_lost(action) -> int:
+    """How many references to None ``action()`` dropped (no assert in here: pytest's rewritten asserts
+    keep temporaries that hold None)."""
+    gc.collect()
+    before = sys.getrefcount(None)
+    action()
+    gc.collect()
+    return before - sys.getrefcount(None)
+
+
 def test_none_refcount_stays_put_over_many_length_updates():
-    p, L = started(ROBOT)
-    # The defect is real: the wrapper's setter takes a reference to None it never gave.
     import moordyn
 
+    p, L = started(ROBOT)
     line = p._lines[0]
-    gc.collect()
-    before = sys.getrefcount(None)
-    for _ in range(50):
-        moordyn.SetLineUnstretchedLength(line, float(L[0]))
-    lost = before - sys.getrefcount(None)
-    for _ in range(max(lost, 0)):
+
+    def through_the_wrapper():
+        for _ in range(50):
+            moordyn.SetLineUnstretchedLength(line, float(L[0]))
+
+    # The defect is real: the wrapper's setter drops a reference to None it never took.
+    lost_wrapper = _none_refs_lost(through_the_wrapper)
+    for _ in range(max(lost_wrapper, 0)):
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(None))  # give back what the wrapper took
-    assert lost in (0, 50)  # 50 on moordyn 2.7.2 (0 once fixed upstream; then the workaround is moot)
-    # The plant's own calls do not touch None's count: 6,000 sub-steps are 48,000 setter calls, twice
-    # what aborted CPython 3.11 ("none_dealloc") through the wrapper.
     rates = np.full(p.n, 1e-3)
-    gc.collect()
-    before = sys.getrefcount(None)
-    for k in range(6000):
-        p.step(L + 1e-6 * k, rates, 0.001)
-    p.break_cable(2)
-    p.tower_tensions()
-    p.truth()
-    gc.collect()
-    assert sys.getrefcount(None) == before
+
+    def through_the_plant():
+        # 6,000 sub-steps are 48,000 setter calls, twice what aborted CPython 3.11 ("none_dealloc")
+        for k in range(6000):
+            p.step(L + 1e-6 * k, rates, 0.001)
+        p.break_cable(2)
+        p.tower_tensions()
+        p.truth()
+
+    lost_plant = _none_refs_lost(through_the_plant)
+    assert lost_wrapper in (0, 50)  # 50 on moordyn 2.7.2 (0 once fixed upstream; the workaround is then moot)
+    assert abs(lost_plant) <= 1, lost_plant  # through the wrapper: 48,000 (measured here: 0)
 
 
 # --- start-up and statics ----------------------------------------------------------------------------
@@ -120,6 +131,30 @@ def test_starts_at_rest_in_its_own_equilibrium_without_a_transient():
     truth = p.truth()
     assert isinstance(truth, PlantTruth) and truth.mass_kg == ROBOT.mass
     assert np.all(truth.tensions_tower_N > 0.5 * ROBOT.mass * ROBOT.gravity / 4)
+
+
+def test_lumped_lines_hang_like_the_rope_once_their_chord_defect_is_taken_off():
+    from winch_emulator.lumped_statics import chord_defect, solve_rest
+    from winch_emulator.modes import stiffness
+
+    static = Plant(ROBOT)
+    pose = np.array([-29.4, 10.2, 1.5])
+    L = static.rest_lengths(pose)
+    st = static.settle(L)
+    K, _, H, V = stiffness(ROBOT, st.pose_m, L, st.H_N, st.V_N)
+    load = [0.0, 0.0, -ROBOT.mass * ROBOT.gravity]
+    w, ea = ROBOT.cable_weight, ROBOT.axial_stiffness
+
+    def rest_error(N, corrected):
+        d = np.array([chord_defect(H[i], V[i], L[i], N, w) for i in range(4)]) if corrected else 0.0
+        r = solve_rest(ROBOT.anchors, L - d, N, w, ea, load, st.pose_m, K, list(zip(H, V)))
+        assert r.residual_N < 1e-4
+        return np.linalg.norm(r.pose_m - pose)
+
+    e10, e20, e40 = (rest_error(N, False) for N in (10, 20, 40))
+    assert 1.0e-3 < e20 < 2.0e-3  # the chain of straight segments hangs 1.5 mm low at 20 segments
+    assert 3.5 < e10 / e20 < 4.5 and 3.5 < e20 / e40 < 4.5  # O(1/N^2)
+    assert rest_error(20, True) < 0.05 * e20  # measured 0.01 mm: the defect was the chords'
 
 
 def _snapshot_poses():
@@ -243,6 +278,21 @@ def test_break_cable_swings_on_three_lines():
     assert 0.1 * rest3.tensions_tower_N[2] < mean[1] < 3.0 * rest3.tensions_tower_N[2]
     with pytest.raises(IndexError):
         p.break_cable(4)
+
+
+def test_paid_out_far_the_effector_lands_on_the_pond_bottom():
+    p, L0 = started(ROBOT, pose=(0.0, 0.0, 1.0))
+    ground = float(ROBOT.section("workspace")["ground_z_m"])
+    z = []
+    for k in range(6000):  # pay out 3 m at 1 m/s, then hold
+        t = k * 0.001
+        p.step(L0 + min(t, 3.0), np.full(p.n, 1.0 if t < 3.0 else 0.0), 0.001)
+        z.append(p.pose_m[2])
+    z = np.array(z)
+    assert np.all(np.isfinite(z))
+    assert z.min() > ground - 0.05  # it does not fall through
+    assert abs(z[-1000:].mean() - ground) < 0.01  # it rests on it
+    assert abs(p.velocity_m_s[2]) < 0.01  # (the pad is frictionless: the slack ropes may drag it sideways)
 
 
 def test_moordyn_prints_nothing():

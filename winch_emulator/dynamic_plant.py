@@ -30,14 +30,24 @@ Start-up: :meth:`start` solves the statics of MoorDyn's own lumped lines and eff
 lengths exactly (:mod:`winch_emulator.lumped_statics`) and loads that state into MoorDyn
 (``SaveState``/``LoadState``): a run begins at rest, without a transient. (MoorDyn's own
 initial-condition solver, a pseudo-time relaxation, left 2-6 N unbalanced at the thesis' start pose
-after 1.5 s of CPU, i.e. a 0.1-1 mm start transient; it is cut short here.) Cable break: ``moordyn.BreakLine`` detaches the
-line from the end-effector (it then hangs from its tower; the effector swings on the others).
+after 1.5 s of CPU, i.e. a 0.1-1 mm start transient; it is cut short here.)
+
+Chord correction: a chain of straight segments of length l hangs lower than the continuous rope of
+the same length (0.75-1.74 mm at the effector at the thesis' snapshot poses with 20 segments, O(1/N^2)).
+Each MoorDyn line is given the drum's length less its chord defect
+(:func:`winch_emulator.lumped_statics.chord_defect`), evaluated from the static rope's tensions for
+the current lengths and loads (never from the dynamic state, so the free motion stays conservative);
+the lumped plant then rests within 0.02 mm of the continuous rope.
+
+Cable break: ``moordyn.BreakLine`` detaches the line from the end-effector (it then hangs from its
+tower; the effector swings on the others).
 
 The moordyn 2.7.2 Python wrapper returns None from ``SetLineUnstretchedLength`` and
-``SetLineUnstretchedLengthVel`` without taking a reference to it (every call lowers None's
-reference count by one; CPython 3.11 aborts with "none_dealloc" after some tens of thousands of calls).
-This module therefore calls those setters, ``SetDt`` and ``Step`` (the per-sub-step calls) in the C
-library libmoordyn shipped in the wheel, through ctypes, on the handles the Python API created.
+``SetLineUnstretchedLengthVel`` (and ``SetDt``, ``SaveState``, ``LoadState``) without taking a
+reference to it (every call lowers None's reference count by one; CPython 3.11 aborts with
+"none_dealloc" after some tens of thousands of calls). This module therefore calls those functions and
+``Step`` in the C library libmoordyn shipped in the wheel, through ctypes, on the handles the Python
+API created.
 ctypes releases the GIL during the call, so a Step no longer blocks the controller's thread.
 Everything else goes through the Python API. MoorDyn's console output is silenced: its verbosity is
 set to none, per-step output is disabled in the input file, and its construction runs with the
@@ -68,6 +78,15 @@ from .plant_truth import PlantTruth
 # its highest axial mode near 2 omega_seg, so h < 1.41 / omega_seg = 0.225 T_seg. CFL below as a
 # fraction of a segment's axial period T_seg = 2 pi sqrt(m_seg / k_seg), with margin.
 _CFL = 0.2
+# MoorDyn's Step runs without the GIL (ctypes.CDLL), so the controller's thread can run meanwhile on
+# the other core; False calls it holding the GIL, as moordyn's own wrapper does.
+RELEASE_GIL_IN_STEP = True
+# The effector lands on the pond bottom (workspace.ground_z_m) as on a stiff, well-damped, frictionless pad (a
+# penalty contact: 1 cm under the weight of the thesis robot's platform and 1 t of payload; the
+# contact mode at ~10 Hz is far inside the 1 ms sub-step's stability). The lines' nodes rest on
+# MoorDyn's own seabed at the same height.
+_GROUND_STIFFNESS_N_M = 1.0e6
+_GROUND_DAMPING_N_S_M = 2.0e4
 # The lumped lines' chord correction (lumped_statics.chord_defect) is a function of the configuration:
 # the drums' lengths and the loads (mass, external force), through the static rope's tensions. It is
 # re-evaluated every _DEFECT_EVERY_S of plant time when the lengths moved by more than _DEFECT_DL_M or
@@ -95,8 +114,10 @@ class _Lib:
         if not paths:
             raise RuntimeError(f"libmoordyn not found beside {cmoordyn.__file__} (moordyn wheel layout changed?)")
         lib = ctypes.CDLL(paths[0])  # the same file cmoordyn loaded: dlopen returns that handle
+        # Step through CDLL releases the GIL while MoorDyn computes; PyDLL (same library) keeps it.
+        step_lib = lib if RELEASE_GIL_IN_STEP else ctypes.PyDLL(paths[0])
         vp, d, dp = ctypes.c_void_p, ctypes.c_double, ctypes.POINTER(ctypes.c_double)
-        self.step = lib.MoorDyn_Step
+        self.step = step_lib.MoorDyn_Step
         self.step.argtypes = [vp, dp, dp, dp, dp, dp]
         self.step.restype = ctypes.c_int
         self.set_ulen = lib.MoorDyn_SetLineUnstretchedLength
@@ -196,11 +217,12 @@ class DynamicPlant:
             raise ValueError("the dynamic plant needs elastic cables: cable.axial_stiffness_N must be finite")
         self.EA = float(ea)
         self.g = robot.gravity
-        self.static = Plant(robot)  # the independent static solver: rest lengths, first guess, modes
+        self.static = Plant(robot)  # the independent static solver, for rest_lengths
         self.anchors = np.array(robot.anchors, dtype=float)
         ground = float(robot.section("workspace")["ground_z_m"])
         self._z_offset = float(self.anchors[:, 2].max()) + 1.0
         self._depth = self._z_offset - ground
+        self._ground_md = ground - self._z_offset  # the pond bottom in MoorDyn's frame
         area = math.pi / 4.0 * robot.cable_diameter**2
         self._mass_per_m = robot.linear_density + self.air_density * area  # see the module docstring
         self.effector_mass = robot.mass
@@ -222,6 +244,7 @@ class DynamicPlant:
         self._p = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._f = [0.0, 0.0, 0.0]
+        self._vh = [0.0, 0.0, 0.0]  # the mid-step velocity (buffer)
         self._m_end = 0.0
         self._dtm = 0.0
         self._lengths = np.zeros(self.n)  # the drums' unstretched lengths, m (MoorDyn's: less _defect)
@@ -557,12 +580,16 @@ class DynamicPlant:
         p, v, f = self._p, self._v, self._f
         half = 0.5 * h / meff
         x, xd = self._x, self._xd
-        vh = [0.0, 0.0, 0.0]
+        vh = self._vh
         load = (ldx, ldy, ldz)
         for k in range(3):
             vh[k] = v[k] + half * (f[k] + load[k] - c * v[k])
             x[k] = p[k]
             xd[k] = vh[k]
+        zg = self._ground_md
+        if p[2] < zg:  # resting on the pond bottom (see _GROUND_*)
+            vh[2] += half * self._ground_force(p[2], v[2])
+            xd[2] = vh[2]
         self._dt.value = h
         rc = lib.step(self._sys_ptr, x, xd, self._fo, ctypes.byref(self._t), ctypes.byref(self._dt))
         if rc != 0:
@@ -573,10 +600,17 @@ class DynamicPlant:
             p[k] += h * vh[k]
             f[k] = fo[k]
             v[k] = (vh[k] + half * (f[k] + load[k])) / denom
+        if p[2] < zg:
+            v[2] += half * self._ground_force(p[2], vh[2]) / denom
         self.time_s += h
         self._since_defect += h
         if self._since_defect >= _DEFECT_EVERY_S:
             self._update_defect_rate(lengths_m, rates_m_s, h)
+
+    def _ground_force(self, z: float, vz: float) -> float:
+        """The pond bottom's push on the effector below ``workspace.ground_z_m``, N (never a pull)."""
+        pen = self._ground_md - z
+        return max(0.0, _GROUND_STIFFNESS_N_M * pen - _GROUND_DAMPING_N_S_M * vz)
 
     def _update_defect_rate(self, lengths_m, rates_m_s, h: float) -> None:
         """Ramp each line's chord correction toward its value for the configuration now."""
@@ -601,8 +635,7 @@ class DynamicPlant:
         if self._defect_static is None or loads != self._defect_loads:
             m, fx, fy, fz = loads
             robot = self.robot.with_overrides([f"effector.mass_kg={m!r}", f"effector.external_force_N=[{fx!r}, {fy!r}, {fz!r}]"])
-            self._defect_static = Plant(robot)
-            self._defect_warm = None
+            self._defect_static = Plant(robot)  # (the previous state stays a good warm start)
             for i, b in enumerate(self.broken):
                 if b:
                     self._defect_static.break_cable(i)
