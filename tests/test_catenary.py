@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from controller.mechanics.catenary import (curvature_given_H, inextensible_given_H, newton_step_given_H, solve_given_H, span,
-                                 span_jac, tension_effector, tension_tower)
+from controller.mechanics.catenary import (curvature_given_H, inextensible_given_H, solve_given_H, span, span_jac,
+                                           tension_effector, tension_tower)
 
 W = 24.224  # N/m, the thesis cable
 S, HGT = math.hypot(46.55, 31.1), 7.6  # nominal pose, any cable
@@ -82,12 +82,13 @@ def test_curvature_matches_finite_differences_of_the_sensitivities(H, s, h, inv_
 
 @pytest.mark.parametrize("H,s,h,dV,dL", [(9700.0, S, HGT, 3.0, 1e-4), (3000.0, 80.0, 6.0, -20.0, -2e-3),
                                            (800.0, 86.0, 7.0, 50.0, 1e-2), (12000.0, 15.0, 2.0, 0.5, 1e-6)])
-def test_the_loop_newton_step_is_solve_given_H_with_one_iteration_bit_for_bit(H, s, h, dV, dL):
-    """newton_step_given_H (the loop's fused one-step form) returns exactly what solve_given_H with
-    max_iter=1 returns from the same start, including a slack cable and a start far off the curve."""
+def test_the_loops_one_newton_step_from_off_the_curve_converges_quadratically(H, s, h, dV, dL):
+    """solve_given_H with max_iter=1 (the loop's one step per cable per cycle) from a start off the
+    curve, including a slack cable: one iteration, the span residual about squared."""
     ie = 1 / 2e7
     V0, L0, *_ = solve_given_H(H, s, h, W, ie)
-    ref = solve_given_H(H, s, h, W, ie, V0 + dV, L0 + dL, max_iter=1)
-    got = newton_step_given_H(H, s, h, W, ie, V0 + dV, L0 + dL)
-    assert got == ref
+    ss, hh = span(H, V0 + dV, L0 + dL, W, ie)
+    before = math.hypot(ss - s, hh - h)
+    got = solve_given_H(H, s, h, W, ie, V0 + dV, L0 + dL, max_iter=1)
     assert got[8] == 1
+    assert got[9] <= max(1e-2 * before, 1e-12)

@@ -1,17 +1,24 @@
-"""The compiled (numba) path of the consistent IPK against its pure-Python path: same results.
-
-Both paths evaluate the same expressions in the same order (fastmath off), so they agree to
-rounding (libm's hypot may differ from Python's by an ulp): x, H, V, L within 1e-12 relative,
-iterations, statuses and allocator iterations identical, along the thesis trajectory as the loop
-runs it (one allocate + finish per cycle, warm) and in cold solves.
+"""The loop's arithmetic (controller/mechanics/kernels.py) under its two executions: compiled by numba
+and as plain Python. One code, so the two can only differ by what numba does with it (fastmath is off,
+so they agree to rounding; libm's hypot and asinh may differ from Python's by an ulp): x, H, V, L within
+1e-12 relative, iterations, statuses and allocator iterations identical, along the thesis trajectory as
+the loop runs it (one allocate + finish per cycle, warm) and in cold solves. Compared in one process
+(ConsistentIPK(jit=False) against jit=True) and against a child process with the JIT switched off
+(CABLEBOT_NO_JIT=1, NUMBA_DISABLE_JIT=1), where numba is not even imported.
 """
 
+import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 pytest.importorskip("numba")
+
+import numba  # noqa: E402
 
 from controller.mechanics import catenary  # noqa: E402
 from controller.mechanics import kernels  # noqa: E402
@@ -29,6 +36,7 @@ RTOL = 1e-12
 def _jit_allowed(monkeypatch):
     # (these tests compare both paths, so they run the compiled one even under CABLEBOT_NO_JIT=1)
     monkeypatch.delenv("CABLEBOT_NO_JIT", raising=False)
+    monkeypatch.delenv("NUMBA_DISABLE_JIT", raising=False)
 
 
 @pytest.fixture(scope="module")
@@ -64,11 +72,26 @@ def assert_same(ra, rb, where):
     assert _rel(ra.extra["hessian_diag"], rb.extra["hessian_diag"]) <= RTOL, where
 
 
-def test_default_is_compiled_and_env_switch_falls_back(models, monkeypatch):
+def test_one_code_two_executions():
+    """The compiled entry points are numba's compilations of the very functions the Python
+    execution runs, and the scalar catenary functions of catenary.py are the kernels' own."""
+    k = kernels.compiled()
+    assert k is not None
+    for f in kernels.ENTRY_POINTS:
+        assert getattr(kernels.PYTHON, f.__name__) is f
+        d = getattr(k, f.__name__)
+        assert isinstance(d, numba.core.registry.CPUDispatcher) and d.py_func is f and d.signatures
+    for name in ("span", "span_jac", "solve_given_H", "curvature_given_H", "inextensible_given_H", "tension_largest"):
+        assert getattr(catenary, name) is getattr(kernels, name)
+        assert not isinstance(getattr(catenary, name), numba.core.registry.CPUDispatcher)
+
+
+@pytest.mark.parametrize("var", ["CABLEBOT_NO_JIT", "NUMBA_DISABLE_JIT"])
+def test_default_is_compiled_and_env_switch_falls_back(models, monkeypatch, var):
     assert ConsistentIPK(models["elastic"]).jit
-    monkeypatch.setenv("CABLEBOT_NO_JIT", "1")
+    monkeypatch.setenv(var, "1")
     ipk = ConsistentIPK(models["elastic"])
-    assert not ipk.jit and isinstance(ipk.H, list)
+    assert not ipk.jit and isinstance(ipk.H, list) and ipk._k is kernels.PYTHON
     with pytest.raises(RuntimeError):
         ConsistentIPK(models["elastic"], jit=True)
 
@@ -123,6 +146,11 @@ def test_mixed_warm_state_and_outside_workspace(models, path):
 
 
 def test_catenary_kernels_match_python():
+    """The scalar functions compiled by numba (as the entry points compile them in) against the same
+    functions run by Python."""
+    jit = numba.njit(fastmath=False)
+    c_solve, c_curv, c_sym3 = jit(kernels.solve_given_H), jit(kernels.curvature_given_H), jit(kernels.solve_sym3)
+    c_span_jac = jit(kernels.span_jac)
     rng = np.random.default_rng(7)
     for _ in range(300):
         H = float(rng.uniform(50.0, 5000.0))
@@ -130,21 +158,81 @@ def test_catenary_kernels_match_python():
         w, ie = float(rng.uniform(0.05, 3.0)), float(rng.choice([0.0, 1e-6, 1e-5]))
         V0, L0 = catenary.inextensible_given_H(H, s, h, w)
         L0 *= 1.0 + float(rng.uniform(-1e-3, 1e-3))
-        a = catenary.solve_given_H(H, s, h, w, ie, V0, L0, catenary.SPAN_RTOL, 8)
-        b = kernels.solve_given_H(H, s, h, w, ie, V0, L0, catenary.SPAN_RTOL, 8)
-        assert a[8] == b[8]
-        assert _rel(a[:8], b[:8]) <= RTOL and abs(a[9] - b[9]) <= 1e-12
-        if ie:
-            a = catenary.newton_step_given_H(H, s, h, w, ie, V0, L0)
-            b = kernels.newton_step_given_H(H, s, h, w, ie, V0, L0)
-            assert _rel(a[:8], b[:8]) <= RTOL and a[8] == b[8] and abs(a[9] - b[9]) <= 1e-12
+        assert _rel(catenary.span_jac(H, V0, L0, w, ie), c_span_jac(H, V0, L0, w, ie)) <= RTOL
+        for max_iter in (8, 1, 0):
+            a = catenary.solve_given_H(H, s, h, w, ie, V0, L0, catenary.SPAN_RTOL, max_iter)
+            b = c_solve(H, s, h, w, ie, V0, L0, catenary.SPAN_RTOL, max_iter)
+            assert a[8] == b[8]
+            assert _rel(a[:8], b[:8]) <= RTOL and abs(a[9] - b[9]) <= 1e-12
         st = catenary.solve_given_H(H, s, h, w, ie)
         args = (H, st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7], w, ie)
-        assert _rel(catenary.curvature_given_H(*args), kernels.curvature_given_H(*args)) <= RTOL
+        assert _rel(catenary.curvature_given_H(*args), c_curv(*args)) <= RTOL
         m = rng.normal(size=(3, 3))
         m = m @ m.T
         r = rng.normal(size=3)
-        args = (m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2], r[0], r[1], r[2])
-        ok, *lam = kernels.solve_sym3(*args)
+        args = tuple(float(v) for v in (m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2], r[0], r[1], r[2]))
+        ok, *lam = c_sym3(*args)
         assert ok and _rel(lam, solve_sym3(*args)) <= RTOL
-    assert not kernels.solve_sym3(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.0)[0]
+    assert not c_sym3(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.0)[0]
+    assert solve_sym3(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.0) is None
+
+
+# The child: the loop's steps along the first samples of the thesis trajectory at 1 kHz and a few
+# cold solves, in a process whose JIT is off; it prints every figure (repr: exact round trip).
+_CHILD = """
+import json, math, sys
+from controller.mechanics.ipk import ConsistentIPK
+from controller.mechanics.model import RobotModel
+from controller.offline.bench import _DEFAULT_EA_N, loop_ipk, loop_rounds, sample_path
+from controller.loop.trajectories_data import THESIS_POSES_M
+from protocol.robot import load_robot
+assert "numba" not in sys.modules, "the JIT is off: numba must not be imported"
+model = RobotModel.from_description(load_robot(None))
+model = model.replace(EA=model.EA if math.isfinite(model.EA) else _DEFAULT_EA_N)  # (as the fixture's)
+path = sample_path(THESIS_POSES_M, 0.5, 1e-3)
+ipk = ConsistentIPK(model)
+assert not ipk.jit
+out = []
+def dump(r):
+    out.append({"L": r.lengths_m.tolist(), "T": r.tensions_N.tolist(), "H": r.H_N.tolist(), "V": r.V_N.tolist(),
+                "x": r.allocation.x.tolist(), "it": r.iterations.tolist(), "status": r.status,
+                "res": r.equilibrium_residual_N})
+cap, tol, stol = loop_rounds()
+r = ipk.solve(path[0])
+dump(r)
+for k in range(1, int(sys.argv[1])):
+    r = loop_ipk(ipk, path[k], r, cap, tol, stol)
+    dump(r)
+for k in range(0, len(path), 4000):
+    dump(ipk.solve(path[k]))
+assert "numba" not in sys.modules
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.parametrize("var", ["CABLEBOT_NO_JIT", "NUMBA_DISABLE_JIT"])
+def test_a_process_with_the_jit_off_computes_what_the_compiled_loop_computes(models, path, var):
+    steps = 600
+    env = dict(os.environ, **{var: "1"})
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (os.getcwd(), env.get("PYTHONPATH", "")) if p)
+    proc = subprocess.run([sys.executable, "-c", _CHILD, str(steps)], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    theirs = json.loads(proc.stdout)
+    ipk = ConsistentIPK(models["elastic"])
+    assert ipk.jit
+    ours = []
+    cap, tol, stol = loop_rounds()
+    r = ipk.solve(path[0])
+    ours.append(r)
+    for k in range(1, steps):
+        r = loop_ipk(ipk, path[k], r, cap, tol, stol)
+        ours.append(r)
+    ours += [ipk.solve(path[k]) for k in range(0, len(path), 4000)]
+    assert len(ours) == len(theirs)
+    for j, (a, b) in enumerate(zip(ours, theirs)):
+        for f, key in (("lengths_m", "L"), ("tensions_N", "T"), ("H_N", "H"), ("V_N", "V")):
+            assert _rel(getattr(a, f), b[key]) <= RTOL, (j, f)
+        assert _rel(a.allocation.x, b["x"]) <= RTOL, (j, "x")
+        assert a.iterations.tolist() == b["it"] and a.status == b["status"], j
+        assert abs(a.equilibrium_residual_N - b["res"]) <= 1e-9, j

@@ -32,12 +32,11 @@ previous cycle's IPKResult. The warm state carries each cable's sensitivities, s
 predicts (V, L) at the new pose to first order; the equilibrium residual left by one step is of
 the second order in the pose change (micro-newtons at 1 kHz rates) and is reported in the result.
 The per-cycle per-cable arithmetic (geometry, warm prediction, linearisation, Hessian diagonal,
-scaling, unscaling, the catenary steps and tensions) runs in numba kernels (controller/mechanics/kernels.py)
-on a float64 workspace allocated once here, compiled (or loaded from numba's cache) when the
-solver is constructed; piqp's DenseSolver call stays in Python. The pure-Python path (scalar
-``math`` on the workspace's Python lists: numpy's per-call overhead dominates 4-element arrays)
-is the fallback, used when numba cannot be imported, when CABLEBOT_NO_JIT=1, or with
-``jit=False``; both evaluate the same expressions in the same order (tests/test_kernels.py).
+scaling, unscaling, the catenary steps and tensions) is written once, in controller/mechanics/kernels.py,
+on a workspace allocated once here; numba compiles it for the loop (compiled, or loaded from numba's
+cache, when the solver is constructed), and the same functions run as plain Python (on the workspace's
+Python lists) when numba cannot be imported, with CABLEBOT_NO_JIT=1 or NUMBA_DISABLE_JIT=1, or with
+``jit=False``. piqp's DenseSolver call stays in Python. tests/test_kernels.py compares the two executions.
 A result's arrays are fresh (a result stays valid after later calls: the loop keeps it as its
 warm start).
 """
@@ -45,35 +44,24 @@ warm start).
 from __future__ import annotations
 
 import math
-import os
-from operator import truediv as _truediv
 
 import numpy as np
 
 from protocol.errors import InputError
 
 from controller.mechanics.allocation import ExactAllocator, Solution, make_allocator
-from controller.mechanics.allocation.exact import solve_sym3
+from controller.mechanics import kernels
 from controller.mechanics.allocation.solution import INFEASIBLE, NUMERICS, SOLVED
-from controller.mechanics.catenary import SPAN_RTOL, curvature_given_H, inv_stiffness, newton_step_given_H, solve_given_H
+from controller.mechanics.catenary import SPAN_RTOL, inv_stiffness, solve_given_H
+from controller.mechanics.kernels import (R_AX, R_AY, R_AZ, R_D2L, R_D2V, R_G, R_H, R_HH, R_HXX, R_I11, R_I12,
+                                          R_I21, R_I22, R_K, R_L, R_LE, R_ML, R_P, R_REF, R_S, R_TE, R_TEN,
+                                          R_TLG, R_TT, R_UX, R_UY, R_V)
 from controller.mechanics.model import RobotModel
 from controller.mechanics.results import IPKResult
 from controller.mechanics.straight import wrench_matrix
 from controller.mechanics.thesis import ThesisIPK
 
 METHODS = ("consistent", "thesis", "straight")
-
-
-def _load_kernels():
-    """controller.mechanics.kernels (numba) when the JIT is enabled, else None: numba not importable, or
-    CABLEBOT_NO_JIT=1 (e.g. inside a slow emulated guest where compiling would take a minute)."""
-    if os.environ.get("CABLEBOT_NO_JIT", "") == "1":
-        return None
-    try:
-        from controller.mechanics import kernels
-    except ImportError:
-        return None
-    return kernels
 
 
 def _all_finite(x) -> bool:
@@ -120,10 +108,10 @@ class ConsistentIPK:
 
     def __init__(self, model: RobotModel, allocator: str = "qp", max_iter: int = 8,
                  tol_force: float = 1e-7, ref=None, *, jit: bool | None = None):
-        """jit: run the per-cable arithmetic in controller.mechanics.kernels' compiled kernels (None: when
-        numba is importable and CABLEBOT_NO_JIT is not 1; False: the pure-Python path; True:
-        require the kernels). The kernels are compiled (or loaded from cache) here, never on a
-        cycle. Both paths compute the same expressions in the same order."""
+        """jit: the execution of the per-cable arithmetic (controller.mechanics.kernels): None,
+        compiled by numba unless the JIT is off (kernels.jit_off_reason); False, plain Python; True,
+        compiled or RuntimeError. The kernels are compiled (or loaded from cache) here, never on a
+        cycle. Both executions run the same functions."""
         self.model = model
         n = model.n
         self.n = n
@@ -146,15 +134,32 @@ class ConsistentIPK:
         self.ref = None if ref is None else np.asarray(ref, dtype=float)
         self.w = model.w
         self.inv_EA = inv_stiffness(model.EA)
-        self.anchors = [tuple(float(v) for v in a) for a in model.anchors]
         self.target = model.wrench_target
+        self._target = tuple(float(v) for v in self.target)
+        self._tmin, self._tmax = float(model.Tmin), float(model.Tmax)
         self.Hmin = 1e-6 * max(model.weight, 1.0)
-        # Preallocated allocation problem.
-        # The linearisation in x (columns a0, a1, a2 of A, bounds lb, ub: Python lists, the arithmetic
-        # is scalar) and its scaled form (variables y = sqrt(p) x) handed to the allocator (numpy).
-        self._a0, self._a1, self._a2 = [0.0] * n, [0.0] * n, [0.0] * n
-        self._lb, self._ub = [0.0] * n, [0.0] * n
-        self._sq, self._refl = [1.0] * n, [0.0] * n
+        kern = kernels.compiled() if jit is None or jit else None
+        if jit and kern is None:
+            raise RuntimeError(f"ConsistentIPK(jit=True): numba kernels unavailable ({kernels.jit_off_reason()})")
+        self.jit = kern is not None
+        self._k = kern if kern is not None else kernels.PYTHON
+        # The per-cable workspace (kernels.workspace: a float64 ndarray for the compiled execution,
+        # Python lists for the plain one); the attributes below are its rows.
+        W = kernels.workspace(n, self.jit)
+        self._W = W
+        for r, col in ((R_AX, 0), (R_AY, 1), (R_AZ, 2)):
+            W[r][:] = [float(a[col]) for a in model.anchors]
+        self.s, self.h, self.ux, self.uy, self.le = W[R_S], W[R_HH], W[R_UX], W[R_UY], W[R_LE]
+        self.H, self.V, self.L, self.k, self.mL = W[R_H], W[R_V], W[R_L], W[R_K], W[R_ML]
+        self.Te, self.g, self.p = W[R_TE], W[R_G], W[R_P]
+        self.d2V, self.d2L, self.Hxx = W[R_D2V], W[R_D2L], W[R_HXX]
+        self._inv_rows = (W[R_I11], W[R_I12], W[R_I21], W[R_I22])
+        self._refrow = W[R_REF]
+        self.lam = np.zeros(3) if self.jit else [0.0, 0.0, 0.0]
+        self.iters = np.zeros(n, dtype=np.int64) if self.jit else [0] * n
+        self._zero_iters = [0] * n
+        # The allocation problem handed to the allocators (numpy, preallocated): the scaled
+        # equilibrium As y = b and bounds (variables y = sqrt(p) x), and the straight-line guess's.
         self._b = np.zeros(3)
         self._As = np.zeros((3, n), order="F")
         self._lbs = np.zeros(n)
@@ -164,69 +169,25 @@ class ConsistentIPK:
         self._sb = np.array(self.target)
         self._slb = np.full(n, model.Tmin)
         self._sub = np.full(n, model.Tmax)
-        # Per-cable workspace (Python lists of floats: the per-cable arithmetic is scalar).
-        z = [0.0] * n
-        self.s, self.h, self.ux, self.uy, self.le = list(z), list(z), list(z), list(z), list(z)
-        self.H, self.V, self.L, self.k, self.mL = list(z), list(z), list(z), list(z), list(z)
-        self.Te, self.g = list(z), list(z)
-        self.d2V, self.d2L, self.Hxx = list(z), list(z), list(z)
-        self.p = [1.0] * n
-        self.lam = [0.0, 0.0, 0.0]
-        self.inv = [(0.0, 0.0, 0.0, 0.0)] * n
-        self.iters = [0] * n
-        self._step_iters = [0] * n
         self.step_scale = 1.0  # the last finish()'s step factor (1: the full Newton step)
         self.phase1_steps = 0  # allocations since the last cold/warm start that needed phase 1
-        kern = _load_kernels() if jit is None or jit else None
-        if jit and kern is None:
-            raise RuntimeError("ConsistentIPK(jit=True): numba kernels unavailable (numba missing or CABLEBOT_NO_JIT=1)")
-        self._kern = kern
-        self.jit = kern is not None
-        if kern is not None:
-            self._init_jit_workspace(kern)
 
-    def _init_jit_workspace(self, kern) -> None:
-        """The compiled path's workspace: one float64 row per per-cable quantity (the attributes
-        above become views of its rows, so every other method reads the same names)."""
-        n = self.n
-        kern.warm_up(n)
-        W = np.zeros((kern.NROWS, n))
-        self._W = W
-        self.s, self.h, self.ux, self.uy, self.le = W[kern.S], W[kern.HH], W[kern.UX], W[kern.UY], W[kern.LE]
-        self.H, self.V, self.L, self.k, self.mL = W[kern.H], W[kern.V], W[kern.L], W[kern.K], W[kern.ML]
-        self.Te, self.g = W[kern.TE], W[kern.G]
-        self.d2V, self.d2L, self.Hxx = W[kern.D2V], W[kern.D2L], W[kern.HXX]
-        self.p = W[kern.P]
-        self.p[:] = 1.0
-        self._a0, self._a1, self._a2 = W[kern.A0], W[kern.A1], W[kern.A2]
-        self._lb, self._ub = W[kern.LB], W[kern.UB]
-        self._sq = W[kern.SQ]
-        self._sq[:] = 1.0
-        self._refrow = W[kern.REF]
-        self._lbs, self._ubs, self._refs = W[kern.LBS], W[kern.UBS], W[kern.REFS]
-        self.lam = np.zeros(3)
-        self.inv = np.zeros((n, 4))
-        self.iters = np.zeros(n, dtype=np.int64)
-        self._anchors_arr = np.ascontiguousarray(self.model.anchors, dtype=float)
-        self._tmin, self._tmax = float(self.model.Tmin), float(self.model.Tmax)
-        self._target = tuple(float(v) for v in self.target)
+    def _vec(self, v):
+        """A vector argument of a kernel in this execution's form: float64 ndarray or list of floats."""
+        if self.jit:
+            return _as_f64(v)
+        return v.tolist() if hasattr(v, "tolist") else [float(e) for e in v]
+
+    @property
+    def inv(self) -> list[tuple[float, float, float, float]]:
+        """Each cable's inverse span Jacobian (i11, i12, i21, i22) in (V, L) at fixed H (a copy)."""
+        return list(zip(*(map(float, r) for r in self._inv_rows)))
 
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
         if hasattr(pose, "tolist"):
             pose = pose.tolist()  # (indexing an ndarray costs more than the conversion)
-        px, py, pz = float(pose[0]), float(pose[1]), float(pose[2])
-        if self._kern is not None:
-            self._kern.geometry(self._W, self._anchors_arr, px, py, pz)
-            return
-        S, Hh, UX, UY, LE = self.s, self.h, self.ux, self.uy, self.le
-        hyp = math.hypot
-        for i, (ax, ay, az) in enumerate(self.anchors):
-            dx, dy = ax - px, ay - py
-            s = hyp(dx, dy)
-            S[i], Hh[i] = s, az - pz
-            UX[i], UY[i] = dx / s, dy / s
-            LE[i] = hyp(s, az - pz)
+        self._k.geometry(self._W, float(pose[0]), float(pose[1]), float(pose[2]))
 
     def _cold_state(self, pose) -> None:
         """The straight-line guess: min-norm straight-line tensions, then each cable's catenary.
@@ -252,35 +213,17 @@ class ConsistentIPK:
                 V, L, k, mL, i11, i12, i21, i22, _, _ = solve_given_H(H, self.s[i], self.h[i], w, ie, V, L,
                                                                       max_iter=0)
             self.H[i], self.V[i], self.L[i], self.k[i], self.mL[i] = H, V, L, k, mL
-            self.inv[i] = (i11, i12, i21, i22)
+            I11, I12, I21, I22 = self._inv_rows
+            I11[i], I12[i], I21[i], I22[i] = i11, i12, i21, i22
 
     def _warm_state(self, warm: IPKResult) -> bool:
         """Predict (V, L) at the new geometry from the warm result's sensitivities (fixed H)."""
         st = warm.extra.get("state") if warm is not None else None
-        if st is None or warm.method != "consistent" or len(st[0]) != self.n:
+        if st is None or warm.method != "consistent" or len(st) != kernels.NROWS or len(st[0]) != self.n:
             return False
-        H, V, L, k, mL, inv, s0, h0 = st[:8]
-        if self._kern is not None:
-            f = _as_f64
-            return self._kern.warm_state(self._W, self.inv, f(H), f(V), f(L), f(k), f(mL),
-                                         _as_f64_2d(inv), f(s0), f(h0), float(self.warm_radius))
-        # The first-order prediction is only good nearby; from farther away the cold start (3-4
-        # Newton steps anywhere in the workspace) is as fast and cannot be led astray.
-        rad = self.warm_radius
-        S, Hh, SV, SL = self.s, self.h, self.V, self.L
-        for i in range(self.n):
-            ds, dh = S[i] - s0[i], Hh[i] - h0[i]
-            if abs(ds) > rad or abs(dh) > rad:
-                return False  # (the cold state then overwrites every cable's V and L)
-            i11, i12, i21, i22 = inv[i]
-            SV[i] = V[i] + i11 * ds + i12 * dh
-            SL[i] = L[i] + i21 * ds + i22 * dh
-        # (slice assignment: the workspace lists keep their identity)
-        self.H[:] = H
-        self.k[:] = k
-        self.mL[:] = mL
-        self.inv[:] = inv
-        return True
+        # (the state is a copy of a workspace: an ndarray; the Python execution reads lists)
+        ST = _as_f64_2d(st) if self.jit else (st.tolist() if hasattr(st, "tolist") else st)
+        return self._k.warm_state(self._W, ST, float(self.warm_radius))
 
     # -- the two steps of a cycle ------------------------------------------------------------
     def allocate(self, pose, warm: IPKResult | None = None, ref=None, _keep_state: bool = False) -> Solution:
@@ -292,113 +235,20 @@ class ConsistentIPK:
         enough, status infeasible) that :meth:`solve` follows toward the feasible set.
         """
         if not _keep_state:
-            if self._kern is not None:
-                self.iters[:] = 0
-            else:
-                self.iters = [0] * self.n
+            self.iters[:] = self._zero_iters
             self.phase1_steps = 0
             self._geometry(pose)
             if warm is None or not self._warm_state(warm):
                 self._cold_state(pose)
-        if self._kern is not None:
-            return self._allocate_jit(ref)
-        n, w, ie = self.n, self.w, self.inv_EA
-        a0, a1, a2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
-        bx, by, bz = self.target
-        tmin, tmax = self.model.Tmin, self.model.Tmax
-        hmin_H = self.Hmin
-        curv = self.allocator_name in self._NORM_ALLOCATORS
-        r = self.ref if ref is None else ref
-        # (the workspace lists bound to locals: the loop is scalar arithmetic, attribute look-ups
-        # were a good part of its cost)
-        SH, SV, SL, SK, SML, INV = self.H, self.V, self.L, self.k, self.mL, self.inv
-        TE, G, UX, UY, D2V, D2L, HXX = self.Te, self.g, self.ux, self.uy, self.d2V, self.d2L, self.Hxx
-        hyp = math.hypot
-        for i in range(n):
-            H, V, L, k, mL = SH[i], SV[i], SL[i], SK[i], SML[i]
-            te = hyp(H, V)
-            if not (0.0 < te < 1e300 and abs(V * k) < 1e300 and abs(L) < 1e300):
-                # A diverged iterate (only at poses without a solution, outside the workspace).
-                return Solution(np.full(n, math.nan), NUMERICS, 0, math.inf, math.inf, solver=self.allocator_name,
-                                detail=f"cable {i + 1}'s state is not finite (H = {H:.3g} N, V = {V:.3g} N)")
-            dte = (H + V * k) / te  # dT_e/dH along the cable through the fixed (s, h)
-            if dte < 1e-6:
-                dte = 1e-6  # T_e must grow with H on the branch we use; guard the division
-            g = 1.0 / dte  # dH/dx
-            TE[i], G[i] = te, g
-            c0 = H - te * g  # H = c0 + g x
-            cz = V - k * te * g  # V = cz + k g x
-            ux, uy = UX[i], UY[i]
-            a0[i], a1[i], a2[i] = g * ux, g * uy, g * k
-            bx -= c0 * ux
-            by -= c0 * uy
-            bz -= cz
-            if curv:
-                # Second derivatives of H(x) and V(x): the curvature of cable i's contribution
-                # c_i(x_i) = (H u, V) to the equilibrium (the problem is separable per cable).
-                i11, i12, i21, i22 = INV[i]
-                d2V, d2L = curvature_given_H(H, V, L, k, mL, i11, i12, i21, i22, w, ie)
-                x2 = (1.0 + k * k + V * d2V - dte * dte) / te  # d2T_e/dH2
-                D2V[i], D2L[i], HXX[i] = d2V, d2L, -x2 * g * g * g
-            else:
-                D2V[i] = D2L[i] = HXX[i] = 0.0
-            # Bounds on the largest tension T_l(x), linearised (exact slope: Newton on the bound too).
-            vt = V + w * L
-            if abs(vt) >= abs(V):
-                tl = hyp(H, vt)
-                slope = (H + vt * (k + w * mL)) / tl * g
-            else:
-                tl, slope = te, 1.0
-            if not slope > 1e-3:
-                slope = 1.0
-            lo = te + (tmin - tl) / slope
-            hmin = te - (H - hmin_H) / g  # keep H > 0
-            lb[i] = lo if lo > hmin else hmin
-            ub[i] = te + (tmax - tl) / slope
-        b = self._b
-        b[0], b[1], b[2] = bx, by, bz
-        # The Newton QP  min 1/2 (x - x_k)' P (x - x_k) + (x_k - ref)' (x - x_k), P = diag(p),
-        # is  min 1/2 (x - q)' P (x - q)  with q = x_k + (ref - x_k)/p; in y = sqrt(p) x it is the
-        # allocators' own  min 1/2 |y - sqrt(p) q|^2  s.t. (A / sqrt(p)) y = b, sqrt(p) lb <= y <= sqrt(p) ub.
-        sq = self._sq
-        As, lbs, ubs, refs = self._As, self._lbs, self._ubs, self._refs
-        if curv:
-            self._hessian(r)
-            pd, Te = self.p, self.Te
-            for i in range(n):
-                p = pd[i]
-                si = math.sqrt(p)
-                sq[i] = si
-                te = Te[i]
-                refs[i] = si * (te + ((0.0 if r is None else float(r[i])) - te) / p)
-                As[0, i] = a0[i] / si
-                As[1, i] = a1[i] / si
-                As[2, i] = a2[i] / si
-                lbs[i] = lb[i] * si
-                ubs[i] = ub[i] * si
-        else:
-            for i in range(n):
-                sq[i] = 1.0
-                refs[i] = 0.0 if r is None else float(r[i])
-                As[0, i] = a0[i]
-                As[1, i] = a1[i]
-                As[2, i] = a2[i]
-                lbs[i] = lb[i]
-                ubs[i] = ub[i]
-        rs = refs if (curv or r is not None) else None
-        return self._allocate_solve(As, b, lbs, ubs, rs, r)
-
-    def _allocate_jit(self, ref) -> Solution:
-        """allocate()'s linearisation, Hessian and scaling in one compiled kernel (same arithmetic)."""
-        kern, W = self._kern, self._W
         curv = self.allocator_name in self._NORM_ALLOCATORS
         r = self.ref if ref is None else ref
         has_ref = r is not None
         if has_ref:
-            self._refrow[:] = r
+            self._refrow[:] = [float(v) for v in r]
         bx, by, bz = self._target
-        bad = kern.linearise(W, self.inv, self._As, self._b, self.lam, self.w, self.inv_EA, bx, by, bz,
-                             self._tmin, self._tmax, self.Hmin, curv, has_ref, self.hess_min, self.hess_max)
+        bad = self._k.linearise(self._W, self._As, self._b, self._lbs, self._ubs, self._refs, self.lam, self.w,
+                                self.inv_EA, bx, by, bz, self._tmin, self._tmax, self.Hmin, curv, has_ref,
+                                self.hess_min, self.hess_max)
         if bad >= 0:
             H, V = float(self.H[bad]), float(self.V[bad])
             return Solution(np.full(self.n, math.nan), NUMERICS, 0, math.inf, math.inf, solver=self.allocator_name,
@@ -439,49 +289,6 @@ class ConsistentIPK:
             sol.x, sol.eq_residual, sol.bound_violation = ex.x, ex.eq_residual, ex.bound_violation
             sol.detail = (sol.detail + "; " if sol.detail else "") + "active bound polished (exact)"
 
-    def _hessian(self, r) -> None:
-        """The Lagrangian Hessian's diagonal p (in x) from least-squares multipliers at x_k.
-
-        Stationarity (x - ref) + A' lam = 0 on the cables not at a bound gives lam; then
-        p_i = 1 + lam . c_i''(x_i) with c_i'' = (u_i H'', V'') (H'' = d2H/dx2, V'' = d2V/dx2).
-        At a solution with one bound active its cable's p does not matter (the step there is fixed
-        by the constraints), so a cable at a bound only leaves the estimate.
-        """
-        n = self.n
-        A0, A1, A2, lb, ub = self._a0, self._a1, self._a2, self._lb, self._ub
-        m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
-        free = 0
-        TE = self.Te
-        for sweep in (0, 1):
-            for i in range(n):
-                te = TE[i]
-                tol = 1e-7 * (1.0 + te)
-                if sweep == 0 and not (lb[i] + tol < te < ub[i] - tol):
-                    continue
-                a0, a1, a2 = A0[i], A1[i], A2[i]
-                gi = te - (0.0 if r is None else float(r[i]))
-                m00 += a0 * a0; m01 += a0 * a1; m02 += a0 * a2
-                m11 += a1 * a1; m12 += a1 * a2; m22 += a2 * a2
-                r0 -= a0 * gi; r1 -= a1 * gi; r2 -= a2 * gi
-                free += 1
-            if free >= 3:
-                break
-            # Fewer than 3 cables off their bounds (a far-off iterate): use them all.
-            m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
-            free = 0
-        lam = solve_sym3(m00, m01, m02, m11, m12, m22, r0, r1, r2)
-        if lam is None:
-            lam = (0.0, 0.0, 0.0)
-        self.lam[0], self.lam[1], self.lam[2] = lam
-        lx, ly, lz = lam
-        pmin, pmax = self.hess_min, self.hess_max
-        G, K, HXX, D2V, UX, UY, P = self.g, self.k, self.Hxx, self.d2V, self.ux, self.uy, self.p
-        for i in range(n):
-            g, k, hxx = G[i], K[i], HXX[i]
-            vxx = D2V[i] * g * g + k * hxx
-            p = 1.0 + (lx * UX[i] + ly * UY[i]) * hxx + lz * vxx
-            P[i] = pmin if not p > pmin else (pmax if p > pmax else p)
-
     def _phase1(self, As, b, lbs, ubs, rs, sol: Solution) -> Solution:
         """The linearised bounds leave no point: step to the allocation with the bounds relaxed
         just enough (around the point of least worst violation on the equilibrium's solution set)."""
@@ -502,149 +309,36 @@ class ConsistentIPK:
 
     def _unscale(self, sol: Solution, r) -> Solution:
         """Back from y = sqrt(p) x to x: the Solution's x, bound violation and objective in x."""
-        if self._kern is not None:
-            x, viol, obj = self._kern.unscale(self._W, _as_f64(sol.x), r is not None)
-            sol.x = x
-            sol.bound_violation = viol if viol == viol else math.inf
-            sol.objective = obj
-            return sol
-        sq, lb, ub = self._sq, self._lb, self._ub
-        x = list(map(_truediv, sol.x.tolist(), sq))
-        viol = 0.0
-        for xi, lo, hi in zip(x, lb, ub):
-            v = lo - xi
-            v2 = xi - hi
-            if v2 > v:  # (max(v, v2) exactly)
-                v = v2
-            if v > viol:
-                viol = v
-        if r is None:
-            obj = 0.0
-            for xi in x:
-                obj += xi * xi
-        else:
-            obj = 0.0
-            for i, xi in enumerate(x):
-                d = xi - float(r[i])
-                obj += d * d
-        sol.x = np.array(x)
-        sol.bound_violation = viol if viol == viol else math.inf
-        sol.objective = obj
+        x = np.empty(self.n) if self.jit else [0.0] * self.n
+        viol, obj = self._k.unscale(self._W, self._vec(sol.x), x, r is not None)
+        sol.x = x if self.jit else np.array(x)
+        sol.bound_violation = float(viol) if viol == viol else math.inf
+        sol.objective = float(obj)
         return sol
 
     def finish(self, pose, allocation: Solution, warm: IPKResult | None = None) -> IPKResult:
         """H from the allocation, then each cable's exact catenary (V, L); the IPKResult."""
-        if self._kern is not None:
-            alpha, span_res, fx, fy, fz = self._kern.finish(
-                self._W, self.inv, self.iters, _as_f64(allocation.x), self.w, self.inv_EA, self.Hmin,
-                int(self.inner_iter), SPAN_RTOL)
-            self.step_scale = alpha
-            bx, by, bz = self.target
-            resid = math.hypot(fx - bx, fy - by, fz - bz)
-            return self._result_jit(pose, allocation, resid, span_res)
-        w, ie = self.w, self.inv_EA
-        x = allocation.x
-        x = x.tolist() if hasattr(x, "tolist") else [float(v) for v in x]
-        n = self.n
-        SH, SV, SL, SK, SML, INV = self.H, self.V, self.L, self.k, self.mL, self.inv
-        TE, G, HXX, D2V, D2L = self.Te, self.g, self.Hxx, self.d2V, self.d2L
-        S, Hh, UX, UY, ITERS = self.s, self.h, self.ux, self.uy, self.iters
-        # Safeguard for far-off iterates (cold starts at the workspace's edges, where the straight-line
-        # guess leaves long cables slack): scale the whole step so that no H more than doubles or
-        # falls below half. Near the solution the factor is 1 and the Newton step is taken whole.
-        alpha = 1.0
-        for i in range(n):
-            dH = (x[i] - TE[i]) * G[i]
-            cap = SH[i] if dH > 0.0 else 0.5 * SH[i]
-            if abs(dH) * alpha > cap:
-                alpha = cap / abs(dH)
+        alpha, span_res, fx, fy, fz = self._k.finish(
+            self._W, self.iters, self._vec(allocation.x), self.w, self.inv_EA, self.Hmin,
+            int(self.inner_iter), SPAN_RTOL)
         self.step_scale = alpha
-        fx = fy = fz = 0.0
-        span_res = 0.0
-        hmin_H, inner, rtol = self.Hmin, self.inner_iter, SPAN_RTOL  # (positional: cheaper)
-        one_step = inner == 1 and ie != 0.0  # the loop's case: one elastic Newton step, in one body
-        TEn, TT, TLG, hyp = [0.0] * n, [0.0] * n, [0.0] * n, math.hypot
-        for i in range(n):
-            dx = (x[i] - TE[i]) * alpha
-            # H(x) to second order (the first-order map alone would leave an O(dx^2) error), the
-            # second-order term only where it is a correction (it is not, far from the solution).
-            dH = dx * G[i]
-            d2 = 0.5 * HXX[i] * dx * dx
-            if abs(d2) <= 0.25 * abs(dH):
-                dH += d2
-            H0 = SH[i]
-            H = H0 + dH
-            if H < hmin_H:
-                H = hmin_H
-                dH = H - H0
-            V0 = SV[i] + (SK[i] + 0.5 * D2V[i] * dH) * dH
-            L0 = SL[i] + (SML[i] + 0.5 * D2L[i] * dH) * dH
-            # One Newton step per cable per outer iteration: the outer loop is itself a Newton on the
-            # whole system, and the span residual is part of its convergence test.
-            if one_step:
-                V, L, k, mL, i11, i12, i21, i22, it, sr = newton_step_given_H(H, S[i], Hh[i], w, ie, V0, L0)
-            else:
-                V, L, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(H, S[i], Hh[i], w, ie, V0, L0, rtol, inner)
-            SH[i], SV[i], SL[i], SK[i], SML[i] = H, V, L, k, mL
-            INV[i] = (i11, i12, i21, i22)
-            ITERS[i] += it
-            if sr > span_res:  # (max(span_res, sr), NaN included)
-                span_res = sr
-            fx += H * UX[i]
-            fy += H * UY[i]
-            fz += V
-            # The tensions at both ends and the largest along the cable (V(sigma) = V + w sigma).
-            vt = V + w * L
-            TEn[i] = hyp(H, V)
-            TT[i] = hyp(H, vt)
-            TLG[i] = hyp(H, vt if abs(vt) >= abs(V) else V)
-        bx, by, bz = self.target
+        bx, by, bz = self._target
         resid = math.hypot(fx - bx, fy - by, fz - bz)  # (hypot: no OverflowError on a diverged step)
-        return self._result(pose, allocation, resid, span_res, te=TEn, tt=TT, largest=TLG)
+        return self._result(pose, allocation, resid, span_res)
 
-    def _result_jit(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
-        """:meth:`_result` of the compiled path: one copy of the workspace, the result's arrays and
-        warm state are rows of it (fresh: the result stays valid after later calls)."""
-        kern = self._kern
-        C = self._W.copy()
+    def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
+        """The IPKResult of the current state: one copy of the workspace, whose rows are the
+        result's arrays and whose whole is the warm state (fresh: a result stays valid after later
+        calls; the loop keeps the last one as its warm start)."""
+        C = self._W.copy() if self.jit else np.array(self._W)
         ok_alloc = allocation.ok
         converged = ok_alloc and resid <= self.tol_force * (1.0 + self.model.weight / 1000.0) * 10.0
         status = "solved" if converged else ("allocation " + allocation.status if not ok_alloc else "not converged")
-        state = (C[kern.H], C[kern.V], C[kern.L], C[kern.K], C[kern.ML], self.inv.copy(), C[kern.S], C[kern.HH])
-        return IPKResult(np.array(pose, dtype=float), C[kern.L], C[kern.LE], C[kern.TLG],
-                         C[kern.TEN], C[kern.TT], C[kern.H], C[kern.V],
-                         self.iters.copy(), resid, status, converged, allocation=allocation,
-                         method="consistent", outer_iterations=outer, span_residual_m=span_res,
-                         extra={"state": state, "multipliers": tuple(self.lam.tolist()),
-                                "hessian_diag": tuple(self.p.tolist()), "phase1_steps": self.phase1_steps})
-
-    def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1,
-                te: list | None = None, tt: list | None = None, largest: list | None = None) -> IPKResult:
-        """The IPKResult of the current state: fresh arrays (a result stays valid after later calls;
-        the loop keeps the last one as its warm start), the per-cable tensions on floats (given by
-        :meth:`finish`, which has them at hand, or computed here)."""
-        Hl, Vl, Ll = self.H, self.V, self.L
-        if te is None:
-            w = self.w
-            te, tt, largest = [0.0] * self.n, [0.0] * self.n, [0.0] * self.n
-            hyp = math.hypot
-            for i in range(self.n):
-                H, V = Hl[i], Vl[i]
-                vt = V + w * Ll[i]
-                te[i] = hyp(H, V)
-                tt[i] = hyp(H, vt)
-                largest[i] = hyp(H, vt if abs(vt) >= abs(V) else V)
-        ok_alloc = allocation.ok
-        converged = ok_alloc and resid <= self.tol_force * (1.0 + self.model.weight / 1000.0) * 10.0
-        status = "solved" if converged else ("allocation " + allocation.status if not ok_alloc else "not converged")
-        state = (list(Hl), list(Vl), list(Ll), list(self.k), list(self.mL), list(self.inv),
-                 list(self.s), list(self.h))
-        return IPKResult(np.array(pose, dtype=float), np.array(Ll), np.array(self.le), np.array(largest),
-                         np.array(te), np.array(tt), np.array(Hl), np.array(Vl),
+        return IPKResult(np.array(pose, dtype=float), C[R_L], C[R_LE], C[R_TLG], C[R_TEN], C[R_TT], C[R_H], C[R_V],
                          np.array(self.iters), resid, status, converged, allocation=allocation,
                          method="consistent", outer_iterations=outer, span_residual_m=span_res,
-                         extra={"state": state, "multipliers": tuple(self.lam), "hessian_diag": tuple(self.p),
-                                "phase1_steps": self.phase1_steps})
+                         extra={"state": C, "multipliers": tuple(map(float, self.lam)),
+                                "hessian_diag": tuple(map(float, self.p)), "phase1_steps": self.phase1_steps})
 
     def solve(self, pose, warm: IPKResult | None = None, ref=None) -> IPKResult:
         """Newton (SQP) steps, allocate + finish, until converged (or max_iter).
@@ -693,10 +387,10 @@ def _as_f64(v) -> np.ndarray:
 
 
 def _as_f64_2d(v) -> np.ndarray:
-    """The (n, 4) inverse Jacobians of a warm state as a contiguous float64 array."""
+    """A warm state (a copy of a workspace, NROWS x n) as a contiguous float64 array."""
     if type(v) is np.ndarray and v.dtype == np.float64 and v.ndim == 2 and v.flags.c_contiguous:
         return v
-    return np.ascontiguousarray(np.array([list(r) for r in v], dtype=np.float64))
+    return np.ascontiguousarray(v, dtype=np.float64)
 
 
 def make_ipk(model: RobotModel, method: str = "consistent", allocator: str | None = None, max_iter: int | None = None):

@@ -1,205 +1,240 @@
-"""Compiled (numba) kernels of the consistent IPK's per-cycle per-cable arithmetic.
+"""The loop's arithmetic, written once: one cable's catenary and the consistent IPK's per-cycle steps.
 
-The same expressions as the pure-Python path (controller/mechanics/ipk.py, controller/mechanics/catenary.py), in the
-same order, compiled with ``fastmath=False`` (no reassociation, no FMA contraction), so the results
-agree with the Python path to the last bits (libm's hypot may differ from Python's by an ulp).
+Every function here is plain Python on floats (``math``, scalars, preallocated rows), and the same
+function objects run in two executions:
 
-Pinocchio-style data: the kernels fill a workspace allocated once by ConsistentIPK (``W``, one
-float64 row per per-cable quantity, see the row indices below; ``INV`` (n, 4) the inverse span
-Jacobians; ``ITERS`` int64 iteration counts). piqp's DenseSolver call stays in Python.
+- as plain Python: the offline and cold paths always (controller/mechanics/catenary.py re-exports
+  the scalar catenary functions, controller/mechanics/fpk.py and ipk.py call them), and the loop's
+  per-cycle steps when the JIT is off;
+- compiled by numba for the loop: :func:`compiled` applies ``numba.njit(cache=True,
+  fastmath=False, nogil=True)`` to the entry points (``ENTRY_POINTS``) and registers the scalar
+  functions they call (``HELPERS``) with ``numba.extending.register_jitable``, which compiles them
+  into their callers and leaves the Python functions as they are for Python callers.
 
-Importing this module imports numba; controller/mechanics/ipk.py imports it only when the JIT is enabled
-(numba importable and CABLEBOT_NO_JIT not set to 1). ``cache=True``: the first process compiles
-(and writes numba's cache beside this file), later processes load the cache.
+The JIT is off, and numba is not even imported, with CABLEBOT_NO_JIT=1, with numba's own switch
+NUMBA_DISABLE_JIT=1, or where numba cannot be imported. ``fastmath=False`` (no reassociation, no
+FMA contraction): the two executions agree to rounding (libm's hypot and asinh may differ from
+Python's by an ulp); tests/test_kernels.py compares them. Everything that is compiled lives in this
+one file, so that numba's cache (keyed on this file's time stamp) is invalidated by any change to it.
+
+The workspace ``W``: one row per per-cable quantity (row indices ``R_*`` below), one column per cable.
+The compiled execution gets a float64 ndarray (NROWS, n); the Python execution a list of NROWS
+lists of floats (indexing a list is what Python does fastest: numpy's per-element overhead would
+dominate 4-cable arithmetic). The code binds rows (``S = W[R_S]``) and indexes them, so that the
+same text serves both. Allocated once by ConsistentIPK (:func:`workspace`); piqp's DenseSolver call
+stays in Python.
+
+Catenary notation (mechanics.md, "Consistent catenary model"): the span runs from the end-effector
+(sigma = 0) to the tower top (sigma = L, the unstretched length). s > 0 is the horizontal distance and
+h the height of the tower top above the end-effector, m. H > 0 is the horizontal tension, V the
+vertical component at the end-effector end (positive = pulls the end-effector up), N. w is the weight
+per metre, N/m; ``inv_EA`` = 1/EA, 1/N (0 = inextensible).
 """
 
 from __future__ import annotations
 
 import math
+import os
+from types import SimpleNamespace
 
-import numba
 import numpy as np
 
-_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+_asinh = math.asinh
+_sqrt = math.sqrt
+_hypot = math.hypot
 
-# Rows of the workspace W (shape (NROWS, n)).
-S, HH, UX, UY, LE = 0, 1, 2, 3, 4
-H, V, L, K, ML = 5, 6, 7, 8, 9
-TE, G, D2V, D2L, HXX, P = 10, 11, 12, 13, 14, 15
-A0, A1, A2, LB, UB = 16, 17, 18, 19, 20
-SQ, REF, LBS, UBS, REFS = 21, 22, 23, 24, 25
-TEN, TT, TLG = 26, 27, 28
-NROWS = 29
+SPAN_RTOL = 1e-7  # solve_given_H's default relative Newton step tolerance
 
-
-# -- catenary (controller/mechanics/catenary.py, the same expressions) -------------------------------------
-@_jit
-def inextensible_given_H(Hc, s, h, w):
-    a = Hc / w
-    half = s / (2.0 * a)
-    if half > 350.0:
-        half = 350.0
-    chord_h = 2.0 * a * math.sinh(half)
-    Lc = math.sqrt(h * h + chord_h * chord_h)
-    Vc = Hc * math.sinh(math.atanh(h / Lc) - half)
-    return Vc, Lc
+# Rows of the workspace W.
+R_S, R_HH, R_UX, R_UY, R_LE = 0, 1, 2, 3, 4  # span s, height h (m), horizontal unit vector, chord (m)
+R_H, R_V, R_L, R_K, R_ML = 5, 6, 7, 8, 9  # H, V (N), L (m), k = dV/dH, mL = dL/dH (m/N)
+R_I11, R_I12, R_I21, R_I22 = 10, 11, 12, 13  # (dV, dL) = [[i11, i12], [i21, i22]] (ds, dh) at fixed H
+R_TE, R_G, R_D2V, R_D2L, R_HXX, R_P = 14, 15, 16, 17, 18, 19  # T_e, dH/dx, curvatures, Hessian diagonal
+R_A0, R_A1, R_A2, R_LB, R_UB = 20, 21, 22, 23, 24  # linearised equilibrium columns and bounds, in x
+R_SQ, R_REF = 25, 26  # sqrt(p) (the scaling y = sqrt(p) x), reference tensions
+R_TEN, R_TT, R_TLG = 27, 28, 29  # tensions at the end-effector, at the tower, the largest, N
+R_AX, R_AY, R_AZ = 30, 31, 32  # the anchors (tower tops) in frame {A}, m
+NROWS = 33
+# The rows a warm state needs (the IPKResult's extra["state"] is a copy of the whole workspace).
+STATE_ROWS = (R_S, R_HH, R_H, R_V, R_L, R_K, R_ML, R_I11, R_I12, R_I21, R_I22)
 
 
-@_jit
-def _span_jac_VL(Hc, Vc, Lc, w, inv_EA):
-    vt = Vc + w * Lc
-    a = vt / Hc
-    b = Vc / Hc
-    ra = math.sqrt(1.0 + a * a)
-    rb = math.sqrt(1.0 + b * b)
-    te = Hc * rb
-    tt = Hc * ra
+# -- one cable -------------------------------------------------------------------------------------
+def _asinh_diff(a: float, b: float, ra: float, rb: float, d: float) -> float:
+    """asinh(a) - asinh(b) with ra = sqrt(1+a^2), rb = sqrt(1+b^2), d = a - b (computed exactly
+    by the caller as w L/H), without cancellation."""
     if a * b > 0.0:
-        ad = math.asinh(w * Lc / Hc * (a + b) / (a * rb + b * ra))
-    else:
-        ad = math.asinh(a) - math.asinh(b)
-    s = Hc * Lc * inv_EA + (Hc / w) * ad
-    h = (Vc * Lc + 0.5 * w * Lc * Lc) * inv_EA + Lc * (2.0 * Vc + w * Lc) / (tt + te)
-    return (s, h, (1.0 / ra - 1.0 / rb) / w, Hc * inv_EA + 1.0 / ra,
-            Lc * inv_EA + (vt / tt - Vc / te) / w, vt * inv_EA + vt / tt)
+        # asinh a - asinh b = asinh(a rb - b ra) and a rb - b ra = (a^2 - b^2)/(a rb + b ra).
+        return _asinh(d * (a + b) / (a * rb + b * ra))
+    return _asinh(a) - _asinh(b)
 
 
-@_jit
-def _span_jac(Hc, Vc, Lc, w, inv_EA):
-    vt = Vc + w * Lc
-    a = vt / Hc
-    b = Vc / Hc
-    ra = math.sqrt(1.0 + a * a)
-    rb = math.sqrt(1.0 + b * b)
-    te = Hc * rb
-    tt = Hc * ra
+def span(H: float, V: float, L: float, w: float, inv_EA: float) -> tuple[float, float]:
+    """(s, h) of a cable of unstretched length L with end-effector end forces (H, V), m."""
+    a = (V + w * L) / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    s = H * L * inv_EA + (H / w) * _asinh_diff(a, b, ra, rb, w * L / H)
+    te = H * rb
+    tt = H * ra
+    # (tt - te)/w = L (2V + w L)/(tt + te): no cancellation as w -> 0.
+    h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
+    return s, h
+
+
+def span_jac(H: float, V: float, L: float, w: float, inv_EA: float):
+    """(s, h) and their partial derivatives with respect to (H, V, L).
+
+    Returns s, h, ds_dH, ds_dV, ds_dL, dh_dH, dh_dV, dh_dL.
+    """
+    vt = V + w * L
+    a = vt / H
+    b = V / H
+    ra = _sqrt(1.0 + a * a)
+    rb = _sqrt(1.0 + b * b)
+    te = H * rb  # tension at the end-effector
+    tt = H * ra  # tension at the tower
+    # _asinh_diff(a, b, ra, rb, w L/H), inline (the FPK evaluates this per cable per residual in Python)
     if a * b > 0.0:
-        ad = math.asinh(w * Lc / Hc * (a + b) / (a * rb + b * ra))
+        ad = _asinh(w * L / H * (a + b) / (a * rb + b * ra))
     else:
-        ad = math.asinh(a) - math.asinh(b)
-    s = Hc * Lc * inv_EA + (Hc / w) * ad
-    h = (Vc * Lc + 0.5 * w * Lc * Lc) * inv_EA + Lc * (2.0 * Vc + w * Lc) / (tt + te)
-    ds_dH = Lc * inv_EA + (ad - (a / ra - b / rb)) / w
+        ad = _asinh(a) - _asinh(b)
+    s = H * L * inv_EA + (H / w) * ad
+    h = (V * L + 0.5 * w * L * L) * inv_EA + L * (2.0 * V + w * L) / (tt + te)
+    # These differences lose relative accuracy only as w L/H -> 0, where they vanish themselves.
+    ds_dH = L * inv_EA + (ad - (a / ra - b / rb)) / w
     ds_dV = (1.0 / ra - 1.0 / rb) / w
-    ds_dL = Hc * inv_EA + 1.0 / ra
-    dh_dH = (Hc / tt - Hc / te) / w
-    dh_dV = Lc * inv_EA + (vt / tt - Vc / te) / w
+    ds_dL = H * inv_EA + 1.0 / ra
+    dh_dH = (H / tt - H / te) / w
+    dh_dV = L * inv_EA + (vt / tt - V / te) / w
     dh_dL = vt * inv_EA + vt / tt
     return s, h, ds_dH, ds_dV, ds_dL, dh_dH, dh_dV, dh_dL
 
 
-@_jit
-def solve_given_H(Hc, s, h, w, inv_EA, V0, L0, rtol, max_iter):
-    """catenary.solve_given_H (V0, L0 NaN: no warm start)."""
+def inextensible_given_H(H: float, s: float, h: float, w: float) -> tuple[float, float]:
+    """Closed form of the inextensible catenary through (s, h) with horizontal tension H.
+
+    With a = H/w: L = sqrt(h^2 + (2 a sinh(s/(2a)))^2), V = H sinh((2 a atanh(h/L) - s)/(2a)).
+    Returns (V, L): N, m.
+    """
+    a = H / w
+    half = s / (2.0 * a)
+    if half > 350.0:
+        half = 350.0  # a nearly slack cable (H -> 0): keep sinh finite, the caller sees a huge L
+    chord_h = 2.0 * a * math.sinh(half)
+    L = _sqrt(h * h + chord_h * chord_h)
+    V = H * math.sinh(math.atanh(h / L) - half)
+    return V, L
+
+
+def solve_given_H(H: float, s: float, h: float, w: float, inv_EA: float,
+                  V0: float = math.nan, L0: float = math.nan,
+                  rtol: float = SPAN_RTOL, max_iter: int = 8):
+    """The cable through (s, h) with horizontal tension H: its (V, L) and their sensitivities.
+
+    Inextensible (inv_EA = 0): closed form, counted as one iteration. Elastic: Newton on (V, L)
+    with the analytic Jacobian, started from (V0, L0) when given (warm start; NaN: none) or else
+    from the inextensible closed form shortened by the stretch. Newton converges quadratically, so
+    a step below ``rtol`` (relative) leaves an error of the order of its square: stop there, or after
+    ``max_iter`` steps (0: only evaluate; 1: the loop's one step per cable per cycle). The span
+    residual returned is evaluated at the final point. (Compiled callers pass every argument.)
+
+    Returns (V, L, dV_dH, dL_dH, i11, i12, i21, i22, iterations, span_residual_m) where
+    (dV, dL) = [[i11, i12], [i21, i22]] (ds, dh) at fixed H (the inverse of the span Jacobian).
+    """
     if inv_EA == 0.0:
-        Vc, Lc = inextensible_given_H(Hc, s, h, w)
+        V, L = inextensible_given_H(H, s, h, w)
         it = 1
     else:
         if V0 == V0 and L0 == L0:
-            Vc, Lc = V0, L0
+            V, L = V0, L0
         else:
-            Vc, Lc = inextensible_given_H(Hc, s, h, w)
-            Lc = Lc / (1.0 + math.sqrt(Hc * Hc + Vc * Vc) * inv_EA)
+            V, L = inextensible_given_H(H, s, h, w)
+            L = L / (1.0 + _sqrt(H * H + V * V) * inv_EA)
         it = 0
         while it < max_iter:
-            ss, hh, sv, sl, hv, hl = _span_jac_VL(Hc, Vc, Lc, w, inv_EA)
+            ss, hh, _, sv, sl, _, hv, hl = span_jac(H, V, L, w, inv_EA)
             rs = ss - s
             rh = hh - h
             det = sv * hl - sl * hv
             dV = -(hl * rs - sl * rh) / det
             dL = -(-hv * rs + sv * rh) / det
-            Vc += dV
-            Lc += dL
+            V += dV
+            L += dL
             it += 1
-            if abs(dL) <= rtol * Lc and abs(dV) <= rtol * (Hc + abs(Vc)):
+            if abs(dL) <= rtol * L and abs(dV) <= rtol * (H + abs(V)):
                 break
-    ss, hh, sh, sv, sl, hH, hv, hl = _span_jac(Hc, Vc, Lc, w, inv_EA)
+    ss, hh, sh, sv, sl, hH, hv, hl = span_jac(H, V, L, w, inv_EA)
     det = sv * hl - sl * hv
     i11, i12, i21, i22 = hl / det, -sl / det, -hv / det, sv / det
+    # Implicit derivative at fixed (s, h): d(V, L)/dH = -J_(V,L)^-1 (ds/dH, dh/dH).
     dV_dH = -(i11 * sh + i12 * hH)
     dL_dH = -(i21 * sh + i22 * hH)
-    return Vc, Lc, dV_dH, dL_dH, i11, i12, i21, i22, it, math.hypot(ss - s, hh - h)
+    return V, L, dV_dH, dL_dH, i11, i12, i21, i22, it, _hypot(ss - s, hh - h)
 
 
-@_jit
-def newton_step_given_H(Hc, s, h, w, inv_EA, Vc, Lc):
-    """catenary.newton_step_given_H: one elastic Newton step on (V, L), then the sensitivities."""
-    vt = Vc + w * Lc
-    a = vt / Hc
-    b = Vc / Hc
-    ra = math.sqrt(1.0 + a * a)
-    rb = math.sqrt(1.0 + b * b)
-    te = Hc * rb
-    tt = Hc * ra
-    if a * b > 0.0:
-        ad = math.asinh(w * Lc / Hc * (a + b) / (a * rb + b * ra))
-    else:
-        ad = math.asinh(a) - math.asinh(b)
-    rs = Hc * Lc * inv_EA + (Hc / w) * ad - s
-    rh = (Vc * Lc + 0.5 * w * Lc * Lc) * inv_EA + Lc * (2.0 * Vc + w * Lc) / (tt + te) - h
-    sv = (1.0 / ra - 1.0 / rb) / w
-    sl = Hc * inv_EA + 1.0 / ra
-    hv = Lc * inv_EA + (vt / tt - Vc / te) / w
-    hl = vt * inv_EA + vt / tt
-    det = sv * hl - sl * hv
-    Vc += -(hl * rs - sl * rh) / det
-    Lc += -(-hv * rs + sv * rh) / det
-    vt = Vc + w * Lc
-    a = vt / Hc
-    b = Vc / Hc
-    ra = math.sqrt(1.0 + a * a)
-    rb = math.sqrt(1.0 + b * b)
-    te = Hc * rb
-    tt = Hc * ra
-    if a * b > 0.0:
-        ad = math.asinh(w * Lc / Hc * (a + b) / (a * rb + b * ra))
-    else:
-        ad = math.asinh(a) - math.asinh(b)
-    ss = Hc * Lc * inv_EA + (Hc / w) * ad
-    hh = (Vc * Lc + 0.5 * w * Lc * Lc) * inv_EA + Lc * (2.0 * Vc + w * Lc) / (tt + te)
-    sh = Lc * inv_EA + (ad - (a / ra - b / rb)) / w
-    sv = (1.0 / ra - 1.0 / rb) / w
-    sl = Hc * inv_EA + 1.0 / ra
-    hH = (Hc / tt - Hc / te) / w
-    hv = Lc * inv_EA + (vt / tt - Vc / te) / w
-    hl = vt * inv_EA + vt / tt
-    det = sv * hl - sl * hv
-    i11, i12, i21, i22 = hl / det, -sl / det, -hv / det, sv / det
-    return (Vc, Lc, -(i11 * sh + i12 * hH), -(i21 * sh + i22 * hH), i11, i12, i21, i22, 1,
-            math.hypot(ss - s, hh - h))
+def curvature_given_H(H: float, V: float, L: float, k: float, mL: float,
+                      i11: float, i12: float, i21: float, i22: float, w: float, inv_EA: float) -> tuple[float, float]:
+    """Second derivatives (d2V/dH2, d2L/dH2) of the cable through a fixed (s, h), 1/N and m/N^2.
 
-
-@_jit
-def curvature_given_H(Hc, Vc, Lc, k, mL, i11, i12, i21, i22, w, inv_EA):
-    """catenary.curvature_given_H: (d2V/dH2, d2L/dH2) along the cable's family through (s, h)."""
-    vt = Vc + w * Lc
-    rt2 = Hc * Hc + vt * vt
-    re2 = Hc * Hc + Vc * Vc
-    rt3 = rt2 * math.sqrt(rt2)
-    re3 = re2 * math.sqrt(re2)
+    (k, mL) = (dV/dH, dL/dH) and [[i11, i12], [i21, i22]] the inverse span Jacobian in (V, L), as
+    returned by :func:`solve_given_H`. Differentiating the span equations F(H, V(H), L(H)) = 0
+    twice along the direction d = (1, k, mL) gives J_(V,L) (V'', L'') = -(d' F_ss d, d' F_hh d),
+    with the Hessians of s and h in (H, V, L) in closed form: writing v for V (end-effector end)
+    or V + w L (tower end) and R = sqrt(H^2 + v^2), the catenary parts are differences of
+    G = (H/w) asinh(v/H) (for s) and K = R/w (for h), whose second derivatives are
+        G_HH = -v^3/(w H R^3), G_Hv = v^2/(w R^3), G_vv = -H v/(w R^3),
+        K_HH = v^2/(w R^3),    K_Hv = -H v/(w R^3), K_vv = H^2/(w R^3);
+    the elastic parts H L/EA and (V L + w L^2/2)/EA add 1/EA to s_HL, h_VL and w/EA to h_LL.
+    Used as the curvature term of the consistent IPK's Lagrangian Hessian.
+    """
+    vt = V + w * L
+    rt2 = H * H + vt * vt
+    re2 = H * H + V * V
+    rt3 = rt2 * _sqrt(rt2)
+    re3 = re2 * _sqrt(re2)
+    # Along d = (1, k, mL) the tower end's v = V + w L moves by dvt = k + w mL, the end-effector's
+    # by k; each end contributes X_HH + 2 X_Hv dv + X_vv dv^2 (times w, the 1/w applied once).
     dvt = k + w * mL
     t_vv = vt * vt / rt3
-    t_ee = Vc * Vc / re3
+    t_ee = V * V / re3
     t_vd = vt / rt3 * dvt
-    t_ek = Vc / re3 * k
-    qs = ((-vt * vt * vt / rt3 + Vc * Vc * Vc / re3) / Hc
+    t_ek = V / re3 * k
+    qs = ((-vt * vt * vt / rt3 + V * V * V / re3) / H
           + 2.0 * (t_vv * dvt - t_ee * k)
-          - Hc * (t_vd * dvt - t_ek * k)) / w + 2.0 * mL * inv_EA
+          - H * (t_vd * dvt - t_ek * k)) / w + 2.0 * mL * inv_EA
     qh = ((t_vv - t_ee)
-          - 2.0 * Hc * (t_vd - t_ek)
-          + Hc * Hc * (dvt * dvt / rt3 - k * k / re3)) / w + (2.0 * k * mL + w * mL * mL) * inv_EA
+          - 2.0 * H * (t_vd - t_ek)
+          + H * H * (dvt * dvt / rt3 - k * k / re3)) / w + (2.0 * k * mL + w * mL * mL) * inv_EA
     return -(i11 * qs + i12 * qh), -(i21 * qs + i22 * qh)
 
 
-@_jit
+def tension_effector(H: float, V: float) -> float:
+    """Tension at the end-effector end, N."""
+    return _hypot(H, V)
+
+
+def tension_tower(H: float, V: float, L: float, w: float) -> float:
+    """Tension at the tower end (what the winch's load cell sees), N."""
+    return _hypot(H, V + w * L)
+
+
+def tension_largest(H: float, V: float, L: float, w: float) -> float:
+    """Largest tension along the cable (at one of its ends, since V(sigma) = V + w sigma), N."""
+    vt = V + w * L
+    return _hypot(H, vt if abs(vt) >= abs(V) else V)
+
+
 def solve_sym3(a00, a01, a02, a11, a12, a22, b0, b1, b2):
-    """allocation.exact.solve_sym3; ok False where it returns None."""
+    """Solve the symmetric 3 x 3 system by cofactors: (ok, x0, x1, x2), ok False (and zeros) where
+    it is (nearly) singular. (allocation.exact.solve_sym3 returns None there.)"""
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
     det = a00 * c00 + a01 * c01 + a02 * c02
     tr = abs(a00) + abs(a11) + abs(a22)
-    if not abs(det) > 1e-13 * tr * tr * tr:
+    if not abs(det) > 1e-13 * tr * tr * tr:  # (products, not **: no OverflowError)
         return False, 0.0, 0.0, 0.0
     c11 = a00 * a22 - a02 * a02
     c12 = a01 * a02 - a00 * a12
@@ -209,122 +244,154 @@ def solve_sym3(a00, a01, a02, a11, a12, a22, b0, b1, b2):
             (c02 * b0 + c12 * b1 + c22 * b2) / det)
 
 
-# -- the IPK's per-cycle steps (controller/mechanics/ipk.py, ConsistentIPK) --------------------------------
-@_jit
-def geometry(W, anchors, px, py, pz):
-    """ConsistentIPK._geometry: spans s, heights h, horizontal unit vectors, chords."""
-    for i in range(W.shape[1]):
-        dx, dy = anchors[i, 0] - px, anchors[i, 1] - py
-        s = math.hypot(dx, dy)
-        az = anchors[i, 2]
-        W[S, i], W[HH, i] = s, az - pz
-        W[UX, i], W[UY, i] = dx / s, dy / s
-        W[LE, i] = math.hypot(s, az - pz)
+# -- the consistent IPK's per-cycle steps (controller/mechanics/ipk.py, ConsistentIPK) ------------------
+def geometry(W, px: float, py: float, pz: float) -> None:
+    """Spans s, heights h, horizontal unit vectors and chords of every cable at the pose (px, py, pz), m."""
+    AX, AY, AZ = W[R_AX], W[R_AY], W[R_AZ]
+    S, HH, UX, UY, LE = W[R_S], W[R_HH], W[R_UX], W[R_UY], W[R_LE]
+    for i in range(len(S)):
+        dx, dy = AX[i] - px, AY[i] - py
+        s = _hypot(dx, dy)
+        az = AZ[i]
+        S[i], HH[i] = s, az - pz
+        UX[i], UY[i] = dx / s, dy / s
+        LE[i] = _hypot(s, az - pz)
 
 
-@_jit
-def warm_state(W, INV, sH, sV, sL, sk, smL, sinv, s0, h0, rad):
-    """ConsistentIPK._warm_state's prediction; False (W partly written) if a span moved > rad."""
-    n = W.shape[1]
+def warm_state(W, ST, rad: float) -> bool:
+    """Predict each cable's (V, L) at the new geometry from the warm state ST (a workspace of the
+    previous cycle) to first order at fixed H, and take its H and sensitivities.
+
+    False when a span or height moved more than ``rad`` m (W's V and L partly written then: the
+    caller's cold state overwrites them); the first-order prediction is only good nearby, and
+    from farther away the cold start (3-4 Newton steps anywhere in the workspace) is as fast.
+    """
+    S, HH, H, V, L, K, ML = W[R_S], W[R_HH], W[R_H], W[R_V], W[R_L], W[R_K], W[R_ML]
+    I11, I12, I21, I22 = W[R_I11], W[R_I12], W[R_I21], W[R_I22]
+    S0, H0, Hs, Vs, Ls, Ks, MLs = ST[R_S], ST[R_HH], ST[R_H], ST[R_V], ST[R_L], ST[R_K], ST[R_ML]
+    J11, J12, J21, J22 = ST[R_I11], ST[R_I12], ST[R_I21], ST[R_I22]
+    n = len(S)
     for i in range(n):
-        ds, dh = W[S, i] - s0[i], W[HH, i] - h0[i]
+        ds, dh = S[i] - S0[i], HH[i] - H0[i]
         if abs(ds) > rad or abs(dh) > rad:
             return False
-        W[V, i] = sV[i] + sinv[i, 0] * ds + sinv[i, 1] * dh
-        W[L, i] = sL[i] + sinv[i, 2] * ds + sinv[i, 3] * dh
+        V[i] = Vs[i] + J11[i] * ds + J12[i] * dh
+        L[i] = Ls[i] + J21[i] * ds + J22[i] * dh
     for i in range(n):
-        W[H, i] = sH[i]
-        W[K, i] = sk[i]
-        W[ML, i] = smL[i]
-        for j in range(4):
-            INV[i, j] = sinv[i, j]
+        H[i], K[i], ML[i] = Hs[i], Ks[i], MLs[i]
+        I11[i], I12[i], I21[i], I22[i] = J11[i], J12[i], J21[i], J22[i]
     return True
 
 
-@_jit
-def linearise(W, INV, As, b, lam, w, ie, bx, by, bz, tmin, tmax, hmin_H, curv, has_ref, pmin, pmax):
-    """ConsistentIPK.allocate's per-cable loop, _hessian and the scaled problem (As, b, LBS, UBS,
-    REFS, SQ). Returns -1, or the index of the first cable whose state is not finite (nothing
-    after it is written then)."""
-    n = W.shape[1]
+def linearise(W, As, b, lbs, ubs, refs, lam, w: float, inv_EA: float, bx: float, by: float, bz: float,
+              tmin: float, tmax: float, hmin_H: float, curv: bool, has_ref: bool, pmin: float, pmax: float) -> int:
+    """The allocation of one Newton (SQP) step: each cable linearised in x = T_e, the Hessian's
+    diagonal (``curv``: the curvature term, for the |x - ref| allocators) and the scaled problem.
+
+    For the current H each cable's H(x), V(x) give columns (a0, a1, a2) = g (ux, uy, k) of the
+    equilibrium A x = b and the bounds on the largest tension linearised (exact slope: Newton on the
+    bound too). The Newton QP  min 1/2 (x - x_k)' P (x - x_k) + (x_k - ref)' (x - x_k), P = diag(p),
+    is  min 1/2 (x - q)' P (x - q)  with q = x_k + (ref - x_k)/p; in y = sqrt(p) x it is the
+    allocators' own  min 1/2 |y - sqrt(p) q|^2  s.t. (A / sqrt(p)) y = b, sqrt(p) lb <= y <= sqrt(p) ub:
+    written to As (3, n), b (3), lbs, ubs, refs (n). Returns -1, or the index of the first cable
+    whose state is not finite (a diverged iterate, at poses outside the workspace; nothing after
+    it is written then).
+    """
+    H, V, L, K, ML = W[R_H], W[R_V], W[R_L], W[R_K], W[R_ML]
+    I11, I12, I21, I22 = W[R_I11], W[R_I12], W[R_I21], W[R_I22]
+    TE, G, UX, UY = W[R_TE], W[R_G], W[R_UX], W[R_UY]
+    D2V, D2L, HXX = W[R_D2V], W[R_D2L], W[R_HXX]
+    A0, A1, A2, LB, UB = W[R_A0], W[R_A1], W[R_A2], W[R_LB], W[R_UB]
+    n = len(H)
     for i in range(n):
-        Hc, Vc, Lc, k, mL = W[H, i], W[V, i], W[L, i], W[K, i], W[ML, i]
-        te = math.hypot(Hc, Vc)
+        Hc, Vc, Lc, k, mL = H[i], V[i], L[i], K[i], ML[i]
+        te = _hypot(Hc, Vc)
         if not (0.0 < te < 1e300 and abs(Vc * k) < 1e300 and abs(Lc) < 1e300):
             return i
-        dte = (Hc + Vc * k) / te
+        dte = (Hc + Vc * k) / te  # dT_e/dH along the cable through the fixed (s, h)
         if dte < 1e-6:
-            dte = 1e-6
-        g = 1.0 / dte
-        W[TE, i], W[G, i] = te, g
-        c0 = Hc - te * g
-        cz = Vc - k * te * g
-        ux, uy = W[UX, i], W[UY, i]
-        W[A0, i], W[A1, i], W[A2, i] = g * ux, g * uy, g * k
+            dte = 1e-6  # T_e must grow with H on the branch we use; guard the division
+        g = 1.0 / dte  # dH/dx
+        TE[i], G[i] = te, g
+        c0 = Hc - te * g  # H = c0 + g x
+        cz = Vc - k * te * g  # V = cz + k g x
+        ux, uy = UX[i], UY[i]
+        A0[i], A1[i], A2[i] = g * ux, g * uy, g * k
         bx -= c0 * ux
         by -= c0 * uy
         bz -= cz
         if curv:
-            d2V, d2L = curvature_given_H(Hc, Vc, Lc, k, mL, INV[i, 0], INV[i, 1], INV[i, 2], INV[i, 3], w, ie)
-            x2 = (1.0 + k * k + Vc * d2V - dte * dte) / te
-            W[D2V, i], W[D2L, i], W[HXX, i] = d2V, d2L, -x2 * g * g * g
+            # Second derivatives of H(x) and V(x): the curvature of cable i's contribution
+            # c_i(x_i) = (H u, V) to the equilibrium (the problem is separable per cable).
+            d2V, d2L = curvature_given_H(Hc, Vc, Lc, k, mL, I11[i], I12[i], I21[i], I22[i], w, inv_EA)
+            x2 = (1.0 + k * k + Vc * d2V - dte * dte) / te  # d2T_e/dH2
+            D2V[i], D2L[i], HXX[i] = d2V, d2L, -x2 * g * g * g
         else:
-            W[D2V, i] = 0.0
-            W[D2L, i] = 0.0
-            W[HXX, i] = 0.0
+            D2V[i] = 0.0
+            D2L[i] = 0.0
+            HXX[i] = 0.0
         vt = Vc + w * Lc
         if abs(vt) >= abs(Vc):
-            tl = math.hypot(Hc, vt)
+            tl = _hypot(Hc, vt)
             slope = (Hc + vt * (k + w * mL)) / tl * g
         else:
             tl, slope = te, 1.0
         if not slope > 1e-3:
             slope = 1.0
         lo = te + (tmin - tl) / slope
-        hmin = te - (Hc - hmin_H) / g
-        W[LB, i] = lo if lo > hmin else hmin
-        W[UB, i] = te + (tmax - tl) / slope
+        hmin = te - (Hc - hmin_H) / g  # keep H > 0
+        LB[i] = lo if lo > hmin else hmin
+        UB[i] = te + (tmax - tl) / slope
     b[0], b[1], b[2] = bx, by, bz
+    SQ, REF = W[R_SQ], W[R_REF]
     if curv:
         _hessian(W, lam, has_ref, pmin, pmax)
+        P = W[R_P]
         for i in range(n):
-            p = W[P, i]
-            si = math.sqrt(p)
-            W[SQ, i] = si
-            te = W[TE, i]
-            r = W[REF, i] if has_ref else 0.0
-            W[REFS, i] = si * (te + (r - te) / p)
-            As[0, i] = W[A0, i] / si
-            As[1, i] = W[A1, i] / si
-            As[2, i] = W[A2, i] / si
-            W[LBS, i] = W[LB, i] * si
-            W[UBS, i] = W[UB, i] * si
+            p = P[i]
+            si = _sqrt(p)
+            SQ[i] = si
+            te = TE[i]
+            r = REF[i] if has_ref else 0.0
+            refs[i] = si * (te + (r - te) / p)
+            As[0, i] = A0[i] / si
+            As[1, i] = A1[i] / si
+            As[2, i] = A2[i] / si
+            lbs[i] = LB[i] * si
+            ubs[i] = UB[i] * si
     else:
         for i in range(n):
-            W[SQ, i] = 1.0
-            W[REFS, i] = W[REF, i] if has_ref else 0.0
-            As[0, i] = W[A0, i]
-            As[1, i] = W[A1, i]
-            As[2, i] = W[A2, i]
-            W[LBS, i] = W[LB, i]
-            W[UBS, i] = W[UB, i]
+            SQ[i] = 1.0
+            refs[i] = REF[i] if has_ref else 0.0
+            As[0, i] = A0[i]
+            As[1, i] = A1[i]
+            As[2, i] = A2[i]
+            lbs[i] = LB[i]
+            ubs[i] = UB[i]
     return -1
 
 
-@_jit
-def _hessian(W, lam, has_ref, pmin, pmax):
-    """ConsistentIPK._hessian: least-squares multipliers lam, then the diagonal P."""
-    n = W.shape[1]
+def _hessian(W, lam, has_ref: bool, pmin: float, pmax: float) -> None:
+    """The Lagrangian Hessian's diagonal p (in x, row P) from least-squares multipliers lam at x_k.
+
+    Stationarity (x - ref) + A' lam = 0 on the cables not at a bound gives lam; then
+    p_i = 1 + lam . c_i''(x_i) with c_i'' = (u_i H'', V'') (H'' = d2H/dx2, V'' = d2V/dx2), kept in
+    [pmin, pmax]. At a solution with one bound active its cable's p does not matter (the step there
+    is fixed by the constraints), so a cable at a bound only leaves the estimate.
+    """
+    TE, REF, LB, UB = W[R_TE], W[R_REF], W[R_LB], W[R_UB]
+    A0, A1, A2 = W[R_A0], W[R_A1], W[R_A2]
+    n = len(TE)
     m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
     free = 0
     for sweep in range(2):
         for i in range(n):
-            te = W[TE, i]
+            te = TE[i]
             tol = 1e-7 * (1.0 + te)
-            if sweep == 0 and not (W[LB, i] + tol < te < W[UB, i] - tol):
+            if sweep == 0 and not (LB[i] + tol < te < UB[i] - tol):
                 continue
-            a0, a1, a2 = W[A0, i], W[A1, i], W[A2, i]
-            gi = te - (W[REF, i] if has_ref else 0.0)
+            a0, a1, a2 = A0[i], A1[i], A2[i]
+            gi = te - (REF[i] if has_ref else 0.0)
             m00 += a0 * a0
             m01 += a0 * a1
             m02 += a0 * a2
@@ -337,117 +404,176 @@ def _hessian(W, lam, has_ref, pmin, pmax):
             free += 1
         if free >= 3:
             break
+        # Fewer than 3 cables off their bounds (a far-off iterate): use them all.
         m00 = m01 = m02 = m11 = m12 = m22 = r0 = r1 = r2 = 0.0
         free = 0
     ok, lx, ly, lz = solve_sym3(m00, m01, m02, m11, m12, m22, r0, r1, r2)
     if not ok:
         lx, ly, lz = 0.0, 0.0, 0.0
     lam[0], lam[1], lam[2] = lx, ly, lz
+    G, K, HXX, D2V, UX, UY, P = W[R_G], W[R_K], W[R_HXX], W[R_D2V], W[R_UX], W[R_UY], W[R_P]
     for i in range(n):
-        g, k, hxx = W[G, i], W[K, i], W[HXX, i]
-        vxx = W[D2V, i] * g * g + k * hxx
-        p = 1.0 + (lx * W[UX, i] + ly * W[UY, i]) * hxx + lz * vxx
-        W[P, i] = pmin if not p > pmin else (pmax if p > pmax else p)
+        g, k, hxx = G[i], K[i], HXX[i]
+        vxx = D2V[i] * g * g + k * hxx
+        p = 1.0 + (lx * UX[i] + ly * UY[i]) * hxx + lz * vxx
+        P[i] = pmin if not p > pmin else (pmax if p > pmax else p)
 
 
-@_jit
-def unscale(W, y, has_ref):
-    """ConsistentIPK._unscale's arithmetic: x = y / sqrt(p), bound violation and objective in x."""
-    n = W.shape[1]
-    x = np.empty(n)
+def unscale(W, y, x, has_ref: bool):
+    """Back from y = sqrt(p) x to x (written to x): returns (the largest bound violation in x, N,
+    the objective |x - ref|^2 or |x|^2, N^2)."""
+    SQ, LB, UB, REF = W[R_SQ], W[R_LB], W[R_UB], W[R_REF]
+    n = len(SQ)
     for i in range(n):
-        x[i] = y[i] / W[SQ, i]
+        x[i] = y[i] / SQ[i]
     viol = 0.0
     for i in range(n):
-        v = W[LB, i] - x[i]
-        v2 = x[i] - W[UB, i]
-        if v2 > v:
+        v = LB[i] - x[i]
+        v2 = x[i] - UB[i]
+        if v2 > v:  # (max(v, v2) exactly)
             v = v2
         if v > viol:
             viol = v
     obj = 0.0
-    if has_ref:
-        for i in range(n):
-            d = x[i] - W[REF, i]
-            obj += d * d
-    else:
-        for i in range(n):
-            obj += x[i] * x[i]
-    return x, viol, obj
+    for i in range(n):
+        d = x[i] - REF[i] if has_ref else x[i]
+        obj += d * d
+    return viol, obj
 
 
-@_jit
-def finish(W, INV, ITERS, x, w, ie, hmin_H, inner, rtol):
-    """ConsistentIPK.finish's per-cable loop: step scale, H to second order, each cable's catenary
-    (one elastic Newton step when inner == 1), tensions at both ends and the largest (rows TEN, TT,
-    TLG). Returns (alpha, span residual m, net force fx, fy, fz N)."""
-    n = W.shape[1]
+def finish(W, ITERS, x, w: float, inv_EA: float, hmin_H: float, inner: int, rtol: float):
+    """H from the allocation x (end-effector tensions, N), then each cable's catenary (V, L) by
+    ``inner`` Newton steps from the second-order prediction, its sensitivities, and its tensions at
+    both ends and the largest (rows TEN, TT, TLG); ITERS[i] += the cable's Newton iterations.
+
+    Returns (step scale alpha, largest span residual m, net cable force on the end-effector
+    fx, fy, fz N).
+    """
+    S, HH, UX, UY = W[R_S], W[R_HH], W[R_UX], W[R_UY]
+    H, V, L, K, ML = W[R_H], W[R_V], W[R_L], W[R_K], W[R_ML]
+    I11, I12, I21, I22 = W[R_I11], W[R_I12], W[R_I21], W[R_I22]
+    TE, G, HXX, D2V, D2L = W[R_TE], W[R_G], W[R_HXX], W[R_D2V], W[R_D2L]
+    TEN, TT, TLG = W[R_TEN], W[R_TT], W[R_TLG]
+    n = len(H)
+    # Safeguard for far-off iterates (cold starts at the workspace's edges, where the straight-line
+    # guess leaves long cables slack): scale the whole step so that no H more than doubles or
+    # falls below half. Near the solution the factor is 1 and the Newton step is taken whole.
     alpha = 1.0
     for i in range(n):
-        dH = (x[i] - W[TE, i]) * W[G, i]
-        cap = W[H, i] if dH > 0.0 else 0.5 * W[H, i]
+        dH = (x[i] - TE[i]) * G[i]
+        cap = H[i] if dH > 0.0 else 0.5 * H[i]
         if abs(dH) * alpha > cap:
             alpha = cap / abs(dH)
     fx = fy = fz = 0.0
     span_res = 0.0
-    one_step = inner == 1 and ie != 0.0
     for i in range(n):
-        dx = (x[i] - W[TE, i]) * alpha
-        dH = dx * W[G, i]
-        d2 = 0.5 * W[HXX, i] * dx * dx
+        dx = (x[i] - TE[i]) * alpha
+        # H(x) to second order (the first-order map alone would leave an O(dx^2) error), the
+        # second-order term only where it is a correction (it is not, far from the solution).
+        dH = dx * G[i]
+        d2 = 0.5 * HXX[i] * dx * dx
         if abs(d2) <= 0.25 * abs(dH):
             dH += d2
-        H0 = W[H, i]
+        H0 = H[i]
         Hc = H0 + dH
         if Hc < hmin_H:
             Hc = hmin_H
             dH = Hc - H0
-        V0 = W[V, i] + (W[K, i] + 0.5 * W[D2V, i] * dH) * dH
-        L0 = W[L, i] + (W[ML, i] + 0.5 * W[D2L, i] * dH) * dH
-        if one_step:
-            Vc, Lc, k, mL, i11, i12, i21, i22, it, sr = newton_step_given_H(Hc, W[S, i], W[HH, i], w, ie, V0, L0)
-        else:
-            Vc, Lc, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(Hc, W[S, i], W[HH, i], w, ie, V0, L0,
-                                                                      rtol, inner)
-        W[H, i], W[V, i], W[L, i], W[K, i], W[ML, i] = Hc, Vc, Lc, k, mL
-        INV[i, 0], INV[i, 1], INV[i, 2], INV[i, 3] = i11, i12, i21, i22
+        V0 = V[i] + (K[i] + 0.5 * D2V[i] * dH) * dH
+        L0 = L[i] + (ML[i] + 0.5 * D2L[i] * dH) * dH
+        # One Newton step per cable per outer iteration in the loop: the outer loop is itself a
+        # Newton on the whole system, and the span residual is part of its convergence test.
+        Vc, Lc, k, mL, i11, i12, i21, i22, it, sr = solve_given_H(Hc, S[i], HH[i], w, inv_EA, V0, L0, rtol, inner)
+        H[i], V[i], L[i], K[i], ML[i] = Hc, Vc, Lc, k, mL
+        I11[i], I12[i], I21[i], I22[i] = i11, i12, i21, i22
         ITERS[i] += it
-        if sr > span_res:
+        if sr > span_res:  # (max(span_res, sr), NaN included)
             span_res = sr
-        fx += Hc * W[UX, i]
-        fy += Hc * W[UY, i]
+        fx += Hc * UX[i]
+        fy += Hc * UY[i]
         fz += Vc
-        vt = Vc + w * Lc
-        W[TEN, i] = math.hypot(Hc, Vc)
-        W[TT, i] = math.hypot(Hc, vt)
-        W[TLG, i] = math.hypot(Hc, vt if abs(vt) >= abs(Vc) else Vc)
+        TEN[i] = tension_effector(Hc, Vc)
+        TT[i] = tension_tower(Hc, Vc, Lc, w)
+        TLG[i] = tension_largest(Hc, Vc, Lc, w)
     return alpha, span_res, fx, fy, fz
 
 
-_WARM = [False]
+# -- the two executions ----------------------------------------------------------------------------
+ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish)
+HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_given_H, curvature_given_H,
+           tension_effector, tension_tower, tension_largest, solve_sym3, _hessian)
+
+# The entry points as plain Python (the same function objects).
+PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
+
+_COMPILED: list = []  # [namespace] once compiled in this process
 
 
-def warm_up(n: int = 4) -> None:
-    """Compile (or load from numba's cache) every kernel for the types the IPK passes, once per
-    process: called by ConsistentIPK's constructor, so that no cycle ever pays for compilation."""
-    if _WARM[0]:
-        return
-    W = np.ones((NROWS, n))
-    W[UX] = 0.6
-    W[UY] = 0.8
-    INV = np.ones((n, 4))
-    ITERS = np.zeros(n, dtype=np.int64)
+def jit_off_reason() -> str | None:
+    """Why the compiled execution is off ("CABLEBOT_NO_JIT=1", "NUMBA_DISABLE_JIT", "numba not
+    importable"), or None when it is available. Read at each call (tests switch it)."""
+    if os.environ.get("CABLEBOT_NO_JIT", "") == "1":
+        return "CABLEBOT_NO_JIT=1"
+    if os.environ.get("NUMBA_DISABLE_JIT", "0").strip() not in ("", "0"):
+        return "NUMBA_DISABLE_JIT"
+    if _COMPILED:
+        return None
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return "numba not importable"
+    return None
+
+
+def compiled() -> SimpleNamespace | None:
+    """The entry points compiled by numba (compiled, or loaded from numba's cache beside this file,
+    and called once with the IPK's argument types so that no cycle ever pays for compilation), or
+    None when the JIT is off (:func:`jit_off_reason`). Call it at construction, never on a cycle."""
+    if jit_off_reason() is not None:
+        return None
+    if not _COMPILED:
+        import numba
+        from numba.extending import register_jitable
+
+        for f in HELPERS:
+            register_jitable(f)  # (returns f itself: Python callers keep the plain function)
+        jit = numba.njit(cache=True, fastmath=False, nogil=True)
+        ns = SimpleNamespace(**{f.__name__: jit(f) for f in ENTRY_POINTS})
+        _warm_up(ns)
+        _COMPILED.append(ns)
+    return _COMPILED[0]
+
+
+def workspace(n: int, compiled_: bool):
+    """A zeroed workspace for n cables (sqrt(p) and p rows at 1): an ndarray (NROWS, n) for the
+    compiled execution, a list of NROWS lists of floats for the Python one."""
+    if compiled_:
+        W = np.zeros((NROWS, n))
+    else:
+        W = [[0.0] * n for _ in range(NROWS)]
+    W[R_P][:] = [1.0] * n
+    W[R_SQ][:] = [1.0] * n
+    return W
+
+
+def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
+    """Call every compiled entry point once with the types ConsistentIPK passes (float64 C arrays,
+    As Fortran-ordered, ITERS int64, Python floats, bools and ints)."""
+    W = workspace(n, True)
+    W[R_UX] = 0.6
+    W[R_UY] = 0.8
+    W[R_AX] = np.arange(n) + 10.0
+    W[R_AY] = np.arange(n) + 20.0
+    W[R_AZ] = 5.0
     As = np.zeros((3, n), order="F")
-    b = np.zeros(3)
-    lam = np.zeros(3)
-    anchors = np.arange(3.0 * n).reshape(n, 3) + 1.0
-    geometry(W, anchors, 0.0, 0.0, 0.0)
-    warm_state(W, INV, W[H].copy(), W[V].copy(), W[L].copy(), W[K].copy(), W[ML].copy(), INV.copy(),
-               W[S].copy(), W[HH].copy(), 0.5)
-    W[H] = 100.0
-    W[V] = 10.0
-    W[L] = 10.0
-    linearise(W, INV, As, b, lam, 1.0, 1e-6, 0.0, 0.0, 0.0, 1.0, 1000.0, 1e-6, True, False, 0.05, 20.0)
-    unscale(W, np.ones(n), False)
-    finish(W, INV, ITERS, np.ones(n), 1.0, 1e-6, 1e-6, 1, 1e-7)
-    _WARM[0] = True
+    vec = [np.zeros(n) for _ in range(3)]
+    k.geometry(W, 0.0, 0.0, 0.0)
+    W[R_H] = 100.0
+    W[R_V] = 10.0
+    W[R_L] = 10.0
+    W[R_I11] = W[R_I22] = 1.0
+    k.warm_state(W, W.copy(), 0.5)
+    k.linearise(W, As, np.zeros(3), vec[0], vec[1], vec[2], np.zeros(3), 1.0, 1e-6, 0.0, 0.0, 0.0,
+                1.0, 1000.0, 1e-6, True, False, 0.05, 20.0)
+    k.unscale(W, np.ones(n), np.empty(n), False)
+    k.finish(W, np.zeros(n, dtype=np.int64), np.ones(n), 1.0, 1e-6, 1e-6, 1, 1e-7)

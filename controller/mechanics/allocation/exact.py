@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from controller.mechanics.kernels import solve_sym3 as _solve_sym3
+
 from .solution import INFEASIBLE, SOLVED, UNSUPPORTED, Solution, residuals
 
 
@@ -33,20 +35,10 @@ def null_vector_3x4(A) -> tuple[float, float, float, float]:
 
 
 def solve_sym3(a00, a01, a02, a11, a12, a22, b0, b1, b2):
-    """Solve the symmetric 3 x 3 system by cofactors; None if it is (nearly) singular."""
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    tr = abs(a00) + abs(a11) + abs(a22)
-    if not abs(det) > 1e-13 * tr * tr * tr:  # (products, not **: no OverflowError)
-        return None
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    return ((c00 * b0 + c01 * b1 + c02 * b2) / det,
-            (c01 * b0 + c11 * b1 + c12 * b2) / det,
-            (c02 * b0 + c12 * b1 + c22 * b2) / det)
+    """Solve the symmetric 3 x 3 system by cofactors; None if it is (nearly) singular.
+    (The arithmetic is kernels.solve_sym3's, which the compiled IPK Hessian calls too.)"""
+    ok, x0, x1, x2 = _solve_sym3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+    return (x0, x1, x2) if ok else None
 
 
 def _floats(v) -> list[float]:
