@@ -12,6 +12,7 @@ import argparse
 import sys
 
 from controller.cli import load_robot_from_args, print_json
+from controller.commands.progress import Progress, wanted
 
 
 def register(subparsers, common) -> None:
@@ -27,7 +28,10 @@ def run(args: argparse.Namespace) -> int:
     from controller.offline.bench import run_bench
 
     robot = load_robot_from_args(args)
-    result = run_bench(robot, quick=args.quick, max_samples=args.samples)
+    # Progress on a terminal's stderr: the measurement that runs (nothing with --json or no terminal).
+    with Progress(wanted(args), "bench", unit="measurement") as progress:
+        result = run_bench(robot, quick=args.quick, max_samples=args.samples,
+                           progress=lambda name: progress.step(note=name))
     if args.json:
         print_json(result)
         return 0

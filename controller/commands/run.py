@@ -29,6 +29,7 @@ from typing import Any
 from protocol.errors import InputError
 
 from controller.cli import load_robot_from_args, print_json
+from controller.commands.progress import RunFollower, wanted
 
 
 def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
@@ -146,7 +147,8 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     return summary, ctl
 
 
-def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None) -> tuple[dict[str, Any], Any]:
+def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None,
+               on_controller: Any = None) -> tuple[dict[str, Any], Any]:
     import can
 
     from controller.loop.runner import Controller
@@ -160,6 +162,8 @@ def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None) -> tupl
         raise InputError(f"--interface {opts.interface} --channel {opts.channel}: cannot open the bus: {exc}") from None
     try:
         ctl = Controller(robot, opts, bus, truth=None, versions=_versions(), t0_monotonic=t0_monotonic)
+        if on_controller is not None:
+            on_controller(ctl)
         summary = ctl.run()
     finally:
         bus.shutdown()
@@ -176,6 +180,23 @@ def write_report(run_dir: str) -> str:
         return f"report failed: {type(exc).__name__}: {exc}"
 
 
+def summary_text(summary: dict[str, Any]) -> str:
+    """The terminal summary of a run, its figures rounded for people (controller/report/numbers.py;
+    --json and run.json keep full precision)."""
+    from controller.report.numbers import human
+
+    tr, pe, ct, it = summary["tracking_error_mm"], summary["pose_error_mm"], summary["cycle_time_us"], \
+        summary["ipk_iterations"]
+    return (f"run {summary['run_dir']}: {summary['cycles']} cycles, {summary['overruns']} overruns, "
+            f"stop: {summary['stop_reason']}\n"
+            f"  cycle compute p50 {human(ct['p50'])} us, p99 {human(ct['p99'])} us, max {human(ct['max'])} us\n"
+            f"  tracking error rms {human(tr['rms'])} mm, max {human(tr['max'])} mm; "
+            f"pose error rms {human(pe['rms'])} mm, max {human(pe['max'])} mm\n"
+            f"  IPK iterations mean {human(it['mean'])}, max {human(it['max'])}; "
+            f"QP fallbacks {summary['qp_fallbacks']}; faults {len(summary['faults'])}\n"
+            + (f"  report {summary['report']}\n" if summary.get("report") else ""))
+
+
 def main(args: argparse.Namespace) -> int:
     from controller.loop.runner import RunOptions, check_options
 
@@ -188,8 +209,10 @@ def main(args: argparse.Namespace) -> int:
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)
+    # Progress on a terminal's stderr, from a thread of its own (controller/commands/progress.py).
+    follower = RunFollower(wanted(args), args.rate)
     if args.interface is None:
-        summary, ctl = run_embedded(robot, opts, t0_monotonic=t0)
+        summary, ctl = run_embedded(robot, opts, rig_hooks=follower.rig_hook, t0_monotonic=t0)
     else:
         # Preflight (controller/deploy/preflight.py): refuse to move the robot when it fails (exit 3, as check).
         if not args.skip_preflight:
@@ -200,21 +223,15 @@ def main(args: argparse.Namespace) -> int:
                 sys.stderr.write(preflight.table() + "\ncablebot run: preflight failed, not moving the robot "
                                  "(--skip-preflight overrides)\n")
                 return 3
-        summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0)
+        summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0, on_controller=follower.start)
+    follower.stop()
     if not args.no_report:
         summary["report"] = write_report(summary["run_dir"])
     summary.setdefault("wall_s", {})["report_written"] = round(time.monotonic() - t0, 3)
     if args.json:
         print_json(summary)
     else:
-        tr, pe, ct = summary["tracking_error_mm"], summary["pose_error_mm"], summary["cycle_time_us"]
-        sys.stdout.write(
-            f"run {summary['run_dir']}: {summary['cycles']} cycles, {summary['overruns']} overruns, "
-            f"stop: {summary['stop_reason']}\n"
-            f"  cycle compute p50 {ct['p50']:.0f} us, p99 {ct['p99']:.0f} us, max {ct['max']:.0f} us\n"
-            f"  tracking error rms {tr['rms']} mm, max {tr['max']} mm; pose error rms {pe['rms']} mm\n"
-            f"  IPK iterations mean {summary['ipk_iterations']['mean']}, max {summary['ipk_iterations']['max']}; "
-            f"QP fallbacks {summary['qp_fallbacks']}; faults {len(summary['faults'])}\n")
+        sys.stdout.write(summary_text(summary))
     if summary["stop_reason"] in ("interrupted", "terminated"):
         return 130
     return 0 if summary["stop_reason"] == "finished" else 1

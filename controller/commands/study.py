@@ -13,6 +13,7 @@ import argparse
 import sys
 
 from controller.cli import load_robot_from_args, print_json
+from controller.commands.progress import Progress, wanted
 from protocol.errors import InputError
 
 
@@ -41,13 +42,17 @@ def run(args: argparse.Namespace) -> int:
         if n not in STUDIES:
             raise InputError(f"unknown study {n!r}; expected one of {', '.join(STUDIES)} or all")
     robot = load_robot_from_args(args)
-    ctx = StudyContext(robot, make_plant, quick=args.quick)
-    written = {}
-    for n in names:
-        res = run_study(n, ctx, args.out)
-        written[n] = {"csv": str(res.csv_path), "png": str(res.png_path), "rows": len(res.rows), **res.summary}
-        if not args.json:
-            sys.stdout.write(f"{n}: {res.csv_path} ({len(res.rows)} rows), {res.png_path}\n")
+    # Progress on a terminal's stderr: one line, poses evaluated, the study that runs.
+    with Progress(wanted(args), "study", unit="pose") as progress:
+        ctx = StudyContext(robot, make_plant, quick=args.quick, on_pose=progress.step)
+        written = {}
+        for k, n in enumerate(names, start=1):
+            progress.note(f"{n} ({k}/{len(names)})")
+            res = run_study(n, ctx, args.out)
+            written[n] = {"csv": str(res.csv_path), "png": str(res.png_path), "rows": len(res.rows), **res.summary}
+            if not args.json:
+                progress.clear()
+                sys.stdout.write(f"{n}: {res.csv_path} ({len(res.rows)} rows), {res.png_path}\n")
     if args.json:
         print_json({"studies": written})
     return 0

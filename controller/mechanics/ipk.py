@@ -221,7 +221,7 @@ class ConsistentIPK:
         st = warm.extra.get("state") if warm is not None else None
         if st is None or warm.method != "consistent" or len(st) != kernels.NROWS or len(st[0]) != self.n:
             return False
-        # (the state is a copy of a workspace: an ndarray; the Python execution reads lists)
+        # (the state is a copy of a workspace, as this execution or the other one keeps it)
         ST = _as_f64_2d(st) if self.jit else (st.tolist() if hasattr(st, "tolist") else st)
         return self._k.warm_state(self._W, ST, float(self.warm_radius))
 
@@ -327,17 +327,24 @@ class ConsistentIPK:
         return self._result(pose, allocation, resid, span_res)
 
     def _result(self, pose, allocation: Solution, resid: float, span_res: float, outer: int = 1) -> IPKResult:
-        """The IPKResult of the current state: one copy of the workspace, whose rows are the
-        result's arrays and whose whole is the warm state (fresh: a result stays valid after later
-        calls; the loop keeps the last one as its warm start)."""
-        C = self._W.copy() if self.jit else np.array(self._W)
+        """The IPKResult of the current state: fresh arrays, and a copy of the workspace as the warm
+        state (a result stays valid after later calls; the loop keeps the last one as its warm start).
+        Compiled execution: one copy of the ndarray workspace, its rows the result's arrays; Python
+        execution: the workspace's lists copied, the result's seven rows in one array."""
+        W = self._W
+        if self.jit:
+            state = C = W.copy()
+            L, LE, TLG, TEN, TT, H, V = C[R_L], C[R_LE], C[R_TLG], C[R_TEN], C[R_TT], C[R_H], C[R_V]
+        else:
+            state = [r[:] for r in W]
+            L, LE, TLG, TEN, TT, H, V = np.array([W[R_L], W[R_LE], W[R_TLG], W[R_TEN], W[R_TT], W[R_H], W[R_V]])
         ok_alloc = allocation.ok
         converged = ok_alloc and resid <= self.tol_force * (1.0 + self.model.weight / 1000.0) * 10.0
         status = "solved" if converged else ("allocation " + allocation.status if not ok_alloc else "not converged")
-        return IPKResult(np.array(pose, dtype=float), C[R_L], C[R_LE], C[R_TLG], C[R_TEN], C[R_TT], C[R_H], C[R_V],
+        return IPKResult(np.array(pose, dtype=float), L, LE, TLG, TEN, TT, H, V,
                          np.array(self.iters), resid, status, converged, allocation=allocation,
                          method="consistent", outer_iterations=outer, span_residual_m=span_res,
-                         extra={"state": C, "multipliers": tuple(map(float, self.lam)),
+                         extra={"state": state, "multipliers": tuple(map(float, self.lam)),
                                 "hessian_diag": tuple(map(float, self.p)), "phase1_steps": self.phase1_steps})
 
     def solve(self, pose, warm: IPKResult | None = None, ref=None) -> IPKResult:

@@ -236,11 +236,13 @@ def _kalman(dt: float, pose0):
 
 
 def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float = 1000.0,
-              max_samples: int | None = None) -> dict:
+              max_samples: int | None = None, progress: Callable[[str], None] | None = None) -> dict:
     """All figures of ``cablebot bench`` in one process and one run, as the JSON of cli.md.
 
     ``quick`` shortens the repetitions; the 1 kHz trajectory pass stays complete (``ipk_warm_iterations``
     is defined over it) unless ``max_samples`` cuts the path to its first samples (smoke tests).
+    ``progress(name)`` is called as each measurement starts (the command's progress line), never
+    inside a timed call.
     """
     from controller.mechanics.allocation import ExactAllocator, LPAllocator, PIAllocator, QPAllocator
     from controller.offline.baseline_scipy import GUESS_STRAIGHT_FORCE, GUESS_THESIS_CODE, ThesisParams, thesis_ipk
@@ -262,6 +264,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     ea = model.EA if math.isfinite(model.EA) else _DEFAULT_EA_N
     models = {"inextensible": model.replace(EA=math.inf), "elastic": model.replace(EA=ea)}
     solvers: dict[str, Timing] = {}
+    starting = progress if progress is not None else (lambda _name: None)
 
     def cycling(fn_at):
         """A zero-argument callable calling fn_at(k) for k = 0, 1, ... along the path (wrapping)."""
@@ -278,6 +281,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     # (The thesis method uses its LP, as the thesis did; the straight line the loop's QP.)
     for name, method, alloc in (("ipk_straight", "straight", "qp"), ("ipk_thesis_newton", "thesis", "lp")):
         ipk = make_ipk(model, method=method, allocator=alloc)
+        starting(name)
         solvers[name] = time_call(name, cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
 
     # Consistent IPK, cold (no warm start), and warm along the 1 kHz path in three forms:
@@ -290,12 +294,14 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     lengths_along: dict[str, np.ndarray] = {}
     for kind, m in models.items():
         ipk = make_ipk(m, method="consistent", allocator="qp")
+        starting(f"ipk_consistent_cold_{kind}")
         solvers[f"ipk_consistent_cold_{kind}"] = time_call(
             f"ipk_consistent_cold_{kind}", cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
         # (The inextensible model: the loop's form only, to keep the whole run short.)
         for form in ("warm", "loop_warm", "step_warm") if kind == "elastic" else ("loop_warm",):
-            t, its, lens, resid = _warm_pass(ipk, path, form)
             name = f"ipk_consistent_{form}_{kind}"
+            starting(name)
+            t, its, lens, resid = _warm_pass(ipk, path, form)
             solvers[name] = t
             warm_iters[name] = its
             warm_resid[name] = resid
@@ -317,6 +323,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
             st[0] = k + 1 if k + 1 < na else 0
             return alloc.solve(a_path[k], b, lb, ub).iterations
 
+        starting(name)
         solvers[name] = time_call(name, call, profile)
 
     # Consistent FPK, warm-started from the previous sample, on the elastic loop IPK's lengths: from
@@ -332,6 +339,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
             fprev[0] = r
             return r.iterations
 
+        starting(name)
         solvers[name] = time_call(name, cycling(fpk_at), profile)
 
     # The Kalman filter step (predict + update on a position measurement).
@@ -345,9 +353,11 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         kf.P = 0.5 * (p + p.T)
         return None
 
+    starting("kalman_step")
     solvers["kalman_step"] = time_call("kalman_step", cycling(kf_at), profile)
 
     # One whole cycle's compute (the controller loop's own timing function, at 1 kHz).
+    starting("cycle_compute")
     solvers["cycle_compute"], cycle_info = _time_cycle(robot, dt, profile)
 
     # The speed-up, measured side by side: the SciPy thesis method (fsolve per cable + linprog, from
@@ -403,6 +413,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         return call
 
     rounds = 3 if quick else 25
+    starting("scipy_thesis against the warm IPK, side by side")
     side = time_interleaved(
         {"ipk_consistent_loop_warm": ipk_step_call, "ipk_consistent_warm": ipk_full_call,
          "ipk_consistent_loop_warm_exact_allocator": ipk_exact_call,

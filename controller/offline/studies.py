@@ -72,11 +72,13 @@ class SolverSet:
 @dataclass
 class StudyContext:
     """What a study needs: the robot, a plant factory (``make_plant(robot).settle(lengths)`` returning
-    an object with ``pose_m``), and ``quick`` (fewer parameter values, for tests)."""
+    an object with ``pose_m``), ``quick`` (fewer parameter values, for tests), and ``on_pose``
+    (called after each pose evaluated: the command's progress line; None, nothing)."""
 
     robot: RobotDescription
     make_plant: Callable[[RobotDescription], Any]
     quick: bool = False
+    on_pose: Callable[[], None] | None = None
     _solvers: dict[str, SolverSet] = field(default_factory=dict)
     _plants: dict[str, Any] = field(default_factory=dict)
 
@@ -159,6 +161,8 @@ def evaluate_pose(ctx: StudyContext, robot: RobotDescription, pose: Sequence[flo
         out["settle"][m] = q
         out["plant_status"][m] = status
         out["error_mm"][m] = float(np.linalg.norm(q - p) * 1e3)
+    if ctx.on_pose is not None:
+        ctx.on_pose()
     return out
 
 

@@ -1,7 +1,9 @@
 """The report's content: one function per section, each turning the loaded run into blocks.
 
 Section titles (:data:`SECTION_TITLES`) are fixed so that readers and tests can find them. Numbers
-are printed with a fixed precision (:func:`fmt`): times in us with one decimal.
+are rounded for people (controller/report/numbers.py): table columns with one resolution by
+:func:`fmt` (times in us to 0.1 us), free-standing figures and the run's summary by :func:`human`
+(3 significant figures). run.json and the CSVs beside the report keep full precision.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from . import budget, canbus, figures
 from .cyclictest import CyclictestResult
 from .document import Bullets, Code, Document, Figure, Heading, Para, Table
 from .load import RunData
+from .numbers import fmt, human, human_json
 
 SECTION_TITLES = (
     "Run", "Missing or damaged files", "Budget", "Lateness", "Iteration budgets", "CAN", "Motion", "Events",
@@ -26,23 +29,6 @@ SECTION_TITLES = (
 HISTOGRAM_TEXT_FILE = "lateness_histogram.txt"
 MAX_EVENT_ROWS = 200
 MAX_HISTOGRAM_LINES = 80
-
-
-def fmt(v: Any, digits: int = 1) -> str:
-    """A number with ``digits`` decimals; '-' for missing/NaN, 'inf' for infinity."""
-    if v is None or isinstance(v, bool):
-        return "-" if v is None else str(v)
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return str(v)
-    if math.isnan(x):
-        return "-"
-    if math.isinf(x):
-        return "inf" if x > 0 else "-inf"
-    return f"{x:.{digits}f}"
 
 
 def _pct(v: float) -> str:
@@ -57,8 +43,14 @@ def _fig(doc: Document, figs: dict[str, Path], name: str) -> None:
     doc.add(Figure(path, caption))
 
 
+def _value_text(v: Any) -> str:
+    """A summary value for people: numbers (also inside lists) rounded by :func:`human`."""
+    return v if isinstance(v, str) else human_json(v)
+
+
 def _flatten(obj: Any, prefix: str = "") -> list[tuple[str, str]]:
-    """(dotted key, value text) pairs of a nested dict (lists of dicts numbered from 1)."""
+    """(dotted key, value text) pairs of a nested dict (lists of dicts numbered from 1), the values
+    rounded for people."""
     if isinstance(obj, dict) and obj:
         out: list[tuple[str, str]] = []
         for k, v in obj.items():
@@ -69,13 +61,13 @@ def _flatten(obj: Any, prefix: str = "") -> list[tuple[str, str]]:
         for i, x in enumerate(obj, start=1):
             out += _flatten(x, f"{prefix}{i}.")
         return out
-    return [(prefix.rstrip("."), obj if isinstance(obj, str) else json.dumps(obj))]
+    return [(prefix.rstrip("."), _value_text(obj))]
 
 
 def run_section(doc: Document, data: RunData) -> None:
     r = data.run
     doc.add(Heading(1, "Run"))
-    rows = [[k, fmt(r.get(k), 3) if isinstance(r.get(k), float) else ("-" if r.get(k) is None else str(r.get(k)))]
+    rows = [[k, human(r.get(k), 4) if isinstance(r.get(k), float) else ("-" if r.get(k) is None else str(r.get(k)))]
             for k in ("run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory",
                       "method", "interface", "channel", "bitrate_bit_s")]
     rows.append(["cycles recorded", str(data.n_cycles)])
@@ -276,7 +268,7 @@ def _err_row(label: str, e: np.ndarray) -> list[str]:
     e = e[np.isfinite(e)]
     if e.size == 0:
         return [label, "-", "-", "-"]
-    return [label, fmt(np.sqrt(np.mean(e ** 2)), 2), fmt(np.percentile(e, 99), 2), fmt(e.max(), 2)]
+    return [label, human(np.sqrt(np.mean(e ** 2))), human(np.percentile(e, 99)), human(e.max())]
 
 
 def motion_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
@@ -330,8 +322,8 @@ def _detail(d: Any) -> str:
         return ""
     if isinstance(d, dict) and set(d) >= {"from", "to"}:
         rest = {k: v for k, v in d.items() if k not in ("from", "to")}
-        return f"{d['from']} -> {d['to']}" + (f" {json.dumps(rest)}" if rest else "")
-    return d if isinstance(d, str) else json.dumps(d)
+        return f"{d['from']} -> {d['to']}" + (f" {human_json(rest, 4)}" if rest else "")
+    return d if isinstance(d, str) else human_json(d, 4)
 
 
 def events_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
