@@ -34,7 +34,7 @@ RTOL = 1e-12
 
 @pytest.fixture(autouse=True)
 def _jit_allowed(monkeypatch):
-    # (these tests compare both paths, so they run the compiled one even under CABLEBOT_NO_JIT=1)
+    # (these tests compare both executions, so they run the compiled one even under CABLEBOT_NO_JIT=1)
     monkeypatch.delenv("CABLEBOT_NO_JIT", raising=False)
     monkeypatch.delenv("NUMBA_DISABLE_JIT", raising=False)
 
@@ -134,12 +134,12 @@ def test_cold_and_converged_solves_match_python(models, path, kind):
 def test_mixed_warm_state_and_outside_workspace(models, path):
     py = ConsistentIPK(models["elastic"], jit=False)
     jt = ConsistentIPK(models["elastic"], jit=True)
-    # A Python-path result warm-starts the compiled path and vice versa.
+    # A result of the Python execution warm-starts the compiled one and vice versa.
     r0 = py.solve(path[0])
     assert_same(py.solve(path[3], warm=r0), jt.solve(path[3], warm=r0), "python warm -> jit")
     r1 = jt.solve(path[0])
     assert_same(py.solve(path[3], warm=r1), jt.solve(path[3], warm=r1), "jit warm -> python")
-    # Far outside the workspace both paths give up the same way.
+    # Far outside the workspace both executions give up the same way.
     far = np.array([200.0, -150.0, -80.0])
     a, b = py.solve(far), jt.solve(far)
     assert (a.status, a.converged) == (b.status, b.converged)

@@ -51,6 +51,20 @@ def test_run_shows_its_cycles_on_a_terminal_from_its_own_thread(capsys, monkeypa
     assert "tracking error rms" in capsys.readouterr().out  # the summary is unchanged, on stdout
 
 
+def test_bad_input_on_a_terminal_still_ends_with_one_clear_line(monkeypatch, tmp_path):
+    """A trajectory refused once the run has started: the progress line is taken off the terminal
+    before the one-line error (the error starts a line of its own)."""
+    path = tmp_path / "far.csv"
+    path.write_text("0,0,0\n200,0,0\n")
+    tty = FakeTerminal()
+    monkeypatch.setattr(sys, "stderr", tty)
+    assert main(["run", "--lockstep", "--trajectory", str(path), "--log-dir", str(tmp_path)]) == 2
+    text = tty.getvalue()
+    assert "run:" in text
+    last = text.rsplit("\r", 1)[-1]
+    assert last.startswith("cablebot run: error: ") and last.count("\n") == 1 and last.endswith("\n")
+
+
 def test_run_with_json_on_a_terminal_shows_no_progress(capsys, monkeypatch, tmp_path):
     tty = FakeTerminal()
     monkeypatch.setattr(sys, "stderr", tty)

@@ -212,7 +212,10 @@ def main(args: argparse.Namespace) -> int:
     # Progress on a terminal's stderr, from a thread of its own (controller/commands/progress.py).
     follower = RunFollower(wanted(args), args.rate)
     if args.interface is None:
-        summary, ctl = run_embedded(robot, opts, rig_hooks=follower.rig_hook, t0_monotonic=t0)
+        try:
+            summary, ctl = run_embedded(robot, opts, rig_hooks=follower.rig_hook, t0_monotonic=t0)
+        finally:
+            follower.stop()  # (the line is off the terminal before any message or the summary)
     else:
         # Preflight (controller/deploy/preflight.py): refuse to move the robot when it fails (exit 3, as check).
         if not args.skip_preflight:
@@ -223,8 +226,10 @@ def main(args: argparse.Namespace) -> int:
                 sys.stderr.write(preflight.table() + "\ncablebot run: preflight failed, not moving the robot "
                                  "(--skip-preflight overrides)\n")
                 return 3
-        summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0, on_controller=follower.start)
-    follower.stop()
+        try:
+            summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0, on_controller=follower.start)
+        finally:
+            follower.stop()
     if not args.no_report:
         summary["report"] = write_report(summary["run_dir"])
     summary.setdefault("wall_s", {})["report_written"] = round(time.monotonic() - t0, 3)

@@ -5,6 +5,9 @@
 and lists what it could not read; the report has a section saying so. Only a path that is not a run
 folder at all raises :class:`protocol.errors.InputError`.
 
+Figures for people are rounded in one place, :mod:`controller.report.numbers` (``human``, ``fmt``),
+which the run's terminal summary uses too; run.json and the CSVs keep full precision.
+
 Helpers for the recorder: :func:`controller.report.machine.machine_info` (run.json ``machine``) and
 :func:`controller.report.cyclictest.start_cyclictest` / :func:`finish_cyclictest` (the machine's own
 latency measured beside the loop).
