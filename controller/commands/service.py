@@ -1,9 +1,15 @@
 """`cablebot service install|show`: the systemd unit that runs the controller on the winch controller PC.
 
-``install`` writes the unit to PREFIX/systemd/system/cablebot.service and the robot description to
-PREFIX/cablebot/robot.toml (PREFIX defaults to /etc); an existing robot description is kept (it
-holds the site's values) unless ``--force``. ``--root DIR`` writes under DIR instead of / (the unit
-still names the final paths), ``--dry-run`` only prints what it would do. ``show`` prints the unit.
+``install`` writes the unit to PREFIX/systemd/system/cablebot.service, the robot description to
+PREFIX/cablebot/robot.toml and the service user's sysusers.d entry to PREFIX/sysusers.d/cablebot.conf
+(PREFIX defaults to /etc); an existing robot description is kept (it holds the site's values) unless
+``--force``. The unit runs the preflight and the controller as the system user ``cablebot`` (``--user``)
+with no capability (controller/deploy/cablebot.service says why each setting is there). On this machine
+(no ``--root``) install creates that user if it is missing (``systemd-sysusers`` with the entry, else
+``useradd --system``) and gives it /var/lib/cablebot and its logs/. ``--root DIR`` stages the files under
+DIR instead of / (the unit still names the final paths) and creates no user: systemd-sysusers creates it
+from the staged entry at the next boot (or ``systemd-sysusers --root DIR``). ``--dry-run`` only prints
+what it would do. ``show`` prints the unit.
 Then: ``systemctl daemon-reload && systemctl enable --now cablebot.service``.
 """
 
@@ -11,17 +17,27 @@ from __future__ import annotations
 
 import argparse
 import os
+import pwd
 import shutil
+import stat
+import subprocess
 import sys
 from importlib import resources
 from pathlib import Path
 
+from controller.loop.realtime import LOOP_PRIORITY
 from protocol.errors import InputError
 
 UNIT_NAME = "cablebot.service"
 DEFAULT_RATE_HZ = 250.0
 DEFAULT_TRAJECTORY = "thesis"
 DEFAULT_DURATION_S = 3600.0   # one job of the service; it restarts after the job ends cleanly
+DEFAULT_USER = "cablebot"
+STATE_DIR = "/var/lib/cablebot"      # the unit's StateDirectory=cablebot (and the user's home)
+LOG_DIR = STATE_DIR + "/logs"        # StateDirectory=cablebot/logs, the run folders' parent
+SYSUSERS_NAME = "cablebot.conf"
+# Directories the unit hides (ProtectHome=yes): neither the executable nor its interpreter may live there.
+HIDDEN_BY_PROTECT_HOME = ("/home", "/root", "/run/user")
 
 
 def device_unit(channel: str) -> str:
@@ -52,12 +68,79 @@ def default_executable() -> str:
     raise InputError("cannot find the cablebot executable; name it with --exec PATH")
 
 
+def interpreter_of(executable: str) -> str | None:
+    """The interpreter a script's ``#!`` line names (None for a binary or no ``#!``), symlinks resolved."""
+    try:
+        with open(executable, "rb") as f:
+            first = f.readline(4096)
+    except OSError:
+        return None
+    if not first.startswith(b"#!"):
+        return None
+    words = first[2:].decode(errors="replace").split()
+    if not words:
+        return None
+    if Path(words[0]).name == "env" and len(words) > 1:   # #!/usr/bin/env python3
+        found = shutil.which(words[1])
+        return os.path.realpath(found) if found else words[1]
+    return os.path.realpath(words[0])
+
+
+def unreachable_reason(path: str, user: str) -> str | None:
+    """Why the service user could not run ``path`` under the unit (None: it can, as far as modes tell).
+
+    Under /home, /root or /run/user: hidden by ProtectHome=yes. Else the first directory on the way
+    without search permission for others, or a file not readable and executable by others (the user's
+    group memberships are not consulted: a system user has none but its own).
+    """
+    real = os.path.realpath(path)
+    where = "" if real == os.path.abspath(path) else f"resolves to {real}, "
+    for hidden in HIDDEN_BY_PROTECT_HOME:
+        if real == hidden or real.startswith(hidden + "/"):
+            return f"{where}under {hidden}, which the unit hides (ProtectHome=yes)"
+    for d in reversed(list(Path(real).parents)):
+        try:
+            mode = d.stat().st_mode
+        except OSError as exc:
+            return f"{where}{d}: {exc.strerror}"
+        if not mode & stat.S_IXOTH:
+            return f"{where}{d} (mode {stat.S_IMODE(mode):04o}) cannot be entered by user {user}"
+    try:
+        mode = Path(real).stat().st_mode
+    except OSError as exc:
+        return f"{where}{exc.strerror}"
+    if (mode & (stat.S_IROTH | stat.S_IXOTH)) != (stat.S_IROTH | stat.S_IXOTH):
+        return f"{where}mode {stat.S_IMODE(mode):04o}: not readable and executable by user {user}"
+    return None
+
+
+def reachability_problems(executable: str, user: str) -> list[str]:
+    """Why the unit's ExecStart= would not start as ``user``: the executable and its interpreter."""
+    problems = []
+    for what, path in (("the executable", executable), ("its interpreter", interpreter_of(executable))):
+        if path:
+            why = unreachable_reason(path, user)
+            if why:
+                problems.append(f"{what} {path}: {why}")
+    return problems
+
+
+def sysusers_entry(user: str) -> str:
+    """The sysusers.d(5) lines that create the service user and its group (automatic system ids)."""
+    return (f"# The cablebot winch controller's system user (written by `cablebot service install`).\n"
+            f"# systemd-sysusers creates it at boot when it is missing; `systemd-sysusers {SYSUSERS_NAME}` now.\n"
+            f"# Home: the unit's StateDirectory (run folders under logs/); no login shell.\n"
+            f'u {user} - "cablebot winch controller" {STATE_DIR} /usr/sbin/nologin\n')
+
+
 def render_unit(executable: str, channel: str = "can0", rate_hz: float = DEFAULT_RATE_HZ, cpus: str = "1",
                 priority: int = 40, confdir: str = "/etc/cablebot", trajectory: str = DEFAULT_TRAJECTORY,
-                duration_s: float = DEFAULT_DURATION_S) -> str:
+                duration_s: float = DEFAULT_DURATION_S, user: str = DEFAULT_USER) -> str:
     """The unit text with its placeholder fields (@NAME@) filled in.
 
     ``cpus``: CPUAffinity= of the whole process; the loop thread is pinned to the first of them.
+    ``priority``: the process' SCHED_FIFO priority; LimitRTPRIO= allows it and the loop's own
+    (controller.loop.realtime.LOOP_PRIORITY), which the process raises itself to without a capability.
     """
     if not Path(executable).is_absolute():
         raise InputError(f"--exec {executable}: systemd needs an absolute path")
@@ -71,14 +154,21 @@ def render_unit(executable: str, channel: str = "can0", rate_hz: float = DEFAULT
         raise InputError(f"--duration {duration_s}: must be a positive number of seconds")
     if not trajectory or any(c.isspace() for c in trajectory):
         raise InputError(f"--trajectory {trajectory!r}: a name or a path without spaces")
+    if not _valid_user(user):
+        raise InputError(f"--user {user!r}: not a valid system user name (lower-case letters, digits, '-', '_')")
     template = resources.files("controller.deploy").joinpath(UNIT_NAME).read_text()
     fields = {"@CABLEBOT@": executable, "@CHANNEL@": channel, "@DEVICE_UNIT@": device_unit(channel),
               "@RATE@": f"{rate_hz:g}", "@CPUS@": cpus, "@LOOP_CPU@": cpus.split(",")[0],
               "@PRIORITY@": str(priority), "@CONFDIR@": confdir, "@TRAJECTORY@": trajectory,
-              "@DURATION@": f"{duration_s:g}"}
+              "@DURATION@": f"{duration_s:g}", "@USER@": user, "@RTPRIO@": str(max(priority, LOOP_PRIORITY))}
     for key, value in fields.items():
         template = template.replace(key, value)
     return template
+
+
+def _valid_user(name: str) -> bool:
+    return (0 < len(name) <= 31 and (name[0].islower() or name[0] == "_") and name.isascii()
+            and all(c.islower() or c.isdigit() or c in "-_" for c in name))
 
 
 def _cpus(text: str) -> str:
@@ -106,7 +196,71 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
                    help=f"length of each job, s (default {DEFAULT_DURATION_S:g})")
     p.add_argument("--cpus", type=_cpus, default="1", metavar="LIST", help="CPUAffinity= of the controller (default 1)")
     p.add_argument("--priority", type=int, default=40, help="CPUSchedulingPriority= of the process (default 40)")
+    p.add_argument("--user", default=DEFAULT_USER,
+                   help=f"system user the preflight and the controller run as (default {DEFAULT_USER}); "
+                        "created when missing, except with --root or --dry-run")
     p.set_defaults(func=main)
+
+
+def lookup_user(user: str, root: str | os.PathLike = "/") -> tuple[int, int] | None:
+    """(uid, gid) of ``user`` on the system under ``root`` (its etc/passwd; NSS on this machine), or None."""
+    if Path(root).resolve() == Path("/"):
+        try:
+            pw = pwd.getpwnam(user)
+        except KeyError:
+            return None
+        return pw.pw_uid, pw.pw_gid
+    try:
+        lines = (Path(root) / "etc" / "passwd").read_text().splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        fields = line.split(":")
+        if len(fields) >= 4 and fields[0] == user:
+            return int(fields[2]), int(fields[3])
+    return None
+
+
+def user_command(user: str, entry: Path, root: str | os.PathLike = "/") -> list[str]:
+    """The command that creates ``user``: systemd-sysusers with its entry, else useradd --system."""
+    tool = shutil.which("systemd-sysusers")
+    if tool:
+        return [tool, *([] if Path(root).resolve() == Path("/") else [f"--root={root}"]), str(entry)]
+    tool = shutil.which("useradd")
+    if tool is None:
+        raise InputError(f"cannot create system user {user}: neither systemd-sysusers nor useradd is installed; "
+                         f"create it (a system user with home {STATE_DIR}) and run install again")
+    return [tool, *([] if Path(root).resolve() == Path("/") else ["--root", str(root)]), "--system", "--user-group",
+            "--home-dir", STATE_DIR, "--no-create-home", "--shell", "/usr/sbin/nologin",
+            "--comment", "cablebot winch controller", user]
+
+
+def create_user(user: str, entry: Path, root: str | os.PathLike = "/") -> tuple[int, int]:
+    """Create the system user (see :func:`user_command`); its (uid, gid). InputError when that fails."""
+    cmd = user_command(user, entry, root)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    ids = lookup_user(user, root)
+    if proc.returncode != 0 or ids is None:
+        why = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+        raise InputError(f"could not create system user {user} ({' '.join(cmd)}: {why}); "
+                         "create it and run install again")
+    return ids
+
+
+def own_state_dirs(uid: int, gid: int, root: str | os.PathLike = "/") -> list[Path]:
+    """Create STATE_DIR and LOG_DIR under ``root`` (mode 0750) and give them, and all in them, to uid:gid.
+
+    Run folders written while the controller ran as root become the service user's; systemd's
+    StateDirectory= would do the same at the next start, this makes it visible at install time.
+    """
+    state, logs = (Path(root) / d.lstrip("/") for d in (STATE_DIR, LOG_DIR))
+    logs.mkdir(parents=True, exist_ok=True)
+    for d in (state, logs):
+        d.chmod(0o750)
+    for dirpath, dirnames, filenames in os.walk(state):
+        for name in [dirpath, *(os.path.join(dirpath, n) for n in dirnames + filenames)]:
+            os.chown(name, uid, gid, follow_symlinks=False)
+    return [state, logs]
 
 
 def main(args: argparse.Namespace) -> int:
@@ -119,8 +273,9 @@ def main(args: argparse.Namespace) -> int:
     if not prefix.is_absolute():
         raise InputError(f"--prefix {args.prefix}: must be an absolute path")
     confdir = prefix / "cablebot"
-    unit = render_unit(args.executable or default_executable(), args.channel, args.rate, args.cpus,
-                       args.priority, str(confdir), args.trajectory, args.duration)
+    executable = args.executable or default_executable()
+    unit = render_unit(executable, args.channel, args.rate, args.cpus, args.priority, str(confdir),
+                       args.trajectory, args.duration, args.user)
     if args.action == "show":
         sys.stdout.write(unit)
         return 0
@@ -132,29 +287,66 @@ def main(args: argparse.Namespace) -> int:
     else:
         robot_text = resources.files("controller.deploy").joinpath("robot.toml").read_text()
     root = Path(args.root)
+    on_host = root.resolve() == Path("/")
+    installing = on_host and not args.dry_run
+    # The service user must be able to run the executable and its interpreter inside the sandbox:
+    # refused for a real installation, a warning when staging (the staged tree may be copied elsewhere).
+    warnings = reachability_problems(executable, args.user)
+    if installing and warnings:
+        raise InputError(f"{warnings[0]}: install cablebot into a virtual environment of a system Python "
+                         "under /opt (README: Deploying on the winch controller PC)")
+    if installing and os.geteuid() != 0:
+        raise InputError("service install writes /etc/systemd/system and creates a system user: run it as root "
+                         "(or stage the files with --root DIR, or look with --dry-run)")
     unit_path = root / prefix.relative_to("/") / "systemd" / "system" / UNIT_NAME
     robot_path = root / confdir.relative_to("/") / "robot.toml"
+    sysusers_path = root / prefix.relative_to("/") / "sysusers.d" / SYSUSERS_NAME
+    final_sysusers = prefix / "sysusers.d" / SYSUSERS_NAME
     actions: list[dict[str, str]] = [{"action": "write", "path": str(unit_path), "what": "systemd unit"}]
     if robot_path.exists() and not args.force:
         actions.append({"action": "keep", "path": str(robot_path), "what": "existing robot description (--force replaces it)"})
     else:
         actions.append({"action": "write", "path": str(robot_path),
                         "what": f"robot description from {args.robot or 'the packaged example for real drives'}"})
+    actions.append({"action": "write", "path": str(sysusers_path), "what": f"sysusers.d entry of user {args.user}"})
+    ids = lookup_user(args.user) if on_host else None
+    if not on_host:
+        actions.append({"action": "stage", "path": f"user {args.user}",
+                        "what": f"not created on this machine: systemd-sysusers creates it at boot from "
+                                f"{final_sysusers} (or now: systemd-sysusers --root {root})"})
+        actions.append({"action": "stage", "path": f"{STATE_DIR}, {LOG_DIR}",
+                        "what": f"created and owned by {args.user} at each start (StateDirectory=)"})
+    else:
+        if ids is not None:
+            actions.append({"action": "keep", "path": f"user {args.user}", "what": f"existing system user (uid {ids[0]})"})
+        else:
+            actions.append({"action": "create", "path": f"user {args.user}",
+                            "what": "system user: " + " ".join(user_command(args.user, final_sysusers))})
+        actions.append({"action": "own", "path": f"{STATE_DIR}, {LOG_DIR}",
+                        "what": f"state and log directories, owned by {args.user}, mode 0750"})
     if not args.dry_run:
         unit_path.parent.mkdir(parents=True, exist_ok=True)
         unit_path.write_text(unit)
         if actions[1]["action"] == "write":
             robot_path.parent.mkdir(parents=True, exist_ok=True)
             robot_path.write_text(robot_text)
+        sysusers_path.parent.mkdir(parents=True, exist_ok=True)
+        sysusers_path.write_text(sysusers_entry(args.user))
+        if on_host:
+            if ids is None:
+                ids = create_user(args.user, sysusers_path)
+            own_state_dirs(*ids)
     next_steps = ["systemctl daemon-reload", f"systemctl enable --now {UNIT_NAME}",
-                  f"journalctl -u {UNIT_NAME} -f"]
+                  f"journalctl -u {UNIT_NAME} -f", f"systemd-analyze security {UNIT_NAME}"]
     if args.json:
         print_json({"dry_run": args.dry_run, "actions": actions, "unit": str(unit_path), "robot": str(robot_path),
-                    "next": next_steps})
+                    "sysusers": str(sysusers_path), "user": args.user, "warnings": warnings, "next": next_steps})
     else:
         verb = "would " if args.dry_run else ""
         for a in actions:
             sys.stdout.write(f"{verb}{a['action']} {a['path']}  ({a['what']})\n")
-        if str(root) == "/":
+        for w in warnings:
+            sys.stderr.write(f"warning: {w}: user {args.user} could not start the unit's ExecStart=\n")
+        if on_host:
             sys.stdout.write("next: " + " && ".join(next_steps[:2]) + "\n")
     return 0

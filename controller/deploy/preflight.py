@@ -301,7 +301,7 @@ import json, sys
 from controller.loop.realtime import apply_realtime
 args = json.loads(sys.argv[1])
 g = apply_realtime(sched_fifo=True, priority=args["priority"], cpus=args["cpus"], lock_memory=True,
-                   switch_interval_s=None)
+                   switch_interval_s=None, announce=False)
 print(json.dumps(g.to_dict()))
 """
 
@@ -320,21 +320,32 @@ def probe_realtime(priority: int = 50, cpus: Sequence[int] | None = None) -> dic
 
 
 def realtime_rows(grant: dict[str, Any], cpus: Sequence[int] | None) -> list[CheckRow]:
-    """Rows from a grant dict (the fields of controller.loop.realtime.RealtimeGrant)."""
-    notes = " ".join(grant.get("notes", []))
+    """Rows from a grant dict (the fields of controller.loop.realtime.RealtimeGrant).
+
+    A refusal names the privilege that was missing (the grant's notes: capability and rlimit), a grant
+    what granted it (CAP_SYS_NICE, RLIMIT_RTPRIO, ...): the unit grants rlimits, not capabilities.
+    """
+    notes = grant.get("notes", [])
+    by = grant.get("granted_by", {})
+
+    def note(prefix: str) -> str:
+        return " ".join(n for n in notes if n.startswith(prefix)) or "no reason given"
+
     rows = [CheckRow("SCHED_FIFO", bool(grant.get("sched_fifo")), "warn",
-                     f"granted, priority {grant.get('priority')}" if grant.get("sched_fifo") else
-                     f"refused: {notes or 'no reason given'}; the loop runs SCHED_OTHER (LimitRTPRIO= in the unit)"),
+                     f"granted, priority {grant.get('priority')}"
+                     + (f" (by {by['SCHED_FIFO']})" if by.get("SCHED_FIFO") else "") if grant.get("sched_fifo") else
+                     f"{note('SCHED_FIFO')}; the loop would run SCHED_OTHER"),
              CheckRow("mlockall", bool(grant.get("mlockall")), "warn",
-                      "granted (MCL_CURRENT | MCL_FUTURE)" if grant.get("mlockall") else
-                      "refused: page faults can stall the loop (LimitMEMLOCK=infinity in the unit)")]
+                      "granted (MCL_CURRENT | MCL_FUTURE)"
+                      + (f" (by {by['mlockall']})" if by.get("mlockall") else "") if grant.get("mlockall") else
+                      note("mlockall"))]
     if cpus is None:
         rows.append(CheckRow("CPU affinity", True, "info", f"not requested; runs on CPUs {grant.get('affinity')}"))
     else:
         got = grant.get("affinity")
         ok = got is not None and sorted(got) == sorted(cpus)
         rows.append(CheckRow("CPU affinity", ok, "warn",
-                             f"pinned to CPUs {got}" if ok else f"asked for CPUs {list(cpus)}, got {got}: {notes}"))
+                             f"pinned to CPUs {got}" if ok else f"asked for CPUs {list(cpus)}, got {got}: {note('affinity')}"))
     return rows
 
 
