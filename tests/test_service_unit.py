@@ -2,13 +2,16 @@
 
 `systemd-analyze verify` (Debian's systemd package) checks the installed unit. It needs the
 executables the unit names to exist, so the unit verified is the one `service install` writes for
-this environment's `cablebot`. The verify test skips, saying why, only when systemd-analyze is absent.
+this environment's `cablebot`. `systemd-analyze security --offline=true --root=DIR` rates the
+installed unit's exposure (0 = locked down, 10 = unsafe); the hardened unit must stay <= 2.0 and the
+same unit with its hardening removed rates far above (so the check can fail). The systemd tests skip,
+saying why, only when systemd-analyze (or systemd-sysusers) is absent.
 """
 
 from __future__ import annotations
 
-import configparser
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -19,7 +22,8 @@ from pathlib import Path
 import pytest
 
 from controller.cli import main
-from controller.commands.service import device_unit, render_unit
+from controller.commands.service import (LOG_DIR, STATE_DIR, create_user, device_unit, interpreter_of, lookup_user,
+                                         own_state_dirs, reachability_problems, render_unit, unreachable_reason)
 from protocol.robot import load_robot
 
 CABLEBOT = Path(sys.executable).parent / "cablebot"
@@ -30,19 +34,42 @@ def _install(tmp_path: Path, *extra: str) -> Path:
     return tmp_path / "etc" / "systemd" / "system" / "cablebot.service"
 
 
-def _unit(text: str) -> configparser.ConfigParser:
-    # systemd allows repeated keys; none are repeated in this unit, so a strict parser is a check too.
-    cp = configparser.ConfigParser(interpolation=None, strict=True)
-    cp.optionxform = str
-    cp.read_string(text)
-    return cp
+class _Section(dict):
+    """KEY -> list of values in order (systemd accumulates repeated keys); ``s[KEY]`` is the only value."""
+
+    def __getitem__(self, key: str) -> str:
+        values = dict.__getitem__(self, key)
+        assert len(values) == 1, f"{key}= appears {len(values)} times"
+        return values[0]
+
+    def all(self, key: str) -> list[str]:
+        return dict.get(self, key, [])
+
+
+def _unit(text: str) -> dict[str, _Section]:
+    sections: dict[str, _Section] = {}
+    current = None
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("["):
+            current = sections.setdefault(line.strip("[]"), _Section())
+            continue
+        key, sep, value = line.partition("=")
+        assert sep and current is not None, f"not KEY=VALUE inside a section: {line!r}"
+        dict.setdefault(current, key, []).append(value)
+    return sections
 
 
 def test_install_writes_unit_and_robot_description(tmp_path, capsys):
     unit_path = _install(tmp_path)
     out = capsys.readouterr().out
     robot_path = tmp_path / "etc" / "cablebot" / "robot.toml"
-    assert f"write {unit_path}" in out and f"write {robot_path}" in out
+    sysusers_path = tmp_path / "etc" / "sysusers.d" / "cablebot.conf"
+    assert f"write {unit_path}" in out and f"write {robot_path}" in out and f"write {sysusers_path}" in out
+    # Staging creates no user on this machine and says who will.
+    assert "stage user cablebot  (not created on this machine: systemd-sysusers creates it at boot" in out
     unit = _unit(unit_path.read_text())
     svc = unit["Service"]
     # The controller runs from its system locations with the installed robot description.
@@ -55,7 +82,8 @@ def test_install_writes_unit_and_robot_description(tmp_path, capsys):
     assert svc["KillSignal"] == "SIGTERM"
     assert int(svc["TimeoutStopSec"]) > 0
     assert svc["CPUSchedulingPolicy"] == "fifo" and 1 <= int(svc["CPUSchedulingPriority"]) <= 99
-    assert svc["LimitMEMLOCK"] == "infinity" and int(svc["LimitRTPRIO"]) >= int(svc["CPUSchedulingPriority"])
+    # The loop raises itself to 50 without a capability: the rtprio limit must allow that.
+    assert svc["LimitMEMLOCK"] == "infinity" and int(svc["LimitRTPRIO"]) >= max(50, int(svc["CPUSchedulingPriority"]))
     assert svc["CPUAffinity"] == "1" and "--cpu 1 " in svc["ExecStart"]
     assert "--trajectory thesis --duration 3600" in svc["ExecStart"]
     assert unit["Unit"]["BindsTo"] == "sys-subsystem-net-devices-can0.device"
@@ -85,6 +113,7 @@ def test_dry_run_writes_nothing_and_prefix_moves_both_files(tmp_path, capsys):
     assert out["dry_run"] is True
     assert out["unit"] == str(tmp_path / "usr/local/etc/systemd/system/cablebot.service")
     assert out["robot"] == str(tmp_path / "usr/local/etc/cablebot/robot.toml")
+    assert out["sysusers"] == str(tmp_path / "usr/local/etc/sysusers.d/cablebot.conf")
     assert not any(tmp_path.iterdir())
     text = render_unit(str(CABLEBOT), channel="can1", rate_hz=100, confdir="/usr/local/etc/cablebot")
     assert "--robot /usr/local/etc/cablebot/robot.toml --interface socketcan --channel can1 --rate 100" in text
@@ -139,3 +168,147 @@ def test_systemd_analyze_verify_catches_a_broken_unit(tmp_path):
     assert "restart" in (proc.stdout + proc.stderr).lower()
     unit_path.write_text(text.replace(str(CABLEBOT), str(tmp_path / "no-such-cablebot")))
     assert _verify(unit_path).returncode != 0
+
+
+# ----------------------------------------------------------------------------- least privilege
+
+def test_unit_runs_as_the_service_user_with_no_capability(tmp_path):
+    unit = _unit(_install(tmp_path, "--user", "winch").read_text())
+    svc = unit["Service"]
+    assert svc["User"] == "winch" and svc["Group"] == "winch"
+    # No capability at all: SCHED_FIFO and mlockall come from the two rlimits instead.
+    assert svc["CapabilityBoundingSet"] == "" and svc["AmbientCapabilities"] == ""
+    assert svc["NoNewPrivileges"] == "yes" and svc["RestrictRealtime"] == "no"
+    # CAN sockets for the drives, netlink for the preflight's `ip link show`; no IP, no AF_UNIX.
+    assert set(svc["RestrictAddressFamilies"].split()) == {"AF_CAN", "AF_NETLINK"}
+    assert svc["ProtectSystem"] == "strict" and svc["ProtectHome"] == "yes"
+    # The only writable places: the state directory with the run folders, and the caches.
+    assert svc["StateDirectory"].split() == ["cablebot", "cablebot/logs"]
+    assert f"--log-dir {LOG_DIR}" in svc["ExecStart"] and svc["WorkingDirectory"] == STATE_DIR
+    env = " ".join(svc.all("Environment"))
+    assert "NUMBA_CACHE_DIR=/var/cache/cablebot/" in env and svc["CacheDirectory"] == "cablebot"
+    # numba maps its compiled kernels executable: write-xor-execute would stop the controller.
+    assert svc["MemoryDenyWriteExecute"] == "no"
+    assert svc.all("SystemCallFilter") == ["@system-service", "~@privileged"]
+
+
+# Every sandbox and privilege setting of the unit says, in the comment line above it, why.
+HARDENING = ("User", "Group", "StateDirectory", "StateDirectoryMode", "CacheDirectory", "UMask", "LimitRTPRIO",
+             "LimitMEMLOCK", "CPUSchedulingResetOnFork", "RestrictRealtime", "CapabilityBoundingSet",
+             "AmbientCapabilities", "NoNewPrivileges", "RestrictSUIDSGID", "RestrictNamespaces", "LockPersonality",
+             "RemoveIPC", "MemoryDenyWriteExecute", "ProtectSystem", "ProtectHome", "PrivateTmp", "PrivateMounts",
+             "PrivateDevices", "ProtectKernelTunables", "ProtectKernelModules", "ProtectKernelLogs",
+             "ProtectControlGroups", "ProtectClock", "ProtectHostname", "ProtectProc", "RestrictAddressFamilies",
+             "IPAddressDeny", "SystemCallFilter", "SystemCallArchitectures", "SystemCallErrorNumber")
+
+
+def test_every_hardening_setting_has_a_comment_saying_why():
+    lines = render_unit(str(CABLEBOT)).splitlines()
+    seen = set()
+    for i, line in enumerate(lines):
+        key = line.partition("=")[0]
+        if key in HARDENING:
+            seen.add(key)
+            assert lines[i - 1].startswith("# ") and len(lines[i - 1]) > 10, f"{line}: no comment above it"
+    assert seen == set(HARDENING)
+
+
+def _without_hardening(text: str) -> str:
+    """The unit as it was before least privilege: every HARDENING key removed (runs as root, no sandbox)."""
+    keep = [line for line in text.splitlines() if line.partition("=")[0] not in HARDENING]
+    return "\n".join(keep) + "\n"
+
+
+SECURITY = shutil.which("systemd-analyze")
+
+
+def _exposure(root: Path) -> float:
+    """Overall exposure of the unit installed under ``root`` (systemd-analyze security, offline)."""
+    proc = subprocess.run([SECURITY, "security", "--offline=true", f"--root={root}", "cablebot.service"],
+                          capture_output=True, text=True, timeout=120)
+    m = re.search(r"Overall exposure level for cablebot\.service: (\d+\.\d+)", proc.stdout + proc.stderr)
+    assert m, proc.stdout + proc.stderr
+    return float(m.group(1))
+
+
+@pytest.mark.skipif(SECURITY is None, reason="systemd-analyze not installed (Debian: apt-get install systemd)")
+def test_systemd_analyze_security_rates_the_unit_ok(tmp_path):
+    _install(tmp_path)
+    assert _exposure(tmp_path) <= 2.0
+
+
+@pytest.mark.skipif(SECURITY is None, reason="systemd-analyze not installed (Debian: apt-get install systemd)")
+@pytest.mark.parametrize("removed", ["all", "User", "CapabilityBoundingSet", "RestrictAddressFamilies",
+                                     "SystemCallFilter", "ProtectSystem"])
+def test_the_security_check_fails_without_the_hardening(tmp_path, removed):
+    """The check above can fail: the same unit without its hardening rates UNSAFE, and each of these
+    settings alone lowers the exposure."""
+    unit_path = _install(tmp_path)
+    hardened = unit_path.read_text()
+    hardened_score = _exposure(tmp_path)
+    if removed == "all":
+        unit_path.write_text(_without_hardening(hardened))
+        assert _exposure(tmp_path) > 9.0
+    else:
+        unit_path.write_text("\n".join(l for l in hardened.splitlines() if l.partition("=")[0] != removed) + "\n")
+        assert _exposure(tmp_path) > hardened_score
+
+
+@pytest.mark.skipif(shutil.which("systemd-sysusers") is None,
+                    reason="systemd-sysusers not installed (Debian: apt-get install systemd)")
+def test_the_staged_sysusers_entry_creates_the_service_user(tmp_path):
+    _install(tmp_path)
+    entry = tmp_path / "etc" / "sysusers.d" / "cablebot.conf"
+    assert lookup_user("cablebot", tmp_path) is None
+    # What boot (or `systemd-sysusers`) does with the entry, here inside the staged root only.
+    uid, gid = create_user("cablebot", entry, root=tmp_path)
+    passwd = {l.split(":")[0]: l.split(":") for l in (tmp_path / "etc" / "passwd").read_text().splitlines()}
+    name, _, puid, pgid, _, home, shell = passwd["cablebot"]
+    assert (int(puid), int(pgid)) == (uid, gid) and uid < 1000          # a system user
+    assert home == STATE_DIR and shell == "/usr/sbin/nologin"
+    assert (tmp_path / "etc" / "group").read_text().startswith(f"cablebot:x:{gid}:")
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown to another uid needs root")
+def test_install_gives_existing_run_folders_to_the_service_user(tmp_path):
+    old = tmp_path / STATE_DIR.lstrip("/") / "logs" / "20261201T000000Z-1"
+    old.mkdir(parents=True)
+    (old / "run.json").write_text("{}")
+    dirs = own_state_dirs(4242, 4243, root=tmp_path)
+    assert [d.relative_to(tmp_path).as_posix() for d in dirs] == [STATE_DIR.lstrip("/"), LOG_DIR.lstrip("/")]
+    for p in (*dirs, old, old / "run.json"):
+        st = p.stat()
+        assert (st.st_uid, st.st_gid) == (4242, 4243), p
+    assert dirs[0].stat().st_mode & 0o777 == 0o750
+
+
+def test_an_interpreter_the_service_user_cannot_reach_is_named(tmp_path):
+    private = tmp_path / "private"
+    private.mkdir(mode=0o700)
+    (private / "python3").write_text("")
+    (private / "python3").chmod(0o755)
+    script = tmp_path / "cablebot"
+    script.write_text(f"#!{private / 'python3'}\nimport sys\n")
+    assert interpreter_of(str(script)) == str(private / "python3")
+    assert "cannot be entered by user cablebot" in unreachable_reason(str(private / "python3"), "cablebot")
+    assert "ProtectHome=yes" in unreachable_reason("/root/.pyenv/versions/3.11.7/bin/python3", "cablebot")
+    assert "ProtectHome=yes" in unreachable_reason("/home/ops/venv/bin/python", "cablebot")
+    assert unreachable_reason("/bin/sh", "cablebot") is None
+    problems = reachability_problems(str(script), "cablebot")
+    assert any(p.startswith(f"its interpreter {private / 'python3'}") for p in problems)
+
+
+def test_staging_warns_about_an_unreachable_interpreter_but_writes(tmp_path, capsys):
+    script = tmp_path / "cablebot"
+    script.write_text("#!/root/venv/bin/python\n")
+    script.chmod(0o755)
+    root = tmp_path / "root"
+    assert main(["service", "install", "--root", str(root), "--exec", str(script)]) == 0
+    err = capsys.readouterr().err
+    assert "its interpreter /root/venv/bin/python: under /root, which the unit hides (ProtectHome=yes)" in err
+    assert (root / "etc" / "systemd" / "system" / "cablebot.service").is_file()
+
+
+def test_bad_user_name_exits_2(tmp_path, capsys):
+    assert main(["service", "install", "--root", str(tmp_path), "--exec", str(CABLEBOT), "--user", "Bad User"]) == 2
+    assert "--user" in capsys.readouterr().err
