@@ -49,7 +49,7 @@ def scheduling(pid: int = 0) -> dict[str, Any]:
     """Scheduling policy, priority and CPU affinity of a thread/process (0 = the caller) as granted."""
     out: dict[str, Any] = {}
     try:
-        pol = os.sched_getscheduler(pid)
+        pol = os.sched_getscheduler(pid) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)   # systemd sets the flag
         out["policy"] = _POLICIES.get(pol, str(pol))
         out["priority"] = os.sched_getparam(pid).sched_priority
     except (OSError, AttributeError):
