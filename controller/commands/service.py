@@ -325,17 +325,18 @@ def main(args: argparse.Namespace) -> int:
         actions.append({"action": "own", "path": f"{STATE_DIR}, {LOG_DIR}",
                         "what": f"state and log directories, owned by {args.user}, mode 0750"})
     if not args.dry_run:
-        unit_path.parent.mkdir(parents=True, exist_ok=True)
-        unit_path.write_text(unit)
-        if actions[1]["action"] == "write":
-            robot_path.parent.mkdir(parents=True, exist_ok=True)
-            robot_path.write_text(robot_text)
+        # The user first: when it cannot be created, no unit is left behind that would run as nobody.
         sysusers_path.parent.mkdir(parents=True, exist_ok=True)
         sysusers_path.write_text(sysusers_entry(args.user))
         if on_host:
             if ids is None:
                 ids = create_user(args.user, sysusers_path)
             own_state_dirs(*ids)
+        unit_path.parent.mkdir(parents=True, exist_ok=True)
+        unit_path.write_text(unit)
+        if actions[1]["action"] == "write":
+            robot_path.parent.mkdir(parents=True, exist_ok=True)
+            robot_path.write_text(robot_text)
     next_steps = ["systemctl daemon-reload", f"systemctl enable --now {UNIT_NAME}",
                   f"journalctl -u {UNIT_NAME} -f", f"systemd-analyze security {UNIT_NAME}"]
     if args.json:
