@@ -32,6 +32,7 @@ from controller.loop.realtime import CAP_IPC_LOCK, CAP_SYS_NICE, LOOP_PRIORITY
 
 SETPRIV, PRLIMIT, CHRT = shutil.which("setpriv"), shutil.which("prlimit"), shutil.which("chrt")
 LOW_MEMLOCK = 65536   # bytes: far below the controller's mappings, so only CAP_IPC_LOCK can lock them
+CAP_SYS_RESOURCE = 24   # linux/capability.h: raises hard rlimits (prlimit above the hard limit)
 
 
 def _cap_eff() -> int:
@@ -64,11 +65,26 @@ def _drop(caps: list[str], rtprio: str = "0", memlock: str = str(LOW_MEMLOCK)) -
 
 
 def _run(prefix: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess, dict]:
-    cmd = [*prefix, sys.executable, "-m", "controller", "run", "--duration", "2", "--no-report", "--cpu", "0",
-           "--log-dir", str(tmp_path), "--run-id", "r"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ))
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return proc, json.loads((tmp_path / "r" / "run.json").read_text())
+    """`cablebot run --duration 2` (paced) under ``prefix``; its completed process and run.json.
+
+    A paced run on a shared VM can end in a supervision fault when the whole process is stalled for
+    longer than the drives' time-outs (README: the paced runs' overruns). Such a run (exit 1 with a
+    run folder) is tried once more; anything else, or a second fault, fails with both outputs.
+    """
+    tries = []
+    for attempt in ("r", "r2"):
+        cmd = [*prefix, sys.executable, "-m", "controller", "run", "--duration", "2", "--no-report", "--cpu", "0",
+               "--log-dir", str(tmp_path), "--run-id", attempt]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ))
+        run_json = tmp_path / attempt / "run.json"
+        run = json.loads(run_json.read_text()) if run_json.is_file() else None
+        if proc.returncode == 0 and run is not None:
+            return proc, run
+        tries.append(f"exit {proc.returncode}, stop {((run or {}).get('summary') or {}).get('stop_reason')}:\n"
+                     f"{proc.stdout[-1500:]}{proc.stderr[-1500:]}")
+        if proc.returncode != 1 or run is None:
+            break
+    pytest.fail("\n---\n".join(tries))
 
 
 def test_run_with_only_cap_sys_nice_and_cap_ipc_lock_gets_sched_fifo_and_mlockall(tmp_path):
@@ -108,7 +124,7 @@ def _can_raise(limit: int, value: int) -> bool:
 @pytest.mark.skipif(CHRT is None, reason="chrt not installed (Debian: apt-get install util-linux)")
 @pytest.mark.skipif(not (_can_raise(resource.RLIMIT_RTPRIO, LOOP_PRIORITY)
                          and _can_raise(resource.RLIMIT_MEMLOCK, resource.RLIM_INFINITY))
-                    and not (_cap_eff() >> 24 & 1),
+                    and not (_cap_eff() >> CAP_SYS_RESOURCE & 1),
                     reason="the hard RLIMIT_RTPRIO/RLIMIT_MEMLOCK are low here and CAP_SYS_RESOURCE is missing "
                            "(a container): the unit's LimitRTPRIO=/LimitMEMLOCK= cannot be reproduced")
 def test_run_as_the_unit_starts_it_no_capability_and_the_two_rlimits(tmp_path):

@@ -54,7 +54,8 @@ def test_check_passes_on_vcan0_without_capabilities(vcan0, tmp_path):
         emulator.stop()
     out = json.loads(proc.stdout)
     rows = {r["name"]: r for r in out["rows"]}
-    assert proc.returncode == 0 and out["ok"], (out["failures"], proc.stderr[-2000:])
+    failed = {name: r["detail"] for name, r in rows.items() if r["status"] == "FAIL"}
+    assert proc.returncode == 0 and out["ok"], (failed, proc.stderr[-2000:])
     assert rows["interface up"]["status"] == "PASS"                      # netlink, unprivileged
     for i in (1, 2, 3, 4):                                               # NMT + SDO on raw CAN, unprivileged
         assert rows[f"drive {i} (node {i})"]["status"] == "PASS"
