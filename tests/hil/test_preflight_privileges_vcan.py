@@ -33,6 +33,29 @@ def _unit_like() -> list[str]:
             "--ambient-caps=-all", "--"]
 
 
+def _wait_until_the_drives_answer(nodes=(1, 2, 3, 4)) -> None:
+    """One SDO read of 0x1018:01 per drive, retried until it answers: a just-started emulator in a cold
+    guest (software emulation) can miss the preflight's 0.3 s SDO time-outs, which says nothing about
+    privileges (seen in 2 of 3 first checks after boot, with and without SCHED_FIFO)."""
+    import canopen
+
+    network = canopen.Network()
+    network.connect(interface="socketcan", channel=CHANNEL)
+    try:
+        deadline = time.monotonic() + 60 * SLOW
+        for nid in nodes:
+            node = network.add_node(nid, canopen.ObjectDictionary())
+            node.sdo.RESPONSE_TIMEOUT = 1.0 * SLOW
+            while True:
+                try:
+                    node.sdo.upload(0x1018, 1)
+                    break
+                except (canopen.SdoCommunicationError, canopen.SdoAbortedError):
+                    assert time.monotonic() < deadline, f"node {nid} never answered SDO"
+    finally:
+        network.disconnect()
+
+
 def test_check_passes_on_vcan0_without_capabilities(vcan0, tmp_path):
     if resource.getrlimit(resource.RLIMIT_RTPRIO)[1] < 50:
         # prlimit must be able to raise the hard limits: root with CAP_SYS_RESOURCE (the guest's root).
@@ -47,6 +70,7 @@ def test_check_passes_on_vcan0_without_capabilities(vcan0, tmp_path):
         while receivers() <= before:
             assert emulator.popen.poll() is None and time.monotonic() < deadline, emulator.describe()
             time.sleep(0.05)
+        _wait_until_the_drives_answer()
         proc = subprocess.run([*_unit_like(), cablebot_exe(), "check", "--interface", "socketcan", "--channel", CHANNEL,
                                "--timeout", f"{1.0 * SLOW:g}", "--cpus", "0", "--json"],
                               capture_output=True, text=True, timeout=120 * SLOW)
