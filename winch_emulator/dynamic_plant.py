@@ -475,42 +475,31 @@ class DynamicPlant:
         MoorDyn's frame. Checked against the layout before anything is written.
         """
         with open(path, "rb") as f:
-            blob = bytearray(f.read())
-        head = 9
-        words = np.frombuffer(blob, dtype=np.uint64, offset=head)
-        data = np.frombuffer(blob, dtype=np.float64, offset=head)
-        if bytes(blob[:7]) != b"MoorDyn" or int(words[0]) != len(words) - 1:
+            blob = f.read()
+        head = 9  # "MoorDyn", major, minor
+        words = np.frombuffer(blob, dtype=np.uint64, offset=head).copy()
+        reals = words.view(np.float64)  # the same words, read as IEEE doubles
+        if blob[:7] != b"MoorDyn" or int(words[0]) != len(words) - 1:
             raise RuntimeError("MoorDyn's state file has an unexpected layout")
         n_obj = int(words[1])
         if n_obj != 2 * self.n + 1:
             raise RuntimeError(f"MoorDyn's state has {n_obj} objects, expected {2 * self.n + 1}")
         k = 2
-        out = np.array(data)  # a writable copy, as doubles
-        for _ in range(self.n + 1):  # points: 1 x 6 each
+        for _ in range(self.n + 1):  # the points (fixed and coupled): 1 x 6 each, left as they are
             k += 2 + int(words[k]) * int(words[k + 1])
         for i in range(self.n):
             rows, cols = int(words[k]), int(words[k + 1])
             if rows != self.segments - 1 or cols != 6:
                 raise RuntimeError(f"MoorDyn's state of line {i + 1} is {rows} x {cols}, expected {self.segments - 1} x 6")
-            blk = np.zeros((rows, 6))
+            blk = np.zeros((rows, 6))  # positions (MoorDyn's frame) and zero velocities
             blk[:, :3] = nodes[i]
             blk[:, 2] -= self._z_offset
-            out[k + 2:k + 2 + rows * 6] = blk.reshape(-1)
+            reals[k + 2:k + 2 + rows * cols] = blk.reshape(-1)
             k += 2 + rows * cols
         if k != len(words):
             raise RuntimeError("MoorDyn's state file has an unexpected length")
-        raw = out.view(np.uint64)
-        raw[0], raw[1] = words[0], words[1]  # the integer words stay integers
-        body = bytearray(raw.tobytes())
-        # restore the row/column words of every object (they were reinterpreted through doubles)
-        ints = np.frombuffer(blob, dtype=np.uint64, offset=head)
-        mixed = np.frombuffer(body, dtype=np.uint64).copy()
-        k = 2
-        for _ in range(2 * self.n + 1):
-            mixed[k], mixed[k + 1] = ints[k], ints[k + 1]
-            k += 2 + int(ints[k]) * int(ints[k + 1])
         with open(path, "wb") as f:
-            f.write(bytes(blob[:head]) + mixed.tobytes())
+            f.write(blob[:head] + words.tobytes())
 
     def _forces_now(self, dt: float = 0.0) -> list[float]:
         """The lines' force on the effector now (a zero-length Step only collects it)."""
