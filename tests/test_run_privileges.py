@@ -73,8 +73,10 @@ def _run(prefix: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess
     """
     tries = []
     for attempt in ("r", "r2"):
+        # --plant static: these runs are about the real-time privileges; the dynamic plant's MoorDyn steps
+        # (the CLI's default) on the same pinned CPU add load that a shared VM turns into TPDO timeouts.
         cmd = [*prefix, sys.executable, "-m", "controller", "run", "--duration", "2", "--no-report", "--cpu", "0",
-               "--log-dir", str(tmp_path), "--run-id", attempt]
+               "--plant", "static", "--log-dir", str(tmp_path), "--run-id", attempt]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=dict(os.environ))
         run_json = tmp_path / attempt / "run.json"
         run = json.loads(run_json.read_text()) if run_json.is_file() else None
