@@ -66,7 +66,24 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "master_heartbeat_timeout_ms": ("int", "pos"),
         "drive_heartbeat_timeout_ms": ("int", "pos"),
     },
+    # Optional tables (every key optional; controller/loop/estimator.py PayloadParams has the defaults).
+    "payload": {
+        "mass_min_kg": ("float", "pos"),
+        "mass_max_kg": ("float", "pos"),
+        "mass_rate_kg_s": ("float", "pos"),
+        "mass_process_kg": ("float", "nonneg"),
+        "mass_sigma0_kg": ("float", "pos"),
+        "accel_process": ("float", "pos"),
+        "r_pos_m": ("float", "pos"),
+        "force_sigma_N": ("float", "pos"),
+        "load_cell_gate": ("float", "pos"),
+        "load_cell_hold_s": ("float", "nonneg"),
+        "damping_N_s_m": ("vec3", "nonneg"),    # active damping gains, N s/m ({A})
+        "rope_inertia_kg": ("vec3", "nonneg"),  # diagonal, kg ({A}): the ropes' share in the feed-forward
+    },
+    "motion": {"max_jerk_m_s3": ("float", "pos_or_inf")},
 }
+_OPTIONAL_TABLES = {"payload", "motion"}
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N")}
 
@@ -263,12 +280,14 @@ def validate(raw: dict[str, Any]) -> None:
             raise InputError(f"{top}: unknown key")
     for section, keys in _SCHEMA.items():
         table = raw if section == "" else raw.get(section)
+        if table is None and section in _OPTIONAL_TABLES:
+            continue
         if table is None:
             raise InputError(f"{section}: missing table")
         for name, (kind, constraint) in keys.items():
             key = f"{section}.{name}" if section else name
             if name not in table:
-                if (section, name) in _OPTIONAL:
+                if (section, name) in _OPTIONAL or section in _OPTIONAL_TABLES:
                     continue
                 raise InputError(f"{key}: missing")
             _check_value(key, table[name], kind, constraint)

@@ -14,6 +14,12 @@ Stages and their budgets (``CycleConfig.budgets_us``):
             is reached at SYNC_{k+2}; with ``lead`` = one period the plant's pose at t matches
             p_des(t)). Nothing else about the drives' loops is assumed: a CSP drive follows its
             interpolated demand with its own velocity feedforward;
+- (wrench)  the allocation's wrench b = m (g e_z + a) - F with m the estimated mass (the model's with
+            ``mass_estimation`` off) and a the planned acceleration at the commanded time (the
+            inertial feed-forward; a = 0 with ``feedforward`` off), set on the IPK every cycle. On a
+            platform with inertia the cables must accelerate it as well as hold it: without the term
+            the commanded lengths are those of static equilibrium and the platform lags and rings
+            on its soft vertical mode whenever the path accelerates;
 - allocate: the tension allocation of the consistent IPK (piqp under ``qp_max_iter``; a capped
             result is accepted only when its residuals pass, otherwise the exact one-redundancy
             solution replaces it: the fallback cannot overrun);
@@ -40,7 +46,7 @@ from protocol.units import scaling_from_robot
 
 from controller.mechanics.allocation import make_allocator
 from controller.mechanics.allocation.solution import MAX_ITER_REACHED, SOLVED
-from controller.loop.estimator import PoseEstimator
+from controller.loop.estimator import PayloadEstimator, PayloadParams, PoseEstimator
 from controller.mechanics.fpk import make_fpk
 from controller.mechanics.ipk import make_ipk
 from controller.loop.clock import StageClock
@@ -71,6 +77,11 @@ class CycleConfig:
     # runner sets it); 0 plans for the latching SYNC only.
     lead_s: float = 0.0
     use_tensions: bool = True      # FPK from lengths + load-cell tensions (least squares)
+    # The planned acceleration's inertial force m a in the allocation's wrench (consistent method).
+    feedforward: bool = False
+    # The payload estimator (mass in the Kalman filter, from the load cells; consistent method):
+    # its mass feeds the allocation and the IPK every cycle. Off: the model's mass for ever.
+    mass_estimation: bool = False
     budgets_us: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -137,10 +148,38 @@ class ControlCycle:
         # lengths this cycle commands (with another allocator it finds another model's pose).
         self.fpk = make_fpk(m, cfg.method, allocator=cfg.allocator) if cfg.method == "thesis" else make_fpk(m, cfg.method)
         self.start_pose = np.array(robot.start_pose, dtype=float)
-        self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter)
+        consistent = cfg.method == "consistent" and hasattr(self.ipk, "set_wrench")
+        self.feedforward = bool(cfg.feedforward) and consistent
+        self.mass_estimation = bool(cfg.mass_estimation) and consistent and cfg.use_tensions
+        self.g = float(m.g)
+        self.F_ext = tuple(float(v) for v in m.external_force)
+        # The effective inertia of the feed-forward beyond the platform's mass (3 x 3, kg, {A}):
+        # the share of the ropes' mass that moves with the platform (description: payload.rope_inertia_kg).
+        self.payload_params = PayloadParams.from_robot(robot)
+        self.rope_inertia = np.asarray(_rope_inertia(robot), dtype=float)
+        if self.mass_estimation:
+            from controller.mechanics.fpk import ConsistentFPK
+
+            # Its own FPK: soft equilibrium rows (the tensions place the accelerating platform).
+            self.est_fpk = ConsistentFPK(m, sigma_F=self.payload_params.force_sigma_N)
+            self.estimator: Any = PayloadEstimator(self.est_fpk, self.period_s, self.start_pose, m.mass, m.anchors,
+                                                   m.g, m.external_force, self.payload_params,
+                                                   fpk_max_iter=cfg.fpk_max_iter)
+        else:
+            self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter,
+                                           mass_kg=m.mass)
+        # Active damping of the platform's modes (with the payload estimator, whose Newton model gives
+        # the velocity): the wrench gains -C (v_est - v_planned), C = payload.damping_N_s_m (diagonal).
+        self.damping = np.asarray(_damping(robot), dtype=float) if self.mass_estimation else np.zeros(3)
+        self.vel_now = [0.0, 0.0, 0.0]     # planned velocity at t_k, m/s
+        self.damping_max_N = 0.1 * m.mass * m.g  # bound of the damping force per axis, N
+        self.accel_des = [0.0, 0.0, 0.0]   # planned acceleration at the commanded time, m/s^2
+        self.accel_now = [0.0, 0.0, 0.0]   # planned acceleration at t_k (the estimator's inertia)
+        self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
         self.trajectory = trajectory
         self.t_run0 = 0.0                  # trajectory time origin (s on the loop's grid)
         self.moving = False
+        self._t_now = 0.0
         # state
         self.offset_m = [0.0] * n          # length = counts * mpc + offset (start-pose reference)
         self.lengths = np.zeros(n)
@@ -191,7 +230,15 @@ class ControlCycle:
         # Load-cell tensions only help the consistent model: the thesis and straight models predict
         # tensions the real cables do not have, and their FPK would be pulled off by them.
         use = self.cfg.use_tensions and self.cfg.method == "consistent"
-        self.estimator.update(self.lengths, self.tensions if use else None)
+        if self.mass_estimation:
+            a = self.accel_now
+            if self.moving and self.trajectory is not None:
+                self.trajectory.accel_at(self._t_now - self.t_run0, a)
+            else:
+                a[0] = a[1] = a[2] = 0.0
+            self.estimator.update(self.lengths, self.tensions, a)
+        else:
+            self.estimator.update(self.lengths, self.tensions if use else None)
 
     def start_motion(self, t_s: float, trajectory: Any) -> None:
         """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
@@ -202,18 +249,59 @@ class ControlCycle:
     def plan(self, t_s: float) -> None:
         """Desired pose for the next SYNC: p_des(t_{k+1} + lead) (hold the start pose until moving)."""
         d = self.desired
+        ad = self.accel_des
         if self.moving and self.trajectory is not None:
-            self.trajectory.pose_at(t_s + self.period_s + self.cfg.lead_s - self.t_run0, d)
+            tc = t_s + self.period_s + self.cfg.lead_s - self.t_run0
+            self.trajectory.pose_at(tc, d)
+            if self.feedforward:
+                self.trajectory.accel_at(tc, ad)
             # the pose the plant should have now: what tracking is measured against
             self.trajectory.pose_at(t_s - self.t_run0, self.desired_now)
+            if self.mass_estimation:
+                self.trajectory.velocity_at(t_s - self.t_run0, self.vel_now)
         elif self.trajectory is not None:
             self.trajectory.pose_at(0.0, d)
             self.trajectory.pose_at(0.0, self.desired_now)
+            ad[0] = ad[1] = ad[2] = 0.0
+            vn = self.vel_now
+            vn[0] = vn[1] = vn[2] = 0.0
+
+    def set_wrench(self) -> None:
+        """The allocation's wrench for this cycle: b = m (g e_z + a) + M_r a - F (see the module docstring)."""
+        m = self.estimator.mass_estimate if self.mass_estimation else self.model.mass
+        self.mass_used = m
+        if not (self.feedforward or self.mass_estimation):
+            return  # the model's own b (set at construction), as before
+        Fe = self.F_ext
+        if self.feedforward:
+            a0, a1, a2 = self.accel_des
+            M = self.rope_inertia
+            bx = m * a0 + M[0, 0] * a0 + M[0, 1] * a1 + M[0, 2] * a2 - Fe[0]
+            by = m * a1 + M[1, 0] * a0 + M[1, 1] * a1 + M[1, 2] * a2 - Fe[1]
+            bz = m * (self.g + a2) + M[2, 0] * a0 + M[2, 1] * a1 + M[2, 2] * a2 - Fe[2]
+        else:
+            bx, by, bz = -Fe[0], -Fe[1], m * self.g - Fe[2]
+        C = self.damping
+        if self.mass_estimation and self.estimator.measured:
+            # (only on a measured velocity; each axis' force bounded: a bad estimate cannot throw the platform)
+            vp, ve = self.vel_now, self.estimator.velocity
+            fmax = self.damping_max_N
+            for k in range(3):
+                f = -C[k] * (float(ve[k]) - vp[k])
+                f = fmax if f > fmax else (-fmax if f < -fmax else f)
+                if k == 0:
+                    bx += f
+                elif k == 1:
+                    by += f
+                else:
+                    bz += f
+        self.ipk.set_wrench(bx, by, bz)
 
     def allocate_and_ipk(self) -> None:
         """Allocation then IPK (split for the consistent method, timed as two stages)."""
         p = self.desired
         ipk = self.ipk
+        self.set_wrench()
         if self.split:
             sol = ipk.allocate(p, self.prev)
             self.clock.mark(ST_ALLOC)
@@ -264,6 +352,7 @@ class ControlCycle:
         """read -> estimate -> plan -> allocate -> IPK -> write; returns the compute time, us."""
         c = self.clock
         c.begin()
+        self._t_now = t_s
         self.read(positions, tension_units)
         c.mark(ST_READ)
         self.estimate()
@@ -306,6 +395,8 @@ class ControlCycle:
             r[col["qp_residual"]] = sol.eq_residual
         r[col["qp_fallback"]] = self.qp_fallback
         r[col["nis"]] = est.nis
+        if "mass_est_kg" in col:
+            r[col["mass_est_kg"]] = self.mass_used
         dn = self.desired_now
         r[col["desired_x"]], r[col["desired_y"]], r[col["desired_z"]] = dn[0], dn[1], dn[2]
         p = est.pose
@@ -320,6 +411,33 @@ class ControlCycle:
             r[col[f"length_cmd_{j}"]] = self.length_cmd[i]
             r[col[f"length_meas_{j}"]] = self.lengths[i]
         return r
+
+
+def _rope_inertia(robot: Any) -> np.ndarray:
+    """payload.rope_inertia_kg of the description: a number (isotropic, kg), 3 numbers (the
+    diagonal) or 3 x 3 (kg, frame {A}); default 0."""
+    raw = getattr(robot, "raw", {}) or {}
+    v = (raw.get("payload", {}) or {}).get("rope_inertia_kg", 0.0)
+    a = np.asarray(v, dtype=float)
+    if a.ndim == 0:
+        return np.eye(3) * float(a)
+    if a.shape == (3,):
+        return np.diag(a)
+    return a.reshape(3, 3)
+
+
+def _damping(robot: Any) -> list[float]:
+    """payload.damping_N_s_m of the description (3 numbers, N s/m, frame {A}); default
+    DEFAULT_DAMPING_N_S_M."""
+    raw = getattr(robot, "raw", {}) or {}
+    v = (raw.get("payload", {}) or {}).get("damping_N_s_m", DEFAULT_DAMPING_N_S_M)
+    return [float(x) for x in v]
+
+
+#: Active damping gains (N s/m, x y z) when the description has none: on the thesis robot about 0.3
+#: of critical for the 0.81 Hz vertical mode (2 x 0.3 x 258.6 kg x 5.1 rad/s); horizontally less
+#: than 0.1 of critical for the 3.1 / 4.7 Hz modes, where the two-period CSP delay costs 20-30 deg.
+DEFAULT_DAMPING_N_S_M = (800.0, 800.0, 800.0)
 
 
 def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000, method: str = "consistent",

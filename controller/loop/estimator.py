@@ -16,15 +16,65 @@ NaN. A ``LinAlgError`` in the update resets the covariance; P is symmetrised aft
 round-off cannot make it indefinite (filterpy issues #62, #218, #296 are about exactly that).
 
 The FPK's iterations, residual and convergence of every cycle are kept for the run records.
+:class:`PoseEstimator` uses the model's mass for ever (``--mass-estimation off``: today's estimator);
+``mass_estimate`` is that constant.
+
+Payload estimation (:class:`PayloadEstimator`, ``--mass-estimation on``)
+------------------------------------------------------------------------
+
+The end-effector's mass m (kg: platform + payload) is a state of the same filterpy
+``KalmanFilter``, which then carries Newton's law instead of a constant-velocity model:
+
+    state       x = [p (3, m, {A}), v (3, m/s), theta = 1/m (1/kg)]
+    process     v_k+1 = v_k + dt (theta u - g e_z) + w_v,   p_k+1 = p_k + dt v_k + dt^2/2 (theta u - g e_z)
+                theta_k+1 = theta_k + w_theta              (a random walk: the payload grows, or is dropped)
+    input       u = sum_i f_i + F: the cables' force on the end-effector (N, {A}), from the FPK's
+                catenaries at the measured lengths and tower tensions (f_i = H_i u_i + V_i e_z), plus
+                the known external force F; the mean of this and the last cycle's (the force acting
+                over the step)
+    measurement z = FPK pose (3), H = [I 0 0], R = r_pos^2 I
+
+With theta = 1/m as the state the model is linear in x for the measured u (F_k has the column
+dt u for theta), so filterpy's linear filter is exact, no EKF. The mass is observed through the
+motion: a platform heavier than believed falls behind theta u - g (mm within a tenth of a second
+per kg), at rest and in motion alike. The inertial term is in the model: an accelerating or
+oscillating platform is explained by u, so neither the 0.81 Hz vertical mode nor the planned
+acceleration reads as a mass (a mass measured as u_z / g would: fed to the IPK, it is a force in
+phase with the acceleration, delayed by the filter, which removes more damping from the vertical mode
+than the plant has).
+
+The FPK (the measurement) is the consistent FPK with lengths and tensions whose equilibrium rows
+hold b = m_hat (g e_z + a) - F with the current mass estimate and the planned acceleration a, as
+soft rows (``force_sigma_N``): the tower tensions then place the platform where it is, accelerating
+or not, instead of where statics would put it (a pose error the acceleration would otherwise cause).
+
+Guards, so that a bad load cell cannot command a wild mass (parameters: :class:`PayloadParams`, the
+robot description's ``[payload]`` table):
+
+- bounds: theta is clamped to [1/mass_max_kg, 1/mass_min_kg] after every update;
+- rate limit: the mass estimate moves by at most ``mass_rate_kg_s`` x dt per cycle;
+- consistency gate: with the lengths, the four tower tensions over-determine the pose (one redundant
+  cell). Their residual at the FPK pose along the direction no pose change explains (the left null
+  vector of dT/dp), in standard deviations of a reading, is ``load_cell_stat``; a wrong mass or
+  acceleration moves the pose and does not show there. When it exceeds ``load_cell_gate`` (a reading
+  tens of standard deviations off, e.g. a cell reading 20 % high), the
+  tensions are not used this cycle: the pose is measured by the FPK from the lengths alone (with the
+  held mass and the planned inertia) and the mass is held. ``load_cell_rejects`` counts those
+  cycles and ``load_cells_consistent`` says whether this one passed (for supervision).
+
+``mass_estimate`` (kg) is the mass the allocation and the IPK use every cycle.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
+
+from controller.mechanics.catenary import span_jac as _span_jac
 
 
 class PoseEstimator:
@@ -32,7 +82,11 @@ class PoseEstimator:
 
     def __init__(self, fpk: Any, dt: float, pose0: Sequence[float], fpk_max_iter: int = 8,
                  q_accel: float = 0.5, r_pos: float = 5e-4, p0_pos: float = 0.05, p0_vel: float = 0.1,
-                 ) -> None:
+                 mass_kg: float = math.nan) -> None:
+        #: The end-effector's mass the controller uses, kg (here: the model's, constant).
+        self.mass_estimate = float(mass_kg)
+        self.load_cells_consistent = True
+        self.load_cell_rejects = 0
         self.fpk = fpk
         self.dt = float(dt)
         self.fpk_max_iter = int(fpk_max_iter)
@@ -121,8 +175,9 @@ class PoseEstimator:
             self.fpk_failures += 1
         return ok
 
-    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None) -> bool:
-        """One estimator cycle: FPK, predict, update. Returns whether a measurement was used."""
+    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None) -> bool:
+        """One estimator cycle: FPK, predict, update. Returns whether a measurement was used.
+        (``accel``, the planned acceleration, is not used by this static estimator.)"""
         ok = self.measure(lengths, tensions)
         kf = self.kf
         kf.predict()
@@ -146,4 +201,323 @@ class PoseEstimator:
         x = np.ravel(kf.x)
         self.pose[:] = x[:3]
         self.velocity[:] = x[3:6]
+        return ok
+
+
+@dataclass
+class PayloadParams:
+    """Parameters of the payload estimator (the robot description's optional ``[payload]`` table).
+
+    mass_min_kg, mass_max_kg: bounds of the estimate, kg (default 0.5x and 3x the model's mass).
+    mass_rate_kg_s: the most the estimate moves per second, kg/s.
+    mass_process_kg: random-walk density of the mass, kg/sqrt(s) (how fast a payload may appear).
+    mass_sigma0_kg: standard deviation of the model's mass as the prior, kg.
+    accel_process: white-noise acceleration density of the forces the model leaves out (damping,
+        drag, the ropes' dynamics), m^2/s^3.
+    r_pos_m: standard deviation of the FPK pose per axis, m.
+    force_sigma_N: standard deviation of the FPK's equilibrium rows, N (soft: the tensions show
+        where the platform is while it accelerates).
+    load_cell_hold_s: how long the tensions stay out after a disagreement, s.
+    load_cell_gate: the load cells' disagreement (standard deviations of one reading, along what no
+        pose explains) above which the tensions are not used (see the module docstring).
+    """
+
+    mass_min_kg: float = math.nan
+    mass_max_kg: float = math.nan
+    mass_rate_kg_s: float = 150.0
+    mass_process_kg: float = 10.0
+    mass_sigma0_kg: float = 5.0
+    accel_process: float = 2e-3
+    r_pos_m: float = 3e-4
+    force_sigma_N: float = 25.0
+    load_cell_gate: float = 10.0
+    load_cell_hold_s: float = 1.0
+
+    @classmethod
+    def from_robot(cls, robot: Any) -> "PayloadParams":
+        raw = getattr(robot, "raw", {}) or {}
+        tab = raw.get("payload", {}) or {}
+        m = float(robot.mass)
+        p = cls(**{k: float(v) for k, v in tab.items() if k in cls.__dataclass_fields__})
+        if not math.isfinite(p.mass_min_kg):
+            p.mass_min_kg = 0.5 * m
+        if not math.isfinite(p.mass_max_kg):
+            p.mass_max_kg = 3.0 * m
+        return p
+
+
+class PayloadEstimator(PoseEstimator):
+    """Pose, velocity and mass in one filterpy KalmanFilter with Newton's law (module docstring).
+
+    ``fpk`` must be the consistent FPK (``set_wrench``, ``track`` with H_N / V_N); ``anchors``
+    (n, 3) the drawing points, ``gravity`` m/s^2, ``external_force`` N ({A}). All buffers here."""
+
+    def __init__(self, fpk: Any, dt: float, pose0: Sequence[float], mass_kg: float, anchors: Any,
+                 gravity: float, external_force: Sequence[float], params: PayloadParams | None = None,
+                 fpk_max_iter: int = 8, p0_pos: float = 0.05, p0_vel: float = 0.1) -> None:
+        pp = params or PayloadParams(mass_min_kg=0.5 * mass_kg, mass_max_kg=3.0 * mass_kg)
+        self.params = pp
+        self.g = float(gravity)
+        self.F_ext = [float(v) for v in external_force]
+        self.anchors = [tuple(float(v) for v in a) for a in anchors]
+        self.mass_model = float(mass_kg)
+        super().__init__(fpk, dt, pose0, fpk_max_iter=fpk_max_iter, r_pos=pp.r_pos_m, p0_pos=p0_pos,
+                         p0_vel=p0_vel, mass_kg=mass_kg)
+        if not hasattr(fpk, "set_wrench"):
+            raise TypeError("PayloadEstimator needs an FPK with set_wrench (the consistent FPK)")
+        self.theta_min = 1.0 / pp.mass_max_kg
+        self.theta_max = 1.0 / pp.mass_min_kg
+        self.rate_kg = pp.mass_rate_kg_s * self.dt
+        kf = KalmanFilter(dim_x=7, dim_z=3)
+        dt = self.dt
+        F = np.eye(7)
+        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        kf.F = F
+        H = np.zeros((3, 7))
+        H[0, 0] = H[1, 1] = H[2, 2] = 1.0
+        kf.H = H
+        q = pp.accel_process
+        Q = np.zeros((7, 7))
+        for a in range(3):
+            Q[a, a] = dt**3 / 3.0 * q
+            Q[a, a + 3] = Q[a + 3, a] = dt**2 / 2.0 * q
+            Q[a + 3, a + 3] = dt * q
+        # theta = 1/m: a mass random walk of density s_m (kg/sqrt(s)) is one of s_m / m^2 in theta.
+        Q[6, 6] = dt * (pp.mass_process_kg / mass_kg**2) ** 2
+        kf.Q = Q
+        kf.R = np.eye(3) * pp.r_pos_m**2
+        # Gravity as the control input: x += B (B = the -g e_z terms of p and v), u = [[1]].
+        B = np.zeros((7, 1))
+        B[2, 0] = -0.5 * dt * dt * self.g
+        B[5, 0] = -dt * self.g
+        kf.B = B
+        self._u1 = np.ones((1, 1))
+        self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3 + [(pp.mass_sigma0_kg / mass_kg**2) ** 2])
+        self.kf = kf
+        self._R, self._H = kf.R, kf.H
+        self._force = [0.0, 0.0, 0.0]        # this cycle's measured cable force + F, N
+        self._force_prev = [math.nan] * 3    # last cycle's
+        self.force_N = np.zeros(3)            # (for records and tests)
+        self.acceleration = np.zeros(3)       # theta u - g e_z of the last step, m/s^2
+        self._theta = 1.0 / mass_kg
+        self._track_L = fpk.new_track()      # the lengths-only FPK's warm state (gated cycles)
+        self._G = [[0.0, 0.0, 0.0] for _ in range(len(self.anchors))]  # dT/dp per cable (N/m)
+        self._rT = [0.0] * len(self.anchors)
+        self.load_cell_stat = 0.0             # the load cells' disagreement, standard deviations
+        self._hold_cycles = max(1, int(round(pp.load_cell_hold_s / self.dt)))
+        self._bad_left = 0
+        self.measured = False                 # this cycle's pose was measured (else only predicted)
+        self.reset(pose0, mass_kg=mass_kg)
+
+    def reset(self, pose: Sequence[float], mass_kg: float | None = None) -> None:
+        """Restart at ``pose`` (m), at rest; the mass estimate and its variance are kept unless
+        ``mass_kg`` is given (then it restarts there with the prior's variance)."""
+        if not hasattr(self, "_theta"):
+            return super().reset(pose)  # (PoseEstimator's constructor: the 6-state filter)
+        keep_mass = mass_kg is None
+        theta = self._theta if keep_mass else 1.0 / float(mass_kg)
+        pth = float(self.kf.P[6, 6]) if keep_mass else self._P0[6, 6]
+        x = np.zeros((7, 1))
+        x[:3, 0] = np.asarray(pose, dtype=float)
+        x[6, 0] = theta
+        self.kf.x = x
+        P = self._P0.copy()
+        P[6, 6] = pth
+        self.kf.P = P
+        self.pose[:] = x[:3, 0]
+        self.velocity[:] = 0.0
+        self._theta = theta
+        self.mass_estimate = 1.0 / theta
+        self._force_prev[0] = math.nan
+        self._warm = None
+        self._track.valid = False
+        self._track_L.valid = False
+
+    def _measure_lengths(self, lengths: np.ndarray) -> bool:
+        """The FPK from the lengths alone (its own warm state): ``measured_pose``; converged?"""
+        tr = self._track_L
+        try:
+            self.fpk.track(lengths, None, tr, self.fpk_max_iter)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            tr.valid = False
+            self.fpk_failures += 1
+            return False
+        p = tr.pose_m
+        ok = bool(tr.converged) and math.isfinite(float(p[0] + p[1] + p[2]))
+        if ok:
+            self.measured_pose[:] = p
+        else:
+            self.fpk_failures += 1
+        return ok
+
+    def _consistency(self, lengths: np.ndarray, tensions: np.ndarray) -> float:
+        """How far the tower tensions disagree among themselves, in standard deviations.
+
+        With the lengths, the tensions at a pose are T(p, L): 4 readings of 3 coordinates. The
+        readings' residual at the FPK pose along the left null vector n of G = dT/dp (4 x 3) is
+        what no pose explains: n'(T_meas - T(p, L)) / (sigma_T |n|). A mass or acceleration the
+        model gets wrong moves the pose (G's range) and does not show here; one cell off does.
+        G per cable from its catenary: dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p) of its span equations."""
+        tr = self._track
+        n = len(self.anchors)
+        if n != 4:
+            return 0.0
+        fpk = self.fpk
+        w, ie = fpk.model.w, fpk.inv_EA
+        p = tr.pose_m
+        px, py = float(p[0]), float(p[1])
+        H, V = tr.H_N.tolist(), tr.V_N.tolist()
+        G = self._G
+        r = self._rT
+        for i, (ax, ay, _) in enumerate(self.anchors):
+            L = float(lengths[i])
+            _, _, sH, sV, _, hH, hV, _ = _span_jac(H[i], V[i], L, w, ie)
+            dx, dy = ax - px, ay - py
+            s = math.hypot(dx, dy)
+            ux, uy = dx / s, dy / s
+            # span residuals (s(H,V) - s_geo(p), h(H,V) - h_geo(p)): d s_geo/dp = (-ux, -uy, 0), d h_geo/dp = (0, 0, -1)
+            det = sH * hV - sV * hH
+            vt = V[i] + w * L
+            tt = math.hypot(H[i], vt)
+            tH, tV = H[i] / tt, vt / tt
+            # (dH, dV) = J_HV^-1 (ds_geo, dh_geo): for a pose step dp
+            # d(H,V)/dp_x = inv @ (-ux, 0), /dp_y = inv @ (-uy, 0), /dp_z = inv @ (0, -1)
+            i11, i12, i21, i22 = hV / det, -sV / det, -hH / det, sH / det
+            G[i][0] = tH * (i11 * -ux) + tV * (i21 * -ux)
+            G[i][1] = tH * (i11 * -uy) + tV * (i21 * -uy)
+            G[i][2] = tH * (i12 * -1.0) + tV * (i22 * -1.0)
+            r[i] = float(tensions[i]) - tt
+        # left null vector of G (4 x 3): n_i = (-1)^i det(G without row i)
+        def d3(a, b, c):
+            return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
+        g0, g1, g2, g3 = G
+        n0, n1, n2, n3 = d3(g1, g2, g3), -d3(g0, g2, g3), d3(g0, g1, g3), -d3(g0, g1, g2)
+        nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+        if not nn > 0.0:
+            return 0.0
+        stat = abs(n0 * r[0] + n1 * r[1] + n2 * r[2] + n3 * r[3]) / (nn * self.fpk.sigma_T)
+        return stat if stat == stat else math.inf
+
+    def _cable_force(self) -> bool:
+        """u := the FPK's cables' force on the end-effector + F (N); False if not finite."""
+        tr = self._track
+        p = tr.pose_m
+        px, py = float(p[0]), float(p[1])
+        H, V = tr.H_N.tolist(), tr.V_N.tolist()
+        fx = fy = fz = 0.0
+        hyp = math.hypot
+        for i, (ax, ay, _) in enumerate(self.anchors):
+            dx, dy = ax - px, ay - py
+            s = hyp(dx, dy)
+            fx += H[i] * dx / s
+            fy += H[i] * dy / s
+            fz += V[i]
+        Fe = self.F_ext
+        u = self._force
+        u[0], u[1], u[2] = fx + Fe[0], fy + Fe[1], fz + Fe[2]
+        return math.isfinite(fx + fy + fz)
+
+    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None) -> bool:
+        """One cycle: FPK (equilibrium with m_hat (g + a)), predict with Newton's law, update.
+
+        ``accel``: the planned acceleration now (m/s^2, {A}; None = 0). Returns whether a pose
+        measurement was used."""
+        ax = ay = az = 0.0
+        if accel is not None:
+            ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
+        m = self.mass_estimate
+        Fe = self.F_ext
+        fpk = self.fpk
+        fpk.set_wrench(m * ax - Fe[0], m * ay - Fe[1], m * (self.g + az) - Fe[2])
+        ok = tensions is not None and self.measure(lengths, tensions)
+        self.load_cell_stat = self._consistency(lengths, tensions) if ok else math.inf
+        consistent = ok and self.load_cell_stat <= self.params.load_cell_gate
+        # Hysteresis: after a disagreement the tensions stay out for load_cell_hold_s (a cell that
+        # is off now and then must not switch the measurement back and forth every cycle).
+        if not consistent:
+            self._bad_left = self._hold_cycles
+            if tensions is not None:
+                self.load_cell_rejects += 1
+        elif self._bad_left > 0:
+            self._bad_left -= 1
+        use_mass = consistent and self._bad_left == 0
+        self.load_cells_consistent = consistent
+        if not use_mass:
+            # Without the tensions: the pose from the lengths (held mass, planned inertia), mass held.
+            ok = self._measure_lengths(lengths)
+        self.measured = ok
+        if use_mass:
+            use_mass = self._cable_force()
+        kf = self.kf
+        F = kf.F
+        u, up = self._force, self._force_prev
+        dt = self.dt
+        if use_mass:
+            if up[0] != up[0]:  # first force: no mean yet
+                up[0], up[1], up[2] = u[0], u[1], u[2]
+            for a in range(3):
+                um = 0.5 * (u[a] + up[a])
+                F[a, 6] = 0.5 * dt * dt * um
+                F[a + 3, 6] = dt * um
+                up[a] = u[a]
+            self.force_N[:] = u
+        else:
+            # No force measured: the planned motion stands in for it (theta u - g = a, with the held mass).
+            m = 1.0 / self._theta
+            acc = (ax, ay, az + self.g)
+            for a in range(3):
+                um = m * acc[a]
+                F[a, 6] = 0.5 * dt * dt * um
+                F[a + 3, 6] = dt * um
+            up[0] = math.nan
+        theta_before = self._theta
+        p66 = float(kf.P[6, 6])
+        kf.predict(u=self._u1)
+        if ok:
+            z = self._z
+            mp = self.measured_pose
+            z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
+            try:
+                kf.update(z, self._R, self._H)
+                y = np.ravel(kf.y)
+                self.nis = float(y @ kf.SI @ y)
+            except np.linalg.LinAlgError:
+                self.linalg_errors += 1
+                kf.P = self._P0.copy()
+                self.nis = math.nan
+            P = kf.P
+            kf.P = 0.5 * (P + P.T)
+        else:
+            self.nis = math.nan
+        x = kf.x
+        th = float(x[6, 0])
+        if not use_mass:
+            # hold the mass (and its variance): nothing measured it this cycle
+            th = theta_before
+            P = kf.P
+            P[6, :] = 0.0
+            P[:, 6] = 0.0
+            P[6, 6] = p66
+        # Guards: the rate limit (in kg per cycle), then the bounds.
+        m_new = 1.0 / th if th > 0.0 else math.inf
+        m_old = 1.0 / theta_before
+        lim = self.rate_kg
+        if m_new > m_old + lim:
+            m_new = m_old + lim
+        elif m_new < m_old - lim:
+            m_new = m_old - lim
+        th = 1.0 / m_new
+        if th < self.theta_min:
+            th = self.theta_min
+        elif th > self.theta_max:
+            th = self.theta_max
+        if not math.isfinite(th):
+            th = theta_before
+        x[6, 0] = th
+        self._theta = th
+        self.mass_estimate = 1.0 / th
+        xr = x[:, 0]
+        self.pose[:] = xr[:3]
+        self.velocity[:] = xr[3:6]
         return ok

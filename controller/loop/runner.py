@@ -47,7 +47,7 @@ from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasi
 
 PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
 SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iterations_max", "ipk_iterations_sum",
-                   "qp_fallback", "phase", "lateness_us")
+                   "qp_fallback", "phase", "lateness_us", "mass_est_kg")
 
 
 @dataclass
@@ -69,6 +69,10 @@ class RunOptions:
     v_max: float = DEFAULT_V_MAX    # path speed limit, m/s
     a_max: float = DEFAULT_A_MAX    # path acceleration limit, m/s^2
     sync_time: bool = False         # motion time = SYNC count x period (the embedded lockstep rig)
+    # Inertial feed-forward and online payload mass (cli.md: `cablebot run` defaults both on; the
+    # library default keeps the static controller, which the static plant's tests measure).
+    feedforward: bool = False
+    mass_estimation: bool = False
     run_id: str | None = None
     command: str = "cablebot run"
     extra: dict[str, Any] = field(default_factory=dict)
@@ -131,10 +135,14 @@ class Controller:
         # and the drive interpolates to it over the next period (0x60C2), so it is reached at
         # SYNC_{k+2}: plan one period beyond t_{k+1}. The drives' own loops are theirs to close.
         lead = self.period_s if opts.lead_s is None else opts.lead_s
-        self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead)
+        self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
+                               feedforward=opts.feedforward, mass_estimation=opts.mass_estimation)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
-        self.trajectory = load_trajectory(opts.trajectory, v_max=opts.v_max, a_max=opts.a_max)
+        # A jerk limit (motion.max_jerk_m_s3) times the legs with ruckig: a continuous acceleration.
+        j_max = robot.raw.get("motion", {}).get("max_jerk_m_s3")
+        self.trajectory = load_trajectory(opts.trajectory, v_max=opts.v_max, a_max=opts.a_max,
+                                          j_max=None if j_max is None else float(j_max))
         self.columns = cycle_columns(self.cycle.n)
         self.col = {c: i for i, c in enumerate(self.columns)}
         self.summary: dict[str, Any] = {}
@@ -458,6 +466,11 @@ class Controller:
         loop = getattr(self, "loop", None)
         faults = [f.to_dict() for f in group.faults] if group is not None else []
         it_run = it[running] if it.size else it
+        me = kept.get("mass_est_kg", np.zeros(0))
+        me = me[running] if me.size else me
+        me = me[np.isfinite(me)]
+        mass_est = ({"final": float(me[-1]), "max": float(me.max())}
+                    if (self.cycle.mass_estimation and me.size) else None)
         return {
             "run_dir": str(rec.run_dir),
             "cycles": int(rec.rows_on_disk),
@@ -479,4 +492,7 @@ class Controller:
             "trajectory_s": getattr(self, "trajectory_s", math.nan),
             "wall_s": {k: round(v, 3) for k, v in self.wall.items()},
             "stop_after_s": getattr(self, "stop_after_s", math.nan),
+            "mass_estimate_kg": mass_est,
+            "feedforward": bool(self.cycle.feedforward),
+            "load_cell_rejects": int(getattr(self.cycle.estimator, "load_cell_rejects", 0)),
         }

@@ -6,6 +6,14 @@ trapezoidal speed profile (speed limit ``v_max`` m/s, acceleration limit ``a_max
 triangle when the leg is too short to reach ``v_max``), so speed and acceleration stay within their
 limits everywhere and the motion is continuous in position and speed.
 
+With a jerk limit ``j_max`` (m/s^3; the robot description's ``motion.max_jerk_m_s3``) each leg is
+timed instead by ruckig (the online trajectory generator, used here offline: one rest-to-rest
+1-DOF profile per leg along its arc length, computed once when the trajectory is built): the
+acceleration is then continuous too (piecewise linear), so the inertial feed-forward m a has no
+steps that would ring the platform's soft vertical mode. :meth:`Trajectory.accel_at` gives the
+planned acceleration (m/s^2, frame {A}) for the feed-forward; with the trapezoid it is piecewise
+constant (+-a_max along the leg, 0 at cruise).
+
 Named paths: ``thesis`` (the thesis' 25-pose pick-and-place path) and ``sweep`` (a harvesting sweep
 over most of the pond); anything else is a waypoint file (``.csv``: ``x,y,z`` per line, optional
 header, ``#`` comments; ``.toml``: ``[[waypoint]] pose_m = [x, y, z]`` and optional top-level
@@ -44,7 +52,9 @@ DEFAULT_A_MAX = 0.5
 
 @dataclass(frozen=True)
 class Leg:
-    """One straight piece of the path, timed with a trapezoidal profile."""
+    """One straight piece of the path, timed with a trapezoidal profile (or, with ``profile``, by
+    ruckig's jerk-limited profile along its arc length: ``profile.at_time(tau)`` gives
+    ([s], [ds/dt], [d2s/dt2]))."""
 
     t0: float          # start time, s
     p0: tuple[float, float, float]
@@ -55,6 +65,7 @@ class Leg:
     t_total: float     # s
     first_waypoint: int  # index (from 0) of the waypoint the leg starts at
     last_waypoint: int   # index of the waypoint it ends at
+    profile: Any = None  # ruckig.Trajectory (1 DOF, arc length) of a jerk-limited leg, else None
 
     def distance(self, tau: float) -> float:
         """Arc length travelled ``tau`` s after the start of the leg."""
@@ -62,6 +73,8 @@ class Leg:
             return 0.0
         if tau >= self.t_total:
             return self.length
+        if self.profile is not None:
+            return min(max(self.profile.at_time(tau)[0][0], 0.0), self.length)
         a = self.v_peak / self.t_acc if self.t_acc > 0 else 0.0
         if tau < self.t_acc:
             return 0.5 * a * tau * tau
@@ -70,6 +83,45 @@ class Leg:
             return 0.5 * a * self.t_acc * self.t_acc + self.v_peak * (tau - self.t_acc)
         r = self.t_total - tau
         return self.length - 0.5 * a * r * r
+
+    def path_accel(self, tau: float) -> float:
+        """Acceleration along the leg ``tau`` s after its start, m/s^2 (0 before and after)."""
+        if tau <= 0.0 or tau >= self.t_total:
+            return 0.0
+        if self.profile is not None:
+            return self.profile.at_time(tau)[2][0]
+        a = self.v_peak / self.t_acc if self.t_acc > 0 else 0.0
+        if tau < self.t_acc:
+            return a
+        if tau <= self.t_total - self.t_acc:
+            return 0.0
+        return -a
+
+
+def _ruckig_leg(length: float, v_max: float, a_max: float, j_max: float):
+    """ruckig's rest-to-rest jerk-limited profile over ``length`` (1 DOF): (profile, v_peak, t_acc, t_total).
+
+    t_acc is the time to the peak speed (the first phase), for the report; the profile is exact."""
+    from ruckig import InputParameter, Result, Ruckig, Trajectory as RTrajectory
+
+    inp = InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [float(length)], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [float(v_max)], [float(a_max)], [float(j_max)]
+    prof = RTrajectory(1)
+    res = Ruckig(1).calculate(inp, prof)
+    if res not in (Result.Working, Result.Finished):
+        raise InputError(f"ruckig could not time a leg of {length:.3f} m ({res})")
+    t_total = float(prof.duration)
+    # peak speed: sample the profile (computed once per leg at start-up)
+    n = 200
+    v_peak, t_acc = 0.0, 0.0
+    for k in range(n + 1):
+        t = t_total * k / n
+        v = prof.at_time(t)[1][0]
+        if v > v_peak:
+            v_peak, t_acc = v, t
+    return prof, v_peak, t_acc, t_total
 
 
 def _time_leg(length: float, v_max: float, a_max: float) -> tuple[float, float, float]:
@@ -89,7 +141,7 @@ class Trajectory:
     """A timed path through waypoints; :meth:`pose_at` is allocation-free when given ``out``."""
 
     def __init__(self, name: str, waypoints: Sequence[Sequence[float]], v_max: float = DEFAULT_V_MAX,
-                 a_max: float = DEFAULT_A_MAX, source: str | None = None) -> None:
+                 a_max: float = DEFAULT_A_MAX, source: str | None = None, j_max: float | None = None) -> None:
         wp = np.asarray(waypoints, dtype=float)
         if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 1:
             raise InputError(f"trajectory {name}: needs at least one waypoint of 3 coordinates")
@@ -101,8 +153,12 @@ class Trajectory:
         self.name = name
         self.source = source or name
         self.waypoints = wp
+        if j_max is not None and not (j_max > 0):
+            raise InputError(f"trajectory {name}: the jerk limit must be positive (or inf for none)")
         self.v_max = float(v_max)
         self.a_max = float(a_max)
+        # None or inf: the trapezoid (acceleration steps); finite: ruckig's jerk-limited legs.
+        self.j_max = None if j_max is None or math.isinf(j_max) else float(j_max)
         self.legs: list[Leg] = []
         t = 0.0
         i = 0
@@ -128,8 +184,12 @@ class Trajectory:
                 else:
                     break
             length = float(np.linalg.norm(wp[k] - wp[i]))
-            v_peak, t_acc, t_total = _time_leg(length, self.v_max, self.a_max)
-            self.legs.append(Leg(t, tuple(wp[i]), tuple(u), length, v_peak, t_acc, t_total, i, k))  # type: ignore[arg-type]
+            prof = None
+            if self.j_max is not None:
+                prof, v_peak, t_acc, t_total = _ruckig_leg(length, self.v_max, self.a_max, self.j_max)
+            else:
+                v_peak, t_acc, t_total = _time_leg(length, self.v_max, self.a_max)
+            self.legs.append(Leg(t, tuple(wp[i]), tuple(u), length, v_peak, t_acc, t_total, i, k, prof))  # type: ignore[arg-type]
             t += t_total
             i = k
         self.duration_s = t
@@ -158,6 +218,35 @@ class Trajectory:
         out[2] = p0[2] + s * u[2]
         return out
 
+    def accel_at(self, t: float, out: list[float] | np.ndarray | None = None):
+        """Planned acceleration at ``t`` s from the start, m/s^2, frame {A} (0 outside the motion)."""
+        if out is None:
+            out = [0.0, 0.0, 0.0]
+        if not self.legs or t <= 0.0 or t >= self.duration_s:
+            out[0] = out[1] = out[2] = 0.0
+            return out
+        k = bisect.bisect_right(self._starts, t) - 1
+        if k < 0:
+            k = 0
+        leg = self.legs[k]
+        a = leg.path_accel(t - leg.t0)
+        u = leg.u
+        out[0], out[1], out[2] = a * u[0], a * u[1], a * u[2]
+        return out
+
+    def velocity_at(self, t: float, out: list[float] | np.ndarray | None = None):
+        """Planned velocity at ``t`` s from the start, m/s, frame {A} (0 outside the motion)."""
+        if out is None:
+            out = [0.0, 0.0, 0.0]
+        v = self.speed_at(t)
+        if v == 0.0:
+            out[0] = out[1] = out[2] = 0.0
+            return out
+        k = max(0, bisect.bisect_right(self._starts, t) - 1)
+        u = self.legs[k].u
+        out[0], out[1], out[2] = v * u[0], v * u[1], v * u[2]
+        return out
+
     def speed_at(self, t: float) -> float:
         """Path speed at ``t``, m/s (for tests and reports)."""
         if not self.legs or t <= 0 or t >= self.duration_s:
@@ -165,6 +254,8 @@ class Trajectory:
         k = max(0, bisect.bisect_right(self._starts, t) - 1)
         leg = self.legs[k]
         tau = t - leg.t0
+        if leg.profile is not None:
+            return max(0.0, leg.profile.at_time(tau)[1][0]) if tau < leg.t_total else 0.0
         a = leg.v_peak / leg.t_acc if leg.t_acc > 0 else 0.0
         if tau < leg.t_acc:
             return a * tau
@@ -175,7 +266,7 @@ class Trajectory:
     def with_start(self, start_pose: Sequence[float]) -> "Trajectory":
         """This path preceded by a move from ``start_pose`` (the estimated pose) to its first waypoint."""
         wp = np.vstack([np.asarray(start_pose, dtype=float)[None, :], self.waypoints])
-        t = Trajectory(self.name, wp, self.v_max, self.a_max, self.source)
+        t = Trajectory(self.name, wp, self.v_max, self.a_max, self.source, self.j_max)
         t.start_move = True  # waypoint 0 is the start pose; the path's own waypoints are 1..N
         return t
 
@@ -185,7 +276,7 @@ class Trajectory:
         """Only the move from ``start_pose`` to this path's first waypoint (labelled as in
         :meth:`with_start`): what remains to check once the path itself has been checked."""
         wp = np.vstack([np.asarray(start_pose, dtype=float)[None, :], self.waypoints[:1]])
-        t = Trajectory(self.name, wp, self.v_max, self.a_max, self.source)
+        t = Trajectory(self.name, wp, self.v_max, self.a_max, self.source, self.j_max)
         t.start_move = True
         return t
 
@@ -259,10 +350,12 @@ def _parse_toml(path: Path) -> tuple[list[tuple[float, float, float]], dict[str,
     return out, limits  # type: ignore[return-value]
 
 
-def load_trajectory(spec: str, v_max: float = DEFAULT_V_MAX, a_max: float = DEFAULT_A_MAX) -> Trajectory:
-    """A named path (``thesis``, ``sweep``) or a waypoint file (``.csv`` or ``.toml``)."""
+def load_trajectory(spec: str, v_max: float = DEFAULT_V_MAX, a_max: float = DEFAULT_A_MAX,
+                    j_max: float | None = None) -> Trajectory:
+    """A named path (``thesis``, ``sweep``) or a waypoint file (``.csv`` or ``.toml``); ``j_max``
+    (m/s^3, None or inf: none) times its legs jerk-limited with ruckig."""
     if spec in NAMED:
-        return Trajectory(spec, NAMED[spec], v_max, a_max)
+        return Trajectory(spec, NAMED[spec], v_max, a_max, j_max=j_max)
     path = Path(spec)
     if not path.is_file():
         raise InputError(f"--trajectory {spec}: neither a named path ({', '.join(NAMED)}) nor a readable file")
@@ -279,7 +372,7 @@ def load_trajectory(spec: str, v_max: float = DEFAULT_V_MAX, a_max: float = DEFA
     if not wps:
         raise InputError(f"trajectory {path}: has no waypoints")
     return Trajectory(path.stem, wps, limits.get("max_speed_m_s", v_max), limits.get("max_accel_m_s2", a_max),
-                      source=str(path))
+                      source=str(path), j_max=j_max)
 
 
 PoseCheck = Callable[[np.ndarray], "str | None"]

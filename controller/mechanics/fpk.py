@@ -133,6 +133,14 @@ class ConsistentFPK:
         self._g = np.zeros(nu)
         self._zl = [0.0] * nu
 
+    def set_wrench(self, bx: float, by: float, bz: float) -> None:
+        """The force b (N, frame {A}) the cables exert on the end-effector in its equilibrium rows,
+        sum_i f_i = b, from now on (default the model's -F - m g_vec). The loop sets
+        b = m (g e_z + a) - F with its estimated mass and the acceleration: with inertia the
+        cables do not balance the weight alone. Allocation-free."""
+        self._target = (float(bx), float(by), float(bz))
+        self._ipk.set_wrench(bx, by, bz)
+
     # -- residual and Jacobian ----------------------------------------------------------------
     def _eval(self, z, L, Tm, jac: bool = True) -> float:
         """Weighted residual (rows: 2n spans, 3 equilibrium[, n tower tensions]) at z into the

@@ -211,6 +211,18 @@ class ConsistentIPK:
         self._tmin, self._tmax = float(self.model.Tmin), float(self.model.Tmax)
         self._target = tuple(float(v) for v in self.target)
 
+    def set_wrench(self, bx: float, by: float, bz: float) -> None:
+        """The wrench b (N, frame {A}) the cables must supply from now on: sum_i f_i = b.
+
+        The model's b is -F - m g_vec (:attr:`RobotModel.wrench_target`); the loop replaces it every
+        cycle with its estimated mass and the planned inertial force, b = m (g e_z + a) - F. Both
+        paths (numba and pure Python) and the cold guess read it from here. Allocation-free."""
+        t = (float(bx), float(by), float(bz))
+        self.target = t
+        self._sb[0], self._sb[1] = t[0], t[1]
+        if self._kern is not None:
+            self._target = t
+
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
         if hasattr(pose, "tolist"):
