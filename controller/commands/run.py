@@ -52,6 +52,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
                    help="with --interface: move the robot even if the preflight (cablebot check) fails")
     p.add_argument("--no-report", action="store_true",
                    help="write the run folder only; `cablebot report RUN_DIR` writes the report later")
+    p.add_argument("--feedforward", default="on", choices=("on", "off"),
+                   help="the planned acceleration's inertial force m a in the allocation's wrench (default on)")
+    p.add_argument("--mass-estimation", default="on", choices=("on", "off"),
+                   help="estimate the payload online from the load cells; the allocation and the IPK use it (default on)")
     p.set_defaults(func=main)
 
 
@@ -185,6 +189,7 @@ def main(args: argparse.Namespace) -> int:
     opts = RunOptions(rate_hz=args.rate, duration_s=args.duration, trajectory=args.trajectory, method=args.method,
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
+                      feedforward=args.feedforward == "on", mass_estimation=args.mass_estimation == "on",
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)

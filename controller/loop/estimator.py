@@ -225,7 +225,7 @@ class PayloadParams:
     mass_min_kg: float = math.nan
     mass_max_kg: float = math.nan
     mass_rate_kg_s: float = 150.0
-    mass_process_kg: float = 10.0
+    mass_process_kg: float = 5.0
     mass_sigma0_kg: float = 5.0
     accel_process: float = 2e-3
     r_pos_m: float = 3e-4

@@ -298,6 +298,22 @@ class Controller:
             io.wait_tpdos(wait)
             cyc.read(io.position, io.tension)
             cyc.estimate()
+        if cyc.mass_estimation:
+            # At rest the load cells weigh the end-effector: let the mass estimate settle before the
+            # start pose is taken (at most 3 s; done when it moved < 0.1 kg over the last 0.25 s).
+            window = max(2, int(round(0.25 * opts.rate_hz)))
+            hist = [cyc.estimator.mass_estimate] * window
+            for k in range(int(round(3.0 * opts.rate_hz))):
+                pump()
+                io.wait_tpdos(wait)
+                cyc.read(io.position, io.tension)
+                cyc.estimate()
+                m_now = cyc.estimator.mass_estimate
+                if k >= window and abs(m_now - hist[k % window]) < 0.1:
+                    break
+                hist[k % window] = m_now
+            rec.event(0.0, -1, "config", None, {"step": "mass estimated at rest",
+                                               "mass_kg": round(cyc.estimator.mass_estimate, 3)})
         est = cyc.estimator.pose.copy()
         rec.event(0.0, -1, "config", None, {"step": "start pose estimated", "pose_m": est.tolist(),
                                            "configured_m": list(robot.start_pose)})

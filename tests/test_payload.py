@@ -1,0 +1,151 @@
+"""Payload estimation (controller/loop/estimator.py PayloadEstimator) and the wrench plumbing.
+
+Synthetic measurements from the controller's own catenaries (a static platform: tower tensions and
+lengths of the consistent IPK at a pose for the TRUE mass), so the estimator's measurement model is
+tested alone; the rig tests (tests/test_payload_rig.py) run it in the loop.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.loop.estimator import PayloadEstimator, PayloadParams
+from controller.mechanics.fpk import ConsistentFPK
+from controller.mechanics.ipk import make_ipk
+from controller.mechanics.model import RobotModel
+from protocol.robot import load_robot
+
+ROBOT = load_robot()
+MODEL = RobotModel.from_description(ROBOT)
+DT = 0.01
+POSE = np.array([-3.0, -4.0, 1.0])
+
+
+def _estimator(**kw):
+    pp = PayloadParams.from_robot(ROBOT)
+    for k, v in kw.items():
+        setattr(pp, k, v)
+    fpk = ConsistentFPK(MODEL, sigma_F=pp.force_sigma_N)
+    return PayloadEstimator(fpk, DT, POSE, MODEL.mass, MODEL.anchors, MODEL.g, MODEL.external_force, pp)
+
+
+def _measurement(mass, pose=POSE):
+    """Lengths and tower tensions of the platform of ``mass`` in equilibrium at ``pose``."""
+    res = make_ipk(MODEL.replace(mass=mass)).solve(np.asarray(pose, dtype=float))
+    return np.array(res.lengths_m), np.array(res.tensions_tower_N)
+
+
+def test_the_model_mass_stays_put_and_the_pose_is_the_truth():
+    est = _estimator()
+    L, T = _measurement(MODEL.mass)
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        assert est.update(L, T + rng.normal(0.0, 5.0, 4), (0.0, 0.0, 0.0))
+    assert abs(est.mass_estimate - MODEL.mass) < 0.5
+    assert np.linalg.norm(est.pose - POSE) < 5e-4
+    assert est.load_cells_consistent and est.load_cell_rejects == 0
+
+
+def test_a_platform_100_kg_heavier_is_weighed_within_1_kg_in_2_s():
+    est = _estimator()
+    # The platform 100 kg heavier hangs lower at the same lengths: its equilibrium for the lengths
+    # the model would command at POSE (what the static plant does).
+    heavy = MODEL.mass + 100.0
+    L, _ = _measurement(MODEL.mass)
+    settled = ConsistentFPK(MODEL.replace(mass=heavy)).solve(L)
+    assert settled.converged and settled.pose_m[2] < POSE[2] - 0.1  # ~147 mm lower
+    _, T = _measurement(heavy, settled.pose_m)
+    rng = np.random.default_rng(2)
+    masses = []
+    for _ in range(200):
+        est.update(L, T + rng.normal(0.0, 5.0, 4), None)
+        masses.append(est.mass_estimate)
+    assert abs(np.mean(masses[-50:]) - heavy) < 1.0 and abs(masses[-1] - heavy) < 2.0
+    assert np.linalg.norm(est.pose - settled.pose_m) < 2e-3
+    # the rate limit held on the way: at most mass_rate_kg_s x dt per cycle
+    steps = np.abs(np.diff([MODEL.mass] + masses))
+    assert steps.max() <= est.params.mass_rate_kg_s * DT + 1e-9
+
+
+def test_acceleration_is_not_read_as_mass():
+    """A platform accelerating up at 0.5 m/s^2: the cables pull m (g + a); the planned acceleration
+    and the motion explain it, the mass stays (the static u_z / g would read 13 kg more)."""
+    est = _estimator()
+    m, a = MODEL.mass, 0.5
+    p0 = POSE.copy()
+    for k in range(100):
+        t = k * DT
+        p = p0 + np.array([0.0, 0.0, 0.5 * a * t * t])
+        # the cables at p carry m (g + a): the IPK of a platform of mass m (g + a)/g
+        L, T = _measurement(m * (MODEL.g + a) / MODEL.g, p)
+        est.update(L, T, (0.0, 0.0, a))
+    assert abs(est.mass_estimate - m) < 1.0
+    assert abs(est.pose[2] - p[2]) < 1e-3
+
+
+def test_a_load_cell_reading_20_percent_high_is_rejected_and_the_mass_held():
+    est = _estimator()
+    L, T = _measurement(MODEL.mass)
+    Tb = T.copy()
+    Tb[0] *= 1.2
+    for _ in range(200):
+        est.update(L, Tb, None)
+    assert not est.load_cells_consistent and est.load_cell_rejects == 200
+    assert est.load_cell_stat > est.params.load_cell_gate
+    assert est.mass_estimate == pytest.approx(MODEL.mass)
+    # the pose comes from the lengths alone: still right
+    assert np.linalg.norm(est.pose - POSE) < 1e-3
+
+
+def test_bounds_hold_whatever_the_load_cells_say():
+    est = _estimator(mass_max_kg=300.0, mass_rate_kg_s=1000.0)
+    L, _ = _measurement(MODEL.mass)
+    _, T = _measurement(600.0)  # every cell consistent with a far heavier platform
+    for _ in range(300):
+        est.update(L, T, None)
+        assert MODEL.mass * 0.5 - 1e-9 <= est.mass_estimate <= 300.0 + 1e-9
+    assert est.mass_estimate == pytest.approx(300.0)
+
+
+def test_reset_keeps_the_mass_unless_given():
+    est = _estimator()
+    L, _ = _measurement(MODEL.mass)
+    settled = ConsistentFPK(MODEL.replace(mass=MODEL.mass + 50.0)).solve(L)
+    _, T = _measurement(MODEL.mass + 50.0, settled.pose_m)
+    for _ in range(200):
+        est.update(L, T, None)
+    m = est.mass_estimate
+    est.reset(POSE)
+    assert est.mass_estimate == m and np.allclose(est.pose, POSE)
+    est.reset(POSE, mass_kg=MODEL.mass)
+    assert est.mass_estimate == pytest.approx(MODEL.mass)
+
+
+def test_set_wrench_gives_the_ipk_of_the_other_mass():
+    """The loop's wrench b = m' g e_z on the model's IPK and FPK is the model with mass m'."""
+    m2 = MODEL.mass + 73.0
+    ipk, ref = make_ipk(MODEL), make_ipk(MODEL.replace(mass=m2))
+    ipk.set_wrench(0.0, 0.0, m2 * MODEL.g)
+    p = np.array([3.0, 4.0, 2.0])
+    a, b = ipk.solve(p), ref.solve(p)
+    assert np.max(np.abs(a.lengths_m - b.lengths_m)) < 1e-9
+    fpk = ConsistentFPK(MODEL)
+    fpk.set_wrench(0.0, 0.0, m2 * MODEL.g)
+    r = fpk.solve(b.lengths_m)
+    assert r.converged and np.linalg.norm(r.pose_m - p) < 1e-6
+    # with the model's mass, the same lengths are a pose ~100 mm higher: the wrench matters
+    assert ConsistentFPK(MODEL).solve(b.lengths_m).pose_m[2] > p[2] + 0.05
+
+
+def test_payload_keys_are_validated():
+    from protocol.errors import InputError
+
+    r = load_robot(overrides=["payload.mass_rate_kg_s=50", "motion.max_jerk_m_s3=1.0",
+                              "payload.damping_N_s_m=[100.0, 100.0, 500.0]"])
+    assert PayloadParams.from_robot(r).mass_rate_kg_s == 50.0
+    with pytest.raises(InputError):
+        load_robot(overrides=["payload.mass_rate_kg_s=-1"])
+    with pytest.raises(InputError):
+        load_robot(overrides=["payload.nonsense=1"])
+    assert math.isclose(PayloadParams.from_robot(ROBOT).mass_max_kg, 3.0 * MODEL.mass)
