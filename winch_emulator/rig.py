@@ -91,8 +91,25 @@ def is_dynamic(plant: Any) -> bool:
     return plant is not None and hasattr(plant, "step") and hasattr(plant, "substep_s")
 
 
+PLANT_KINDS = ("static", "dynamic")
+
+
+def default_plant_kind() -> str:
+    """The command lines' default ``--plant``: ``"dynamic"`` (cli.md), ``"static"`` only in a build
+    without winch_emulator/dynamic_plant.py (the run records which one it got)."""
+    import importlib.util
+
+    return "dynamic" if importlib.util.find_spec("winch_emulator.dynamic_plant") is not None else "static"
+
+
 class Rig:
-    """All drives + plant + sensors + hooks of one robot. Not thread-safe: the adapter holds one lock."""
+    """All drives + plant + sensors + hooks of one robot. Not thread-safe: the adapter holds one lock.
+
+    ``scenario``: a :class:`winch_emulator.scenario.ScenarioPlayer` (or None), stepped once per
+    :meth:`advance` before the drives move, so its events act on the period that follows.
+    """
+
+    scenario: Any = None
 
     def __init__(self, robot: RobotDescription, plant: Any = "static", seed: int = 0, period_s: float = 0.01,
                  mode: str = LOCKSTEP) -> None:
@@ -116,8 +133,7 @@ class Rig:
         params = drive_params_from_robot(robot, self.scaling, period_s)
         self.drives = [Drive402(params, float(self.scaling.metres_to_counts(L))) for L in lengths0]
         self.encoders = [Encoder() for _ in range(self.n)]
-        noise = float(robot.section("load_cell")["noise_N"])
-        self.load_cells = [LoadCell(noise, self.scaling, make_rng(seed, i)) for i in range(self.n)]
+        self.load_cells = [LoadCell.from_robot(robot, self.scaling, make_rng(seed, i)) for i in range(self.n)]
         self.hooks = [FaultHooks(seed=seed, stream=i) for i in range(self.n)]
         self.plant_state: Any = None
         self.tensions_N = np.zeros(self.n)
@@ -161,6 +177,8 @@ class Rig:
         the load cells see the tower tensions at the end of the period.
         """
         dt = self.period_s if dt is None else dt
+        if self.scenario is not None:
+            self.scenario.step(self, dt)
         if self.dynamic:
             self._advance_dynamic(dt)
         else:
