@@ -91,6 +91,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "force_sigma_N": ("float", "pos"),
         "load_cell_gate": ("float", "pos"),
         "load_cell_hold_s": ("float", "nonneg"),
+        "load_cell_window_s": ("float", "pos"),
+        "mass_filter_s": ("float", "nonneg"),   # low-pass of the mass the wrench uses, s
         "damping_N_s_m": ("vec3", "nonneg"),    # active damping gains, N s/m ({A})
         "rope_inertia_kg": ("vec3", "nonneg"),  # diagonal, kg ({A}): the ropes' share in the feed-forward
     },

@@ -91,11 +91,26 @@ def test_a_load_cell_reading_20_percent_high_is_rejected_and_the_mass_held():
     Tb[0] *= 1.2
     for _ in range(200):
         est.update(L, Tb, None)
-    assert not est.load_cells_consistent and est.load_cell_rejects == 200
-    assert est.load_cell_stat > est.params.load_cell_gate
-    assert est.mass_estimate == pytest.approx(MODEL.mass)
+    assert not est.load_cells_consistent and est.load_cells_latched and est.load_cell_rejects >= 150
+    # the mass the cell moved while its disagreement built up (~0.1 s) is rolled back, then held
+    assert abs(est.mass_estimate - MODEL.mass) < 3.0
     # the pose comes from the lengths alone: still right
     assert np.linalg.norm(est.pose - POSE) < 1e-3
+
+
+@pytest.mark.parametrize("pose", [(-3.0, -4.0, 1.0), (0.0, 0.0, 2.0), (3.0, 4.0, 2.0)])
+@pytest.mark.parametrize("cell", [0, 1, 2, 3])
+def test_any_cell_20_percent_high_is_caught_at_any_pose(pose, cell):
+    est = _estimator()
+    est.reset(pose)
+    L, T = _measurement(MODEL.mass, pose)
+    T = T.copy()
+    T[cell] *= 1.2
+    rng = np.random.default_rng(cell)
+    for _ in range(250):
+        est.update(L, T + rng.normal(0.0, 5.0, 4), None)
+    # latched, the mass held within 8 kg (where the cell shows least, ~10 sigma, the gate takes ~0.3 s)
+    assert est.load_cells_latched and abs(est.mass_estimate - MODEL.mass) < 8.0
 
 
 def test_bounds_hold_whatever_the_load_cells_say():

@@ -57,3 +57,72 @@ def test_a_platform_100_kg_heavier_than_the_model_static_plant(tmp_path):
     # no real platform does): the estimate errs there by m a / g; at rest and cruising it is right
     assert np.nanmax(tr) < 0.15 * np.nanmin(_col(rows_off, "tracking_error_mm"))
     assert np.sqrt(np.nanmean(tr ** 2)) < 10.0
+
+
+# ---- the dynamic plant (MoorDyn, 20 segments, 2 % damping: the plant's defaults) ----------------------
+# Each run below is the thesis path's first 16 s (the vertical leg up, whose acceleration rings the
+# 0.81 Hz vertical mode, and 9 s of the horizontal leg) at 100 Hz in lockstep.
+
+def _dyn(tmp_path, run_id, robot=ROBOT, plant_robot=None, hooks=None, scenario=None, duration=16.0, **kw):
+    base = dict(rate_hz=100.0, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path),
+                run_id=run_id, feedforward=True, mass_estimation=True)
+    base.update(kw)
+    summary, ctl = run_embedded(robot, RunOptions(**base), rig_hooks=hooks, plant="dynamic",
+                                plant_robot=plant_robot, scenario=scenario)
+    with open(Path(summary["run_dir"]) / "cycles.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "1"]
+    return summary, rows
+
+
+def _rms(a):
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a * a)))
+
+
+def test_dynamic_plant_feedforward_and_mass_estimation_track_within_1_mm_rms(tmp_path):
+    on, rows_on = _dyn(tmp_path, "on")
+    off, rows_off = _dyn(tmp_path, "off", feedforward=False, mass_estimation=False)
+    assert on["stop_reason"] == off["stop_reason"] == "finished" and on["plant"] == "dynamic"
+    tr_on, tr_off = _col(rows_on, "tracking_error_mm"), _col(rows_off, "tracking_error_mm")
+    assert _rms(tr_on) <= 1.0 and np.nanmax(tr_on) <= 3.0
+    # without the inertial term the same jerk-limited path rings the vertical mode
+    assert _rms(tr_off) > 2.0 * _rms(tr_on)
+    m = _col(rows_on, "mass_est_kg")
+    assert np.nanmax(np.abs(m - ROBOT.mass)) < 8.0  # the estimate stays near the true (= model) mass
+
+
+def test_dynamic_plant_a_100_kg_payload_ramped_in_during_the_motion(tmp_path):
+    from winch_emulator.scenario import load_scenario
+
+    path = tmp_path / "payload.toml"
+    path.write_text('[[event]]\nat_s = 6.0\nkind = "payload"\nmass_kg = 100.0\nramp_s = 1.0\n')
+    scen = load_scenario(str(path), ROBOT)
+    on, rows_on = _dyn(tmp_path, "pon", scenario=scen)
+    off, rows_off = _dyn(tmp_path, "poff", scenario=scen, mass_estimation=False)
+    mt, m = _col(rows_on, "mass_true_kg"), _col(rows_on, "mass_est_kg")
+    t = _col(rows_on, "t_s")
+    t = t - t[0]
+    end = t[int(np.nonzero(mt >= np.nanmax(mt) - 1e-6)[0][0])]
+    assert abs(np.nanmax(mt) - (ROBOT.mass + 100.0)) < 1e-6
+    late = t >= end + 2.0
+    # weighed: within 10 kg of the truth from 2 s after the ramp on (the platform rings on its 2 %
+    # damped vertical mode, excited by the payload's own arrival, and the estimate with it)
+    assert np.nanmax(np.abs(m[late] - mt[late])) < 10.0
+    assert abs(np.nanmean(m[late]) - np.nanmean(mt[late])) < 2.0
+    # the ~120 mm offset of the model's mass is gone; what is left is the ringing
+    tr_on, tr_off = _col(rows_on, "tracking_error_mm"), _col(rows_off, "tracking_error_mm")
+    late_off = _col(rows_off, "t_s") - _col(rows_off, "t_s")[0] >= end + 2.0
+    assert np.nanmean(tr_off[late_off]) > 90.0
+    assert np.nanmean(tr_on[late]) < 0.3 * np.nanmean(tr_off[late_off])
+
+
+def test_dynamic_plant_one_load_cell_20_percent_high_is_rejected_and_the_mass_held(tmp_path):
+    def bad_cell(rig, adapter, ctl):
+        rig.load_cells[1].gain = 1.2  # drive 2's load cell reads 20 % high from the start
+
+    on, rows = _dyn(tmp_path, "bad", hooks=bad_cell)
+    assert on["stop_reason"] == "finished"
+    assert on["load_cell_rejects"] >= len(rows)  # every cycle (and the ones at rest before)
+    m = _col(rows, "mass_est_kg")
+    assert np.nanmax(np.abs(m - ROBOT.mass)) < 1e-6  # held at the model's: no wild mass
+    assert np.nanmax(_col(rows, "tracking_error_mm")) <= 5.0

@@ -176,6 +176,8 @@ class ControlCycle:
         self.accel_des = [0.0, 0.0, 0.0]   # planned acceleration at the commanded time, m/s^2
         self.accel_now = [0.0, 0.0, 0.0]   # planned acceleration at t_k (the estimator's inertia)
         self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
+        tau = float(((getattr(robot, "raw", {}) or {}).get("payload", {}) or {}).get("mass_filter_s", DEFAULT_MASS_FILTER_S))
+        self._mass_alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-self.period_s / tau)
         self.trajectory = trajectory
         self.t_run0 = 0.0                  # trajectory time origin (s on the loop's grid)
         self.moving = False
@@ -268,7 +270,14 @@ class ControlCycle:
 
     def set_wrench(self) -> None:
         """The allocation's wrench for this cycle: b = m (g e_z + a) + M_r a - F (see the module docstring)."""
-        m = self.estimator.mass_estimate if self.mass_estimation else self.model.mass
+        if self.mass_estimation:
+            # The wrench's mass: the estimate through a first-order low-pass (payload.mass_filter_s).
+            # Fed back at the estimator's own bandwidth the mass closes a loop through the ropes'
+            # dynamics (IPK -> lengths -> platform and ropes -> tower tensions -> mass) that the
+            # dynamic plant showed to be unstable; below it the loop only follows the payload.
+            m = self.mass_used + self._mass_alpha * (self.estimator.mass_estimate - self.mass_used)
+        else:
+            m = self.model.mass
         self.mass_used = m
         if not (self.feedforward or self.mass_estimation):
             return  # the model's own b (set at construction), as before
@@ -396,7 +405,7 @@ class ControlCycle:
         r[col["qp_fallback"]] = self.qp_fallback
         r[col["nis"]] = est.nis
         if "mass_est_kg" in col:
-            r[col["mass_est_kg"]] = self.mass_used
+            r[col["mass_est_kg"]] = est.mass_estimate
         dn = self.desired_now
         r[col["desired_x"]], r[col["desired_y"]], r[col["desired_z"]] = dn[0], dn[1], dn[2]
         p = est.pose
@@ -434,10 +443,14 @@ def _damping(robot: Any) -> list[float]:
     return [float(x) for x in v]
 
 
-#: Active damping gains (N s/m, x y z) when the description has none: on the thesis robot about 0.3
-#: of critical for the 0.81 Hz vertical mode (2 x 0.3 x 258.6 kg x 5.1 rad/s); horizontally less
-#: than 0.1 of critical for the 3.1 / 4.7 Hz modes, where the two-period CSP delay costs 20-30 deg.
-DEFAULT_DAMPING_N_S_M = (800.0, 800.0, 800.0)
+#: Time constant of the low-pass between the mass estimate and the wrench, s (payload.mass_filter_s).
+DEFAULT_MASS_FILTER_S = 2.0
+
+#: Active damping gains (N s/m, x y z) when the description has none: 0. Measured on the dynamic plant
+#: (MoorDyn, 20 segments), 250 N s/m on z alone (0.1 of critical for the 0.81 Hz mode) or 800 on z
+#: with 400 on x, y made the loop unstable: a change of the lengths reaches the platform through the
+#: ropes (their transverse waves take ~0.9 s along 56 m), so the velocity feedback arrives late.
+DEFAULT_DAMPING_N_S_M = (0.0, 0.0, 0.0)
 
 
 def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000, method: str = "consistent",

@@ -55,11 +55,16 @@ robot description's ``[payload]`` table):
 - rate limit: the mass estimate moves by at most ``mass_rate_kg_s`` x dt per cycle;
 - consistency gate: with the lengths, the four tower tensions over-determine the pose (one redundant
   cell). Their residual at the FPK pose along the direction no pose change explains (the left null
-  vector of dT/dp), in standard deviations of a reading, is ``load_cell_stat``; a wrong mass or
+  vector of dT/dp), in standard deviations of a reading, averaged over ``load_cell_window_s``
+  (the ropes' dynamics make it swing both ways; a miscalibrated cell pushes it one way), is
+  ``load_cell_stat``; a wrong mass or
   acceleration moves the pose and does not show there. When it exceeds ``load_cell_gate`` (a reading
   tens of standard deviations off, e.g. a cell reading 20 % high), the
-  tensions are not used this cycle: the pose is measured by the FPK from the lengths alone (with the
-  held mass and the planned inertia) and the mass is held. ``load_cell_rejects`` counts those
+  tensions are not used this cycle and for ``load_cell_hold_s`` after: the pose is measured by the
+  FPK from the lengths alone (with the held mass and the planned inertia) and the mass is held. A
+  disagreement lasting ``load_cell_hold_s`` latches (``load_cells_latched``): the tensions stay out
+  for the rest of the run (how much one bad cell shows depends on the pose, so along a path it
+  would come and go, and a mass fed from it ran away on the dynamic plant). ``load_cell_rejects`` counts those
   cycles and ``load_cells_consistent`` says whether this one passed (for supervision).
 
 ``mass_estimate`` (kg) is the mass the allocation and the IPK use every cycle.
@@ -86,6 +91,7 @@ class PoseEstimator:
         #: The end-effector's mass the controller uses, kg (here: the model's, constant).
         self.mass_estimate = float(mass_kg)
         self.load_cells_consistent = True
+        self.load_cells_latched = False
         self.load_cell_rejects = 0
         self.fpk = fpk
         self.dt = float(dt)
@@ -217,7 +223,9 @@ class PayloadParams:
     r_pos_m: standard deviation of the FPK pose per axis, m.
     force_sigma_N: standard deviation of the FPK's equilibrium rows, N (soft: the tensions show
         where the platform is while it accelerates).
-    load_cell_hold_s: how long the tensions stay out after a disagreement, s.
+    load_cell_hold_s: how long the tensions stay out after a disagreement, s (and how long one
+        latches them out for the run).
+    load_cell_window_s: time constant of the mean of the disagreement the gate looks at, s.
     load_cell_gate: the load cells' disagreement (standard deviations of one reading, along what no
         pose explains) above which the tensions are not used (see the module docstring).
     """
@@ -230,8 +238,9 @@ class PayloadParams:
     accel_process: float = 2e-3
     r_pos_m: float = 3e-4
     force_sigma_N: float = 25.0
-    load_cell_gate: float = 10.0
+    load_cell_gate: float = 6.0
     load_cell_hold_s: float = 1.0
+    load_cell_window_s: float = 0.5
 
     @classmethod
     def from_robot(cls, robot: Any) -> "PayloadParams":
@@ -306,6 +315,11 @@ class PayloadEstimator(PoseEstimator):
         self.load_cell_stat = 0.0             # the load cells' disagreement, standard deviations
         self._hold_cycles = max(1, int(round(pp.load_cell_hold_s / self.dt)))
         self._bad_left = 0
+        self._bad_run = 0                     # consecutive disagreeing cycles
+        self._stat_mean = 0.0
+        self._mass_trusted = float(mass_kg)   # the estimate when the load cells last agreed well
+        self._stat_alpha = 1.0 - math.exp(-self.dt / max(pp.load_cell_window_s, self.dt))
+        self.load_cells_latched = False       # the load cells disagreed for load_cell_hold_s: out for the run
         self.measured = False                 # this cycle's pose was measured (else only predicted)
         self.reset(pose0, mass_kg=mass_kg)
 
@@ -396,8 +410,14 @@ class PayloadEstimator(PoseEstimator):
         nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
         if not nn > 0.0:
             return 0.0
-        stat = abs(n0 * r[0] + n1 * r[1] + n2 * r[2] + n3 * r[3]) / (nn * self.fpk.sigma_T)
-        return stat if stat == stat else math.inf
+        stat = (n0 * r[0] + n1 * r[1] + n2 * r[2] + n3 * r[3]) / (nn * self.fpk.sigma_T)
+        if not math.isfinite(stat):
+            return math.inf
+        # The mean over load_cell_window_s: the ropes' dynamics make the quasi-static tensions disagree
+        # by tens of sigma back and forth on the dynamic plant; a miscalibrated cell does so one way.
+        # (n is fixed in sign by its cofactor formula, so a cell's bias keeps its sign along a path.)
+        self._stat_mean += self._stat_alpha * (stat - self._stat_mean)
+        return abs(self._stat_mean)
 
     def _cable_force(self) -> bool:
         """u := the FPK's cables' force on the end-effector + F (N); False if not finite."""
@@ -430,17 +450,31 @@ class PayloadEstimator(PoseEstimator):
         Fe = self.F_ext
         fpk = self.fpk
         fpk.set_wrench(m * ax - Fe[0], m * ay - Fe[1], m * (self.g + az) - Fe[2])
-        ok = tensions is not None and self.measure(lengths, tensions)
+        ok = tensions is not None and not self.load_cells_latched and self.measure(lengths, tensions)
         self.load_cell_stat = self._consistency(lengths, tensions) if ok else math.inf
         consistent = ok and self.load_cell_stat <= self.params.load_cell_gate
         # Hysteresis: after a disagreement the tensions stay out for load_cell_hold_s (a cell that
-        # is off now and then must not switch the measurement back and forth every cycle).
+        # is off now and then must not switch the measurement back and forth every cycle). A
+        # disagreement that lasts load_cell_hold_s latches: the load cells are out for the run (how
+        # much one bad cell shows depends on the pose; along a path it would come and go).
+        if ok and self.load_cell_stat <= 0.25 * self.params.load_cell_gate:
+            self._mass_trusted = self.mass_estimate  # (the mean is still well inside the gate)
         if not consistent:
+            if self._bad_left == 0 and self._mass_trusted == self._mass_trusted:
+                # Tripped: what the cells moved the mass by while their disagreement built up is undone.
+                self._theta = 1.0 / self._mass_trusted
+                self.kf.x[6, 0] = self._theta
+                self.mass_estimate = self._mass_trusted
             self._bad_left = self._hold_cycles
             if tensions is not None:
                 self.load_cell_rejects += 1
-        elif self._bad_left > 0:
-            self._bad_left -= 1
+                self._bad_run += 1
+                if self._bad_run >= self._hold_cycles:
+                    self.load_cells_latched = True
+        else:
+            self._bad_run = 0
+            if self._bad_left > 0:
+                self._bad_left -= 1
         use_mass = consistent and self._bad_left == 0
         self.load_cells_consistent = consistent
         if not use_mass:

@@ -47,7 +47,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "qp_residual",          # |A T - b| of the accepted tensions, N
         "qp_fallback",          # 1 when the exact one-redundancy solution replaced the QP
         "nis",                  # normalised innovation squared of the Kalman update
-        "mass_est_kg",          # end-effector mass the cycle's wrench used: the estimate (--mass-estimation on) or the model's, kg
+        "mass_est_kg",          # end-effector mass estimate, kg (--mass-estimation on; off: the model's mass)
         "frames_tx", "frames_rx", "bus_bits",  # frames and bits (worst-case stuffing) of this cycle
     ]
     cols += ["desired_x", "desired_y", "desired_z"]

@@ -318,6 +318,41 @@ def mass(data: RunData, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def payload(data: RunData, path: Path) -> Path | None:
+    """The payload estimator against the plant: mass estimate minus truth (kg) and tracking error (mm)
+    against time, the mass events of the scenario marked. Only for runs that recorded both masses."""
+    if not (data.has("mass_true_kg") and data.has("mass_est_kg")):
+        return None
+    est, true = data.col("mass_est_kg"), data.col("mass_true_kg")
+    if not (np.isfinite(est).any() and np.isfinite(true).any()):
+        return None
+    fig, ax = _new(rows=2, h=2.4, sharex=True)
+    t = _time(data)
+    a, b = ax[0, 0], ax[1, 0]
+    a.plot(t, est - true, lw=0.9, label="estimate - truth")
+    a.axhline(0.0, color="k", lw=0.6)
+    for lim in (-2.0, 2.0):
+        a.axhline(lim, color="tab:gray", ls=":", lw=0.8)
+    a.set_ylabel("mass error, kg")
+    ax2 = a.twinx()
+    ax2.plot(t, true, color="tab:green", lw=0.8, ls="--", label="true mass")
+    ax2.set_ylabel("true mass, kg", color="tab:green")
+    a.set_title("payload estimator: mass estimate against the plant's truth; tracking error")
+    a.legend(fontsize="small", loc="upper left")
+    if data.has("tracking_error_mm"):
+        b.plot(t, data.col("tracking_error_mm"), lw=0.8, color="tab:red")
+        b.axhline(1.0, color="tab:gray", ls=":", lw=0.8)
+        b.set_yscale("log")
+    b.set_ylabel("tracking error, mm")
+    b.set_xlabel("t, s")
+    # mass changes of the plant (the scenario's payload events): where the truth steps or ramps
+    dm = np.abs(np.diff(np.nan_to_num(true)))
+    for k in np.nonzero(dm > 1e-9)[0][:1]:
+        for x in (a, b):
+            x.axvline(t[k], color="tab:green", lw=0.6, ls="--")
+    return _save(fig, path)
+
+
 def lengths(data: RunData, path: Path) -> Path | None:
     return _per_cable(data, path, "length_cmd_", "length_meas_", "unstretched length, m",
                       "cable lengths (commanded, encoder)")
@@ -366,7 +401,7 @@ def events_timeline(data: RunData, path: Path) -> Path | None:
 
 #: Figures drawn only when the run recorded what they show (the plant's truth of the embedded rig, added
 #: after the first recorded runs): a run folder without it has none of them.
-TRUTH_FIGURES = frozenset({"fig_mass.png"})
+TRUTH_FIGURES = frozenset({"fig_mass.png", "fig_payload.png"})
 
 #: (file name, caption, drawing function) of every figure, in report order.
 FIGURES: tuple[tuple[str, str, Callable[..., Path | None]], ...] = (
@@ -379,6 +414,7 @@ FIGURES: tuple[tuple[str, str, Callable[..., Path | None]], ...] = (
     ("fig_errors.png", "Tracking and estimation errors", errors),
     ("fig_tensions.png", "Cable tensions and their bounds", tensions),
     ("fig_mass.png", "End-effector mass: model, plant's truth, estimate", mass),
+    ("fig_payload.png", "Payload estimator: mass estimate - truth, tracking error", payload),
     ("fig_lengths.png", "Cable lengths", lengths),
     ("fig_events.png", "Drive events timeline", events_timeline),
 )
