@@ -247,6 +247,9 @@ class ControlCycle:
         self.trajectory = trajectory
         self.t_run0 = t_s
         self.moving = True
+        if self.mass_estimation:
+            # the wrench's (low-passed) mass starts at the estimate weighed at rest, not the model's
+            self.mass_used = float(self.estimator.mass_estimate)
 
     def plan(self, t_s: float) -> None:
         """Desired pose for the next SYNC: p_des(t_{k+1} + lead) (hold the start pose until moving)."""
@@ -467,9 +470,12 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
 
     from controller.loop.trajectory import load_trajectory
 
-    cfg = cfg or CycleConfig(rate_hz=rate_hz, method=method)
+    # As `cablebot run` runs it: feed-forward and the payload estimator on (consistent method), the
+    # description's jerk limit.
+    cfg = cfg or CycleConfig(rate_hz=rate_hz, method=method, feedforward=True, mass_estimation=True)
     cyc = ControlCycle(robot, cfg)
-    traj = load_trajectory(trajectory).with_start(cyc.start_pose)
+    j_max = (getattr(robot, "raw", {}) or {}).get("motion", {}).get("max_jerk_m_s3")
+    traj = load_trajectory(trajectory, j_max=None if j_max is None else float(j_max)).with_start(cyc.start_pose)
     cyc.trajectory = traj
     counts0 = [int(round(v * cyc.cpm)) for v in cyc.ipk.solve(cyc.start_pose).lengths_m]
     cyc.set_reference(counts0)
