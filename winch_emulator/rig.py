@@ -69,6 +69,16 @@ def default_plant(robot: RobotDescription) -> Any:
     return Plant(robot)
 
 
+PLANT_KINDS = ("static", "dynamic")
+
+
+def default_plant_kind(robot: RobotDescription) -> str:
+    """The command lines' default ``--plant``: the description's ``plant.model`` (default "dynamic", cli.md)."""
+    from protocol.robot import plant_parameters
+
+    return str(plant_parameters(robot)["model"])
+
+
 def make_plant(robot: RobotDescription, plant: Any) -> Any:
     """The plant a :class:`Rig` is given: ``"static"`` (or ``"default"``), ``"dynamic"``, None, or an object.
 
@@ -89,17 +99,6 @@ def make_plant(robot: RobotDescription, plant: Any) -> Any:
 def is_dynamic(plant: Any) -> bool:
     """True for a plant stepped in time (``step(lengths, rates, dt)``), False for a settling one."""
     return plant is not None and hasattr(plant, "step") and hasattr(plant, "substep_s")
-
-
-PLANT_KINDS = ("static", "dynamic")
-
-
-def default_plant_kind() -> str:
-    """The command lines' default ``--plant``: ``"dynamic"`` (cli.md), ``"static"`` only in a build
-    without winch_emulator/dynamic_plant.py (the run records which one it got)."""
-    import importlib.util
-
-    return "dynamic" if importlib.util.find_spec("winch_emulator.dynamic_plant") is not None else "static"
 
 
 class Rig:

@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         scenario = load_scenario(args.scenario, robot) if args.scenario is not None else None
         if args.no_plant and (args.plant is not None or (scenario is not None and scenario.needs_plant)):
             raise InputError("--no-plant: there is no plant for --plant or a payload/force scenario event")
-        kind = None if args.no_plant else (args.plant or default_plant_kind())
+        kind = None if args.no_plant else (args.plant or default_plant_kind(robot))
         try:
             rig = Rig(robot, plant=kind, seed=args.seed, period_s=args.period_ms / 1000.0, mode=args.mode)
             rig.apply_settings(settings)

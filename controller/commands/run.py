@@ -241,7 +241,7 @@ def main(args: argparse.Namespace) -> int:
         except InputError as exc:
             raise InputError(f"the plant's description: {exc}") from None
         scenario = load_scenario(args.scenario, plant_robot) if args.scenario is not None else None
-        plant = plant or default_plant_kind()
+        plant = plant or default_plant_kind(plant_robot)
     opts = RunOptions(rate_hz=args.rate, duration_s=args.duration, trajectory=args.trajectory, method=args.method,
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
