@@ -18,8 +18,11 @@ HEAVY = "effector.mass_kg=358.6"
 
 
 def _run(tmp_path, capsys, *argv):
+    # The static twin has no inertia: the controller's feed-forward and payload estimation (on by
+    # default, for the real robot) are off here, so the controller keeps the model's mass and statics.
     code = cablebot(["run", "--lockstep", "--duration", "1.5", "--json", "--no-report",
-                     "--log-dir", str(tmp_path), "--run-id", "r", *argv])
+                     "--log-dir", str(tmp_path), "--run-id", "r", "--feedforward", "off", "--mass-estimation", "off",
+                     *argv])
     out = capsys.readouterr()
     assert code == 0, out.err
     return json.loads(out.out), Path(tmp_path) / "r"
