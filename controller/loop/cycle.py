@@ -8,14 +8,18 @@ are outside it, so the compute can be timed alone (:func:`time_cycle_compute`, f
 Stages and their budgets (``CycleConfig.budgets_us``):
 
 - read:     encoder counts -> lengths (m) with the start-pose reference, load-cell units -> N;
-- estimate: FPK (warm-started, capped) + Kalman filter (:class:`controller.loop.estimator.PoseEstimator`);
+- estimate: FPK (warm-started, capped) + Kalman filter (:class:`controller.loop.estimator.PoseEstimator`;
+            with ``mass_estimation`` :class:`controller.loop.estimator.PayloadEstimator`, which also
+            carries the end-effector's mass, given the planned acceleration at t_k);
 - plan:     the desired pose ``t_{k+1} + lead`` (the CSP pipeline: the target sent after SYNC_k is
             latched at SYNC_{k+1} and the drive interpolates to it over the next period 0x60C2, so it
             is reached at SYNC_{k+2}; with ``lead`` = one period the plant's pose at t matches
             p_des(t)). Nothing else about the drives' loops is assumed: a CSP drive follows its
             interpolated demand with its own velocity feedforward;
-- (wrench)  the allocation's wrench b = m (g e_z + a) - F with m the estimated mass (the model's with
-            ``mass_estimation`` off) and a the planned acceleration at the commanded time (the
+- (wrench)  the allocation's wrench b = m (g e_z + a) + M_r a - F with m the estimated mass through a
+            low-pass of ``payload.mass_filter_s`` (the model's with ``mass_estimation`` off), M_r the
+            ropes' share (``payload.rope_inertia_kg``, default 0: measured on the dynamic plant, 150 kg
+            made the tracking worse) and a the planned acceleration at the commanded time (the
             inertial feed-forward; a = 0 with ``feedforward`` off), set on the IPK every cycle. On a
             platform with inertia the cables must accelerate it as well as hold it: without the term
             the commanded lengths are those of static equilibrium and the platform lags and rings
