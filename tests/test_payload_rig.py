@@ -126,3 +126,20 @@ def test_dynamic_plant_one_load_cell_20_percent_high_is_rejected_and_the_mass_he
     m = _col(rows, "mass_est_kg")
     assert np.nanmax(np.abs(m - ROBOT.mass)) < 1e-6  # held at the model's: no wild mass
     assert np.nanmax(_col(rows, "tracking_error_mm")) <= 5.0
+
+
+def test_dynamic_plant_100_kg_heavier_than_the_model_from_the_start(tmp_path):
+    """The robot is 100 kg heavier than its description: the estimator weighs it at rest, the encoder
+    reference is set again for that mass (a heavier platform hangs on longer cables at the start
+    pose), and the path is tracked as with the right description."""
+    heavy = ROBOT.with_overrides([f"effector.mass_kg={HEAVY}"])
+    on, rows_on = _dyn(tmp_path, "hon", plant_robot=heavy)
+    off, rows_off = _dyn(tmp_path, "hoff", plant_robot=heavy, mass_estimation=False)
+    m = _col(rows_on, "mass_est_kg")
+    assert abs(m[0] - HEAVY) < 2.0 and abs(on["mass_estimate_kg"]["final"] - HEAVY) < 5.0
+    tr_on, tr_off = _col(rows_on, "tracking_error_mm"), _col(rows_off, "tracking_error_mm")
+    assert _rms(tr_on) <= 2.0 and np.nanmax(tr_on) <= 5.0
+    assert np.nanmax(tr_off) > 20.0
+    with open(Path(on["run_dir"]) / "events.jsonl") as f:
+        weighed = [line for line in f if "mass estimated at rest" in line]
+    assert len(weighed) >= 2  # weighed, reference set again, weighed again

@@ -207,10 +207,18 @@ class ControlCycle:
         self.row = np.full(len(cols), np.nan)
 
     # ---- reference ---------------------------------------------------------------------------------
-    def set_reference(self, counts: Sequence[int], pose: Sequence[float] | None = None) -> np.ndarray:
+    def set_reference(self, counts: Sequence[int], pose: Sequence[float] | None = None,
+                      mass_kg: float | None = None) -> np.ndarray:
         """Map the encoder counts at rest at ``pose`` (default: the configured start pose) to the
-        controller's IPK lengths there: ``length_i = counts_i * mpc + offset_i``. Returns the lengths."""
+        controller's IPK lengths there: ``length_i = counts_i * mpc + offset_i``. Returns the lengths.
+
+        ``mass_kg``: the end-effector's mass at rest there (default the model's): a platform heavier
+        than the model hangs on longer cables at the same pose (the payload estimator weighs it first)."""
         pose = self.start_pose if pose is None else np.asarray(pose, dtype=float)
+        if hasattr(self.ipk, "set_wrench"):
+            m = self.model.mass if mass_kg is None else float(mass_kg)
+            Fe = self.F_ext
+            self.ipk.set_wrench(-Fe[0], -Fe[1], m * self.g - Fe[2])
         res = self.ipk.solve(pose)
         if not res.converged:
             raise RuntimeError(f"IPK at the reference pose {tuple(pose)} failed: {res.status}")
@@ -451,6 +459,9 @@ def _damping(robot: Any) -> list[float]:
 
 
 #: Time constant of the low-pass between the mass estimate and the wrench, s (payload.mass_filter_s).
+#: Measured on the dynamic plant: 0 (the estimate itself) ran away; 1 and 2 s track alike after a
+#: payload; 6 s tracks best without one (0.63 / 2.07 mm against 0.82 / 2.89 at 2 s). A fast path for
+#: large changes (0.1 s beyond 8 kg) made the ringing after a +100 kg payload a limit cycle.
 DEFAULT_MASS_FILTER_S = 2.0
 
 #: Active damping gains (N s/m, x y z) when the description has none: 0. Measured on the dynamic plant

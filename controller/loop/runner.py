@@ -307,19 +307,29 @@ class Controller:
         if cyc.mass_estimation:
             # At rest the load cells weigh the end-effector: let the mass estimate settle before the
             # start pose is taken (at most 3 s; done when it moved < 0.1 kg over the last 0.25 s).
+            # The reference assumed the model's mass at the start pose; a heavier platform rests there
+            # on longer cables: the reference is set again with the mass weighed, and the weighing
+            # repeated (a few rounds: each leaves a fraction of the last one's error).
             window = max(2, int(round(0.25 * opts.rate_hz)))
-            hist = [cyc.estimator.mass_estimate] * window
-            for k in range(int(round(3.0 * opts.rate_hz))):
-                pump()
-                io.wait_tpdos(wait)
-                cyc.read(io.position, io.tension)
-                cyc.estimate()
-                m_now = cyc.estimator.mass_estimate
-                if k >= window and abs(m_now - hist[k % window]) < 0.1:
+            counts_rest = list(io.position)
+            for _round in range(4):
+                hist = [cyc.estimator.mass_estimate] * window
+                for k in range(int(round(3.0 * opts.rate_hz))):
+                    pump()
+                    io.wait_tpdos(wait)
+                    cyc.read(io.position, io.tension)
+                    cyc.estimate()
+                    m_now = cyc.estimator.mass_estimate
+                    if k >= window and abs(m_now - hist[k % window]) < 0.1:
+                        break
+                    hist[k % window] = m_now
+                m_rest = cyc.estimator.mass_estimate
+                rec.event(0.0, -1, "config", None, {"step": "mass estimated at rest", "mass_kg": round(m_rest, 3)})
+                if abs(m_rest - getattr(cyc, "reference_mass", cyc.model.mass)) < 0.5:
                     break
-                hist[k % window] = m_now
-            rec.event(0.0, -1, "config", None, {"step": "mass estimated at rest",
-                                               "mass_kg": round(cyc.estimator.mass_estimate, 3)})
+                cyc.set_reference(counts_rest, mass_kg=m_rest)
+                cyc.reference_mass = m_rest
+                cyc.estimator.reset(cyc.start_pose)
         est = cyc.estimator.pose.copy()
         rec.event(0.0, -1, "config", None, {"step": "start pose estimated", "pose_m": est.tolist(),
                                            "configured_m": list(robot.start_pose)})
