@@ -57,17 +57,21 @@ robot description's ``[payload]`` table):
   cell). Their residual at the FPK pose along the direction no pose change explains (the left null
   vector of dT/dp), in standard deviations of a reading, averaged over ``load_cell_window_s``
   (the ropes' dynamics make it swing both ways; a miscalibrated cell pushes it one way), is
-  ``load_cell_stat``; a wrong mass or
-  acceleration moves the pose and does not show there. When it exceeds ``load_cell_gate`` (a reading
-  tens of standard deviations off, e.g. a cell reading 20 % high), the
-  tensions are not used this cycle and for ``load_cell_hold_s`` after: the pose is measured by the
+  ``load_cell_stat``; a wrong mass or acceleration moves the pose and does not show there. When it
+  exceeds ``load_cell_gate`` (6: a cell reading 20 % high shows 10-50 standard deviations, depending
+  on the pose and the cell), what the mass moved since the mean was last well inside the gate is
+  rolled back, and the tensions are not used this cycle and for ``load_cell_hold_s`` after: the pose is measured by the
   FPK from the lengths alone (with the held mass and the planned inertia) and the mass is held. A
   disagreement lasting ``load_cell_hold_s`` latches (``load_cells_latched``): the tensions stay out
   for the rest of the run (how much one bad cell shows depends on the pose, so along a path it
   would come and go, and a mass fed from it ran away on the dynamic plant). ``load_cell_rejects`` counts those
   cycles and ``load_cells_consistent`` says whether this one passed (for supervision).
 
-``mass_estimate`` (kg) is the mass the allocation and the IPK use every cycle.
+``mass_estimate`` (kg) is what the allocation and the IPK use every cycle, through a low-pass in the
+cycle (controller/loop/cycle.py, ``payload.mass_filter_s``). On the dynamic plant the tower tensions
+lag the platform (the ropes' own waves), and the quasi-static catenaries of the measurement with them:
+along the thesis path the estimate stays within 5 kg of the truth (measured), and fed back at its own
+bandwidth it made the loop through the ropes run away, hence the low-pass.
 """
 
 from __future__ import annotations
