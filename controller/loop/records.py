@@ -47,6 +47,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "qp_residual",          # |A T - b| of the accepted tensions, N
         "qp_fallback",          # 1 when the exact one-redundancy solution replaced the QP
         "nis",                  # normalised innovation squared of the Kalman update
+        "mass_est_kg",          # end-effector mass estimate, kg (--mass-estimation on; off: the model's mass)
         "frames_tx", "frames_rx", "bus_bits",  # frames and bits (worst-case stuffing) of this cycle
     ]
     cols += ["desired_x", "desired_y", "desired_z"]
@@ -76,7 +77,7 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")

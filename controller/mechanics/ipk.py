@@ -183,6 +183,17 @@ class ConsistentIPK:
         """Each cable's inverse span Jacobian (i11, i12, i21, i22) in (V, L) at fixed H (a copy)."""
         return list(zip(*(map(float, r) for r in self._inv_rows)))
 
+    def set_wrench(self, bx: float, by: float, bz: float) -> None:
+        """The wrench b (N, frame {A}) the cables must supply from now on: sum_i f_i = b.
+
+        The model's b is -F - m g_vec (:attr:`RobotModel.wrench_target`); the loop replaces it every
+        cycle with its estimated mass and the planned inertial force, b = m (g e_z + a) - F. The
+        linearisation, the residual and the cold guess read it from here. Allocation-free."""
+        t = (float(bx), float(by), float(bz))
+        self.target = t
+        self._target = t
+        self._sb[0], self._sb[1] = t[0], t[1]
+
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
         if hasattr(pose, "tolist"):
