@@ -38,7 +38,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "density_kg_m3": ("float", "pos"),
         "axial_stiffness_N": ("float", "pos_or_inf"),
     },
-    "tension": {"min_N": ("float", "nonneg"), "max_N": ("float", "pos_or_inf")},
+    "tension": {"min_N": ("float", "nonneg"), "max_N": ("float", "pos_or_inf"), "slack_N": ("float", "nonneg")},
     "workspace": {
         "x_m": ("range2", "finite"),
         "y_m": ("range2", "finite"),
@@ -66,9 +66,54 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "master_heartbeat_timeout_ms": ("int", "pos"),
         "drive_heartbeat_timeout_ms": ("int", "pos"),
     },
+    # Safety supervision (controller/loop/safety.py): debounce times, windows and tolerances. The
+    # whole table is optional: a description without it gets SAFETY_DEFAULTS (recorded in run.json).
+    "safety": {
+        "slack_debounce_ms": ("float", "nonneg"),
+        "overload_debounce_ms": ("float", "nonneg"),
+        "break_debounce_ms": ("float", "nonneg"),
+        "break_window_ms": ("float", "pos"),
+        "encoder_window_ms": ("float", "pos"),
+        "encoder_tolerance_m": ("float", "pos"),
+        "encoder_debounce_ms": ("float", "nonneg"),
+        "estimator_window_ms": ("float", "pos"),
+        "estimator_false_alarm": ("float", "pos"),
+        "estimator_debounce_ms": ("float", "nonneg"),
+        "capacity_margin": ("float", "nonneg"),
+        "capacity_window_ms": ("float", "pos"),
+        "capacity_debounce_ms": ("float", "nonneg"),
+        "tpdo_speed_factor": ("float", "pos"),
+        "tpdo_tension_rate_N_s": ("float", "pos"),
+        "tpdo_reject_limit": ("int", "pos"),
+        "tpdo_reject_window_ms": ("float", "pos"),
+    },
 }
+
+#: Values of keys a description may leave out (descriptions written before the safety supervision
+#: keep working). The packaged descriptions set every one explicitly, with the reasons for its value;
+#: these are the same values.
+SAFETY_DEFAULTS: dict[str, Any] = {
+    "slack_debounce_ms": 100.0, "overload_debounce_ms": 50.0, "break_debounce_ms": 20.0,
+    "break_window_ms": 100.0, "encoder_window_ms": 200.0, "encoder_tolerance_m": 0.005,
+    "encoder_debounce_ms": 100.0, "estimator_window_ms": 500.0, "estimator_false_alarm": 1e-6,
+    "estimator_debounce_ms": 300.0, "capacity_margin": 0.1, "capacity_window_ms": 500.0,
+    "capacity_debounce_ms": 200.0, "tpdo_speed_factor": 1.5, "tpdo_tension_rate_N_s": 2.0e6,
+    "tpdo_reject_limit": 5, "tpdo_reject_window_ms": 1000.0,
+}
+TENSION_SLACK_DEFAULT_N = 500.0
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N")}
+
+
+def _fill_defaults(raw: dict[str, Any]) -> None:
+    """Add the optional safety keys a description leaves out (in place), before validation."""
+    t = raw.get("tension")
+    if isinstance(t, dict):
+        t.setdefault("slack_N", TENSION_SLACK_DEFAULT_N)
+    s = raw.setdefault("safety", {})
+    if isinstance(s, dict):
+        for k, v in SAFETY_DEFAULTS.items():
+            s.setdefault(k, v)
 
 
 @dataclass(frozen=True)
@@ -166,6 +211,7 @@ class RobotDescription:
         raw = copy.deepcopy(self.raw)
         for item in overrides:
             apply_override(raw, item)
+        _fill_defaults(raw)
         validate(raw)
         return RobotDescription(raw, self.source)
 
@@ -249,7 +295,10 @@ def _check_value(key: str, value: Any, kind: str, constraint: str | None) -> Non
 
 
 def validate(raw: dict[str, Any]) -> None:
-    """Check a raw description against the schema and physics; raise InputError naming the key."""
+    """Check a raw description against the schema and physics; raise InputError naming the key.
+
+    The optional safety keys a description leaves out are filled in first (in place)."""
+    _fill_defaults(raw)
     for top, value in raw.items():
         if top == "winch":
             continue
@@ -303,6 +352,9 @@ def validate(raw: dict[str, Any]) -> None:
     tmin, tmax = float(raw["tension"]["min_N"]), float(raw["tension"]["max_N"])
     if tmin > tmax:
         raise InputError(f"tension.min_N: {tmin} is greater than tension.max_N {tmax}")
+    slack = float(raw["tension"]["slack_N"])
+    if slack > tmin:
+        raise InputError(f"tension.slack_N: {slack} must not exceed tension.min_N {tmin}")
     if raw["drum"]["encoder_counts_per_rev"] > 2**24:
         raise InputError("drum.encoder_counts_per_rev: more than 2^24 counts per revolution overflow the 32-bit position")
     zmax = min(a[2] for a in anchors)
@@ -343,6 +395,7 @@ def load_robot(path: str | Path | None = None, overrides: Iterable[str] = ()) ->
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"--robot {source}: invalid TOML: {exc}") from None
     try:
+        _fill_defaults(raw)
         for item in overrides:
             apply_override(raw, item)
         validate(raw)

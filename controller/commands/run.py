@@ -217,4 +217,17 @@ def main(args: argparse.Namespace) -> int:
             f"QP fallbacks {summary['qp_fallbacks']}; faults {len(summary['faults'])}\n")
     if summary["stop_reason"] in ("interrupted", "terminated"):
         return 130
+    return exit_code(summary)
+
+
+def exit_code(summary: dict[str, Any]) -> int:
+    """0 finished; 3 a safety check stopped the robot or refused to move it (cli.md: the first fault's
+    kind is one of the safety supervision's, or the run was refused); 1 any other end (a drive fault)."""
+    from controller.loop.supervision import SAFETY_KINDS
+
+    faults = summary.get("faults") or []
+    if summary["stop_reason"] == "refused" or (faults and faults[0].get("kind") in SAFETY_KINDS):
+        if summary["stop_reason"] == "refused":
+            sys.stderr.write(f"cablebot run: {faults[0]['reason'] if faults else 'refused'}\n")
+        return 3
     return 0 if summary["stop_reason"] == "finished" else 1

@@ -17,7 +17,11 @@ through the same path (a TX timestamp, python-can #2029), so the log holds both 
 
 Sending never blocks the loop: every cyclic frame is a preallocated :class:`can.Message` whose data
 is edited in place; a ``CanOperationError`` (ENOBUFS on a full socket queue) drops that frame and
-counts it. Decoders never raise: frames of the wrong length are counted in ``bad_frames``.
+counts it. Decoders never raise: frames of the wrong length are counted in ``bad_frames`` (and, for
+TPDOs, per drive in ``tpdo_bad_length``); with :meth:`CanIO.set_plausibility`, a TPDO whose position
+or tension jumps beyond what the drive and its rope can do in the cycles since the last accepted one
+is rejected whole and counted in ``tpdo_rejected`` (the safety supervision faults a drive whose
+TPDOs keep being rejected).
 """
 
 from __future__ import annotations
@@ -68,8 +72,22 @@ class FrameListener(can.Listener):
         if kind == _K_TPDO:
             if len(data) != _TPDO.size:
                 io.bad_frames += 1
+                io.tpdo_bad_length[i] += 1
                 return
             sw, pos, ten = _TPDO.unpack_from(data)
+            # Plausibility (CanIO.set_plausibility): a position or tension that the drive and its rope
+            # cannot reach from the last accepted TPDO in the periods since is rejected whole, and
+            # counted; the caches keep the last accepted values.
+            if io.check_tpdo and io.tpdo_accepted[i]:
+                age = io.cycle - io.tpdo_cycle[i]
+                if age < 1:
+                    age = 1  # a second TPDO within one cycle: at most one period's motion
+                if (abs(pos - io.position[i]) > io.max_step_counts * age + 2
+                        or ten - io.tension[i] > io.max_rise_units * age + io.rise_floor_units):
+                    io.tpdo_rejected[i] += 1
+                    io.rejected_cycle[i] = io.cycle
+                    return
+            io.tpdo_accepted[i] += 1
             io.statusword[i] = sw
             io.position[i] = pos
             io.tension[i] = ten
@@ -132,6 +150,16 @@ class CanIO:
         self.fresh = 0
         self.all_fresh = threading.Event()
         self.bad_frames = 0
+        # TPDO plausibility (off until set_plausibility): per drive, frames of the wrong length,
+        # frames rejected as physically impossible, frames accepted, cycle of the last rejection
+        self.check_tpdo = False
+        self.max_step_counts = 0.0
+        self.max_rise_units = 0.0
+        self.rise_floor_units = 0.0
+        self.tpdo_bad_length = [0] * n
+        self.tpdo_rejected = [0] * n
+        self.tpdo_accepted = [0] * n
+        self.rejected_cycle = [-(10**9)] * n
         # counters of the current cycle (reset by begin_cycle)
         self.frames_rx = 0
         self.bits_rx = 0
@@ -149,6 +177,16 @@ class CanIO:
         self._bits_rpdo = frame_bits(_RPDO.size)
         self._bits_hb = frame_bits(1)
         self.listener = FrameListener(self)
+
+    def set_plausibility(self, max_step_counts: float, max_rise_units: float, rise_floor_units: float = 0.0) -> None:
+        """Reject TPDOs whose position moved more than ``max_step_counts`` per cycle since the last
+        accepted one (the drive's speed limit, with a margin), or whose tension rose by more than
+        ``max_rise_units`` per cycle plus ``rise_floor_units`` (a rope cannot be stretched faster).
+        Falls of the tension are never rejected: a broken rope is a fall."""
+        self.max_step_counts = float(max_step_counts)
+        self.max_rise_units = float(max_rise_units)
+        self.rise_floor_units = float(rise_floor_units)
+        self.check_tpdo = True
 
     # ---- cycle ---------------------------------------------------------------------------------
     def begin_cycle(self, cycle: int) -> None:

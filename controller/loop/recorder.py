@@ -37,7 +37,7 @@ from controller.loop.records import CYCLE_COLUMNS, EVENT_KEYS, EVENT_KINDS, RUN_
 #: Columns written as integers (counts, states, indices).
 INT_PREFIXES = ("cycle", "period_index", "skipped", "ipk_iterations", "ipk_status", "fpk_iterations",
                 "qp_iterations", "qp_status", "qp_fallback", "frames_", "bus_bits", "tpdo_age_", "state_",
-                "ipk_outer", "tx_drops", "phase")
+                "ipk_outer", "tx_drops", "tpdo_rejected", "phase")
 
 
 def new_run_id(now: float | None = None) -> str:

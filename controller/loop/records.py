@@ -63,6 +63,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "pose_error_mm",        # |estimate - true| when the truth is known, mm
         "ipk_outer",            # allocate+finish rounds of the IPK this cycle
         "tx_drops",             # frames the bus refused this cycle (never retried)
+        "tpdo_rejected",        # TPDOs dropped so far (wrong length) or rejected as implausible (safety.py), all drives
         "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
     ]
     return cols

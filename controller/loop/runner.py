@@ -41,8 +41,9 @@ from controller.loop.cycle import ControlCycle, CycleConfig
 from controller.loop.clock import FixedRateLoop
 from controller.loop.recorder import Recorder, machine_description, new_run_id
 from controller.loop.records import cycle_columns
-from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits, configure_drives,
-                          cycles_of, drive_config_from_robot, tpdo_limits)
+from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor, static_mass_kg
+from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Fault, Limits,
+                                        configure_drives, cycles_of, drive_config_from_robot, tpdo_limits)
 from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
 
 PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
@@ -326,6 +327,30 @@ class Controller:
                      enable_timeout_cycles=cycles_of(2000, period), stop_timeout_cycles=cycles_of(2000, period))
         group = DriveGroup(robot.node_ids, lim, int(robot.section("drive")["quick_stop_option"]), period)
         self.group = group
+        # Safety supervision (safety.py): thresholds from the description, the TPDO plausibility in
+        # the listener, the capacity of the path for the mass the load cells show.
+        slim = SafetyLimits.from_robot(robot, period)
+        res_N = cyc.res_N
+        io.set_plausibility(slim.max_step_counts, slim.max_rise_N / res_N,
+                            10.0 * float(robot.section("load_cell")["noise_N"]) / res_N + 1.0)
+        capacity = CapacityTable(cyc.model, opts.method, traj)
+        safety = SafetyMonitor(robot.node_ids, slim, cyc.model, capacity)
+        self.safety = safety
+        rec.event(0.0, -1, "config", None, {"step": "safety supervision", "estimator_bound": slim.estimator_bound,
+                                           "path_capacity_kg": capacity.remaining(0.0)[0]})
+        # Before motion: the mass the load cells show at rest against the path's capacity (refuse).
+        if capacity.bounded:
+            m_rest = static_mass_kg(getattr(cyc, "last_res", None), cyc.tensions, cyc.model)
+            m_est = getattr(cyc.estimator, "mass_estimate", None)
+            if m_est is not None and math.isfinite(float(m_est)):
+                m_rest = float(m_est)
+            cap, where = capacity.remaining(0.0)
+            if math.isfinite(m_rest) and m_rest * (1.0 + slim.capacity_margin) > cap:
+                reason = "refused to move: " + safety.capacity_reason(m_rest, cap, where)
+                group.faults.append(Fault(-1, 0, reason, "capacity"))
+                rec.event(0.0, -1, "fault", None, {"reason": reason, "kind": "capacity"})
+                rec.event(0.0, -1, "stop", None, {"reason": "refused"})
+                return "refused"
         return self._cyclic(io, rec, group, traj)
 
     def _cyclic(self, io: CanIO, rec: Recorder, group: DriveGroup, traj: Any) -> str:
@@ -343,6 +368,7 @@ class Controller:
         n = cyc.n
         hold = list(cyc.target_counts)
         truth = self.truth
+        safety = self.safety
         # The run ends when the trajectory has ended and the plant has settled, or at --duration.
         stop_t = traj.duration_s + opts.settle_s
         if opts.duration_s is not None:
@@ -381,15 +407,25 @@ class Controller:
                 cyc.start_motion(t_s, traj)
                 rec.event(t_rec, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
             us = cyc.compute(t_s, io.position, io.tension)
+            # Safety supervision on this cycle's readings and estimate: a detection quick-stops every
+            # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
+            det = safety.step(k, phase == RUNNING, io, cyc, t_s - cyc.t_run0 if run_started else 0.0)
+            if det is not None and phase in (ENABLING, RUNNING):
+                group.quick_stop_all(k, det[2], det[1], det[0])
+                group.refresh_controlwords(k)
+                phase = group.phase
             if phase == ENABLING:
                 cyc.hold_actual(io.position)
-                targets = cyc.target_counts
-                hold[:] = targets
+                req = cyc.target_counts
             elif phase == RUNNING:
-                targets = cyc.target_counts
-                hold[:] = targets
+                req = cyc.target_counts
             else:
-                targets = hold  # quick stop / shutdown: the drives ramp down themselves; hold the last target
+                req = hold  # quick stop / shutdown: the drives ramp down themselves; hold the last target
+            # The last line: no step beyond the drives' speed / acceleration, whatever was read.
+            targets = safety.clamp(req, phase in (ENABLING, RUNNING))
+            if phase in (ENABLING, RUNNING):
+                hold[:] = targets
+            safety.record_targets(k, targets)
             io.send_rpdos(group.controlword, targets)
             now = mono()
             if k % hb_cycles == 0 or now - last_hb >= hb_wall_s:
@@ -407,6 +443,7 @@ class Controller:
             row[col["frames_rx"]] = io.frames_rx
             row[col["bus_bits"]] = io.bits
             row[col["tx_drops"]] = io.tx_drops
+            row[col["tpdo_rejected"]] = sum(io.tpdo_rejected) + sum(io.tpdo_bad_length)
             row[col["phase"]] = PHASE_CODES[phase]
             for i in range(n):
                 row[col[f"tpdo_age_{i + 1}"]] = io.tpdo_age(i)
@@ -473,6 +510,7 @@ class Controller:
             "stop_reason": reason,
             "dropped_rows": rec.dropped_rows,
             "tx_drops": int(getattr(getattr(self, "io", None), "tx_drops", 0)),
+            "safety": self.safety.summary(self.io) if getattr(self, "safety", None) is not None else None,
             "method": self.opts.method,
             "rate_hz": self.opts.rate_hz,
             "trajectory": self.trajectory.source,

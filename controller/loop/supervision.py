@@ -80,14 +80,24 @@ class Limits:
     fault_resets: int = 3               # fault-reset attempts per drive while enabling
 
 
+#: Fault kinds (cli.md: ``faults[].kind``). The first group are the safety supervision's
+#: (controller/loop/safety.py; exit code 3 from ``cablebot run``), the rest the CiA 402 master's.
+SAFETY_KINDS = ("slack", "overload", "cable-break", "encoder", "estimator", "capacity", "tpdo")
+FAULT_KINDS = SAFETY_KINDS + ("heartbeat", "drive-fault")
+
+
 @dataclass
 class Fault:
+    """One reason to stop: ``node`` the drive's node id (0 for a run-wide reason, null in JSON),
+    ``kind`` one of :data:`FAULT_KINDS`, ``reason`` one line."""
+
     cycle: int
-    node: int           # node id (0 for a group-level reason)
+    node: int
     reason: str
+    kind: str = "drive-fault"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"cycle": self.cycle, "node": self.node, "reason": self.reason}
+        return {"cycle": self.cycle, "node": self.node or None, "kind": self.kind, "reason": self.reason}
 
 
 class DriveGroup:
@@ -138,17 +148,21 @@ class DriveGroup:
             self.stop_reason = reason
             self._enter(SHUTDOWN, cycle)
 
-    def quick_stop_all(self, cycle: int, reason: str, node: int = 0) -> None:
-        """Quick-stop every drive in this cycle (idempotent; each drive's first reason is kept)."""
+    def quick_stop_all(self, cycle: int, reason: str, node: int = 0, kind: str = "drive-fault") -> None:
+        """Quick-stop every drive in this cycle (idempotent; each drive's first reason is kept).
+
+        Called from :meth:`step` (the drives' own faults) or after it, from the safety supervision
+        (:mod:`controller.loop.safety`): then :meth:`refresh_controlwords` makes this very cycle's
+        RPDOs carry the quick stop."""
         if any(f.node == node for f in self.faults) and self.phase in (QUICK_STOP, DONE):
             return  # this drive's fault is already known; its later symptoms add nothing
-        self.faults.append(Fault(cycle, node, reason))
-        self.events.append((cycle, "fault", node or None, {"reason": reason}))
+        self.faults.append(Fault(cycle, node, reason, kind))
+        self.events.append((cycle, "fault", node or None, {"reason": reason, "kind": kind}))
         if self.phase in (QUICK_STOP, DONE):
             return
         self.stop_reason = "fault"
         self.quick_stop_cycle = cycle
-        self.events.append((cycle, "quick_stop", None, {"reason": reason}))
+        self.events.append((cycle, "quick_stop", None, {"reason": reason, "kind": kind}))
         self._enter(QUICK_STOP, cycle)
 
     @property
@@ -167,7 +181,7 @@ class DriveGroup:
             nid = self.node_ids[i]
             self.events.append((cycle, "emcy", nid, {"code": f"0x{code:04X}", "register": register}))
             if code != obj.EMCY_NO_ERROR and self.phase != DONE:
-                self.quick_stop_all(cycle, f"drive {nid}: EMCY 0x{code:04X}", nid)
+                self.quick_stop_all(cycle, f"drive {nid}: EMCY 0x{code:04X}", nid, "drive-fault")
         wall = lim.wall_clock
         now = self.now_s
         for i in range(self.n):
@@ -178,7 +192,7 @@ class DriveGroup:
                 if not wall or wall_ms > lim.tpdo_timeout_s * 1000.0:
                     why = f" ({wall_ms:.0f} ms)" if wall else ""
                     self.lost[i] = True
-                    self.quick_stop_all(cycle, f"drive {nid}: no TPDO for {age_c} cycles{why}", nid)
+                    self.quick_stop_all(cycle, f"drive {nid}: no TPDO for {age_c} cycles{why}", nid, "tpdo")
                     continue
             if io.hb_count[i] > 0:  # consumer monitoring starts at the first heartbeat (CiA 301 7.5.2.19)
                 age = io.hb_age_ms(i, self.period_s)
@@ -187,17 +201,17 @@ class DriveGroup:
                 if age > lim.heartbeat_timeout_ms:
                     self.events.append((cycle, "heartbeat", nid, {"lost": True, "age_ms": round(age, 1)}))
                     self.lost[i] = True
-                    self.quick_stop_all(cycle, f"drive {nid}: heartbeat lost ({age:.0f} ms)", nid)
+                    self.quick_stop_all(cycle, f"drive {nid}: heartbeat lost ({age:.0f} ms)", nid, "heartbeat")
                     continue
                 if io.hb_state[i] not in (obj.NMT_STATE_OPERATIONAL,):
                     name = obj.NMT_STATE_NAMES.get(io.hb_state[i], str(io.hb_state[i]))
-                    self.quick_stop_all(cycle, f"drive {nid}: NMT state {name}", nid)
+                    self.quick_stop_all(cycle, f"drive {nid}: NMT state {name}", nid, "heartbeat")
                     continue
             st = self.state[i]
             if st in (State.FAULT, State.FAULT_REACTION_ACTIVE) and (self.phase != ENABLING or self._resets[i] >= lim.fault_resets):
                 self.quick_stop_all(cycle, f"drive {nid}: {cia402.STATE_NAMES[st]} (statusword 0x{io.statusword[i]:04X})", nid)
             elif self.phase == RUNNING and io.statusword[i] & cia402.SW_FOLLOWING_ERROR:
-                self.quick_stop_all(cycle, f"drive {nid}: following error (statusword bit 13)", nid)
+                self.quick_stop_all(cycle, f"drive {nid}: following error (statusword bit 13)", nid, "drive-fault")
             elif self.phase == RUNNING and st != State.OPERATION_ENABLED:
                 self.quick_stop_all(cycle, f"drive {nid}: left OPERATION ENABLED ({cia402.STATE_NAMES[st]})", nid)
 
@@ -242,6 +256,16 @@ class DriveGroup:
                 self._enter(RUNNING, cycle)
             elif cycle - self.phase_cycle > lim.enable_timeout_cycles:
                 self.quick_stop_all(cycle, f"enabling timed out after {lim.enable_timeout_cycles} cycles")
+        self._controlwords(cycle)
+
+    def refresh_controlwords(self, cycle: int) -> None:
+        """Recompute this cycle's controlwords after a fault raised after :meth:`step` (the safety
+        supervision runs once the cycle's compute is done): the quick stop goes out in this cycle."""
+        if self.phase == QUICK_STOP and self.phase_cycle == cycle:
+            self._controlwords(cycle)
+
+    def _controlwords(self, cycle: int) -> None:
+        lim = self.limits
         if self.phase in (ENABLING, RUNNING):
             for i in range(self.n):
                 self.controlword[i] = self._towards(i, State.OPERATION_ENABLED)
