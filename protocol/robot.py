@@ -78,6 +78,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "break_window_ms": ("float", "pos"),
         "encoder_window_ms": ("float", "pos"),
         "encoder_tolerance_m": ("float", "pos"),
+        "encoder_freeze_m": ("float", "pos"),
         "encoder_debounce_ms": ("float", "nonneg"),
         "estimator_window_ms": ("float", "pos"),
         "estimator_false_alarm": ("float", "pos"),
@@ -98,12 +99,12 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
 SAFETY_DEFAULTS: dict[str, Any] = {
     "slack_debounce_ms": 100.0, "overload_debounce_ms": 50.0, "break_debounce_ms": 20.0,
     "break_window_ms": 100.0, "encoder_window_ms": 200.0, "encoder_tolerance_m": 0.005,
-    "encoder_debounce_ms": 100.0, "estimator_window_ms": 500.0, "estimator_false_alarm": 1e-6,
+    "encoder_freeze_m": 0.0005, "encoder_debounce_ms": 100.0, "estimator_window_ms": 500.0, "estimator_false_alarm": 1e-6,
     "estimator_debounce_ms": 300.0, "capacity_margin": 0.1, "capacity_window_ms": 500.0,
     "capacity_debounce_ms": 200.0, "tpdo_speed_factor": 1.5, "tpdo_tension_rate_N_s": 2.0e6,
     "tpdo_reject_limit": 5, "tpdo_reject_window_ms": 1000.0,
 }
-TENSION_SLACK_DEFAULT_N = 500.0
+TENSION_SLACK_DEFAULT_N = 1500.0
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N")}
 

@@ -7,13 +7,15 @@ hold, and the plausibility of the TPDOs the controller reads. Every detection en
 coordinated stop (every drive quick-stopped in the cycle of the detection) with a fault entry of a
 ``kind`` (cli.md), the drive's ``node`` (0 = run-wide) and a one-line ``reason``:
 
-``cable-break``  drive i's load cell fell below ``tension.slack_N`` from above 2 x slack_N within
+``cable-break``  drive i's load cell fell below ``tension.slack_N`` from above the midpoint of slack_N
+                 and ``tension.min_N`` (the allocation's lower bound) within
                  ``safety.break_window_ms`` (a collapse), or is below slack_N while the estimator's
                  window is over its bound (the lengths and tensions disagree), for ``break_debounce_ms``;
 ``slack``        below ``tension.slack_N`` for ``slack_debounce_ms`` (without the collapse);
 ``overload``     above ``tension.max_N`` for ``overload_debounce_ms``;
 ``encoder``      the drive follows its target (statusword bit 12, no following error) while its
-                 measured motion over ``encoder_window_ms`` differs from the motion of its targets
+                 count stands still for ``encoder_debounce_ms`` as its targets move by more than
+                 ``encoder_freeze_m`` (frozen), or its measured motion over ``encoder_window_ms`` differs from the motion of its targets
                  (what the servo must have done, ``CSP_DELAY_CYCLES`` later) by more than
                  ``encoder_tolerance_m``, for ``encoder_debounce_ms``: a frozen or slipping encoder;
 ``estimator``    the mean of the Kalman filter's normalised innovation squared over
@@ -63,12 +65,14 @@ class SafetyLimits:
     period_s: float
     slack_N: float
     max_N: float
+    taut_N: float                   # a reading above this is "taut" (the collapse of a break starts above it)
     slack_cycles: int
     overload_cycles: int
     break_cycles: int
     break_window_cycles: int
     encoder_window_cycles: int
     encoder_tolerance_counts: float
+    freeze_counts: float            # targets' motion under a standing count that means frozen
     encoder_cycles: int
     estimator_window_cycles: int
     estimator_bound: float          # bound on the window's mean NIS
@@ -99,10 +103,12 @@ class SafetyLimits:
         v, a = float(d["max_speed_m_s"]), float(d["max_accel_m_s2"])
         return cls(
             period_s=period_s, slack_N=float(t["slack_N"]), max_N=float(t["max_N"]),
+            taut_N=0.5 * (float(t["slack_N"]) + float(t["min_N"])),
             slack_cycles=c("slack_debounce_ms"), overload_cycles=c("overload_debounce_ms"),
             break_cycles=c("break_debounce_ms"), break_window_cycles=c("break_window_ms"),
             encoder_window_cycles=c("encoder_window_ms"),
-            encoder_tolerance_counts=float(s["encoder_tolerance_m"]) * cpm, encoder_cycles=c("encoder_debounce_ms"),
+            encoder_tolerance_counts=float(s["encoder_tolerance_m"]) * cpm,
+            freeze_counts=float(s["encoder_freeze_m"]) * cpm, encoder_cycles=c("encoder_debounce_ms"),
             estimator_window_cycles=nw, estimator_bound=bound, estimator_cycles=c("estimator_debounce_ms"),
             capacity_margin=float(s["capacity_margin"]), capacity_window_cycles=c("capacity_window_ms"),
             capacity_cycles=c("capacity_debounce_ms"),
@@ -254,7 +260,7 @@ class SafetyMonitor:
         # tension
         self.low = [0] * n
         self.high = [0] * n
-        self.taut_cycle = [-(10**9)] * n     # last fresh sample above 2 x slack_N
+        self.taut_cycle = [-(10**9)] * n     # last fresh sample above taut_N
         # encoder: rings of the targets sent (counts, float) and the positions read (NaN: not fresh)
         self._tw = lim.encoder_window_cycles + CSP_DELAY_CYCLES + 1
         self._pw = lim.encoder_window_cycles + 1
@@ -263,6 +269,10 @@ class SafetyMonitor:
         self.follow_ring = np.zeros((self._tw, n), dtype=bool)
         self.enc = [0] * n
         self.enc_drift = [0.0] * n           # last drift, counts
+        # frozen encoder: fresh samples in a row with the same count, and the targets' motion meanwhile
+        self.same = [0] * n
+        self.moved = [0.0] * n
+        self._last_pos = [0] * n
         # estimator
         self.nis_ring = np.full(lim.estimator_window_cycles, np.nan)
         self.nis_sum = 0.0
@@ -377,7 +387,7 @@ class SafetyMonitor:
                 continue
             ten = float(T[i])
             if not running:
-                if ten >= 2.0 * lim.slack_N:
+                if ten >= lim.taut_N:
                     self.taut_cycle[i] = k
                 continue
             # tension: slack / break / overload
@@ -385,7 +395,7 @@ class SafetyMonitor:
                 self.low[i] += 1
                 collapse = k - self.taut_cycle[i] <= lim.break_window_cycles + self.low[i]
                 if self.low[i] >= lim.break_cycles and (collapse or est_over):
-                    why = (f"fell from above {2 * lim.slack_N:.0f} N within {lim.break_window_cycles} cycles"
+                    why = (f"fell from above {lim.taut_N:.0f} N within {lim.break_window_cycles} cycles"
                            if collapse else f"estimator NIS window mean {self.nis_mean:.1f} > bound {lim.estimator_bound:.2f}")
                     det = ("cable-break", nid, f"drive {nid}: cable break: load cell {ten:.0f} N, below tension.slack_N "
                                               f"{lim.slack_N:.0f} N for {self.low[i]} samples; it {why}")
@@ -396,7 +406,7 @@ class SafetyMonitor:
                                            f"{lim.slack_N:.0f} N for {self.low[i]} samples")
             else:
                 self.low[i] = 0
-                if ten >= 2.0 * lim.slack_N:
+                if ten >= lim.taut_N:
                     self.taut_cycle[i] = k
             if ten > lim.max_N:
                 self.high[i] += 1
@@ -405,9 +415,24 @@ class SafetyMonitor:
                                               f"{lim.max_N:.0f} N for {self.high[i]} samples")
             else:
                 self.high[i] = 0
-            # encoder: measured motion over the window against the targets' (CSP delay later)
-            p1, p0 = self.pos_ring[pj, i], self.pos_ring[pj0, i]
+            # frozen encoder: the count stands still while the targets (what the servo follows) move
+            pos = io.position[i]
             g1, g0 = self.tgt_ring[tj1, i], self.tgt_ring[tj0, i]
+            gp = self.tgt_ring[(k - d - 1) % self._tw, i]
+            if pos == self._last_pos[i] and follows and g1 == g1 and gp == gp:
+                self.same[i] += 1
+                self.moved[i] += abs(g1 - gp)
+                if (self.same[i] >= lim.encoder_cycles and self.moved[i] > lim.freeze_counts
+                        and found is None):
+                    found = ("encoder", nid, f"drive {nid}: encoder frozen: the same count {pos} for {self.same[i]} "
+                                             f"samples while its targets moved {self.moved[i]:.0f} counts (drive following, "
+                                             f"no following error)")
+            else:
+                self.same[i] = 0
+                self.moved[i] = 0.0
+            self._last_pos[i] = pos
+            # slipping encoder: measured motion over the window against the targets' (CSP delay later)
+            p1, p0 = self.pos_ring[pj, i], self.pos_ring[pj0, i]
             ok = (p0 == p0 and g1 == g1 and g0 == g0 and self.follow_ring[tj1, i] and self.follow_ring[tj0, i]
                   and follows)
             if ok:

@@ -117,6 +117,7 @@ class DriveGroup:
         self.quick_stop_option = int(quick_stop_option)
         self.controlword = [0] * self.n
         self.state = [State.NOT_READY_TO_SWITCH_ON] * self.n
+        self._sw = [0] * self.n       # this cycle's statuswords
         self._last_state = [None] * self.n
         self.target = [State.OPERATION_ENABLED] * self.n
         self.phase = ENABLING
@@ -239,7 +240,8 @@ class DriveGroup:
             self.now_s = time.monotonic() if now_s is None else float(now_s)
             self._mark_arrivals(io, self.now_s)
         for i in range(self.n):
-            st = cia402.decode_statusword(io.statusword[i])
+            self._sw[i] = io.statusword[i]
+            st = cia402.decode_statusword(self._sw[i])
             self.state[i] = st
             if st != self._last_state[i]:
                 prev = self._last_state[i]
@@ -271,9 +273,14 @@ class DriveGroup:
                 self.controlword[i] = self._towards(i, State.OPERATION_ENABLED)
         elif self.phase == QUICK_STOP:
             qs = COMMAND_OPS[Command.QUICK_STOP]
-            stopped = all(s in (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED, State.FAULT,
-                                State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.NOT_READY_TO_SWITCH_ON)
-                          for s in self.state)
+            # A drive in QUICK STOP ACTIVE has stopped once it stands still (statusword bit 10, target
+            # reached): only then is its power stage removed (its holding brake would otherwise catch a
+            # moving drum). A drive declared lost gives nothing to wait for.
+            stopped = all(self.lost[i]
+                          or (s == State.QUICK_STOP_ACTIVE and self._sw[i] & cia402.SW_TARGET_REACHED)
+                          or s in (State.SWITCH_ON_DISABLED, State.FAULT, State.READY_TO_SWITCH_ON,
+                                   State.SWITCHED_ON, State.NOT_READY_TO_SWITCH_ON)
+                          for i, s in enumerate(self.state))
             if cycle == self.phase_cycle or not stopped and cycle - self.phase_cycle <= lim.stop_timeout_cycles:
                 for i in range(self.n):
                     self.controlword[i] = qs.apply(self.controlword[i]) & ~_CW_FR

@@ -381,7 +381,8 @@ def study_mass(ctx: StudyContext) -> StudyResult:
     g = ctx.robot.gravity
     return _variation(ctx, "mass", "End-effector mass (thesis Figures 26-27; Tmin = m g)", "mass_kg", "kg",
                       _grid(100.0, 500.0, 9, ctx.quick),
-                      lambda v: [f"effector.mass_kg={v!r}", f"tension.min_N={v * g!r}"])
+                      lambda v: [f"effector.mass_kg={v!r}", f"tension.min_N={v * g!r}",
+                                 f"tension.slack_N={min(1500.0, 0.5 * v * g)!r}"])  # slack below Tmin
 
 
 def _pond(ctx: StudyContext) -> tuple[float, float, float, float]:
