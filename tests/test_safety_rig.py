@@ -1,0 +1,271 @@
+"""Lockstep integration tests of the safety supervision: one per detection, each with a scenario file
+(tests/safety_scenarios/), on the embedded rig (static plant unless said), measured from the run folder.
+
+``python tests/test_safety_rig.py OUT_DIR`` runs every detection once and prints the README's latency
+table (event -> quick stop, cycles and ms) measured from the run folders it writes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from controller.commands.run import exit_code, run_embedded
+from controller.loop.runner import RunOptions
+from protocol.cia402 import CW_QUICK_STOP, State
+from protocol.robot import load_robot
+from winch_emulator.scenario import load_scenario
+
+HERE = Path(__file__).parent / "safety_scenarios"
+QS = int(State.QUICK_STOP_ACTIVE)
+RATE = 100.0
+PERIOD_MS = 1000.0 / RATE
+
+
+def run_scenario(tmp, name, run_id=None, sets=(), plant_sets=(), plant="static", duration_s=30.0, hooks=None, **kw):
+    robot = load_robot(overrides=list(sets))
+    plant_robot = robot.with_overrides(list(plant_sets), flag="--plant-set")
+    scenario = load_scenario(HERE / f"{name}.toml", plant_robot) if name else None
+    opts = RunOptions(rate_hz=RATE, duration_s=duration_s, paced=False, realtime=False, log_dir=str(tmp),
+                      run_id=run_id or name or "run", **kw)
+    summary, ctl = run_embedded(robot, opts, rig_hooks=hooks, plant_robot=plant_robot, plant=plant, scenario=scenario)
+    return summary, ctl
+
+
+def rows_of(run_dir):
+    with open(Path(run_dir) / "cycles.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def events_of(run_dir):
+    return [json.loads(line) for line in open(Path(run_dir) / "events.jsonl")]
+
+
+def col(rows, name):
+    return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows])
+
+
+def all_quick_stopped(rows, after):
+    """First cycle >= ``after`` in which every drive reports QUICK STOP ACTIVE (its TPDO of that SYNC)."""
+    for r in rows:
+        c = int(r["cycle"])
+        if c >= after and all(int(r[f"state_{i}"]) == QS for i in range(1, 5)):
+            return c
+    return None
+
+
+def quick_stop_rpdos(run_dir):
+    """The cycle-ordered list of (index of the SYNC before, {cob: controlword}) of the controller's RPDOs."""
+    out, syncs, cur = [], 0, {}
+    for m in can.LogReader(str(Path(run_dir) / "can.log")):
+        if m.is_rx:
+            continue
+        if m.arbitration_id == 0x080:
+            if cur:
+                out.append((syncs, cur))
+            cur = {}
+            syncs += 1
+        elif 0x201 <= m.arbitration_id <= 0x204:
+            cur[m.arbitration_id] = int.from_bytes(m.data[:2], "little")
+    return out
+
+
+def latency(run_dir, event_cycle):
+    """(fault cycle, cycles from the event to the quick-stop command, to every drive in QUICK STOP ACTIVE)."""
+    ev = events_of(run_dir)
+    qs = [e for e in ev if e["kind"] == "quick_stop"]
+    assert qs, "no quick stop"
+    c_cmd = qs[0]["cycle"]
+    c_all = all_quick_stopped(rows_of(run_dir), c_cmd)
+    return c_cmd, c_cmd - event_cycle, (None if c_all is None else c_all - event_cycle)
+
+
+def first_fault(summary):
+    assert summary["stop_reason"] == "fault", summary["stop_reason"]
+    return summary["faults"][0]
+
+
+# ---- the detections ------------------------------------------------------------------------------------
+
+def cable_break(tmp):
+    s, _ = run_scenario(tmp, "cable_break")
+    rows = rows_of(s["run_dir"])
+    t2 = col(rows, "tension_true_2")
+    c_break = int(rows[int(np.nonzero(t2 == 0.0)[0][0])]["cycle"])
+    return s, c_break
+
+
+def test_cable_break_is_named_and_every_drive_quick_stopped_within_50_ms(tmp_path):
+    s, c_break = cable_break(tmp_path)
+    f = first_fault(s)
+    assert f["kind"] == "cable-break" and f["node"] == 2, f
+    assert exit_code(s) == 3
+    c_cmd, d_cmd, d_all = latency(s["run_dir"], c_break)
+    assert d_all is not None and d_all * PERIOD_MS <= 50.0, (c_break, c_cmd, d_all)
+    # the quick stop went to every drive in one cycle, in the RPDOs after the detection's SYNC
+    rp = dict(quick_stop_rpdos(s["run_dir"]))
+    stopped = [cws for _, cws in sorted(rp.items()) if all(not cw & CW_QUICK_STOP for cw in cws.values())]
+    assert stopped and sorted(stopped[0]) == [0x201, 0x202, 0x203, 0x204]
+    # only the broken cable is blamed; the run folder says so on the events timeline
+    assert {g["node"] for g in s["faults"]} == {2}
+    faults = [e for e in events_of(s["run_dir"]) if e["kind"] == "fault"]
+    assert faults[0]["detail"]["kind"] == "cable-break"
+
+
+def frozen_encoder(tmp, name="frozen_encoder", node=1):
+    s, _ = run_scenario(tmp, name)
+    rows = rows_of(s["run_dir"])
+    L = col(rows, f"length_meas_{node}")
+    f = s["faults"][0] if s["faults"] else None
+    end = f["cycle"] if f else len(rows) - 1
+    # the freeze: the first cycle from which the reading stays the same up to the detection
+    c = end
+    while c > 0 and L[c - 1] == L[end]:
+        c -= 1
+    return s, int(rows[c]["cycle"]) + 1  # the first repeated reading
+
+
+@pytest.mark.parametrize("name, node", [("frozen_encoder", 1), ("frozen_encoder_slow", 2)])
+def test_a_frozen_encoder_during_motion_is_named_within_half_a_second(tmp_path, name, node):
+    s, c_freeze = frozen_encoder(tmp_path, name, node)
+    f = first_fault(s)
+    assert f["kind"] == "encoder" and f["node"] == node, f
+    c_cmd, d_cmd, d_all = latency(s["run_dir"], c_freeze)
+    assert 0 < d_cmd * PERIOD_MS <= 500.0
+    assert exit_code(s) == 3
+
+
+def slack(tmp):
+    # the load cells read 11 kN low (a mis-calibrated amplifier), i.e. what slack cables show
+    s, _ = run_scenario(tmp, "slack", plant_sets=["load_cell.offset_N=-11000"])
+    ev = events_of(s["run_dir"])
+    c_run = [e for e in ev if e["kind"] == "start" and e["detail"].get("step") == "motion"][0]["cycle"]
+    return s, c_run
+
+
+def test_slack_is_named_within_its_debounce_plus_one_cycle(tmp_path):
+    from controller.loop.safety import SafetyLimits
+
+    s, c_run = slack(tmp_path)
+    f = first_fault(s)
+    assert f["kind"] == "slack", f
+    lim = SafetyLimits.from_robot(load_robot(), 1.0 / RATE)
+    # the readings are below slack_N from the first cycle of the motion phase
+    assert f["cycle"] - c_run + 1 <= lim.slack_cycles + 1
+
+
+def overload(tmp):
+    s, _ = run_scenario(tmp, "overload", sets=["tension.max_N=17000"])
+    rows = rows_of(s["run_dir"])
+    T = np.array([col(rows, f"tension_meas_{i}") for i in range(1, 5)])
+    over = np.nonzero((T > 17000).any(axis=0))[0]
+    return s, int(rows[int(over[0])]["cycle"])
+
+
+def test_overload_is_named_within_its_debounce_plus_one_cycle(tmp_path):
+    from controller.loop.safety import SafetyLimits
+
+    s, c_over = overload(tmp_path)
+    f = first_fault(s)
+    assert f["kind"] == "overload", f
+    lim = SafetyLimits.from_robot(load_robot(overrides=["tension.max_N=17000"]), 1.0 / RATE)
+    assert f["cycle"] - c_over + 1 <= lim.overload_cycles + 1
+    assert exit_code(s) == 3
+
+
+def capacity(tmp):
+    s, _ = run_scenario(tmp, "payload_capacity")
+    rows = rows_of(s["run_dir"])
+    m = col(rows, "mass_true_kg")
+    c_start = int(rows[int(np.nonzero(m > m[0] + 1.0)[0][0])]["cycle"])
+    return s, c_start
+
+
+def test_a_growing_payload_is_stopped_for_capacity_before_any_overload(tmp_path):
+    s, c_start = capacity(tmp_path)
+    f = first_fault(s)
+    assert f["kind"] == "capacity" and f["node"] is None, f
+    assert "waypoint" in f["reason"] and "tension.max_N" in f["reason"]
+    rows = rows_of(s["run_dir"])
+    Ttrue = np.array([col(rows, f"tension_true_{i}") for i in range(1, 5)])
+    Tmax = load_robot().tension_max
+    assert np.nanmax(Ttrue) < Tmax  # it never came to the overload
+    assert exit_code(s) == 3
+
+
+def test_a_payload_beyond_the_path_capacity_is_refused_before_motion(tmp_path):
+    seen = []
+
+    def hooks(rig, adapter, ctl):
+        orig = adapter.handle
+
+        def handle(msg):
+            if 0x201 <= msg.arbitration_id <= 0x204:
+                seen.append(int.from_bytes(msg.data[:2], "little"))
+            orig(msg)
+
+        adapter.handle = handle
+
+    s, _ = run_scenario(tmp_path, None, run_id="refused", plant_sets=["effector.mass_kg=1900"], hooks=hooks)
+    assert s["stop_reason"] == "refused"
+    f = s["faults"][0]
+    assert f["kind"] == "capacity" and "refused" in f["reason"] and "waypoint" in f["reason"]
+    assert exit_code(s) == 3
+    assert seen == []  # not one RPDO: no drive was enabled
+
+
+def estimator(tmp):
+    # winch 2's tower 5 m from where the model has it: lengths and tensions cannot agree
+    s, _ = run_scenario(tmp, "estimator_anchor", plant_sets=["winch.2.anchor_m=[-42.393,28.323,7.6]"])
+    ev = events_of(s["run_dir"])
+    c_run = [e for e in ev if e["kind"] == "start" and e["detail"].get("step") == "motion"][0]["cycle"]
+    return s, c_run
+
+
+def test_an_inconsistent_estimate_is_a_run_wide_estimator_fault(tmp_path):
+    s, c_run = estimator(tmp_path)
+    f = first_fault(s)
+    assert f["kind"] == "estimator" and f["node"] is None, f
+    assert (f["cycle"] - c_run) * PERIOD_MS <= 1000.0
+    assert exit_code(s) == 3
+
+
+# ---- the latency table ------------------------------------------------------------------------------
+
+def latency_table(out: Path) -> str:
+    out.mkdir(parents=True, exist_ok=True)
+    lines = ["| detection | scenario | event (cycle) | fault named | quick stop commanded | every drive in QUICK STOP ACTIVE |",
+             "|---|---|---|---|---|---|"]
+
+    def add(label, scen, s, c_event):
+        f = s["faults"][0]
+        c_cmd, d_cmd, d_all = latency(s["run_dir"], c_event)
+        lines.append(f"| `{f['kind']}` {('node ' + str(f['node'])) if f['node'] else '(run-wide)'} | {scen} | {label} ({c_event}) "
+                     f"| cycle {f['cycle']} | +{d_cmd} cycles ({d_cmd * PERIOD_MS:.0f} ms) | "
+                     + (f"+{d_all} cycles ({d_all * PERIOD_MS:.0f} ms) |" if d_all is not None else "- |"))
+
+    s, c = cable_break(out / "a")
+    add("tension of cable 2 falls to 0", "cable_break.toml", s, c)
+    s, c = frozen_encoder(out / "b", "frozen_encoder", 1)
+    add("drive 1's reading stops", "frozen_encoder.toml", s, c)
+    s, c = frozen_encoder(out / "c", "frozen_encoder_slow", 2)
+    add("drive 2's reading stops (0.03 m/s)", "frozen_encoder_slow.toml", s, c)
+    s, c = overload(out / "d")
+    add("a reading above 17 kN", "overload.toml, --set tension.max_N=17000", s, c)
+    s, c = slack(out / "e")
+    add("motion starts with readings under 1.5 kN", "slack.toml, --plant-set load_cell.offset_N=-11000", s, c)
+    s, c = capacity(out / "f")
+    add("payload starts growing (100 kg/s)", "payload_capacity.toml", s, c)
+    s, c = estimator(out / "g")
+    add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c)
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(latency_table(Path(sys.argv[1] if len(sys.argv) > 1 else "logs/safety-latency")))
