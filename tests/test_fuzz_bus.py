@@ -151,14 +151,20 @@ def test_random_traffic_on_unused_ids_changes_nothing(tmp_path, no_thread_errors
 
 def test_fuzz_100k_frames_every_cob_id_every_length(tmp_path, no_thread_errors, caplog):
     caplog.set_level(logging.ERROR)
-    hooks, st = third_node(range(0x800), per_sync=2500, total=100_000, seed=2026)
+    # All 100,000 at one SYNC of the cyclic phase: such traffic (random RPDOs, NMT, EMCY and heartbeat
+    # frames among it) ends any run within a few cycles (the drives' EMCY 0x8210 on a short RPDO, an
+    # EMCY or heartbeat the controller cannot tell from a drive's): the frames must all be on the bus
+    # while the controller runs.
+    hooks, st = third_node(range(0x800), per_sync=100_000, total=100_000, seed=2026, start_sync=16)
     summary, ctl = run_embedded(ROBOT, _opts(tmp_path, "fuzz", duration_s=3.0), rig_hooks=hooks)
     st["bus"].shutdown()
     assert st["sent"] == 100_000
     assert not no_thread_errors
-    # no exception in the controller (its listener never raises; a notifier that died would show here)
-    assert not [r for r in caplog.records if r.name.startswith(("can", "canopen", "controller"))], \
-        [r.getMessage() for r in caplog.records][:5]
+    # No exception in the controller: its listener never raises and python-can's notifier never died
+    # (it would log through "can"). canopen's own subscribers (the RemoteNodes' EMCY / heartbeat /
+    # SDO consumers) catch what they cannot unpack and log it at ERROR on "canopen.network": allowed.
+    bad = [r for r in caplog.records if r.name != "canopen.network"]
+    assert not bad, [r.getMessage() for r in bad][:5]
     assert summary["stop_reason"] in ("finished", "fault")
     if summary["stop_reason"] == "fault":
         f = summary["faults"][0]
