@@ -15,9 +15,11 @@ coordinated stop (every drive quick-stopped in the cycle of the detection) with 
 ``overload``     above ``tension.max_N`` for ``overload_debounce_ms``;
 ``encoder``      the drive follows its target (statusword bit 12, no following error) while its
                  count stands still for ``encoder_debounce_ms`` as its targets move by more than
-                 ``encoder_freeze_m`` (frozen), or its measured motion over ``encoder_window_ms`` differs from the motion of its targets
-                 (what the servo must have done, ``CSP_DELAY_CYCLES`` later) by more than
-                 ``encoder_tolerance_m``, for ``encoder_debounce_ms``: a frozen or slipping encoder;
+                 ``encoder_freeze_m`` (frozen), or while its measured motion over ``encoder_window_ms``
+                 differs from the motion of its targets (what the servo must have done,
+                 ``CSP_DELAY_CYCLES`` later) by more than ``encoder_tolerance_m`` plus two cycles of the
+                 targets' motion at each end of the window (a reading may come a period or two late),
+                 for ``encoder_debounce_ms`` (slipping);
 ``estimator``    the mean of the Kalman filter's normalised innovation squared over
                  ``estimator_window_ms`` above its chi-square bound (3 dof x samples, false-alarm
                  probability ``estimator_false_alarm``) for ``estimator_debounce_ms``, when no single
@@ -51,6 +53,9 @@ from protocol import cia402
 
 #: The CSP pipeline: a target sent after SYNC_k is reached at SYNC_{k+2} (can-protocol.md 1.7).
 CSP_DELAY_CYCLES = 2
+#: Cycles after one with a missing TPDO whose NIS is not counted: the filter updated on a stale
+#: length there, and its innovations take a few updates to settle (115, 52, 19, 5 on the rig).
+ESTIMATOR_RECOVERY_CYCLES = 5
 
 
 def cycles_for(ms: float, period_s: float) -> int:
@@ -279,6 +284,7 @@ class SafetyMonitor:
         self.nis_valid = 0
         self.est = 0
         self.nis_mean = math.nan
+        self._stale_k = -(10**9)             # last cycle with a TPDO missing
         # capacity
         self.mass_ring = np.full(lim.capacity_window_cycles, np.nan)
         self.mass_sum = 0.0
@@ -351,7 +357,14 @@ class SafetyMonitor:
             self.nis_sum -= old
             self.nis_valid -= 1
         nis = float(cyc.estimator.nis)
-        if running and nis == nis and math.isfinite(nis):
+        # Only cycles whose every TPDO is fresh: with a lost or late TPDO the estimator measured a
+        # stale length (the drive moved meanwhile), which is the bus's fault, not a disagreement.
+        for i in range(n):
+            if io.tpdo_cycle[i] != k:
+                self._stale_k = k
+        # ... and the filter's few cycles of recovery after one (it updated on the stale pose)
+        usable = k - self._stale_k > ESTIMATOR_RECOVERY_CYCLES
+        if running and usable and nis == nis and math.isfinite(nis):
             self.nis_ring[j] = nis
             self.nis_sum += nis
             self.nis_valid += 1
@@ -438,7 +451,12 @@ class SafetyMonitor:
             if ok:
                 drift = (g1 - g0) - (p1 - p0)
                 self.enc_drift[i] = drift
-                if abs(drift) > lim.encoder_tolerance_counts:
+                # A reading may come a period or two late (a TPDO delayed across the next SYNC counts
+                # as fresh there): allow two cycles of the targets' motion at either end of the window.
+                g0p = self.tgt_ring[(k - d - lim.encoder_window_cycles - 1) % self._tw, i]
+                allow = lim.encoder_tolerance_counts + 2.0 * (abs(g1 - gp) + abs(g0 - g0p)) if (
+                    gp == gp and g0p == g0p) else math.inf
+                if abs(drift) > allow:
                     self.enc[i] += 1
                     if self.enc[i] >= lim.encoder_cycles and found is None:
                         found = ("encoder", nid, f"drive {nid}: encoder disagrees with the servo: it moved "

@@ -1,0 +1,55 @@
+"""No false alarms: the thesis path and the sweep with 5 % TPDO loss, a 300 N gust for 2 s, and +50 kg
+ramped in over 1 s run to "finished" with ``faults: []`` (lockstep, embedded rig).
+
+The plant is the command line's default (``default_plant_kind()``: the dynamic MoorDyn plant when this
+build has it, else the static twin; the run records which). The thesis path runs whole (27 s); the
+sweep (893 s, about 2 minutes of lockstep per run) is cut at 60 s here (``finished`` at --duration);
+``python tests/test_safety_no_false_alarm.py`` runs the whole sweep for the README.
+With TPDOs lost the lockstep loop waits 50 ms for the missing one instead of 0.5 s (the in-process
+emulator answers within a millisecond; a TPDO not there by then is lost).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_safety_rig import run_scenario  # noqa: E402
+
+from winch_emulator.rig import default_plant_kind  # noqa: E402
+
+PLANT = default_plant_kind()
+SCENARIOS = ("tpdo_loss", "gust", "payload_50kg")
+
+
+def no_false_alarm(tmp, name, trajectory, duration_s=None, plant=PLANT):
+    wait = 0.05 if name == "tpdo_loss" else 0.5
+    s, _ = run_scenario(tmp, name, run_id=f"{name}-{trajectory}", plant=plant, duration_s=duration_s,
+                        trajectory=trajectory, tpdo_wait_lockstep_s=wait)
+    return s
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_thesis_path_runs_to_the_end_without_a_fault(tmp_path, name):
+    s = no_false_alarm(tmp_path, name, "thesis")
+    assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
+    assert s["safety"]["targets_clamped_cycles"] == 0
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_sweep_runs_without_a_fault(tmp_path, name):
+    s = no_false_alarm(tmp_path, name, "sweep", duration_s=60.0)
+    assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
+    assert s["safety"]["targets_clamped_cycles"] == 0
+
+
+if __name__ == "__main__":
+    out = Path(sys.argv[1] if len(sys.argv) > 1 else "logs/safety-nfa")
+    for traj in ("thesis", "sweep"):
+        for name in SCENARIOS:
+            s = no_false_alarm(out, name, traj)
+            print(f"| {traj} | {name} | {s.get('plant')} | {s['stop_reason']} | {s['faults']} | {s['cycles']} | "
+                  f"{s['tracking_error_mm']['max']:.2f} | {s['pose_error_mm']['max']:.2f} |", flush=True)
