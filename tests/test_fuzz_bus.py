@@ -62,7 +62,7 @@ def third_node(ids, per_sync, total, seed, start_sync=15, lengths=range(0, 9)):
                 for j in range(n):
                     bus.send(can.Message(arbitration_id=int(cobs[j]), data=bytes(payload[j, :dlcs[j]]),
                                          is_extended_id=False))
-                state["sent"] += n
+                    state["sent"] += 1
             orig()
 
         rig.sync = sync
@@ -155,8 +155,11 @@ def test_fuzz_100k_frames_every_cob_id_every_length(tmp_path, no_thread_errors, 
     # frames among it) ends any run within a few cycles (the drives' EMCY 0x8210 on a short RPDO, an
     # EMCY or heartbeat the controller cannot tell from a drive's): the frames must all be on the bus
     # while the controller runs.
+    # They go out before that SYNC's TPDOs (the hook runs first), and the lockstep loop waits for
+    # those TPDOs up to 10 s: the controller is mid-cycle, reading the frames, all the while.
     hooks, st = third_node(range(0x800), per_sync=100_000, total=100_000, seed=2026, start_sync=16)
-    summary, ctl = run_embedded(ROBOT, _opts(tmp_path, "fuzz", duration_s=3.0), rig_hooks=hooks)
+    summary, ctl = run_embedded(ROBOT, _opts(tmp_path, "fuzz", duration_s=3.0, tpdo_wait_lockstep_s=10.0),
+                                rig_hooks=hooks)
     st["bus"].shutdown()
     assert st["sent"] == 100_000
     assert not no_thread_errors

@@ -180,11 +180,18 @@ def test_overload_is_named_within_its_debounce_plus_one_cycle(tmp_path):
 
 
 def capacity(tmp):
+    """The event: the plant's true mass, plus the margin, passes the path's capacity (the fault's reason)."""
+    import re
+
+    from controller.loop.safety import SafetyLimits
+
     s, _ = run_scenario(tmp, "payload_capacity")
     rows = rows_of(s["run_dir"])
     m = col(rows, "mass_true_kg")
-    c_start = int(rows[int(np.nonzero(m > m[0] + 1.0)[0][0])]["cycle"])
-    return s, c_start
+    cap = float(re.search(r"carries at most (\d+) kg", s["faults"][0]["reason"]).group(1)) if s["faults"] else np.inf
+    margin = SafetyLimits.from_robot(load_robot(), 1.0 / RATE).capacity_margin
+    over = np.nonzero(m * (1.0 + margin) > cap)[0]
+    return s, int(rows[int(over[0])]["cycle"]) if over.size else -1
 
 
 def test_a_growing_payload_is_stopped_for_capacity_before_any_overload(tmp_path):
@@ -261,7 +268,7 @@ def latency_table(out: Path) -> str:
     s, c = slack(out / "e")
     add("motion starts with readings under 1.5 kN", "slack.toml, --plant-set load_cell.offset_N=-11000", s, c)
     s, c = capacity(out / "f")
-    add("payload starts growing (100 kg/s)", "payload_capacity.toml", s, c)
+    add("true mass x 1.1 passes the path's capacity (payload growing 100 kg/s)", "payload_capacity.toml", s, c)
     s, c = estimator(out / "g")
     add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c)
     return "\n".join(lines)

@@ -329,6 +329,11 @@ def events_timeline(data: RunData, path: Path) -> Path | None:
         marker, color = EVENT_STYLE.get(kind, ("*", "k"))
         a.plot([ts], [row], marker=marker, color=color, ls="none", ms=6, label=kind if kind not in seen else None)
         seen.add(kind)
+        detail = ev.get("detail")
+        if kind == "fault" and isinstance(detail, dict) and detail.get("kind"):
+            # the fault's kind (cli.md: cable-break, encoder, capacity, ...) beside its marker
+            a.annotate(str(detail["kind"]), (ts, row), xytext=(4, 4), textcoords="offset points",
+                       fontsize="x-small", color=color)
     a.set_yticks(range(n + 1), ["controller"] + [f"drive {i}" for i in range(1, n + 1)])
     a.set_ylim(-0.7, n + 0.7)
     a.set_xlabel("t, s (cyclic phase starts at 0)")

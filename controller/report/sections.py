@@ -336,6 +336,24 @@ def _detail(d: Any) -> str:
 
 def events_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
     doc.add(Heading(1, "Events"))
+    summary = data.run.get("summary") if isinstance(data.run.get("summary"), dict) else {}
+    faults = summary.get("faults") if isinstance(summary.get("faults"), list) else []
+    if faults:
+        doc.add(Para("Faults (the first is the cause of the stop; kinds: cli.md):"),
+                Table(["cycle", "node", "kind", "reason"],
+                      [[fmt(f.get("cycle")), fmt(f.get("node")) if f.get("node") is not None else "-",
+                        str(f.get("kind", "")), str(f.get("reason", ""))] for f in faults if isinstance(f, dict)]))
+    safety = summary.get("safety") if isinstance(summary.get("safety"), dict) else None
+    if safety:
+        rows = []
+        for key in ("tpdo_rejected", "tpdo_bad_length"):
+            v = safety.get(key)
+            if isinstance(v, dict):
+                rows.append([key.replace("_", " ") + " (per node)", ", ".join(f"{k}: {n}" for k, n in v.items())])
+        for key in ("bad_frames", "targets_clamped_cycles", "estimator_bound", "mass_from_load_cells_kg"):
+            if key in safety:
+                rows.append([key.replace("_", " "), fmt(safety[key])])
+        doc.add(Para("Safety supervision (controller/loop/safety.py):"), Table(["count", "value"], rows))
     counts = Counter(str(e.get("kind")) for e in data.events)
     if counts:
         doc.add(Table(["kind", "count"], [[k, str(v)] for k, v in sorted(counts.items())]))

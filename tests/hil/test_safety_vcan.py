@@ -1,0 +1,57 @@
+"""Safety supervision on vcan: a cable break played by the emulator process (``python -m winch_emulator
+--scenario FILE``) is named by the controller process (``cablebot run --interface socketcan``) as
+``cable-break`` of that drive, every drive is quick-stopped in one cycle, and ``cablebot run`` exits 3.
+
+At the guest's 4 Hz the break debounce (20 ms) is one cycle: the break is named in the cycle its
+TPDO first shows the collapsed load cell, or the next (a TPDO can straddle a SYNC on a real bus).
+"""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+from hil_support import read_cycles, read_events, run_dir_from_json
+from test_scenarios import NODES, PERIOD_S, PROC_TIMEOUT_S, RUNNING, _controller, _emulator, _no_traceback
+from protocol.cia402 import State
+from protocol.robot import load_robot
+
+pytestmark = pytest.mark.vcan
+
+ROBOT = load_robot()
+SLACK_N = float(ROBOT.section("tension")["slack_N"])
+BREAK_NODE = NODES[1]
+#: The break, s after every drive is in OPERATION ENABLED: a few periods into the motion.
+BREAK_AT_S = 8.0 * PERIOD_S
+
+
+def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vcan0, tmp_path):
+    scenario = tmp_path / "break.toml"
+    scenario.write_text(f'[[event]]\nat_s = {BREAK_AT_S!r}\nkind = "break-cable"\nnode = {BREAK_NODE}\n')
+    emulator = _emulator(tmp_path / "emulator", "--scenario", str(scenario))
+    ctl = _controller(tmp_path, "break", 120.0, "--skip-preflight")
+    try:
+        rc = ctl.wait(PROC_TIMEOUT_S)
+    finally:
+        if ctl.popen.poll() is None:
+            ctl.stop(signal.SIGKILL)
+        emulator.stop(signal.SIGINT)
+    _no_traceback(ctl)
+    _no_traceback(emulator)
+    assert rc == 3, ctl.describe()
+    summary, run_dir = run_dir_from_json(ctl.stdout())
+    f = summary["faults"][0]
+    assert summary["stop_reason"] == "fault" and f["kind"] == "cable-break" and f["node"] == BREAK_NODE, summary
+    rows = read_cycles(run_dir)
+    col = f"tension_meas_{NODES.index(BREAK_NODE) + 1}"
+    c_break = next(int(r["cycle"]) for r in rows if r["phase"] == RUNNING and r[col] != "" and float(r[col]) < SLACK_N)
+    assert 0 <= f["cycle"] - c_break <= 2, (c_break, f)
+    # the quick stop: one event, and every drive in QUICK STOP ACTIVE within a few cycles of it
+    events = read_events(run_dir)
+    qs = [e for e in events if e["kind"] == "quick_stop"]
+    assert qs and qs[0]["cycle"] == f["cycle"]
+    qs_code = str(int(State.QUICK_STOP_ACTIVE))
+    stopped = [int(r["cycle"]) for r in rows
+               if int(r["cycle"]) >= f["cycle"] and all(r[f"state_{i}"] == qs_code for i in range(1, len(NODES) + 1))]
+    assert stopped and stopped[0] - c_break <= 5, (c_break, stopped[:3])
