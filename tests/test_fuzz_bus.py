@@ -164,9 +164,10 @@ def test_fuzz_100k_frames_every_cob_id_every_length(tmp_path, no_thread_errors, 
     assert st["sent"] == 100_000
     assert not no_thread_errors
     # No exception in the controller: its listener never raises and python-can's notifier never died
-    # (it would log through "can"). canopen's own subscribers (the RemoteNodes' EMCY / heartbeat /
-    # SDO consumers) catch what they cannot unpack and log it at ERROR on "canopen.network": allowed.
-    bad = [r for r in caplog.records if r.name != "canopen.network"]
+    # (it would log through "can"). canopen's own handlers (the controller's RemoteNodes' EMCY /
+    # heartbeat / SDO consumers, the emulated drives' SDO servers) catch what they cannot unpack and
+    # log it at ERROR on "canopen.*": allowed.
+    bad = [r for r in caplog.records if not r.name.startswith("canopen")]
     assert not bad, [r.getMessage() for r in bad][:5]
     assert summary["stop_reason"] in ("finished", "fault")
     if summary["stop_reason"] == "fault":
