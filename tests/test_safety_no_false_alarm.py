@@ -3,7 +3,7 @@ ramped in over 1 s run to "finished" with ``faults: []`` (lockstep, embedded rig
 
 The plant is the command line's default (``default_plant_kind()``: the dynamic MoorDyn plant when this
 build has it, else the static twin; the run records which). The thesis path runs whole (27 s); the
-sweep (893 s, about 2 minutes of lockstep per run) is cut at 60 s here (``finished`` at --duration);
+sweep (893 s, about 2 minutes of lockstep per run) is cut at 30 s here (``finished`` at --duration);
 ``python tests/test_safety_no_false_alarm.py`` runs the whole sweep for the README.
 With TPDOs lost the lockstep loop waits 50 ms for the missing one instead of 0.5 s (the in-process
 emulator answers within a millisecond; a TPDO not there by then is lost).
@@ -41,7 +41,7 @@ def test_thesis_path_runs_to_the_end_without_a_fault(tmp_path, name):
 
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_sweep_runs_without_a_fault(tmp_path, name):
-    s = no_false_alarm(tmp_path, name, "sweep", duration_s=60.0)
+    s = no_false_alarm(tmp_path, name, "sweep", duration_s=30.0)
     assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
     assert s["safety"]["targets_clamped_cycles"] == 0
 

@@ -227,6 +227,22 @@ def test_a_payload_beyond_the_path_capacity_is_refused_before_motion(tmp_path):
     assert seen == []  # not one RPDO: no drive was enabled
 
 
+def test_cablebot_run_exits_3_when_a_safety_check_refuses_to_move_the_robot(tmp_path):
+    import os
+    import subprocess
+
+    proc = subprocess.run([sys.executable, "-m", "controller", "run", "--lockstep", "--no-realtime", "--no-report",
+                           "--plant", "static", "--plant-set", "effector.mass_kg=1900", "--log-dir", str(tmp_path),
+                           "--run-id", "cli", "--json"], capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ), cwd=str(tmp_path))
+    assert proc.returncode == 3, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    err = [ln for ln in proc.stderr.splitlines() if ln.startswith("cablebot run:")]
+    assert len(err) == 1 and "capacity" in err[0] and "waypoint" in err[0]
+    summary = json.loads(proc.stdout)
+    assert summary["faults"][0]["kind"] == "capacity" and summary["stop_reason"] == "refused"
+
+
 def estimator(tmp):
     # winch 2's tower 5 m from where the model has it: lengths and tensions cannot agree
     s, _ = run_scenario(tmp, "estimator_anchor", plant_sets=["winch.2.anchor_m=[-42.393,28.323,7.6]"])
@@ -268,7 +284,13 @@ def latency_table(out: Path) -> str:
     s, c = slack(out / "e")
     add("motion starts with readings under 1.5 kN", "slack.toml, --plant-set load_cell.offset_N=-11000", s, c)
     s, c = capacity(out / "f")
-    add("true mass x 1.1 passes the path's capacity (payload growing 100 kg/s)", "payload_capacity.toml", s, c)
+    rows = rows_of(s["run_dir"])
+    f = s["faults"][0]
+    m = col(rows, "mass_true_kg")
+    Tt = np.nanmax([col(rows, f"tension_true_{i}") for i in range(1, 5)])
+    lines.append(f"| `capacity` (run-wide) | payload_capacity.toml | payload growing 100 kg/s from 2 s | cycle {f['cycle']}: "
+                 f"true mass {m[f['cycle']]:.0f} kg, {f['reason'].split(': ', 1)[1][:60]}... | before the event: "
+                 f"highest true tension {Tt / 1000:.1f} kN < tension.max_N {load_robot().tension_max / 1000:.1f} kN | - |")
     s, c = estimator(out / "g")
     add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c)
     return "\n".join(lines)
