@@ -49,7 +49,10 @@ class QPAllocator:
     name = "qp"
 
     def __init__(self, n: int = 4, m: int = 3, max_iter: int = 30, eps_abs: float = 1e-9,
-                 eps_rel: float = 1e-10):
+                 eps_rel: float = 1e-12):
+        # eps_rel scales with the problem's norms (tensions of 1e4 N): at 1e-10 piqp stops with
+        # |A x - b| up to ~1e-7 N once an upper bound is finite (tension.max_N), just above the
+        # consistent IPK's 1e-7 N, which then never converges there (e.g. (4, 2, 4) at 55.8 kN).
         self.n, self.m = n, m
         self._P = np.asfortranarray(np.eye(n))
         self._c = np.zeros(n)
