@@ -199,5 +199,6 @@ def test_a_broken_cable_reads_zero_from_its_time(tmp_path):
     rows = _motion_t(_rows(summary["run_dir"]))
     meas = [(t, float(r["tension_meas_3"] or "nan"), float(r["tension_true_3"] or "nan")) for t, r in rows if t >= 0]
     assert all(m > 1000 for t, m, _ in meas if t < 0.4 - 0.03)
-    later = [(m, tr) for t, m, tr in meas if t > 0.4 + 0.03 and m == m]
+    # (the safety supervision quick-stops the run a cycle or two after the break: few rows follow)
+    later = [(m, tr) for t, m, tr in meas if t > 0.4 + 0.015 and m == m]
     assert later and all(m == 0.0 and tr == 0.0 for m, tr in later)

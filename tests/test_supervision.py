@@ -3,7 +3,7 @@
 from collections import deque
 
 from controller.loop.supervision import DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Limits
-from protocol.cia402 import CW_FAULT_RESET, CW_QUICK_STOP, STATE_STATUSWORD, State
+from protocol.cia402 import CW_FAULT_RESET, CW_QUICK_STOP, STATE_STATUSWORD, SW_TARGET_REACHED, State
 from protocol import objects as obj
 
 
@@ -124,9 +124,15 @@ def test_quick_stop_ends_in_disable_voltage_once_every_drive_stopped():
     io.at(k + 1)
     io.statusword[0] = STATE_STATUSWORD[State.FAULT]
     g.step(k + 1, io)
+    # still ramping down (statusword bit 10 clear): the power stays on, the quick stop goes on
     io.statusword = [STATE_STATUSWORD[State.FAULT]] + [STATE_STATUSWORD[State.QUICK_STOP_ACTIVE]] * 3
     io.at(k + 2)
     g.step(k + 2, io)
+    assert g.phase == QUICK_STOP
+    # standing still (target reached): disable voltage
+    io.statusword = [STATE_STATUSWORD[State.FAULT]] + [STATE_STATUSWORD[State.QUICK_STOP_ACTIVE] | SW_TARGET_REACHED] * 3
+    io.at(k + 3)
+    g.step(k + 3, io)
     assert g.phase == DONE and all(cw & 0x02 == 0 for cw in g.controlword)  # disable voltage
 
 
