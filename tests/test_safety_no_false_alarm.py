@@ -47,9 +47,14 @@ def test_sweep_runs_without_a_fault(tmp_path, name):
 
 
 if __name__ == "__main__":
+    # python tests/test_safety_no_false_alarm.py OUT_DIR [SWEEP_S_WITH_TPDO_LOSS]: the README's table
+    # (the whole sweep, except with TPDO loss, whose lockstep waits make it long: cut at that many s)
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "logs/safety-nfa")
+    cut = float(sys.argv[2]) if len(sys.argv) > 2 else 120.0
     for traj in ("thesis", "sweep"):
         for name in SCENARIOS:
-            s = no_false_alarm(out, name, traj)
-            print(f"| {traj} | {name} | {s.get('plant')} | {s['stop_reason']} | {s['faults']} | {s['cycles']} | "
-                  f"{s['tracking_error_mm']['max']:.2f} | {s['pose_error_mm']['max']:.2f} |", flush=True)
+            d = cut if (traj == "sweep" and name == "tpdo_loss") else None
+            s = no_false_alarm(out, name, traj, duration_s=d)
+            print(f"| {traj}{'' if d is None else f' (first {d:g} s)'} | {name} | {s.get('plant')} | {s['stop_reason']} | "
+                  f"{s['faults']} | {s['cycles']} | {s['tracking_error_mm']['max']:.1f} | {s['pose_error_mm']['max']:.1f} | "
+                  f"{s['safety']['targets_clamped_cycles']} |", flush=True)

@@ -1,5 +1,6 @@
 """Lockstep integration tests of the safety supervision: one per detection, each with a scenario file
-(tests/safety_scenarios/), on the embedded rig (static plant unless said), measured from the run folder.
+(tests/safety_scenarios/), on the embedded rig (the static twin, and the dynamic plant where
+parametrised), measured from the run folder.
 
 ``python tests/test_safety_rig.py OUT_DIR`` runs every detection once and prints the README's latency
 table (event -> quick stop, cycles and ms) measured from the run folders it writes.
@@ -25,6 +26,8 @@ from winch_emulator.scenario import load_scenario
 HERE = Path(__file__).parent / "safety_scenarios"
 QS = int(State.QUICK_STOP_ACTIVE)
 RATE = 100.0
+#: Each detection on the static twin and on the dynamic (MoorDyn) plant.
+PLANTS = ("static", "dynamic")
 PERIOD_MS = 1000.0 / RATE
 
 
@@ -93,16 +96,17 @@ def first_fault(summary):
 
 # ---- the detections ------------------------------------------------------------------------------------
 
-def cable_break(tmp):
-    s, _ = run_scenario(tmp, "cable_break")
+def cable_break(tmp, plant="static"):
+    s, _ = run_scenario(tmp, "cable_break", plant=plant)
     rows = rows_of(s["run_dir"])
     t2 = col(rows, "tension_true_2")
     c_break = int(rows[int(np.nonzero(t2 == 0.0)[0][0])]["cycle"])
     return s, c_break
 
 
-def test_cable_break_is_named_and_every_drive_quick_stopped_within_50_ms(tmp_path):
-    s, c_break = cable_break(tmp_path)
+@pytest.mark.parametrize("plant", PLANTS)
+def test_cable_break_is_named_and_every_drive_quick_stopped_within_50_ms(tmp_path, plant):
+    s, c_break = cable_break(tmp_path, plant)
     f = first_fault(s)
     assert f["kind"] == "cable-break" and f["node"] == 2, f
     assert exit_code(s) == 3
@@ -118,8 +122,8 @@ def test_cable_break_is_named_and_every_drive_quick_stopped_within_50_ms(tmp_pat
     assert faults[0]["detail"]["kind"] == "cable-break"
 
 
-def frozen_encoder(tmp, name="frozen_encoder", node=1):
-    s, _ = run_scenario(tmp, name)
+def frozen_encoder(tmp, name="frozen_encoder", node=1, plant="static"):
+    s, _ = run_scenario(tmp, name, plant=plant)
     rows = rows_of(s["run_dir"])
     L = col(rows, f"length_meas_{node}")
     f = s["faults"][0] if s["faults"] else None
@@ -131,9 +135,10 @@ def frozen_encoder(tmp, name="frozen_encoder", node=1):
     return s, int(rows[c]["cycle"]) + 1  # the first repeated reading
 
 
+@pytest.mark.parametrize("plant", PLANTS)
 @pytest.mark.parametrize("name, node", [("frozen_encoder", 1), ("frozen_encoder_slow", 2)])
-def test_a_frozen_encoder_during_motion_is_named_within_half_a_second(tmp_path, name, node):
-    s, c_freeze = frozen_encoder(tmp_path, name, node)
+def test_a_frozen_encoder_during_motion_is_named_within_half_a_second(tmp_path, name, node, plant):
+    s, c_freeze = frozen_encoder(tmp_path, name, node, plant)
     f = first_fault(s)
     assert f["kind"] == "encoder" and f["node"] == node, f
     c_cmd, d_cmd, d_all = latency(s["run_dir"], c_freeze)
@@ -160,18 +165,19 @@ def test_slack_is_named_within_its_debounce_plus_one_cycle(tmp_path):
     assert f["cycle"] - c_run + 1 <= lim.slack_cycles + 1
 
 
-def overload(tmp):
-    s, _ = run_scenario(tmp, "overload", sets=["tension.max_N=17000"])
+def overload(tmp, plant="static"):
+    s, _ = run_scenario(tmp, "overload", sets=["tension.max_N=17000"], plant=plant)
     rows = rows_of(s["run_dir"])
     T = np.array([col(rows, f"tension_meas_{i}") for i in range(1, 5)])
     over = np.nonzero((T > 17000).any(axis=0))[0]
     return s, int(rows[int(over[0])]["cycle"])
 
 
-def test_overload_is_named_within_its_debounce_plus_one_cycle(tmp_path):
+@pytest.mark.parametrize("plant", PLANTS)
+def test_overload_is_named_within_its_debounce_plus_one_cycle(tmp_path, plant):
     from controller.loop.safety import SafetyLimits
 
-    s, c_over = overload(tmp_path)
+    s, c_over = overload(tmp_path, plant)
     f = first_fault(s)
     assert f["kind"] == "overload", f
     lim = SafetyLimits.from_robot(load_robot(overrides=["tension.max_N=17000"]), 1.0 / RATE)
@@ -179,13 +185,13 @@ def test_overload_is_named_within_its_debounce_plus_one_cycle(tmp_path):
     assert exit_code(s) == 3
 
 
-def capacity(tmp):
+def capacity(tmp, plant="static"):
     """The event: the plant's true mass, plus the margin, passes the path's capacity (the fault's reason)."""
     import re
 
     from controller.loop.safety import SafetyLimits
 
-    s, _ = run_scenario(tmp, "payload_capacity")
+    s, _ = run_scenario(tmp, "payload_capacity", plant=plant)
     rows = rows_of(s["run_dir"])
     m = col(rows, "mass_true_kg")
     cap = float(re.search(r"carries at most (\d+) kg", s["faults"][0]["reason"]).group(1)) if s["faults"] else np.inf
@@ -194,8 +200,9 @@ def capacity(tmp):
     return s, int(rows[int(over[0])]["cycle"]) if over.size else -1
 
 
-def test_a_growing_payload_is_stopped_for_capacity_before_any_overload(tmp_path):
-    s, c_start = capacity(tmp_path)
+@pytest.mark.parametrize("plant", PLANTS)
+def test_a_growing_payload_is_stopped_for_capacity_before_any_overload(tmp_path, plant):
+    s, c_start = capacity(tmp_path, plant)
     f = first_fault(s)
     assert f["kind"] == "capacity" and f["node"] is None, f
     assert "waypoint" in f["reason"] and "tension.max_N" in f["reason"]
@@ -263,36 +270,44 @@ def test_an_inconsistent_estimate_is_a_run_wide_estimator_fault(tmp_path):
 
 def latency_table(out: Path) -> str:
     out.mkdir(parents=True, exist_ok=True)
-    lines = ["| detection | scenario | event (cycle) | fault named | quick stop commanded | every drive in QUICK STOP ACTIVE |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| detection | plant | scenario | event (cycle) | fault named | quick stop commanded | every drive in QUICK STOP ACTIVE |",
+             "|---|---|---|---|---|---|---|"]
 
-    def add(label, scen, s, c_event):
+    def add(label, scen, s, c_event, plant):
         f = s["faults"][0]
         c_cmd, d_cmd, d_all = latency(s["run_dir"], c_event)
-        lines.append(f"| `{f['kind']}` {('node ' + str(f['node'])) if f['node'] else '(run-wide)'} | {scen} | {label} ({c_event}) "
+        lines.append(f"| `{f['kind']}` {('node ' + str(f['node'])) if f['node'] else '(run-wide)'} | {plant} | {scen} | {label} ({c_event}) "
                      f"| cycle {f['cycle']} | +{d_cmd} cycles ({d_cmd * PERIOD_MS:.0f} ms) | "
                      + (f"+{d_all} cycles ({d_all * PERIOD_MS:.0f} ms) |" if d_all is not None else "- |"))
 
-    s, c = cable_break(out / "a")
-    add("tension of cable 2 falls to 0", "cable_break.toml", s, c)
-    s, c = frozen_encoder(out / "b", "frozen_encoder", 1)
-    add("drive 1's reading stops", "frozen_encoder.toml", s, c)
-    s, c = frozen_encoder(out / "c", "frozen_encoder_slow", 2)
-    add("drive 2's reading stops (0.03 m/s)", "frozen_encoder_slow.toml", s, c)
-    s, c = overload(out / "d")
-    add("a reading above 17 kN", "overload.toml, --set tension.max_N=17000", s, c)
-    s, c = slack(out / "e")
-    add("motion starts with readings under 1.5 kN", "slack.toml, --plant-set load_cell.offset_N=-11000", s, c)
-    s, c = capacity(out / "f")
-    rows = rows_of(s["run_dir"])
-    f = s["faults"][0]
-    m = col(rows, "mass_true_kg")
-    Tt = np.nanmax([col(rows, f"tension_true_{i}") for i in range(1, 5)])
-    lines.append(f"| `capacity` (run-wide) | payload_capacity.toml | payload growing 100 kg/s from 2 s | cycle {f['cycle']}: "
-                 f"true mass {m[f['cycle']]:.0f} kg, {f['reason'].split(': ', 1)[1][:60]}... | before the event: "
-                 f"highest true tension {Tt / 1000:.1f} kN < tension.max_N {load_robot().tension_max / 1000:.1f} kN | - |")
-    s, c = estimator(out / "g")
-    add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c)
+    for plant in PLANTS:
+        s, c = cable_break(out / f"break-{plant}", plant)
+        add("tension of cable 2 falls to 0", "cable_break.toml", s, c, plant)
+    for plant in PLANTS:
+        s, c = frozen_encoder(out / f"enc1-{plant}", "frozen_encoder", 1, plant)
+        add("drive 1's reading stops (0.4 m/s)", "frozen_encoder.toml", s, c, plant)
+    for plant in PLANTS:
+        s, c = frozen_encoder(out / f"enc2-{plant}", "frozen_encoder_slow", 2, plant)
+        add("drive 2's reading stops (0.03 m/s)", "frozen_encoder_slow.toml", s, c, plant)
+    for plant in PLANTS:
+        s, c = overload(out / f"over-{plant}", plant)
+        add("a reading above 17 kN", "overload.toml, --set tension.max_N=17000", s, c, plant)
+    s, c = slack(out / "slack")
+    add("motion starts with readings under 1.5 kN", "slack.toml, --plant-set load_cell.offset_N=-11000", s, c, "static")
+    s, c = estimator(out / "est")
+    add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c, "static")
+    for plant in PLANTS:
+        s, c = capacity(out / f"cap-{plant}", plant)
+        rows = rows_of(s["run_dir"])
+        f = s["faults"][0]
+        m = col(rows, "mass_true_kg")
+        Tt = np.nanmax([col(rows, f"tension_true_{i}") for i in range(1, 5)])
+        shown = f["reason"].split("show ", 1)[1].split(" kg", 1)[0]
+        cap = f["reason"].split("at most ", 1)[1].split(" kg", 1)[0]
+        lines.append(f"| `capacity` (run-wide) | {plant} | payload_capacity.toml | payload growing 100 kg/s from 2 s | cycle {f['cycle']}: "
+                     f"true mass {m[f['cycle']]:.0f} kg, load cells {shown} kg (+10 %) > {cap} kg the rest of the path carries "
+                     f"| before the event: highest true tension {Tt / 1000:.1f} kN < tension.max_N "
+                     f"{load_robot().tension_max / 1000:.1f} kN | - |")
     return "\n".join(lines)
 
 
