@@ -92,6 +92,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "encoder_debounce_ms": ("float", "nonneg"),
         "estimator_window_ms": ("float", "pos"),
         "estimator_false_alarm": ("float", "pos"),
+        "estimator_nis_scale": ("float", "pos"),
         "estimator_debounce_ms": ("float", "nonneg"),
         "capacity_margin": ("float", "nonneg"),
         "capacity_window_ms": ("float", "pos"),
@@ -110,7 +111,7 @@ SAFETY_DEFAULTS: dict[str, Any] = {
     "slack_debounce_ms": 100.0, "overload_debounce_ms": 50.0, "break_debounce_ms": 20.0,
     "break_window_ms": 100.0, "encoder_window_ms": 200.0, "encoder_tolerance_m": 0.005,
     "encoder_freeze_m": 0.0005, "encoder_debounce_ms": 100.0, "estimator_window_ms": 500.0, "estimator_false_alarm": 1e-6,
-    "estimator_debounce_ms": 300.0, "capacity_margin": 0.1, "capacity_window_ms": 500.0,
+    "estimator_nis_scale": 3.0,    "estimator_debounce_ms": 300.0, "capacity_margin": 0.1, "capacity_window_ms": 500.0,
     "capacity_debounce_ms": 200.0, "tpdo_speed_factor": 1.5, "tpdo_tension_rate_N_s": 2.0e6,
     "tpdo_reject_limit": 5, "tpdo_reject_window_ms": 1000.0,
 }

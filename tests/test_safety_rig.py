@@ -250,16 +250,17 @@ def test_cablebot_run_exits_3_when_a_safety_check_refuses_to_move_the_robot(tmp_
     assert summary["faults"][0]["kind"] == "capacity" and summary["stop_reason"] == "refused"
 
 
-def estimator(tmp):
+def estimator(tmp, plant="static"):
     # winch 2's tower 5 m from where the model has it: lengths and tensions cannot agree
-    s, _ = run_scenario(tmp, "estimator_anchor", plant_sets=["winch.2.anchor_m=[-42.393,28.323,7.6]"])
+    s, _ = run_scenario(tmp, "estimator_anchor", plant_sets=["winch.2.anchor_m=[-42.393,28.323,7.6]"], plant=plant)
     ev = events_of(s["run_dir"])
     c_run = [e for e in ev if e["kind"] == "start" and e["detail"].get("step") == "motion"][0]["cycle"]
     return s, c_run
 
 
-def test_an_inconsistent_estimate_is_a_run_wide_estimator_fault(tmp_path):
-    s, c_run = estimator(tmp_path)
+@pytest.mark.parametrize("plant", PLANTS)
+def test_an_inconsistent_estimate_is_a_run_wide_estimator_fault(tmp_path, plant):
+    s, c_run = estimator(tmp_path, plant)
     f = first_fault(s)
     assert f["kind"] == "estimator" and f["node"] is None, f
     assert (f["cycle"] - c_run) * PERIOD_MS <= 1000.0
@@ -294,8 +295,9 @@ def latency_table(out: Path) -> str:
         add("a reading above 17 kN", "overload.toml, --set tension.max_N=17000", s, c, plant)
     s, c = slack(out / "slack")
     add("motion starts with readings under 1.5 kN", "slack.toml, --plant-set load_cell.offset_N=-11000", s, c, "static")
-    s, c = estimator(out / "est")
-    add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c, "static")
+    for plant in PLANTS:
+        s, c = estimator(out / f"est-{plant}", plant)
+        add("motion starts (anchor 2 is 5 m off)", "estimator_anchor.toml, --plant-set winch.2.anchor_m=...", s, c, plant)
     for plant in PLANTS:
         s, c = capacity(out / f"cap-{plant}", plant)
         rows = rows_of(s["run_dir"])

@@ -22,7 +22,8 @@ coordinated stop (every drive quick-stopped in the cycle of the detection) with 
                  for ``encoder_debounce_ms`` (slipping);
 ``estimator``    the mean of the Kalman filter's normalised innovation squared over
                  ``estimator_window_ms`` above its chi-square bound (3 dof x samples, false-alarm
-                 probability ``estimator_false_alarm``) for ``estimator_debounce_ms``, when no single
+                 probability ``estimator_false_alarm``) times ``estimator_nis_scale`` (the filter's
+                 known inconsistency on the real robot) for ``estimator_debounce_ms``, when no single
                  drive can be blamed (a drive with a tension or encoder symptom is named instead);
 ``capacity``     the mass the load cells show (the estimator's ``mass_estimate`` when it has one; else
                  the static vertical balance of the measured tensions), averaged over
@@ -104,7 +105,9 @@ class SafetyLimits:
         cpm = scaling_from_robot(robot).counts_per_metre
         c = lambda key: cycles_for(float(s[key]), period_s)  # noqa: E731
         nw = c("estimator_window_ms")
-        bound = float(chi2.isf(float(s["estimator_false_alarm"]), 3 * nw)) / nw
+        # The chi-square bound of the window mean, times the filter's known inconsistency on a real
+        # (swinging) robot: its measurement noise is the static FPK's, the dynamic plant's scatter is larger.
+        bound = float(s["estimator_nis_scale"]) * float(chi2.isf(float(s["estimator_false_alarm"]), 3 * nw)) / nw
         v, a = float(d["max_speed_m_s"]), float(d["max_accel_m_s2"])
         return cls(
             period_s=period_s, slack_N=float(t["slack_N"]), max_N=float(t["max_N"]),
