@@ -45,7 +45,11 @@ def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vc
     assert summary["stop_reason"] == "fault" and f["kind"] == "cable-break" and f["node"] == BREAK_NODE, summary
     rows = read_cycles(run_dir)
     col = f"tension_meas_{NODES.index(BREAK_NODE) + 1}"
-    c_break = next(int(r["cycle"]) for r in rows if r["phase"] == RUNNING and r[col] != "" and float(r[col]) < SLACK_N)
+    # the first cycle of the motion (or after) whose reading collapsed; its row already records the
+    # quick stop (phase 2) when the break is named in that very cycle
+    k0 = next(int(r["cycle"]) for r in rows if r["phase"] == RUNNING)
+    c_break = next(int(r["cycle"]) for r in rows
+                   if int(r["cycle"]) >= k0 and r[col] != "" and float(r[col]) < SLACK_N)
     assert 0 <= f["cycle"] - c_break <= 2, (c_break, f)
     # the quick stop: one event, and every drive in QUICK STOP ACTIVE within a few cycles of it
     events = read_events(run_dir)
