@@ -304,3 +304,16 @@ def test_fault_entries_carry_kind_node_reason_and_the_exit_code_follows_the_kind
     assert exit_code({"stop_reason": "fault", "faults": [{"kind": "heartbeat", "reason": ""}]}) == 1
     assert exit_code({"stop_reason": "finished", "faults": []}) == 0
     assert exit_code({"stop_reason": "refused", "faults": [{"kind": "capacity", "reason": "r"}]}) == 3
+
+
+def test_the_capacity_mass_is_the_larger_of_the_load_cells_balance_and_the_estimate():
+    model = RobotModel.from_description(ROBOT)
+    res = make_ipk(model, "consistent").solve(np.array([0.0, 0.0, 1.0]))
+    mon = SafetyMonitor([1, 2, 3, 4], SafetyLimits.from_robot(ROBOT, PERIOD), model)
+    cyc = SimpleNamespace(tensions=np.array(res.tensions_tower_N), last_res=res, estimator=SimpleNamespace())
+    assert mon.mass_now(cyc) == pytest.approx(model.mass, rel=1e-6)        # no estimate: the balance
+    cyc.estimator.mass_estimate = model.mass                                 # --mass-estimation off: the constant
+    cyc.tensions = 1.2 * cyc.tensions                                        # ... while a payload loads the cells
+    assert mon.mass_now(cyc) > 1.2 * model.mass
+    cyc.estimator.mass_estimate = 5 * model.mass                             # an estimate above the balance
+    assert mon.mass_now(cyc) == 5 * model.mass

@@ -42,7 +42,7 @@ from controller.loop.cycle import ControlCycle, CycleConfig
 from controller.loop.clock import FixedRateLoop
 from controller.loop.recorder import Recorder, machine_description, new_run_id
 from controller.loop.records import cycle_columns
-from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor, static_mass_kg
+from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
 from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Fault, Limits,
                                         configure_drives, cycles_of, drive_config_from_robot, tpdo_limits)
 from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
@@ -346,10 +346,7 @@ class Controller:
                                            "path_capacity_kg": capacity.remaining(0.0)[0]})
         # Before motion: the mass the load cells show at rest against the path's capacity (refuse).
         if capacity.bounded:
-            m_rest = static_mass_kg(getattr(cyc, "last_res", None), cyc.tensions, cyc.model)
-            m_est = getattr(cyc.estimator, "mass_estimate", None)
-            if m_est is not None and math.isfinite(float(m_est)):
-                m_rest = float(m_est)
+            m_rest = safety.mass_now(cyc)
             cap, where = capacity.remaining(0.0)
             if math.isfinite(m_rest) and m_rest * (1.0 + slim.capacity_margin) > cap:
                 reason = "refused to move: " + safety.capacity_reason(m_rest, cap, where)

@@ -25,8 +25,8 @@ coordinated stop (every drive quick-stopped in the cycle of the detection) with 
                  probability ``estimator_false_alarm``) times ``estimator_nis_scale`` (the filter's
                  known inconsistency on the real robot) for ``estimator_debounce_ms``, when no single
                  drive can be blamed (a drive with a tension or encoder symptom is named instead);
-``capacity``     the mass the load cells show (the estimator's ``mass_estimate`` when it has one; else
-                 the static vertical balance of the measured tensions), averaged over
+``capacity``     the mass the load cells show (the static vertical balance of the measured tensions, or
+                 the estimator's ``mass_estimate`` when that is larger), averaged over
                  ``capacity_window_ms`` and raised by ``capacity_margin``, exceeds what the remaining
                  path can carry under the tension bounds (:class:`CapacityTable`, computed before
                  motion), for ``capacity_debounce_ms``; before motion the run is refused;
@@ -514,17 +514,19 @@ class SafetyMonitor:
             self.tgt_ring[tj, i] = float(targets[i])
 
     def mass_now(self, cyc: Any) -> float:
-        """The mass the load cells show this cycle: the estimator's ``mass_estimate`` when it has one
-        (the payload estimation), else the static vertical balance (:func:`static_mass_kg`)."""
+        """The mass the load cells show this cycle, kg: the static vertical balance of the measured
+        tensions (:func:`static_mass_kg`), or the estimator's ``mass_estimate`` (the payload estimation)
+        when that is larger. The larger of the two: with ``--mass-estimation off`` the estimator's
+        value is the model's constant, which must not hide a payload from the capacity check."""
+        m_static = static_mass_kg(getattr(cyc, "last_res", None), cyc.tensions, self.model)
         m = getattr(cyc.estimator, "mass_estimate", None)
-        if m is not None:
-            try:
-                m = float(m)
-            except (TypeError, ValueError):
-                m = math.nan
-            if math.isfinite(m):
-                return m
-        return static_mass_kg(getattr(cyc, "last_res", None), cyc.tensions, self.model)
+        try:
+            m = float(m) if m is not None else math.nan
+        except (TypeError, ValueError):
+            m = math.nan
+        if math.isfinite(m) and not m_static >= m:  # (a NaN static balance gives the estimate)
+            return m
+        return m_static
 
     def capacity_reason(self, mass_kg: float, cap_kg: float, where: int) -> str:
         lim = self.lim
