@@ -438,6 +438,7 @@ def test_lockstep_run_on_the_dynamic_plant(tmp_path, monkeypatch):
         seen["plant"] = rig.plant
 
     opts = RunOptions(rate_hz=100.0, duration_s=4.0, paced=False, realtime=False, log_dir=str(tmp_path), run_id="dyn")
+    # (run_embedded passes its plant= to the rig: "dynamic" explicitly since the scenarios merge)
     summary, ctl = run_embedded(ROBOT, opts, rig_hooks=hooks, plant="dynamic")
     assert isinstance(seen["plant"], DynamicPlant)
     assert summary["stop_reason"] == "finished", summary.get("stop_reason")

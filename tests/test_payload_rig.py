@@ -115,8 +115,12 @@ def test_dynamic_plant_one_load_cell_20_percent_high_is_rejected_and_the_mass_he
         rig.load_cells[1].gain = 1.2  # drive 2's load cell reads 20 % high from the start
 
     on, rows = _dyn(tmp_path, "bad", hooks=bad_cell)
-    assert on["stop_reason"] == "finished"
-    assert on["load_cell_rejects"] >= len(rows)  # every cycle (and the ones at rest before)
+    # The estimator rejects the cell and latches the load cells out; the safety supervision then
+    # stops the run in control, run-wide ("estimator": no pose explains lengths and tensions).
+    assert on["stop_reason"] == "fault", on["stop_reason"]
+    f = on["faults"][0]
+    assert f["kind"] == "estimator" and f["node"] is None and "load cells disagree" in f["reason"], f
+    assert on["load_cell_rejects"] > 0
     m = _col(rows, "mass_est_kg")
     assert np.nanmax(np.abs(m - ROBOT.mass)) < 1e-6  # held at the model's: no wild mass
     assert np.nanmax(_col(rows, "tracking_error_mm")) <= 5.0

@@ -88,8 +88,11 @@ def make_plant(robot: RobotDescription, plant: Any) -> Any:
         if plant in ("static", "default"):
             return default_plant(robot)
         if plant == "dynamic":
-            from .dynamic_plant import DynamicPlant
-
+            try:
+                from .dynamic_plant import DynamicPlant
+            except ImportError:
+                raise ValueError("the dynamic plant (winch_emulator/dynamic_plant.py) is not in this build; "
+                                 "use --plant static") from None
             return DynamicPlant(robot)
         raise ValueError(f"plant {plant!r}: expected 'static' or 'dynamic'")
     return plant

@@ -240,7 +240,10 @@ class PayloadParams:
     mass_process_kg: float = 5.0
     mass_sigma0_kg: float = 5.0
     accel_process: float = 2e-3
-    r_pos_m: float = 3e-4
+    # 2 mm: the quasi-static FPK's pose error on the dynamic plant (measured 1-8 mm against the
+    # truth along the sweep); 0.3 mm made the filter overconfident, its NIS 10-40x its chi-square
+    # mean on a swinging platform (a false `estimator` stop after a 300 N gust on the sweep).
+    r_pos_m: float = 2e-3
     force_sigma_N: float = 25.0
     load_cell_gate: float = 6.0
     load_cell_hold_s: float = 1.0

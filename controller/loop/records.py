@@ -67,6 +67,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "pose_error_mm",        # |estimate - true| when the truth is known, mm
         "ipk_outer",            # allocate+finish rounds of the IPK this cycle
         "tx_drops",             # frames the bus refused this cycle (never retried)
+        "tpdo_rejected",        # TPDOs dropped so far (wrong length) or rejected as implausible (safety.py), all drives
         "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
         "mass_true_kg",         # the plant's mass at the end-effector (effector + payload), kg (embedded rig)
     ]
@@ -77,7 +78,7 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
