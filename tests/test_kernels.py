@@ -236,3 +236,64 @@ def test_a_process_with_the_jit_off_computes_what_the_compiled_loop_computes(mod
         assert _rel(a.allocation.x, b["x"]) <= RTOL, (j, "x")
         assert a.iterations.tolist() == b["it"] and a.status == b["status"], j
         assert abs(a.equilibrium_residual_N - b["res"]) <= 1e-9, j
+
+
+def test_fpk_residual_kernel_matches_python(models, path):
+    """kernels.fpk_eval (the consistent FPK's residual and Jacobian) compiled against the same function
+    run by Python on lists, at perturbed warm states with and without tensions; and the 2-norm kernel
+    against math.hypot, with its inf/nan conventions."""
+    from controller.mechanics.fpk import ConsistentFPK
+
+    k = kernels.compiled()
+    rng = np.random.default_rng(11)
+    for kind, model in models.items():
+        fpk = ConsistentFPK(model, jit=False)
+        ipk = ConsistentIPK(model)
+        AX, AY, AZ = (np.array([float(a[c]) for a in model.anchors]) for c in range(3))
+        n, nu = model.n, 3 + 2 * model.n
+        for j in range(0, len(path), 3000):
+            r = ipk.solve(path[j])
+            z = np.concatenate([path[j] + rng.normal(scale=1e-3, size=3), r.H_N * (1 + 1e-3 * rng.normal(size=n)),
+                                r.V_N * (1 + 1e-3 * rng.normal(size=n))])
+            L, T = r.lengths_m, r.tensions_tower_N + rng.normal(scale=2.0, size=n)
+            for with_t in (False, True):
+                rows = 3 + (3 if with_t else 2) * n
+                wl, wf, wt = fpk._wts_T if with_t else fpk._wts_L
+                for jac in (True, False):
+                    args = (with_t, jac, model.w, fpk.inv_EA, wl, wf, wt, 1.0, -2.0, float(model.weight))
+                    rc, Jc = np.zeros(rows), np.zeros(rows * nu)
+                    rp, Jp = [0.0] * rows, [0.0] * (rows * nu)
+                    a = kernels.fpk_eval(z.tolist(), L.tolist(), T.tolist(), *args[:2], AX.tolist(), AY.tolist(),
+                                         AZ.tolist(), *args[2:], rp, Jp)
+                    b = k.fpk_eval(z, L, T, *args[:2], AX, AY, AZ, *args[2:], rc, Jc)
+                    # (the residuals are differences of ~10 m spans: compared at the rounding of their terms)
+                    scale_r = 100.0 * max(wl, wf * float(model.weight))
+                    assert _rel([a], [b]) <= 1e-9, (kind, j)
+                    assert float(np.max(np.abs(np.subtract(rp, rc)))) <= RTOL * scale_r, (kind, j)
+                    assert float(np.max(np.abs(np.subtract(Jp, Jc)))) <= RTOL * float(np.max(np.abs(Jc))), (kind, j)
+                    assert abs(a - math.hypot(*rp)) <= 1e-13 * a
+                    assert (np.array(Jp) != 0.0).any() == jac
+    assert kernels.norm2([3.0, math.nan, math.inf]) == math.inf and math.isnan(kernels.norm2([1.0, math.nan]))
+    assert kernels.norm2([0.0, 0.0]) == 0.0 and kernels.norm2([1e300, 1e300]) == math.hypot(1e300, 1e300)
+
+
+def test_fpk_track_compiled_matches_python(models, path):
+    """The loop's FPK step (ConsistentFPK.track, warm, with and without tensions) compiled and as
+    plain Python along the trajectory: the same statuses and iterations, z within 1e-12."""
+    from controller.mechanics.fpk import ConsistentFPK
+
+    model = models["elastic"]
+    ipk = ConsistentIPK(model)
+    py, jt = ConsistentFPK(model, jit=False), ConsistentFPK(model, jit=True)
+    assert jt.jit and not py.jit
+    for with_t in (False, True):
+        sp, sj = py.new_track(), jt.new_track()
+        r = None
+        for j in range(0, 1200, 3):
+            r = ipk.solve(path[j], warm=r)
+            T = r.tensions_tower_N if with_t else None
+            py.track(r.lengths_m, T, sp)
+            jt.track(r.lengths_m, T, sj)
+            assert (sp.status, sp.iterations, sp.converged) == (sj.status, sj.iterations, sj.converged), j
+            # (the weighted residual: spans weigh 1/sigma_L = 1e4/m, so 1e-9 is 1e-13 m of rounding)
+            assert _rel(sp.z, sj.z) <= RTOL and abs(sp.residual - sj.residual) <= 1e-9, j

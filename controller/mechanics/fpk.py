@@ -35,7 +35,8 @@ from scipy.linalg import lapack
 
 from protocol.errors import InputError
 
-from controller.mechanics.catenary import inv_stiffness, span, span_jac
+from controller.mechanics import kernels
+from controller.mechanics.catenary import inv_stiffness
 from controller.mechanics.ipk import ConsistentIPK
 from controller.mechanics.model import RobotModel
 from controller.mechanics.results import FPKResult
@@ -97,7 +98,8 @@ class ConsistentFPK:
 
     def __init__(self, model: RobotModel, max_iter: int = 30, tol: float = 1e-12,
                  sigma_L: float = 1e-4, sigma_F: float = 1e-2, sigma_T: float = 5.0,
-                 track_step_m: float = 0.01):
+                 track_step_m: float = 0.01, *, jit: bool | None = None):
+        """jit: the execution of the residual's arithmetic (kernels.fpk_eval), as ConsistentIPK's."""
         self.model = model
         self.n = n = model.n
         self.max_iter = max_iter
@@ -132,6 +134,18 @@ class ConsistentFPK:
         self._N = np.zeros((nu, nu))
         self._g = np.zeros(nu)
         self._zl = [0.0] * nu
+        # The residual's arithmetic (kernels.fpk_eval): compiled unless the JIT is off (as ConsistentIPK).
+        kern = kernels.compiled() if jit is None or jit else None
+        if jit and kern is None:
+            raise RuntimeError(f"ConsistentFPK(jit=True): numba kernels unavailable ({kernels.jit_off_reason()})")
+        self.jit = kern is not None
+        self._k = kern if kern is not None else kernels.PYTHON
+        cols = [[a[c] for a in self.anchors] for c in range(3)]
+        if self.jit:
+            self._AX, self._AY, self._AZ = (np.array(c) for c in cols)
+            self._zc, self._Lc, self._Tc = np.zeros(nu), np.zeros(n), np.zeros(n)
+        else:
+            self._AX, self._AY, self._AZ = cols
 
     def set_wrench(self, bx: float, by: float, bz: float) -> None:
         """The force b (N, frame {A}) the cables exert on the end-effector in its equilibrium rows,
@@ -144,67 +158,31 @@ class ConsistentFPK:
     # -- residual and Jacobian ----------------------------------------------------------------
     def _eval(self, z, L, Tm, jac: bool = True) -> float:
         """Weighted residual (rows: 2n spans, 3 equilibrium[, n tower tensions]) at z into the
-        workspace lists, and with ``jac`` its Jacobian; returns the weighted residual's 2-norm.
-        z, L, Tm: sequences of floats (Tm None: lengths only). Pure ``math``: 4-cable arithmetic."""
-        n, nu, w, ie = self.n, self._nu, self.model.w, self.inv_EA
+        numpy workspace, and with ``jac`` its Jacobian; returns the weighted residual's 2-norm.
+        z, L, Tm: sequences of floats (Tm None: lengths only). The arithmetic is
+        controller.mechanics.kernels.fpk_eval: compiled, on preallocated arrays (z, L, Tm copied in,
+        the residual and Jacobian written in place), or as plain Python on lists (then copied out)."""
         withT = Tm is not None
         wl, wf, wt = self._wts_T if withT else self._wts_L
-        rl, Jl = self._rl[withT], self._Jl[withT]
-        px, py, pz = z[0], z[1], z[2]
-        e = 2 * n
-        fx = fy = fz = 0.0
-        exx = exy = eyy = 0.0
-        be0, be1, be2 = e * nu, (e + 1) * nu, (e + 2) * nu
-        for i in range(n):
-            ax, ay, az = self.anchors[i]
-            H, V, Li = z[3 + i], z[3 + n + i], L[i]
-            dx, dy = ax - px, ay - py
-            s = _hypot(dx, dy)
-            ux, uy = dx / s, dy / s
-            if jac:
-                ss, hh, sH, sV, _, hH, hV, _ = span_jac(H, V, Li, w, ie)
-                b = 2 * i * nu
-                Jl[b] = ux * wl
-                Jl[b + 1] = uy * wl
-                Jl[b + 3 + i] = sH * wl
-                Jl[b + 3 + n + i] = sV * wl
-                b += nu
-                Jl[b + 2] = wl
-                Jl[b + 3 + i] = hH * wl
-                Jl[b + 3 + n + i] = hV * wl
-                Jl[be0 + 3 + i] = ux * wf
-                Jl[be1 + 3 + i] = uy * wf
-                Jl[be2 + 3 + n + i] = wf
-                # d u / d p (horizontal): du_x/dpx = -uy^2/s, du_x/dpy = ux uy/s, du_y/dpy = -ux^2/s.
-                q = H / s
-                exx -= q * uy * uy
-                exy += q * ux * uy
-                eyy -= q * ux * ux
-            else:
-                ss, hh = span(H, V, Li, w, ie)
-            rl[2 * i] = (ss - s) * wl
-            rl[2 * i + 1] = (hh - (az - pz)) * wl
-            fx += H * ux
-            fy += H * uy
-            fz += V
-            if withT:
-                vt = V + w * Li
-                tt = _hypot(H, vt)
-                k = e + 3 + i
-                rl[k] = (tt - Tm[i]) * wt
-                if jac:
-                    Jl[k * nu + 3 + i] = H / tt * wt
-                    Jl[k * nu + 3 + n + i] = vt / tt * wt
         bx, by, bz = self._target
-        rl[e] = (fx - bx) * wf
-        rl[e + 1] = (fy - by) * wf
-        rl[e + 2] = (fz - bz) * wf
+        if self.jit:
+            zc, Lc = self._zc, self._Lc
+            zc[:] = z
+            Lc[:] = L
+            if withT:
+                Tc = self._Tc
+                Tc[:] = Tm
+            else:
+                Tc = Lc
+            return self._k.fpk_eval(zc, Lc, Tc, withT, jac, self._AX, self._AY, self._AZ, self.model.w,
+                                    self.inv_EA, wl, wf, wt, bx, by, bz, self._rw[withT], self._Jflat[withT])
+        rl, Jl = self._rl[withT], self._Jl[withT]
+        norm = self._k.fpk_eval(z, L, Tm if withT else L, withT, jac, self._AX, self._AY, self._AZ, self.model.w,
+                                self.inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
         if jac:
-            Jl[be0], Jl[be0 + 1] = exx * wf, exy * wf
-            Jl[be1], Jl[be1 + 1] = exy * wf, eyy * wf
             self._Jflat[withT][:] = Jl
         self._rw[withT][:] = rl
-        return _hypot(*rl)
+        return norm
 
     # -- start ----------------------------------------------------------------------------------
     def _start(self, L, warm):

@@ -1,4 +1,5 @@
-"""The loop's arithmetic, written once: one cable's catenary and the consistent IPK's per-cycle steps.
+"""The loop's arithmetic, written once: one cable's catenary, the consistent IPK's per-cycle steps and
+the consistent FPK's residual and Jacobian (``fpk_eval``, the estimator's warm Gauss-Newton step).
 
 Every function here is plain Python on floats (``math``, scalars, preallocated rows), and the same
 function objects run in two executions:
@@ -499,9 +500,111 @@ def finish(W, ITERS, x, w: float, inv_EA: float, hmin_H: float, inner: int, rtol
 
 
 # -- the two executions ----------------------------------------------------------------------------
-ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish)
-HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_given_H, curvature_given_H,
-           tension_effector, tension_tower, tension_largest, solve_sym3, _hessian)
+# -- the consistent FPK's residual and Jacobian -----------------------------------------------------
+def norm2(r) -> float:
+    """The 2-norm of the sequence r, scaled by its largest magnitude (no overflow or underflow;
+    inf if any entry is infinite, else nan if any is nan), as math.hypot(*r) does."""
+    m = 0.0
+    bad = False
+    for v in r:
+        a = abs(v)
+        if a > m:
+            m = a
+        elif not a == a:
+            bad = True
+    if m == math.inf:
+        return math.inf
+    if bad:
+        return math.nan
+    if m == 0.0:
+        return 0.0
+    acc = 0.0
+    for v in r:
+        q = v / m
+        acc += q * q
+    return m * _sqrt(acc)
+
+
+def fpk_eval(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
+             wt: float, bx: float, by: float, bz: float, rl, Jl) -> float:
+    """The consistent FPK's weighted residual at z = [p (m), H_i, V_i (N)] into rl (rows: 2n spans
+    (s, h) per cable, 3 equilibrium (sum of the cables' forces minus (bx, by, bz)), with ``with_t``
+    n tower tensions minus Tm), and with ``jac`` its Jacobian into Jl (row-major, 3 + 2n columns;
+    the sparsity pattern is fixed, so entries never written keep their zeros). Returns the weighted
+    residual's 2-norm. Weights: wl spans (1/m), wf forces (1/N), wt tensions (1/N). L: unstretched
+    lengths (m); AX, AY, AZ: the anchors, frame {A}; Tm is not read without ``with_t``."""
+    n = len(L)
+    nu = 3 + 2 * n
+    px = z[0]
+    py = z[1]
+    pz = z[2]
+    e = 2 * n
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    exx = 0.0
+    exy = 0.0
+    eyy = 0.0
+    be0 = e * nu
+    be1 = (e + 1) * nu
+    be2 = (e + 2) * nu
+    for i in range(n):
+        H = z[3 + i]
+        V = z[3 + n + i]
+        Li = L[i]
+        dx = AX[i] - px
+        dy = AY[i] - py
+        s = _hypot(dx, dy)
+        ux = dx / s
+        uy = dy / s
+        if jac:
+            ss, hh, sH, sV, _sL, hH, hV, _hL = span_jac(H, V, Li, w, inv_EA)
+            b = 2 * i * nu
+            Jl[b] = ux * wl
+            Jl[b + 1] = uy * wl
+            Jl[b + 3 + i] = sH * wl
+            Jl[b + 3 + n + i] = sV * wl
+            b += nu
+            Jl[b + 2] = wl
+            Jl[b + 3 + i] = hH * wl
+            Jl[b + 3 + n + i] = hV * wl
+            Jl[be0 + 3 + i] = ux * wf
+            Jl[be1 + 3 + i] = uy * wf
+            Jl[be2 + 3 + n + i] = wf
+            # d u / d p (horizontal): du_x/dpx = -uy^2/s, du_x/dpy = ux uy/s, du_y/dpy = -ux^2/s.
+            q = H / s
+            exx -= q * uy * uy
+            exy += q * ux * uy
+            eyy -= q * ux * ux
+        else:
+            ss, hh = span(H, V, Li, w, inv_EA)
+        rl[2 * i] = (ss - s) * wl
+        rl[2 * i + 1] = (hh - (AZ[i] - pz)) * wl
+        fx += H * ux
+        fy += H * uy
+        fz += V
+        if with_t:
+            vt = V + w * Li
+            tt = _hypot(H, vt)
+            k = e + 3 + i
+            rl[k] = (tt - Tm[i]) * wt
+            if jac:
+                Jl[k * nu + 3 + i] = H / tt * wt
+                Jl[k * nu + 3 + n + i] = vt / tt * wt
+    rl[e] = (fx - bx) * wf
+    rl[e + 1] = (fy - by) * wf
+    rl[e + 2] = (fz - bz) * wf
+    if jac:
+        Jl[be0] = exx * wf
+        Jl[be0 + 1] = exy * wf
+        Jl[be1] = exy * wf
+        Jl[be1 + 1] = eyy * wf
+    return norm2(rl)
+
+
+ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval)
+HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
+           tension_effector, tension_tower, tension_largest, _hessian, norm2)
 
 # The entry points as plain Python (the same function objects).
 PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
@@ -577,3 +680,11 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
                 1.0, 1000.0, 1e-6, True, False, 0.05, 20.0)
     k.unscale(W, np.ones(n), np.empty(n), False)
     k.finish(W, np.zeros(n, dtype=np.int64), np.ones(n), 1.0, 1e-6, 1e-6, 1, 1e-7)
+    # ConsistentFPK's: float64 C arrays, Python bools and floats (both row counts).
+    z = np.concatenate([np.zeros(3), np.full(n, 100.0), np.full(n, 10.0)])
+    Lv = np.full(n, 10.0)
+    for with_t in (False, True):
+        rows = 3 + (3 if with_t else 2) * n
+        for jac in (True, False):
+            k.fpk_eval(z, Lv, Lv, with_t, jac, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0,
+                       0.0, 0.0, 0.0, np.zeros(rows), np.zeros(rows * (3 + 2 * n)))
