@@ -297,3 +297,35 @@ def test_fpk_track_compiled_matches_python(models, path):
             assert (sp.status, sp.iterations, sp.converged) == (sj.status, sj.iterations, sj.converged), j
             # (the weighted residual: spans weigh 1/sigma_L = 1e4/m, so 1e-9 is 1e-13 m of rounding)
             assert _rel(sp.z, sj.z) <= RTOL and abs(sp.residual - sj.residual) <= 1e-9, j
+
+
+def test_estimator_kernels_match_python_and_numpy(models, path):
+    """kernels.tension_consistency (the payload estimator's load-cell check) compiled against Python on
+    lists: zero for the tensions the model gives at the pose, tens of N for one cell 30 N off; kernels.inv3 against numpy's inverse, and singular S refused."""
+    k = kernels.compiled()
+    model = models["elastic"]
+    ipk = ConsistentIPK(model)
+    AX, AY = (np.array([float(a[c]) for a in model.anchors]) for c in range(2))
+    ie = catenary.inv_stiffness(model.EA)
+    for j in range(0, len(path), 4000):
+        r = ipk.solve(path[j])
+        H, V, L, T = r.H_N, r.V_N, r.lengths_m, r.tensions_tower_N
+        for Tm in (T, T + np.array([30.0, 0.0, 0.0, 0.0])):
+            a = kernels.tension_consistency(H.tolist(), V.tolist(), L.tolist(), Tm.tolist(), AX.tolist(), AY.tolist(),
+                                            float(path[j][0]), float(path[j][1]), model.w, ie)
+            b = k.tension_consistency(H, V, L, Tm, AX, AY, float(path[j][0]), float(path[j][1]), model.w, ie)
+            assert a[0] and b[0] and abs(a[1] - b[1]) <= 1e-9 * (1.0 + abs(a[1])), j
+            if Tm is T:
+                assert abs(a[1]) < 1e-6, j
+        assert abs(b[1]) > 1.0 and abs(a[1]) > 1.0  # one cell 30 N off shows
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        m = rng.normal(size=(3, 3))
+        S = m @ m.T + 1e-3 * np.eye(3)
+        for f in (kernels.inv3, k.inv3):
+            out = np.empty((3, 3))
+            assert f(S, out)
+            assert np.allclose(out, np.linalg.inv(S), rtol=1e-9, atol=1e-12)
+    for f in (kernels.inv3, k.inv3):
+        assert not f(np.ones((3, 3)), np.empty((3, 3)))
+        assert not f(np.full((3, 3), np.nan), np.empty((3, 3)))

@@ -83,7 +83,7 @@ from typing import Any, Sequence
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from controller.mechanics.catenary import span_jac as _span_jac
+from controller.mechanics import kernels
 
 
 class PoseEstimator:
@@ -117,6 +117,12 @@ class PoseEstimator:
         kf.Q = Q
         kf.R = np.eye(3) * r_pos**2
         self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3)
+        # The arithmetic in controller.mechanics.kernels (the load cells' consistency, the 3 x 3 inverse):
+        # compiled unless the JIT is off (kernels.jit_off_reason), as the FPK's and the IPK's.
+        kern = kernels.compiled()
+        self._kjit = kern is not None
+        self._k = kern if kern is not None else kernels.PYTHON
+        kf.inv = self._inv3
         self.kf = kf
         self._R, self._H = kf.R, kf.H
         self._z = np.zeros((3, 1))
@@ -146,6 +152,16 @@ class PoseEstimator:
         self._warm = None
         if self._track is not None:
             self._track.valid = False
+
+    def _inv3(self, S: np.ndarray) -> np.ndarray:
+        """The innovation covariance's inverse for filterpy (its documented ``inv`` attribute, numpy's
+        inv by default): S is 3 x 3 (3 position measurements), inverted by its adjugate
+        (kernels.inv3) instead of a LAPACK call with numpy's checks around it. A singular S raises
+        LinAlgError, as numpy's inv does (the cycle catches it)."""
+        out = np.empty((3, 3))
+        if not self._k.inv3(S, out):
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        return out
 
     @property
     def covariance(self) -> np.ndarray:
@@ -306,6 +322,7 @@ class PayloadEstimator(PoseEstimator):
         kf.B = B
         self._u1 = np.ones((1, 1))
         self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3 + [(pp.mass_sigma0_kg / mass_kg**2) ** 2])
+        kf.inv = self._inv3
         self.kf = kf
         self._R, self._H = kf.R, kf.H
         self._force = [0.0, 0.0, 0.0]        # this cycle's measured cable force + F, N
@@ -314,8 +331,10 @@ class PayloadEstimator(PoseEstimator):
         self.acceleration = np.zeros(3)       # theta u - g e_z of the last step, m/s^2
         self._theta = 1.0 / mass_kg
         self._track_L = fpk.new_track()      # the lengths-only FPK's warm state (gated cycles)
-        self._G = [[0.0, 0.0, 0.0] for _ in range(len(self.anchors))]  # dT/dp per cable (N/m)
-        self._rT = [0.0] * len(self.anchors)
+        cols = [[a[c] for a in self.anchors] for c in range(2)]
+        self._AX, self._AY = (np.array(c) for c in cols) if self._kjit else cols
+        self._Lbuf = np.zeros(len(self.anchors))
+        self._Tbuf = np.zeros(len(self.anchors))
         self.load_cell_stat = 0.0             # the load cells' disagreement, standard deviations
         self._hold_cycles = max(1, int(round(pp.load_cell_hold_s / self.dt)))
         self._bad_left = 0
@@ -377,44 +396,23 @@ class PayloadEstimator(PoseEstimator):
         model gets wrong moves the pose (G's range) and does not show here; one cell off does.
         G per cable from its catenary: dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p) of its span equations."""
         tr = self._track
-        n = len(self.anchors)
-        if n != 4:
+        if len(self.anchors) != 4:
             return 0.0
         fpk = self.fpk
-        w, ie = fpk.model.w, fpk.inv_EA
         p = tr.pose_m
-        px, py = float(p[0]), float(p[1])
-        H, V = tr.H_N.tolist(), tr.V_N.tolist()
-        G = self._G
-        r = self._rT
-        for i, (ax, ay, _) in enumerate(self.anchors):
-            L = float(lengths[i])
-            _, _, sH, sV, _, hH, hV, _ = _span_jac(H[i], V[i], L, w, ie)
-            dx, dy = ax - px, ay - py
-            s = math.hypot(dx, dy)
-            ux, uy = dx / s, dy / s
-            # span residuals (s(H,V) - s_geo(p), h(H,V) - h_geo(p)): d s_geo/dp = (-ux, -uy, 0), d h_geo/dp = (0, 0, -1)
-            det = sH * hV - sV * hH
-            vt = V[i] + w * L
-            tt = math.hypot(H[i], vt)
-            tH, tV = H[i] / tt, vt / tt
-            # (dH, dV) = J_HV^-1 (ds_geo, dh_geo): for a pose step dp
-            # d(H,V)/dp_x = inv @ (-ux, 0), /dp_y = inv @ (-uy, 0), /dp_z = inv @ (0, -1)
-            i11, i12, i21, i22 = hV / det, -sV / det, -hH / det, sH / det
-            G[i][0] = tH * (i11 * -ux) + tV * (i21 * -ux)
-            G[i][1] = tH * (i11 * -uy) + tV * (i21 * -uy)
-            G[i][2] = tH * (i12 * -1.0) + tV * (i22 * -1.0)
-            r[i] = float(tensions[i]) - tt
-        # left null vector of G (4 x 3): n_i = (-1)^i det(G without row i)
-        def d3(a, b, c):
-            return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
-                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
-        g0, g1, g2, g3 = G
-        n0, n1, n2, n3 = d3(g1, g2, g3), -d3(g0, g2, g3), d3(g0, g1, g3), -d3(g0, g1, g2)
-        nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
-        if not nn > 0.0:
+        if self._kjit:
+            Lb, Tb = self._Lbuf, self._Tbuf
+            Lb[:] = lengths
+            Tb[:] = tensions
+            ok, v = self._k.tension_consistency(tr.H_N, tr.V_N, Lb, Tb, self._AX, self._AY, float(p[0]),
+                                                float(p[1]), fpk.model.w, fpk.inv_EA)
+        else:
+            ok, v = self._k.tension_consistency(tr.H_N.tolist(), tr.V_N.tolist(), [float(x) for x in lengths],
+                                                [float(x) for x in tensions], self._AX, self._AY, float(p[0]),
+                                                float(p[1]), fpk.model.w, fpk.inv_EA)
+        if not ok:
             return 0.0
-        stat = (n0 * r[0] + n1 * r[1] + n2 * r[2] + n3 * r[3]) / (nn * self.fpk.sigma_T)
+        stat = v / fpk.sigma_T
         if not math.isfinite(stat):
             return math.inf
         # The mean over load_cell_window_s: the ropes' dynamics make the quasi-static tensions disagree

@@ -602,9 +602,91 @@ def fpk_eval(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: fl
     return norm2(rl)
 
 
-ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval)
+# -- the payload estimator's arithmetic ------------------------------------------------------------
+def tension_consistency(H, V, L, T, AX, AY, px: float, py: float, w: float, inv_EA: float):
+    """The tower tensions' disagreement among themselves (4 cables): (ok, value) with value =
+    n'(T - T(p, L)) / |n| (N), n the left null vector of G = dT/dp (4 x 3), n_i = (-1)^i det(G
+    without row i); ok False when G has no null vector (|n| = 0). H, V: the FPK's end forces (N),
+    L: unstretched lengths (m), T: the measured tower tensions (N), AX, AY: the anchors (m, {A}),
+    (px, py) the pose's horizontal position (m). Per cable, dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p)
+    of its span equations (controller/loop/estimator.py, PayloadEstimator._consistency)."""
+    g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = g30 = g31 = g32 = 0.0
+    r0 = r1 = r2 = r3 = 0.0
+    for i in range(4):
+        Li = L[i]
+        _s, _h, sH, sV, _sL, hH, hV, _hL = span_jac(H[i], V[i], Li, w, inv_EA)
+        dx = AX[i] - px
+        dy = AY[i] - py
+        s = _hypot(dx, dy)
+        ux = dx / s
+        uy = dy / s
+        # span residuals (s(H,V) - s_geo(p), h(H,V) - h_geo(p)): d s_geo/dp = (-ux, -uy, 0), d h_geo/dp = (0, 0, -1)
+        det = sH * hV - sV * hH
+        vt = V[i] + w * Li
+        tt = _hypot(H[i], vt)
+        tH = H[i] / tt
+        tV = vt / tt
+        # (dH, dV) = J_HV^-1 (ds_geo, dh_geo): d(H,V)/dp_x = inv @ (-ux, 0), /dp_y = inv @ (-uy, 0), /dp_z = inv @ (0, -1)
+        i11 = hV / det
+        i12 = -sV / det
+        i21 = -hH / det
+        i22 = sH / det
+        a = tH * (i11 * -ux) + tV * (i21 * -ux)
+        b = tH * (i11 * -uy) + tV * (i21 * -uy)
+        c = tH * (i12 * -1.0) + tV * (i22 * -1.0)
+        r = T[i] - tt
+        if i == 0:
+            g00, g01, g02, r0 = a, b, c, r
+        elif i == 1:
+            g10, g11, g12, r1 = a, b, c, r
+        elif i == 2:
+            g20, g21, g22, r2 = a, b, c, r
+        else:
+            g30, g31, g32, r3 = a, b, c, r
+    n0 = _det3(g10, g11, g12, g20, g21, g22, g30, g31, g32)
+    n1 = -_det3(g00, g01, g02, g20, g21, g22, g30, g31, g32)
+    n2 = _det3(g00, g01, g02, g10, g11, g12, g30, g31, g32)
+    n3 = -_det3(g00, g01, g02, g10, g11, g12, g20, g21, g22)
+    nn = _sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    if not nn > 0.0:
+        return False, 0.0
+    return True, (n0 * r0 + n1 * r1 + n2 * r2 + n3 * r3) / nn
+
+
+def _det3(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, c0: float, c1: float,
+          c2: float) -> float:
+    """det of the 3 x 3 matrix with rows a, b, c (first-row cofactors)."""
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+
+
+def inv3(S, out) -> bool:
+    """out := S^-1 for a 3 x 3 matrix S (the Kalman filter's innovation covariance) by its adjugate;
+    False (out untouched) when det S is 0 or not finite."""
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, e, f = S[1, 0], S[1, 1], S[1, 2]
+    g, h, k = S[2, 0], S[2, 1], S[2, 2]
+    c00 = e * k - f * h
+    c01 = f * g - d * k
+    c02 = d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not math.isfinite(det):
+        return False
+    r = 1.0 / det
+    out[0, 0] = c00 * r
+    out[1, 0] = c01 * r
+    out[2, 0] = c02 * r
+    out[0, 1] = (c * h - b * k) * r
+    out[1, 1] = (a * k - c * g) * r
+    out[2, 1] = (b * g - a * h) * r
+    out[0, 2] = (b * f - c * e) * r
+    out[1, 2] = (c * d - a * f) * r
+    out[2, 2] = (a * e - b * d) * r
+    return True
+
+
+ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3)
 HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
-           tension_effector, tension_tower, tension_largest, _hessian, norm2)
+           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3)
 
 # The entry points as plain Python (the same function objects).
 PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
@@ -688,3 +770,7 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
         for jac in (True, False):
             k.fpk_eval(z, Lv, Lv, with_t, jac, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0,
                        0.0, 0.0, 0.0, np.zeros(rows), np.zeros(rows * (3 + 2 * n)))
+    # PayloadEstimator's: float64 C arrays of 4 and Python floats; a C 3 x 3 array (filterpy's S).
+    v4 = np.full(4, 10.0)
+    k.tension_consistency(v4 * 10.0, v4, v4, v4, np.arange(4.0), np.arange(4.0) + 1.0, 0.5, 0.5, 1.0, 1e-6)
+    k.inv3(np.eye(3) * 2.0, np.empty((3, 3)))
