@@ -329,3 +329,41 @@ def test_estimator_kernels_match_python_and_numpy(models, path):
     for f in (kernels.inv3, k.inv3):
         assert not f(np.ones((3, 3)), np.empty((3, 3)))
         assert not f(np.full((3, 3), np.nan), np.empty((3, 3)))
+
+
+@pytest.mark.parametrize("nx", [6, 7])
+def test_kalman_update_kernel_is_filterpys_update(nx):
+    """kernels.kf_update_position, compiled and as plain Python, against filterpy's KalmanFilter.update
+    (H = [I 0], then P symmetrised as the estimator does): x, P, y, S, SI, K and the NIS to rounding;
+    a singular S changes nothing and returns nan."""
+    from filterpy.kalman import KalmanFilter
+
+    k = kernels.compiled()
+    rng = np.random.default_rng(nx)
+    for _ in range(20):
+        m = rng.normal(size=(nx, nx))
+        P0 = m @ m.T + 0.1 * np.eye(nx)
+        x0 = rng.normal(size=(nx, 1))
+        z = rng.normal(size=(3, 1))
+        R = np.diag(rng.uniform(0.1, 1.0, size=3))
+        H = np.zeros((3, nx))
+        H[0, 0] = H[1, 1] = H[2, 2] = 1.0
+        kf = KalmanFilter(dim_x=nx, dim_z=3)
+        kf.x, kf.P = x0.copy(), P0.copy()
+        kf.update(z, R, H)
+        P_ref = 0.5 * (kf.P + kf.P.T)
+        y = np.ravel(kf.y)
+        nis_ref = float(y @ kf.SI @ y)
+        for f in (kernels.kf_update_position, k.kf_update_position):
+            x, P = x0.copy(), P0.copy()
+            out = [np.zeros((3, 1)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx))]
+            nis = f(x, P, z, R, *out)
+            assert np.allclose(x, kf.x, rtol=1e-12, atol=1e-13) and np.allclose(P, P_ref, rtol=1e-11, atol=1e-13)
+            assert np.array_equal(P, P.T)
+            for a, b in zip(out[:4], (kf.y, kf.S, kf.SI, kf.K)):
+                assert np.allclose(a, b, rtol=1e-11, atol=1e-13)
+            assert abs(nis - nis_ref) <= 1e-11 * (1.0 + nis_ref)
+    x, P = x0.copy(), np.ones((nx, nx))
+    assert math.isnan(k.kf_update_position(x, P, z, np.zeros((3, 3)), *[np.zeros(s) for s in
+                                           ((3, 1), (3, 3), (3, 3), (nx, 3), (nx, nx))]))
+    assert np.array_equal(x, x0) and np.array_equal(P, np.ones((nx, nx)))

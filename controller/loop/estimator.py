@@ -126,6 +126,7 @@ class PoseEstimator:
         self.kf = kf
         self._R, self._H = kf.R, kf.H
         self._z = np.zeros((3, 1))
+        self._kf_buffers(6)
         self.pose = np.zeros(3)
         self.velocity = np.zeros(3)
         self.measured_pose = np.full(3, np.nan)
@@ -152,6 +153,53 @@ class PoseEstimator:
         self._warm = None
         if self._track is not None:
             self._track.valid = False
+
+    def _update_position(self) -> None:
+        """The filter's measurement update with the position in ``self._z``, P symmetrised after it;
+        sets ``nis``. A singular innovation covariance restarts P at the prior (counted).
+
+        Compiled (kernels.kf_update_position): filterpy's own update formula (Joseph form) in one
+        call on the filter's x and P, and the y, S, SI, K it keeps; this step bypasses
+        KalmanFilter.update because for 3 measurements and 6-7 states its eight numpy products, the
+        deepcopy of z and the copies of x and P cost ~15 us around a few hundred flops (x_post, P_post
+        and z, which nothing here reads, are not kept). filterpy stays the filter: its state, its
+        predict. With the JIT off: KalmanFilter.update itself (the kernel's loops in plain Python
+        would cost far more); tests/test_kernels.py checks that the two agree to rounding."""
+        kf = self.kf
+        if self._kjit:
+            x, P = kf.x, kf.P
+            if not (x.flags.c_contiguous and P.flags.c_contiguous):
+                kf.x = x = np.ascontiguousarray(x)
+                kf.P = P = np.ascontiguousarray(P)
+            nis = self._k.kf_update_position(x, P, self._z, self._R, self._kf_y, self._kf_S, self._kf_SI,
+                                             self._kf_K, self._kf_T)
+            if nis == nis:
+                kf.y, kf.S, kf.SI, kf.K = self._kf_y, self._kf_S, self._kf_SI, self._kf_K
+                self.nis = float(nis)
+                return
+            self.linalg_errors += 1
+            kf.P = self._P0.copy()
+            self.nis = math.nan
+            return
+        try:
+            # z already a column of the state's shape, R and H passed: filterpy skips reshape_z.
+            kf.update(self._z, self._R, self._H)
+            y = np.ravel(kf.y)
+            self.nis = float(y @ kf.SI @ y)
+        except np.linalg.LinAlgError:
+            self.linalg_errors += 1
+            kf.P = self._P0.copy()
+            self.nis = math.nan
+        P = kf.P
+        kf.P = 0.5 * (P + P.T)
+
+    def _kf_buffers(self, nx: int) -> None:
+        """The compiled update's outputs and scratch for a filter of nx states (allocated once)."""
+        self._kf_y = np.zeros((3, 1))
+        self._kf_S = np.zeros((3, 3))
+        self._kf_SI = np.zeros((3, 3))
+        self._kf_K = np.zeros((nx, 3))
+        self._kf_T = np.zeros((nx, nx))
 
     def _inv3(self, S: np.ndarray) -> np.ndarray:
         """The innovation covariance's inverse for filterpy (its documented ``inv`` attribute, numpy's
@@ -211,17 +259,7 @@ class PoseEstimator:
             z = self._z
             mp = self.measured_pose
             z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
-            try:
-                # z already a column of the state's shape, R and H passed: filterpy skips reshape_z.
-                kf.update(z, self._R, self._H)
-                y = np.ravel(kf.y)
-                self.nis = float(y @ kf.SI @ y)
-            except np.linalg.LinAlgError:
-                self.linalg_errors += 1
-                kf.P = self._P0.copy()
-                self.nis = math.nan
-            P = kf.P
-            kf.P = 0.5 * (P + P.T)
+            self._update_position()
         else:
             self.nis = math.nan
         x = np.ravel(kf.x)
@@ -325,6 +363,7 @@ class PayloadEstimator(PoseEstimator):
         kf.inv = self._inv3
         self.kf = kf
         self._R, self._H = kf.R, kf.H
+        self._kf_buffers(7)
         self._force = [0.0, 0.0, 0.0]        # this cycle's measured cable force + F, N
         self._force_prev = [math.nan] * 3    # last cycle's
         self.force_N = np.zeros(3)            # (for records and tests)
@@ -514,16 +553,7 @@ class PayloadEstimator(PoseEstimator):
             z = self._z
             mp = self.measured_pose
             z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
-            try:
-                kf.update(z, self._R, self._H)
-                y = np.ravel(kf.y)
-                self.nis = float(y @ kf.SI @ y)
-            except np.linalg.LinAlgError:
-                self.linalg_errors += 1
-                kf.P = self._P0.copy()
-                self.nis = math.nan
-            P = kf.P
-            kf.P = 0.5 * (P + P.T)
+            self._update_position()
         else:
             self.nis = math.nan
         x = kf.x

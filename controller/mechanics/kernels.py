@@ -660,6 +660,11 @@ def _det3(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, c0: 
 
 
 def inv3(S, out) -> bool:
+    """:func:`adjugate_inverse3` (the entry point: filterpy's ``inv`` hook calls it)."""
+    return adjugate_inverse3(S, out)
+
+
+def adjugate_inverse3(S, out) -> bool:
     """out := S^-1 for a 3 x 3 matrix S (the Kalman filter's innovation covariance) by its adjugate;
     False (out untouched) when det S is 0 or not finite."""
     a, b, c = S[0, 0], S[0, 1], S[0, 2]
@@ -684,9 +689,78 @@ def inv3(S, out) -> bool:
     return True
 
 
-ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3)
+def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
+    """A Kalman filter's measurement update for a measurement of the state's first 3 components
+    (H = [I 0]) in filterpy's arithmetic (KalmanFilter.update, Joseph form), then P symmetrised:
+    y = z - H x, S = H P H' + R, SI = S^-1, K = P H' SI, x += K y, P = (I - K H) P (I - K H)' + K R K',
+    P := (P + P')/2. x (n, 1) and P (n, n) are updated in place; y (3, 1), S, SI (3, 3), K (n, 3)
+    receive what filterpy keeps; T (n, n) is scratch. Returns the NIS y' SI y, or nan with nothing
+    changed when S is singular or not finite."""
+    n = P.shape[0]
+    for i in range(3):
+        y[i, 0] = z[i, 0] - x[i, 0]
+        for j in range(3):
+            S[i, j] = P[i, j] + R[i, j]
+    if not adjugate_inverse3(S, SI):
+        return math.nan
+    for i in range(n):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += P[i, k] * SI[k, j]
+            K[i, j] = acc
+    for i in range(n):
+        acc = 0.0
+        for k in range(3):
+            acc += K[i, k] * y[k, 0]
+        x[i, 0] = x[i, 0] + acc
+    # T := (I - K H) P, then P := T (I - K H)' + K R K' (rows of I - K H: e_i' - K_i, in the first 3 columns).
+    for i in range(n):
+        for j in range(n):
+            acc = P[i, j]
+            for k in range(3):
+                acc -= K[i, k] * P[k, j]
+            T[i, j] = acc
+    for i in range(n):
+        for j in range(i, n):
+            acc = T[i, j]
+            for k in range(3):
+                acc -= T[i, k] * K[j, k]
+            kr = 0.0
+            for a in range(3):
+                ka = 0.0
+                for b in range(3):
+                    ka += K[i, b] * R[b, a]
+                kr += ka * K[j, a]
+            if j == i:
+                P[i, i] = acc + kr
+            else:
+                # (the mirror entry in the same order: T (I-KH)' and K R K' transposed)
+                acc2 = T[j, i]
+                for k in range(3):
+                    acc2 -= T[j, k] * K[i, k]
+                kr2 = 0.0
+                for a in range(3):
+                    ka = 0.0
+                    for b in range(3):
+                        ka += K[j, b] * R[b, a]
+                    kr2 += ka * K[i, a]
+                v = 0.5 * ((acc + kr) + (acc2 + kr2))
+                P[i, j] = v
+                P[j, i] = v
+    nis = 0.0
+    for j in range(3):
+        t = 0.0
+        for i in range(3):
+            t += y[i, 0] * SI[i, j]
+        nis += t * y[j, 0]
+    return nis
+
+
+ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
+                kf_update_position)
 HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
-           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3)
+           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3)
 
 # The entry points as plain Python (the same function objects).
 PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
@@ -774,3 +848,6 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
     v4 = np.full(4, 10.0)
     k.tension_consistency(v4 * 10.0, v4, v4, v4, np.arange(4.0), np.arange(4.0) + 1.0, 0.5, 0.5, 1.0, 1e-6)
     k.inv3(np.eye(3) * 2.0, np.empty((3, 3)))
+    for nx in (6, 7):  # PoseEstimator's and PayloadEstimator's filters
+        k.kf_update_position(np.zeros((nx, 1)), np.eye(nx), np.zeros((3, 1)), np.eye(3), np.zeros((3, 1)),
+                             np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx)))
