@@ -367,3 +367,39 @@ def test_kalman_update_kernel_is_filterpys_update(nx):
     assert math.isnan(k.kf_update_position(x, P, z, np.zeros((3, 3)), *[np.zeros(s) for s in
                                            ((3, 1), (3, 3), (3, 3), (nx, 3), (nx, nx))]))
     assert np.array_equal(x, x0) and np.array_equal(P, np.ones((nx, nx)))
+
+
+def test_fpk_track_step_kernel_matches_python(models, path):
+    """kernels.fpk_track_step (the warm Gauss-Newton step with tensions in one call) compiled against
+    the same function run by Python: the same codes, the step and residuals to rounding; a step
+    larger than ``big`` is refused (code 3)."""
+    from controller.mechanics.fpk import ConsistentFPK
+
+    k = kernels.compiled()
+    model = models["elastic"]
+    fpk = ConsistentFPK(model, jit=True)
+    ipk = ConsistentIPK(model)
+    rng = np.random.default_rng(5)
+    n = model.n
+    nu, rows = 3 + 2 * n, 3 + 3 * n
+    wl, wf, wt = fpk._wts_T
+    seen = set()
+    for j in range(0, len(path), 2000):
+        r = ipk.solve(path[j])
+        for big, dp in ((0.01, 1e-3), (1e-6, 1e-3)):
+            z = np.concatenate([path[j] + rng.normal(scale=dp, size=3), r.H_N, r.V_N])
+            T = r.tensions_tower_N + rng.normal(scale=1.0, size=n)
+            out = []
+            for f in (kernels.fpk_track_step, k.fpk_track_step):
+                zt, rl, Jl, N, g = np.zeros(nu), np.zeros(rows), np.zeros(rows * nu), np.zeros(nu * nu), np.zeros(nu)
+                res = f(z, zt, r.lengths_m, T, fpk._AX, fpk._AY, fpk._AZ, model.w, fpk.inv_EA, wl, wf, wt,
+                        *fpk._target, rl, Jl, N, g, big)
+                out.append((res, zt, g))
+            (ca, a0, a1), za, ga = out[0]
+            (cb, b0, b1), zb, gb = out[1]
+            assert ca == cb, j
+            seen.add(ca)
+            assert abs(a0 - b0) <= 1e-9 and np.allclose(ga, gb, rtol=1e-9, atol=1e-12), j
+            if ca == 0:
+                assert np.allclose(za, zb, rtol=RTOL, atol=1e-12) and abs(a1 - b1) <= 1e-9, j
+    assert seen == {0, 3}

@@ -144,6 +144,7 @@ class ConsistentFPK:
         if self.jit:
             self._AX, self._AY, self._AZ = (np.array(c) for c in cols)
             self._zc, self._Lc, self._Tc = np.zeros(nu), np.zeros(n), np.zeros(n)
+            self._zt, self._Nflat = np.zeros(nu), np.zeros(nu * nu)
         else:
             self._AX, self._AY, self._AZ = cols
 
@@ -303,8 +304,26 @@ class ConsistentFPK:
             return state.take(self.solve(L, Tm, None, max_iter))
         n, nu = self.n, self._nu
         withT = Tm is not None
-        zl = self._zl
         zs = state.z
+        if withT and self.jit:
+            # Compiled: the whole warm step in one call (kernels.fpk_track_step; its Cholesky in place of LAPACK's).
+            Lc, Tc, zt = self._Lc, self._Tc, self._zt
+            Lc[:] = L
+            Tc[:] = Tm
+            wl, wf, wt = self._wts_T
+            bx, by, bz = self._target
+            code, norm0, norm1 = self._k.fpk_track_step(
+                zs, zt, Lc, Tc, self._AX, self._AY, self._AZ, self.model.w, self.inv_EA, wl, wf, wt, bx, by, bz,
+                self._rw[True], self._Jflat[True], self._Nflat, self._g, self.track_step_m)
+            if code == 0 and _isfinite(norm1) and (norm1 <= norm0 * (1.0 + 1e-9) or norm1 <= self._floor_T):
+                zs[:] = zt
+                state.iterations = 1
+                state.residual = norm1
+                state.converged = True
+                state.status = "tracked"
+                return state
+            return self._track_robust(zs, L, Tm, max_iter, state)
+        zl = self._zl
         zl[:] = zs.tolist()
         norm0 = self._eval(zl, L, Tm)
         step = None
@@ -349,6 +368,9 @@ class ConsistentFPK:
                     state.converged = True
                     state.status = "tracked"
                     return state
+        return self._track_robust(zs, L, Tm, max_iter, state)
+
+    def _track_robust(self, zs, L, Tm, max_iter: int, state: FPKTrack) -> FPKTrack:
         # Not accepted: the robust iteration from the warm state, the first step counted.
         z, it, norm, conv, status = self._iterate(zs.copy(), L, Tm, max(max_iter - 1, 1))
         if conv:

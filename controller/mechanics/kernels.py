@@ -527,6 +527,80 @@ def norm2(r) -> float:
 
 def fpk_eval(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
              wt: float, bx: float, by: float, bz: float, rl, Jl) -> float:
+    """:func:`fpk_residual` (the entry point)."""
+    return fpk_residual(z, L, Tm, with_t, jac, AX, AY, AZ, w, inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
+
+
+def fpk_track_step(z, zt, L, Tm, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float, wt: float,
+                   bx: float, by: float, bz: float, rl, Jl, N, g, big: float):
+    """The consistent FPK's warm Gauss-Newton step with tensions (ConsistentFPK.track), in one call:
+    the weighted residual and Jacobian at z (:func:`fpk_residual`), the normal equations J'J d = J'r
+    (N: nu*nu scratch, row-major; g: nu) solved by Cholesky, zt := z - d, and the residual at zt
+    (no Jacobian; rl then holds it). Returns (code, norm0, norm1): code 0 = a step within ``big``
+    (m, per pose axis) keeping every H > 0, norm1 its residual; 1 = the residual at z is not finite;
+    2 = J'J is not positive definite or the step is not finite; 3 = the step is too large or
+    leaves some H <= 0. The caller decides acceptance (the residual must not grow)."""
+    nu = len(z)
+    n = len(L)
+    rows = len(rl)
+    norm0 = fpk_residual(z, L, Tm, True, True, AX, AY, AZ, w, inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
+    if not math.isfinite(norm0):
+        return 1, norm0, math.nan
+    for a in range(nu):
+        acc = 0.0
+        for r in range(rows):
+            acc += Jl[r * nu + a] * rl[r]
+        g[a] = acc
+        for b in range(a, nu):
+            acc = 0.0
+            for r in range(rows):
+                acc += Jl[r * nu + a] * Jl[r * nu + b]
+            N[a * nu + b] = acc
+            N[b * nu + a] = acc
+    # Cholesky N = C C' in place (lower triangle), then C y = g, C' d = y (d in g).
+    for j in range(nu):
+        d = N[j * nu + j]
+        for k in range(j):
+            d -= N[j * nu + k] * N[j * nu + k]
+        if not d > 0.0:
+            return 2, norm0, math.nan
+        cj = _sqrt(d)
+        N[j * nu + j] = cj
+        for i in range(j + 1, nu):
+            acc = N[i * nu + j]
+            for k in range(j):
+                acc -= N[i * nu + k] * N[j * nu + k]
+            N[i * nu + j] = acc / cj
+    for i in range(nu):
+        acc = g[i]
+        for k in range(i):
+            acc -= N[i * nu + k] * g[k]
+        g[i] = acc / N[i * nu + i]
+    for i in range(nu - 1, -1, -1):
+        acc = g[i]
+        for k in range(i + 1, nu):
+            acc -= N[k * nu + i] * g[k]
+        g[i] = acc / N[i * nu + i]
+    tot = 0.0
+    for i in range(nu):
+        tot += g[i]
+    if not math.isfinite(tot):
+        return 2, norm0, math.nan
+    # d solves J'J d = J'r (the sign folded in): the Gauss-Newton step is -d.
+    ok = abs(g[0]) <= big and abs(g[1]) <= big and abs(g[2]) <= big
+    for j in range(nu):
+        zt[j] = z[j] - g[j]
+    for i in range(n):
+        if not zt[3 + i] > 0.0:
+            ok = False
+    if not ok:
+        return 3, norm0, math.nan
+    norm1 = fpk_residual(zt, L, Tm, True, False, AX, AY, AZ, w, inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
+    return 0, norm0, norm1
+
+
+def fpk_residual(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
+                 wt: float, bx: float, by: float, bz: float, rl, Jl) -> float:
     """The consistent FPK's weighted residual at z = [p (m), H_i, V_i (N)] into rl (rows: 2n spans
     (s, h) per cable, 3 equilibrium (sum of the cables' forces minus (bx, by, bz)), with ``with_t``
     n tower tensions minus Tm), and with ``jac`` its Jacobian into Jl (row-major, 3 + 2n columns;
@@ -758,9 +832,9 @@ def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
 
 
 ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
-                kf_update_position)
+                kf_update_position, fpk_track_step)
 HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
-           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3)
+           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual)
 
 # The entry points as plain Python (the same function objects).
 PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
@@ -844,6 +918,9 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
         for jac in (True, False):
             k.fpk_eval(z, Lv, Lv, with_t, jac, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0,
                        0.0, 0.0, 0.0, np.zeros(rows), np.zeros(rows * (3 + 2 * n)))
+    nz = 3 + 2 * n
+    k.fpk_track_step(z, z.copy(), Lv, Lv, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0,
+                     np.zeros(3 + 3 * n), np.zeros((3 + 3 * n) * nz), np.zeros(nz * nz), np.zeros(nz), 0.01)
     # PayloadEstimator's: float64 C arrays of 4 and Python floats; a C 3 x 3 array (filterpy's S).
     v4 = np.full(4, 10.0)
     k.tension_consistency(v4 * 10.0, v4, v4, v4, np.arange(4.0), np.arange(4.0) + 1.0, 0.5, 0.5, 1.0, 1e-6)
