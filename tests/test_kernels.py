@@ -403,3 +403,31 @@ def test_fpk_track_step_kernel_matches_python(models, path):
             if ca == 0:
                 assert np.allclose(za, zb, rtol=RTOL, atol=1e-12) and abs(a1 - b1) <= 1e-9, j
     assert seen == {0, 3}
+
+
+@pytest.mark.parametrize("nx", [6, 7])
+def test_kalman_predict_kernel_is_filterpys_predict(nx):
+    """kernels.kf_predict, compiled and as plain Python, against filterpy's KalmanFilter.predict, with
+    and without a control input: x and P to rounding, in place."""
+    from filterpy.kalman import KalmanFilter
+
+    k = kernels.compiled()
+    rng = np.random.default_rng(20 + nx)
+    for with_u in (False, True):
+        m = rng.normal(size=(nx, nx))
+        P0, x0 = m @ m.T, rng.normal(size=(nx, 1))
+        F = np.eye(nx) + 0.01 * rng.normal(size=(nx, nx))
+        q = rng.normal(size=(nx, nx))
+        Q = q @ q.T
+        B = rng.normal(size=(nx, 1)) if with_u else np.zeros((nx, 1))
+        kf = KalmanFilter(dim_x=nx, dim_z=3)
+        kf.x, kf.P, kf.F, kf.Q = x0.copy(), P0.copy(), F, Q
+        if with_u:
+            kf.B = B
+            kf.predict(u=np.ones((1, 1)))
+        else:
+            kf.predict()
+        for f in (kernels.kf_predict, k.kf_predict):
+            x, P = x0.copy(), P0.copy()
+            f(F, B, np.ones((1, 1)), Q, x, P, np.zeros((nx, nx)), np.zeros(nx))
+            assert np.allclose(x, kf.x, rtol=1e-12, atol=1e-13) and np.allclose(P, kf.P, rtol=1e-12, atol=1e-12)

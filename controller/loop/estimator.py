@@ -127,6 +127,7 @@ class PoseEstimator:
         self._R, self._H = kf.R, kf.H
         self._z = np.zeros((3, 1))
         self._kf_buffers(6)
+        self._u_pred = None  # predict() without a control input
         self.pose = np.zeros(3)
         self.velocity = np.zeros(3)
         self.measured_pose = np.full(3, np.nan)
@@ -193,8 +194,29 @@ class PoseEstimator:
         P = kf.P
         kf.P = 0.5 * (P + P.T)
 
+    def _predict(self) -> None:
+        """The filter's prediction (F, Q, B and the control input u as set on the filter).
+
+        Compiled (kernels.kf_predict): filterpy's formula on the filter's own x and P in place, in
+        one call, for the reason given in :meth:`_update_position` (x_prior and P_prior, which
+        nothing here reads, are not kept). With the JIT off: KalmanFilter.predict itself."""
+        kf = self.kf
+        u = self._u_pred
+        if not self._kjit:
+            kf.predict() if u is None else kf.predict(u=u)
+            return
+        x, P = kf.x, kf.P
+        if not (x.flags.c_contiguous and x.flags.writeable and P.flags.c_contiguous and P.flags.writeable):
+            kf.x = x = np.array(x, dtype=float, order="C")
+            kf.P = P = np.array(P, dtype=float, order="C")
+        B = self._B0 if u is None else kf.B
+        self._k.kf_predict(kf.F, B, self._u1 if u is None else u, kf.Q, x, P, self._kf_T, self._kf_xn)
+
     def _kf_buffers(self, nx: int) -> None:
         """The compiled update's outputs and scratch for a filter of nx states (allocated once)."""
+        self._kf_xn = np.zeros(nx)
+        self._B0 = np.zeros((nx, 1))  # no control input (PoseEstimator): F x + 0
+        self._u1 = np.ones((1, 1))
         self._kf_y = np.zeros((3, 1))
         self._kf_S = np.zeros((3, 3))
         self._kf_SI = np.zeros((3, 3))
@@ -254,7 +276,7 @@ class PoseEstimator:
         (``accel``, the planned acceleration, is not used by this static estimator.)"""
         ok = self.measure(lengths, tensions)
         kf = self.kf
-        kf.predict()
+        self._predict()
         if ok:
             z = self._z
             mp = self.measured_pose
@@ -364,6 +386,7 @@ class PayloadEstimator(PoseEstimator):
         self.kf = kf
         self._R, self._H = kf.R, kf.H
         self._kf_buffers(7)
+        self._u_pred = self._u1  # gravity through B, u = [[1]]
         self._force = [0.0, 0.0, 0.0]        # this cycle's measured cable force + F, N
         self._force_prev = [math.nan] * 3    # last cycle's
         self.force_N = np.zeros(3)            # (for records and tests)
@@ -548,7 +571,7 @@ class PayloadEstimator(PoseEstimator):
             up[0] = math.nan
         theta_before = self._theta
         p66 = float(kf.P[6, 6])
-        kf.predict(u=self._u1)
+        self._predict()
         if ok:
             z = self._z
             mp = self.measured_pose

@@ -763,6 +763,33 @@ def adjugate_inverse3(S, out) -> bool:
     return True
 
 
+def kf_predict(F, B, u, Q, x, P, T, xn) -> None:
+    """A Kalman filter's prediction in filterpy's arithmetic (KalmanFilter.predict, fading memory 1):
+    x := F x + B u, P := F P F' + Q, in place (x (n, 1), P (n, n)); B (n, k), u (k, 1) (B = 0 for no
+    control input); T (n, n) and xn (n) scratch."""
+    n = P.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += F[i, k] * x[k, 0]
+        bu = 0.0
+        for j in range(B.shape[1]):
+            bu += B[i, j] * u[j, 0]
+        xn[i] = acc + bu
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += F[i, k] * P[k, j]
+            T[i, j] = acc
+    for i in range(n):
+        x[i, 0] = xn[i]
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += T[i, k] * F[j, k]
+            P[i, j] = acc + Q[i, j]
+
+
 def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
     """A Kalman filter's measurement update for a measurement of the state's first 3 components
     (H = [I 0]) in filterpy's arithmetic (KalmanFilter.update, Joseph form), then P symmetrised:
@@ -832,7 +859,7 @@ def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
 
 
 ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
-                kf_update_position, fpk_track_step)
+                kf_update_position, fpk_track_step, kf_predict)
 HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
            tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual)
 
@@ -926,5 +953,7 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
     k.tension_consistency(v4 * 10.0, v4, v4, v4, np.arange(4.0), np.arange(4.0) + 1.0, 0.5, 0.5, 1.0, 1e-6)
     k.inv3(np.eye(3) * 2.0, np.empty((3, 3)))
     for nx in (6, 7):  # PoseEstimator's and PayloadEstimator's filters
+        k.kf_predict(np.eye(nx), np.zeros((nx, 1)), np.ones((1, 1)), np.eye(nx), np.zeros((nx, 1)), np.eye(nx),
+                     np.zeros((nx, nx)), np.zeros(nx))
         k.kf_update_position(np.zeros((nx, 1)), np.eye(nx), np.zeros((3, 1)), np.eye(3), np.zeros((3, 1)),
                              np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx)))
