@@ -360,6 +360,10 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     starting("cycle_compute")
     solvers["cycle_compute"], cycle_info = _time_cycle(robot, dt, profile)
 
+    # The floor: each stage's compiled code alone, in this run (how close the loop is to its mathematics).
+    starting("stage_floors")
+    floors = stage_floors(model, path, profile)
+
     # The speed-up, measured side by side: the SciPy thesis method (fsolve per cable + linprog, from
     # both initial guesses) and the warm consistent IPK (one allocate + finish per cycle, and the
     # converged solve()), in alternating blocks so that the shared machine's load hits all alike.
@@ -449,6 +453,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "speedup_measurement": {k: v.as_json() for k, v in side.items()},
         "machine_detail": machine_description(),
         "cycle_compute_detail": cycle_info,
+        "floor_us": floors,
         "kalman": "controller.loop.estimator.PoseEstimator's filterpy KalmanFilter (constant velocity, 6 states, "
                   "3 position measurements): predict + update + symmetrise P",
         "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
@@ -465,6 +470,9 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
             "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead; "
             "speedup_vs_scipy_thesis_exact_allocator the loop's form with the closed-form one-redundancy allocator "
             "in place of piqp",
+            "floor_us: each cycle stage's compiled code alone (controller.mechanics.kernels; piqp's update + solve "
+            "for the allocation) on preallocated arrays with the loop's data, p50 per call summed per stage "
+            "(parts: per call); compare cycle_compute_detail.stages_p50_us",
             "scipy_thesis iterations are MINPACK function evaluations per cable (fsolve reports no iteration count)",
             "scipy_thesis starts fsolve from (T x_end/Le, T z_end/Le, Le), which reproduces the thesis' values; "
             "scipy_thesis_code_guess from the thesis code's (10, -10, Le), which can land on a wrong branch",
@@ -554,6 +562,85 @@ def _warm_pass(ipk, path: np.ndarray, form: str) -> tuple[Timing, np.ndarray, np
         raise ValueError(f"unknown warm form {form!r}")
     t = time_call(f"{form}", call, warmup=0, min_reps=npath - 1, max_reps=npath - 1, min_time_s=0.0)
     return t, its[1:], (lens, tens), float(st["resid"])
+
+
+def stage_floors(model, path: np.ndarray, profile: str = "full") -> dict:
+    """The floor of the cycle's stages: each stage's compiled code alone (controller.mechanics.kernels,
+    and piqp's C for the allocation), called directly on preallocated arrays with the loop's data
+    (the consistent IPK warm along ``path``, the FPK's warm step with tower tensions, the 7-state
+    filter), without the Python around it. p50 in microseconds per stage and per call; None when the
+    JIT is off (CABLEBOT_NO_JIT=1: there is no compiled code to time)."""
+    from controller.mechanics import kernels
+    from controller.mechanics.fpk import ConsistentFPK
+    from controller.mechanics.ipk import ConsistentIPK
+
+    k = kernels.compiled()
+    if k is None:
+        return {"reason": kernels.jit_off_reason()}
+    ipk = ConsistentIPK(model, "qp")
+    fpk = ConsistentFPK(model)
+    r = ipk.solve(path[0])
+    p = path[1]
+    ipk._geometry(p)
+    ipk._warm_state(r)
+    W, lam = ipk._W, ipk.lam
+    bx, by, bz = ipk._target
+    qp = ipk.allocator
+    S = qp.solver
+    sol = ipk.allocate(p, r)
+    y = ipk._vec(sol.x)
+
+    def linearise():
+        k.linearise(W, ipk._As, ipk._b, ipk._lbs, ipk._ubs, ipk._refs, lam, ipk.w, ipk.inv_EA, bx, by, bz,
+                    ipk._tmin, ipk._tmax, ipk.Hmin, True, False, ipk.hess_min, ipk.hess_max)
+
+    def piqp_solve():
+        S.update(None, qp._c, qp._A, qp._b, None, None, None, qp._lb, qp._ub)
+        S.solve()
+
+    W0 = W.copy()
+
+    def finish():
+        W[:] = W0
+        k.finish(W, ipk.iters, y, ipk.w, ipk.inv_EA, ipk.Hmin, 1, kernels.SPAN_RTOL)
+
+    res = ipk.finish(p, sol)
+    n, nu = model.n, 3 + 2 * model.n
+    z = np.concatenate([np.asarray(p, dtype=float), res.H_N, res.V_N])
+    L, T = np.array(res.lengths_m), np.array(res.tensions_tower_N)
+    zt, rl, Jl = np.zeros(nu), np.zeros(3 + 3 * n), np.zeros((3 + 3 * n) * nu)
+    N, g = np.zeros(nu * nu), np.zeros(nu)
+    wl, wf, wt = fpk._wts_T
+    fb = fpk._target
+    AX, AY, AZ = fpk._AX, fpk._AY, fpk._AZ
+
+    def fpk_step():
+        k.fpk_track_step(z, zt, L, T, AX, AY, AZ, model.w, fpk.inv_EA, wl, wf, wt, fb[0], fb[1], fb[2], rl, Jl, N,
+                         g, fpk.track_step_m)
+
+    def consistency():
+        k.tension_consistency(res.H_N, res.V_N, L, T, AX, AY, float(p[0]), float(p[1]), model.w, fpk.inv_EA)
+
+    nx = 7
+    F, Q, B, u1 = np.eye(nx), 1e-8 * np.eye(nx), np.zeros((nx, 1)), np.ones((1, 1))
+    x, P, Tm, xn = np.zeros((nx, 1)), 1e-4 * np.eye(nx), np.zeros((nx, nx)), np.zeros(nx)
+    zm, R = np.zeros((3, 1)), 2.5e-7 * np.eye(3)
+    ky, kS, kSI, kK = np.zeros((3, 1)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3))
+
+    def kalman():
+        k.kf_predict(F, B, u1, Q, x, P, Tm, xn)
+        k.kf_update_position(x, P, zm, R, ky, kS, kSI, kK, Tm)
+
+    parts = {}
+    for name, fn in (("fpk_track_step", fpk_step), ("tension_consistency", consistency), ("kalman", kalman),
+                     ("linearise", linearise), ("piqp_update_solve", piqp_solve), ("finish", finish)):
+        parts[name] = round(time_call(name, fn, profile).p50_us, 3)
+    return {
+        "estimate": round(parts["fpk_track_step"] + parts["tension_consistency"] + parts["kalman"], 3),
+        "allocate": round(parts["linearise"] + parts["piqp_update_solve"], 3),
+        "ipk": parts["finish"],
+        "parts": parts,
+    }
 
 
 def _time_cycle(robot, dt: float, profile: str) -> tuple[Timing, dict]:
