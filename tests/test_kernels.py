@@ -236,3 +236,198 @@ def test_a_process_with_the_jit_off_computes_what_the_compiled_loop_computes(mod
         assert _rel(a.allocation.x, b["x"]) <= RTOL, (j, "x")
         assert a.iterations.tolist() == b["it"] and a.status == b["status"], j
         assert abs(a.equilibrium_residual_N - b["res"]) <= 1e-9, j
+
+
+def test_fpk_residual_kernel_matches_python(models, path):
+    """kernels.fpk_eval (the consistent FPK's residual and Jacobian) compiled against the same function
+    run by Python on lists, at perturbed warm states with and without tensions; and the 2-norm kernel
+    against math.hypot, with its inf/nan conventions."""
+    from controller.mechanics.fpk import ConsistentFPK
+
+    k = kernels.compiled()
+    rng = np.random.default_rng(11)
+    for kind, model in models.items():
+        fpk = ConsistentFPK(model, jit=False)
+        ipk = ConsistentIPK(model)
+        AX, AY, AZ = (np.array([float(a[c]) for a in model.anchors]) for c in range(3))
+        n, nu = model.n, 3 + 2 * model.n
+        for j in range(0, len(path), 3000):
+            r = ipk.solve(path[j])
+            z = np.concatenate([path[j] + rng.normal(scale=1e-3, size=3), r.H_N * (1 + 1e-3 * rng.normal(size=n)),
+                                r.V_N * (1 + 1e-3 * rng.normal(size=n))])
+            L, T = r.lengths_m, r.tensions_tower_N + rng.normal(scale=2.0, size=n)
+            for with_t in (False, True):
+                rows = 3 + (3 if with_t else 2) * n
+                wl, wf, wt = fpk._wts_T if with_t else fpk._wts_L
+                for jac in (True, False):
+                    args = (with_t, jac, model.w, fpk.inv_EA, wl, wf, wt, 1.0, -2.0, float(model.weight))
+                    rc, Jc = np.zeros(rows), np.zeros(rows * nu)
+                    rp, Jp = [0.0] * rows, [0.0] * (rows * nu)
+                    a = kernels.fpk_eval(z.tolist(), L.tolist(), T.tolist(), *args[:2], AX.tolist(), AY.tolist(),
+                                         AZ.tolist(), *args[2:], rp, Jp)
+                    b = k.fpk_eval(z, L, T, *args[:2], AX, AY, AZ, *args[2:], rc, Jc)
+                    # (the residuals are differences of ~10 m spans: compared at the rounding of their terms)
+                    scale_r = 100.0 * max(wl, wf * float(model.weight))
+                    assert _rel([a], [b]) <= 1e-9, (kind, j)
+                    assert float(np.max(np.abs(np.subtract(rp, rc)))) <= RTOL * scale_r, (kind, j)
+                    assert float(np.max(np.abs(np.subtract(Jp, Jc)))) <= RTOL * float(np.max(np.abs(Jc))), (kind, j)
+                    assert abs(a - math.hypot(*rp)) <= 1e-13 * a
+                    assert (np.array(Jp) != 0.0).any() == jac
+    assert kernels.norm2([3.0, math.nan, math.inf]) == math.inf and math.isnan(kernels.norm2([1.0, math.nan]))
+    assert kernels.norm2([0.0, 0.0]) == 0.0 and kernels.norm2([1e300, 1e300]) == math.hypot(1e300, 1e300)
+
+
+def test_fpk_track_compiled_matches_python(models, path):
+    """The loop's FPK step (ConsistentFPK.track, warm, with and without tensions) compiled and as
+    plain Python along the trajectory: the same statuses and iterations, z within 1e-12."""
+    from controller.mechanics.fpk import ConsistentFPK
+
+    model = models["elastic"]
+    ipk = ConsistentIPK(model)
+    py, jt = ConsistentFPK(model, jit=False), ConsistentFPK(model, jit=True)
+    assert jt.jit and not py.jit
+    for with_t in (False, True):
+        sp, sj = py.new_track(), jt.new_track()
+        r = None
+        for j in range(0, 1200, 3):
+            r = ipk.solve(path[j], warm=r)
+            T = r.tensions_tower_N if with_t else None
+            py.track(r.lengths_m, T, sp)
+            jt.track(r.lengths_m, T, sj)
+            assert (sp.status, sp.iterations, sp.converged) == (sj.status, sj.iterations, sj.converged), j
+            # (the weighted residual: spans weigh 1/sigma_L = 1e4/m, so 1e-9 is 1e-13 m of rounding)
+            assert _rel(sp.z, sj.z) <= RTOL and abs(sp.residual - sj.residual) <= 1e-9, j
+
+
+def test_estimator_kernels_match_python_and_numpy(models, path):
+    """kernels.tension_consistency (the payload estimator's load-cell check) compiled against Python on
+    lists: zero for the tensions the model gives at the pose, tens of N for one cell 30 N off; kernels.inv3 against numpy's inverse, and singular S refused."""
+    k = kernels.compiled()
+    model = models["elastic"]
+    ipk = ConsistentIPK(model)
+    AX, AY = (np.array([float(a[c]) for a in model.anchors]) for c in range(2))
+    ie = catenary.inv_stiffness(model.EA)
+    for j in range(0, len(path), 4000):
+        r = ipk.solve(path[j])
+        H, V, L, T = r.H_N, r.V_N, r.lengths_m, r.tensions_tower_N
+        for Tm in (T, T + np.array([30.0, 0.0, 0.0, 0.0])):
+            a = kernels.tension_consistency(H.tolist(), V.tolist(), L.tolist(), Tm.tolist(), AX.tolist(), AY.tolist(),
+                                            float(path[j][0]), float(path[j][1]), model.w, ie)
+            b = k.tension_consistency(H, V, L, Tm, AX, AY, float(path[j][0]), float(path[j][1]), model.w, ie)
+            assert a[0] and b[0] and abs(a[1] - b[1]) <= 1e-9 * (1.0 + abs(a[1])), j
+            if Tm is T:
+                assert abs(a[1]) < 1e-6, j
+        assert abs(b[1]) > 1.0 and abs(a[1]) > 1.0  # one cell 30 N off shows
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        m = rng.normal(size=(3, 3))
+        S = m @ m.T + 1e-3 * np.eye(3)
+        for f in (kernels.inv3, k.inv3):
+            out = np.empty((3, 3))
+            assert f(S, out)
+            assert np.allclose(out, np.linalg.inv(S), rtol=1e-9, atol=1e-12)
+    for f in (kernels.inv3, k.inv3):
+        assert not f(np.ones((3, 3)), np.empty((3, 3)))
+        assert not f(np.full((3, 3), np.nan), np.empty((3, 3)))
+
+
+@pytest.mark.parametrize("nx", [6, 7])
+def test_kalman_update_kernel_is_filterpys_update(nx):
+    """kernels.kf_update_position, compiled and as plain Python, against filterpy's KalmanFilter.update
+    (H = [I 0], then P symmetrised as the estimator does): x, P, y, S, SI, K and the NIS to rounding;
+    a singular S changes nothing and returns nan."""
+    from filterpy.kalman import KalmanFilter
+
+    k = kernels.compiled()
+    rng = np.random.default_rng(nx)
+    for _ in range(20):
+        m = rng.normal(size=(nx, nx))
+        P0 = m @ m.T + 0.1 * np.eye(nx)
+        x0 = rng.normal(size=(nx, 1))
+        z = rng.normal(size=(3, 1))
+        R = np.diag(rng.uniform(0.1, 1.0, size=3))
+        H = np.zeros((3, nx))
+        H[0, 0] = H[1, 1] = H[2, 2] = 1.0
+        kf = KalmanFilter(dim_x=nx, dim_z=3)
+        kf.x, kf.P = x0.copy(), P0.copy()
+        kf.update(z, R, H)
+        P_ref = 0.5 * (kf.P + kf.P.T)
+        y = np.ravel(kf.y)
+        nis_ref = float(y @ kf.SI @ y)
+        for f in (kernels.kf_update_position, k.kf_update_position):
+            x, P = x0.copy(), P0.copy()
+            out = [np.zeros((3, 1)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx))]
+            nis = f(x, P, z, R, *out)
+            assert np.allclose(x, kf.x, rtol=1e-12, atol=1e-13) and np.allclose(P, P_ref, rtol=1e-11, atol=1e-13)
+            assert np.array_equal(P, P.T)
+            for a, b in zip(out[:4], (kf.y, kf.S, kf.SI, kf.K)):
+                assert np.allclose(a, b, rtol=1e-11, atol=1e-13)
+            assert abs(nis - nis_ref) <= 1e-11 * (1.0 + nis_ref)
+    x, P = x0.copy(), np.ones((nx, nx))
+    assert math.isnan(k.kf_update_position(x, P, z, np.zeros((3, 3)), *[np.zeros(s) for s in
+                                           ((3, 1), (3, 3), (3, 3), (nx, 3), (nx, nx))]))
+    assert np.array_equal(x, x0) and np.array_equal(P, np.ones((nx, nx)))
+
+
+def test_fpk_track_step_kernel_matches_python(models, path):
+    """kernels.fpk_track_step (the warm Gauss-Newton step with tensions in one call) compiled against
+    the same function run by Python: the same codes, the step and residuals to rounding; a step
+    larger than ``big`` is refused (code 3)."""
+    from controller.mechanics.fpk import ConsistentFPK
+
+    k = kernels.compiled()
+    model = models["elastic"]
+    fpk = ConsistentFPK(model, jit=True)
+    ipk = ConsistentIPK(model)
+    rng = np.random.default_rng(5)
+    n = model.n
+    nu, rows = 3 + 2 * n, 3 + 3 * n
+    wl, wf, wt = fpk._wts_T
+    seen = set()
+    for j in range(0, len(path), 2000):
+        r = ipk.solve(path[j])
+        for big, dp in ((0.01, 1e-3), (1e-6, 1e-3)):
+            z = np.concatenate([path[j] + rng.normal(scale=dp, size=3), r.H_N, r.V_N])
+            T = r.tensions_tower_N + rng.normal(scale=1.0, size=n)
+            out = []
+            for f in (kernels.fpk_track_step, k.fpk_track_step):
+                zt, rl, Jl, N, g = np.zeros(nu), np.zeros(rows), np.zeros(rows * nu), np.zeros(nu * nu), np.zeros(nu)
+                res = f(z, zt, r.lengths_m, T, fpk._AX, fpk._AY, fpk._AZ, model.w, fpk.inv_EA, wl, wf, wt,
+                        *fpk._target, rl, Jl, N, g, big)
+                out.append((res, zt, g))
+            (ca, a0, a1), za, ga = out[0]
+            (cb, b0, b1), zb, gb = out[1]
+            assert ca == cb, j
+            seen.add(ca)
+            assert abs(a0 - b0) <= 1e-9 and np.allclose(ga, gb, rtol=1e-9, atol=1e-12), j
+            if ca == 0:
+                assert np.allclose(za, zb, rtol=RTOL, atol=1e-12) and abs(a1 - b1) <= 1e-9, j
+    assert seen == {0, 3}
+
+
+@pytest.mark.parametrize("nx", [6, 7])
+def test_kalman_predict_kernel_is_filterpys_predict(nx):
+    """kernels.kf_predict, compiled and as plain Python, against filterpy's KalmanFilter.predict, with
+    and without a control input: x and P to rounding, in place."""
+    from filterpy.kalman import KalmanFilter
+
+    k = kernels.compiled()
+    rng = np.random.default_rng(20 + nx)
+    for with_u in (False, True):
+        m = rng.normal(size=(nx, nx))
+        P0, x0 = m @ m.T, rng.normal(size=(nx, 1))
+        F = np.eye(nx) + 0.01 * rng.normal(size=(nx, nx))
+        q = rng.normal(size=(nx, nx))
+        Q = q @ q.T
+        B = rng.normal(size=(nx, 1)) if with_u else np.zeros((nx, 1))
+        kf = KalmanFilter(dim_x=nx, dim_z=3)
+        kf.x, kf.P, kf.F, kf.Q = x0.copy(), P0.copy(), F, Q
+        if with_u:
+            kf.B = B
+            kf.predict(u=np.ones((1, 1)))
+        else:
+            kf.predict()
+        for f in (kernels.kf_predict, k.kf_predict):
+            x, P = x0.copy(), P0.copy()
+            f(F, B, np.ones((1, 1)), Q, x, P, np.zeros((nx, nx)), np.zeros(nx))
+            assert np.allclose(x, kf.x, rtol=1e-12, atol=1e-13) and np.allclose(P, kf.P, rtol=1e-12, atol=1e-12)

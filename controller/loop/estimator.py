@@ -83,7 +83,7 @@ from typing import Any, Sequence
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from controller.mechanics.catenary import span_jac as _span_jac
+from controller.mechanics import kernels
 
 
 class PoseEstimator:
@@ -117,9 +117,17 @@ class PoseEstimator:
         kf.Q = Q
         kf.R = np.eye(3) * r_pos**2
         self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3)
+        # The arithmetic in controller.mechanics.kernels (the load cells' consistency, the 3 x 3 inverse):
+        # compiled unless the JIT is off (kernels.jit_off_reason), as the FPK's and the IPK's.
+        kern = kernels.compiled()
+        self._kjit = kern is not None
+        self._k = kern if kern is not None else kernels.PYTHON
+        kf.inv = self._inv3
         self.kf = kf
         self._R, self._H = kf.R, kf.H
         self._z = np.zeros((3, 1))
+        self._kf_buffers(6)
+        self._u_pred = None  # predict() without a control input
         self.pose = np.zeros(3)
         self.velocity = np.zeros(3)
         self.measured_pose = np.full(3, np.nan)
@@ -146,6 +154,84 @@ class PoseEstimator:
         self._warm = None
         if self._track is not None:
             self._track.valid = False
+
+    def _update_position(self) -> None:
+        """The filter's measurement update with the position in ``self._z``, P symmetrised after it;
+        sets ``nis``. A singular innovation covariance restarts P at the prior (counted).
+
+        Compiled (kernels.kf_update_position): filterpy's own update formula (Joseph form) in one
+        call on the filter's x and P, and the y, S, SI, K it keeps; this step bypasses
+        KalmanFilter.update because for 3 measurements and 6-7 states its eight numpy products, the
+        deepcopy of z and the copies of x and P cost ~15 us around a few hundred flops (x_post, P_post
+        and z, which nothing here reads, are not kept). filterpy stays the filter: its state, its
+        predict. With the JIT off: KalmanFilter.update itself (the kernel's loops in plain Python
+        would cost far more); tests/test_kernels.py checks that the two agree to rounding."""
+        kf = self.kf
+        if self._kjit:
+            x, P = kf.x, kf.P
+            if not (x.flags.c_contiguous and P.flags.c_contiguous):
+                kf.x = x = np.ascontiguousarray(x)
+                kf.P = P = np.ascontiguousarray(P)
+            nis = self._k.kf_update_position(x, P, self._z, self._R, self._kf_y, self._kf_S, self._kf_SI,
+                                             self._kf_K, self._kf_T)
+            if nis == nis:
+                kf.y, kf.S, kf.SI, kf.K = self._kf_y, self._kf_S, self._kf_SI, self._kf_K
+                self.nis = float(nis)
+                return
+            self.linalg_errors += 1
+            kf.P = self._P0.copy()
+            self.nis = math.nan
+            return
+        try:
+            # z already a column of the state's shape, R and H passed: filterpy skips reshape_z.
+            kf.update(self._z, self._R, self._H)
+            y = np.ravel(kf.y)
+            self.nis = float(y @ kf.SI @ y)
+        except np.linalg.LinAlgError:
+            self.linalg_errors += 1
+            kf.P = self._P0.copy()
+            self.nis = math.nan
+        P = kf.P
+        kf.P = 0.5 * (P + P.T)
+
+    def _predict(self) -> None:
+        """The filter's prediction (F, Q, B and the control input u as set on the filter).
+
+        Compiled (kernels.kf_predict): filterpy's formula on the filter's own x and P in place, in
+        one call, for the reason given in :meth:`_update_position` (x_prior and P_prior, which
+        nothing here reads, are not kept). With the JIT off: KalmanFilter.predict itself."""
+        kf = self.kf
+        u = self._u_pred
+        if not self._kjit:
+            kf.predict() if u is None else kf.predict(u=u)
+            return
+        x, P = kf.x, kf.P
+        if not (x.flags.c_contiguous and x.flags.writeable and P.flags.c_contiguous and P.flags.writeable):
+            kf.x = x = np.array(x, dtype=float, order="C")
+            kf.P = P = np.array(P, dtype=float, order="C")
+        B = self._B0 if u is None else kf.B
+        self._k.kf_predict(kf.F, B, self._u1 if u is None else u, kf.Q, x, P, self._kf_T, self._kf_xn)
+
+    def _kf_buffers(self, nx: int) -> None:
+        """The compiled update's outputs and scratch for a filter of nx states (allocated once)."""
+        self._kf_xn = np.zeros(nx)
+        self._B0 = np.zeros((nx, 1))  # no control input (PoseEstimator): F x + 0
+        self._u1 = np.ones((1, 1))
+        self._kf_y = np.zeros((3, 1))
+        self._kf_S = np.zeros((3, 3))
+        self._kf_SI = np.zeros((3, 3))
+        self._kf_K = np.zeros((nx, 3))
+        self._kf_T = np.zeros((nx, nx))
+
+    def _inv3(self, S: np.ndarray) -> np.ndarray:
+        """The innovation covariance's inverse for filterpy (its documented ``inv`` attribute, numpy's
+        inv by default): S is 3 x 3 (3 position measurements), inverted by its adjugate
+        (kernels.inv3) instead of a LAPACK call with numpy's checks around it. A singular S raises
+        LinAlgError, as numpy's inv does (the cycle catches it)."""
+        out = np.empty((3, 3))
+        if not self._k.inv3(S, out):
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        return out
 
     @property
     def covariance(self) -> np.ndarray:
@@ -190,22 +276,12 @@ class PoseEstimator:
         (``accel``, the planned acceleration, is not used by this static estimator.)"""
         ok = self.measure(lengths, tensions)
         kf = self.kf
-        kf.predict()
+        self._predict()
         if ok:
             z = self._z
             mp = self.measured_pose
             z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
-            try:
-                # z already a column of the state's shape, R and H passed: filterpy skips reshape_z.
-                kf.update(z, self._R, self._H)
-                y = np.ravel(kf.y)
-                self.nis = float(y @ kf.SI @ y)
-            except np.linalg.LinAlgError:
-                self.linalg_errors += 1
-                kf.P = self._P0.copy()
-                self.nis = math.nan
-            P = kf.P
-            kf.P = 0.5 * (P + P.T)
+            self._update_position()
         else:
             self.nis = math.nan
         x = np.ravel(kf.x)
@@ -309,16 +385,21 @@ class PayloadEstimator(PoseEstimator):
         kf.B = B
         self._u1 = np.ones((1, 1))
         self._P0 = np.diag([p0_pos**2] * 3 + [p0_vel**2] * 3 + [(pp.mass_sigma0_kg / mass_kg**2) ** 2])
+        kf.inv = self._inv3
         self.kf = kf
         self._R, self._H = kf.R, kf.H
+        self._kf_buffers(7)
+        self._u_pred = self._u1  # gravity through B, u = [[1]]
         self._force = [0.0, 0.0, 0.0]        # this cycle's measured cable force + F, N
         self._force_prev = [math.nan] * 3    # last cycle's
         self.force_N = np.zeros(3)            # (for records and tests)
         self.acceleration = np.zeros(3)       # theta u - g e_z of the last step, m/s^2
         self._theta = 1.0 / mass_kg
         self._track_L = fpk.new_track()      # the lengths-only FPK's warm state (gated cycles)
-        self._G = [[0.0, 0.0, 0.0] for _ in range(len(self.anchors))]  # dT/dp per cable (N/m)
-        self._rT = [0.0] * len(self.anchors)
+        cols = [[a[c] for a in self.anchors] for c in range(2)]
+        self._AX, self._AY = (np.array(c) for c in cols) if self._kjit else cols
+        self._Lbuf = np.zeros(len(self.anchors))
+        self._Tbuf = np.zeros(len(self.anchors))
         self.load_cell_stat = 0.0             # the load cells' disagreement, standard deviations
         self._hold_cycles = max(1, int(round(pp.load_cell_hold_s / self.dt)))
         self._bad_left = 0
@@ -380,44 +461,23 @@ class PayloadEstimator(PoseEstimator):
         model gets wrong moves the pose (G's range) and does not show here; one cell off does.
         G per cable from its catenary: dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p) of its span equations."""
         tr = self._track
-        n = len(self.anchors)
-        if n != 4:
+        if len(self.anchors) != 4:
             return 0.0
         fpk = self.fpk
-        w, ie = fpk.model.w, fpk.inv_EA
         p = tr.pose_m
-        px, py = float(p[0]), float(p[1])
-        H, V = tr.H_N.tolist(), tr.V_N.tolist()
-        G = self._G
-        r = self._rT
-        for i, (ax, ay, _) in enumerate(self.anchors):
-            L = float(lengths[i])
-            _, _, sH, sV, _, hH, hV, _ = _span_jac(H[i], V[i], L, w, ie)
-            dx, dy = ax - px, ay - py
-            s = math.hypot(dx, dy)
-            ux, uy = dx / s, dy / s
-            # span residuals (s(H,V) - s_geo(p), h(H,V) - h_geo(p)): d s_geo/dp = (-ux, -uy, 0), d h_geo/dp = (0, 0, -1)
-            det = sH * hV - sV * hH
-            vt = V[i] + w * L
-            tt = math.hypot(H[i], vt)
-            tH, tV = H[i] / tt, vt / tt
-            # (dH, dV) = J_HV^-1 (ds_geo, dh_geo): for a pose step dp
-            # d(H,V)/dp_x = inv @ (-ux, 0), /dp_y = inv @ (-uy, 0), /dp_z = inv @ (0, -1)
-            i11, i12, i21, i22 = hV / det, -sV / det, -hH / det, sH / det
-            G[i][0] = tH * (i11 * -ux) + tV * (i21 * -ux)
-            G[i][1] = tH * (i11 * -uy) + tV * (i21 * -uy)
-            G[i][2] = tH * (i12 * -1.0) + tV * (i22 * -1.0)
-            r[i] = float(tensions[i]) - tt
-        # left null vector of G (4 x 3): n_i = (-1)^i det(G without row i)
-        def d3(a, b, c):
-            return (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
-                    + a[2] * (b[0] * c[1] - b[1] * c[0]))
-        g0, g1, g2, g3 = G
-        n0, n1, n2, n3 = d3(g1, g2, g3), -d3(g0, g2, g3), d3(g0, g1, g3), -d3(g0, g1, g2)
-        nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
-        if not nn > 0.0:
+        if self._kjit:
+            Lb, Tb = self._Lbuf, self._Tbuf
+            Lb[:] = lengths
+            Tb[:] = tensions
+            ok, v = self._k.tension_consistency(tr.H_N, tr.V_N, Lb, Tb, self._AX, self._AY, float(p[0]),
+                                                float(p[1]), fpk.model.w, fpk.inv_EA)
+        else:
+            ok, v = self._k.tension_consistency(tr.H_N.tolist(), tr.V_N.tolist(), [float(x) for x in lengths],
+                                                [float(x) for x in tensions], self._AX, self._AY, float(p[0]),
+                                                float(p[1]), fpk.model.w, fpk.inv_EA)
+        if not ok:
             return 0.0
-        stat = (n0 * r[0] + n1 * r[1] + n2 * r[2] + n3 * r[3]) / (nn * self.fpk.sigma_T)
+        stat = v / fpk.sigma_T
         if not math.isfinite(stat):
             return math.inf
         # The mean over load_cell_window_s: the ropes' dynamics make the quasi-static tensions disagree
@@ -514,21 +574,12 @@ class PayloadEstimator(PoseEstimator):
             up[0] = math.nan
         theta_before = self._theta
         p66 = float(kf.P[6, 6])
-        kf.predict(u=self._u1)
+        self._predict()
         if ok:
             z = self._z
             mp = self.measured_pose
             z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
-            try:
-                kf.update(z, self._R, self._H)
-                y = np.ravel(kf.y)
-                self.nis = float(y @ kf.SI @ y)
-            except np.linalg.LinAlgError:
-                self.linalg_errors += 1
-                kf.P = self._P0.copy()
-                self.nis = math.nan
-            P = kf.P
-            kf.P = 0.5 * (P + P.T)
+            self._update_position()
         else:
             self.nis = math.nan
         x = kf.x

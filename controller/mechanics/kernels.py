@@ -1,4 +1,5 @@
-"""The loop's arithmetic, written once: one cable's catenary and the consistent IPK's per-cycle steps.
+"""The loop's arithmetic, written once: one cable's catenary, the consistent IPK's per-cycle steps and
+the consistent FPK's residual and Jacobian (``fpk_eval``, the estimator's warm Gauss-Newton step).
 
 Every function here is plain Python on floats (``math``, scalars, preallocated rows), and the same
 function objects run in two executions:
@@ -499,9 +500,368 @@ def finish(W, ITERS, x, w: float, inv_EA: float, hmin_H: float, inner: int, rtol
 
 
 # -- the two executions ----------------------------------------------------------------------------
-ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish)
-HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_given_H, curvature_given_H,
-           tension_effector, tension_tower, tension_largest, solve_sym3, _hessian)
+# -- the consistent FPK's residual and Jacobian -----------------------------------------------------
+def norm2(r) -> float:
+    """The 2-norm of the sequence r, scaled by its largest magnitude (no overflow or underflow;
+    inf if any entry is infinite, else nan if any is nan), as math.hypot(*r) does."""
+    m = 0.0
+    bad = False
+    for v in r:
+        a = abs(v)
+        if a > m:
+            m = a
+        elif not a == a:
+            bad = True
+    if m == math.inf:
+        return math.inf
+    if bad:
+        return math.nan
+    if m == 0.0:
+        return 0.0
+    acc = 0.0
+    for v in r:
+        q = v / m
+        acc += q * q
+    return m * _sqrt(acc)
+
+
+def fpk_eval(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
+             wt: float, bx: float, by: float, bz: float, rl, Jl) -> float:
+    """:func:`fpk_residual` (the entry point)."""
+    return fpk_residual(z, L, Tm, with_t, jac, AX, AY, AZ, w, inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
+
+
+def fpk_track_step(z, zt, L, Tm, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float, wt: float,
+                   bx: float, by: float, bz: float, rl, Jl, N, g, big: float):
+    """The consistent FPK's warm Gauss-Newton step with tensions (ConsistentFPK.track), in one call:
+    the weighted residual and Jacobian at z (:func:`fpk_residual`), the normal equations J'J d = J'r
+    (N: nu*nu scratch, row-major; g: nu) solved by Cholesky, zt := z - d, and the residual at zt
+    (no Jacobian; rl then holds it). Returns (code, norm0, norm1): code 0 = a step within ``big``
+    (m, per pose axis) keeping every H > 0, norm1 its residual; 1 = the residual at z is not finite;
+    2 = J'J is not positive definite or the step is not finite; 3 = the step is too large or
+    leaves some H <= 0. The caller decides acceptance (the residual must not grow)."""
+    nu = len(z)
+    n = len(L)
+    rows = len(rl)
+    norm0 = fpk_residual(z, L, Tm, True, True, AX, AY, AZ, w, inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
+    if not math.isfinite(norm0):
+        return 1, norm0, math.nan
+    for a in range(nu):
+        acc = 0.0
+        for r in range(rows):
+            acc += Jl[r * nu + a] * rl[r]
+        g[a] = acc
+        for b in range(a, nu):
+            acc = 0.0
+            for r in range(rows):
+                acc += Jl[r * nu + a] * Jl[r * nu + b]
+            N[a * nu + b] = acc
+            N[b * nu + a] = acc
+    # Cholesky N = C C' in place (lower triangle), then C y = g, C' d = y (d in g).
+    for j in range(nu):
+        d = N[j * nu + j]
+        for k in range(j):
+            d -= N[j * nu + k] * N[j * nu + k]
+        if not d > 0.0:
+            return 2, norm0, math.nan
+        cj = _sqrt(d)
+        N[j * nu + j] = cj
+        for i in range(j + 1, nu):
+            acc = N[i * nu + j]
+            for k in range(j):
+                acc -= N[i * nu + k] * N[j * nu + k]
+            N[i * nu + j] = acc / cj
+    for i in range(nu):
+        acc = g[i]
+        for k in range(i):
+            acc -= N[i * nu + k] * g[k]
+        g[i] = acc / N[i * nu + i]
+    for i in range(nu - 1, -1, -1):
+        acc = g[i]
+        for k in range(i + 1, nu):
+            acc -= N[k * nu + i] * g[k]
+        g[i] = acc / N[i * nu + i]
+    tot = 0.0
+    for i in range(nu):
+        tot += g[i]
+    if not math.isfinite(tot):
+        return 2, norm0, math.nan
+    # d solves J'J d = J'r (the sign folded in): the Gauss-Newton step is -d.
+    ok = abs(g[0]) <= big and abs(g[1]) <= big and abs(g[2]) <= big
+    for j in range(nu):
+        zt[j] = z[j] - g[j]
+    for i in range(n):
+        if not zt[3 + i] > 0.0:
+            ok = False
+    if not ok:
+        return 3, norm0, math.nan
+    norm1 = fpk_residual(zt, L, Tm, True, False, AX, AY, AZ, w, inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
+    return 0, norm0, norm1
+
+
+def fpk_residual(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
+                 wt: float, bx: float, by: float, bz: float, rl, Jl) -> float:
+    """The consistent FPK's weighted residual at z = [p (m), H_i, V_i (N)] into rl (rows: 2n spans
+    (s, h) per cable, 3 equilibrium (sum of the cables' forces minus (bx, by, bz)), with ``with_t``
+    n tower tensions minus Tm), and with ``jac`` its Jacobian into Jl (row-major, 3 + 2n columns;
+    the sparsity pattern is fixed, so entries never written keep their zeros). Returns the weighted
+    residual's 2-norm. Weights: wl spans (1/m), wf forces (1/N), wt tensions (1/N). L: unstretched
+    lengths (m); AX, AY, AZ: the anchors, frame {A}; Tm is not read without ``with_t``."""
+    n = len(L)
+    nu = 3 + 2 * n
+    px = z[0]
+    py = z[1]
+    pz = z[2]
+    e = 2 * n
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    exx = 0.0
+    exy = 0.0
+    eyy = 0.0
+    be0 = e * nu
+    be1 = (e + 1) * nu
+    be2 = (e + 2) * nu
+    for i in range(n):
+        H = z[3 + i]
+        V = z[3 + n + i]
+        Li = L[i]
+        dx = AX[i] - px
+        dy = AY[i] - py
+        s = _hypot(dx, dy)
+        ux = dx / s
+        uy = dy / s
+        if jac:
+            ss, hh, sH, sV, _sL, hH, hV, _hL = span_jac(H, V, Li, w, inv_EA)
+            b = 2 * i * nu
+            Jl[b] = ux * wl
+            Jl[b + 1] = uy * wl
+            Jl[b + 3 + i] = sH * wl
+            Jl[b + 3 + n + i] = sV * wl
+            b += nu
+            Jl[b + 2] = wl
+            Jl[b + 3 + i] = hH * wl
+            Jl[b + 3 + n + i] = hV * wl
+            Jl[be0 + 3 + i] = ux * wf
+            Jl[be1 + 3 + i] = uy * wf
+            Jl[be2 + 3 + n + i] = wf
+            # d u / d p (horizontal): du_x/dpx = -uy^2/s, du_x/dpy = ux uy/s, du_y/dpy = -ux^2/s.
+            q = H / s
+            exx -= q * uy * uy
+            exy += q * ux * uy
+            eyy -= q * ux * ux
+        else:
+            ss, hh = span(H, V, Li, w, inv_EA)
+        rl[2 * i] = (ss - s) * wl
+        rl[2 * i + 1] = (hh - (AZ[i] - pz)) * wl
+        fx += H * ux
+        fy += H * uy
+        fz += V
+        if with_t:
+            vt = V + w * Li
+            tt = _hypot(H, vt)
+            k = e + 3 + i
+            rl[k] = (tt - Tm[i]) * wt
+            if jac:
+                Jl[k * nu + 3 + i] = H / tt * wt
+                Jl[k * nu + 3 + n + i] = vt / tt * wt
+    rl[e] = (fx - bx) * wf
+    rl[e + 1] = (fy - by) * wf
+    rl[e + 2] = (fz - bz) * wf
+    if jac:
+        Jl[be0] = exx * wf
+        Jl[be0 + 1] = exy * wf
+        Jl[be1] = exy * wf
+        Jl[be1 + 1] = eyy * wf
+    return norm2(rl)
+
+
+# -- the payload estimator's arithmetic ------------------------------------------------------------
+def tension_consistency(H, V, L, T, AX, AY, px: float, py: float, w: float, inv_EA: float):
+    """The tower tensions' disagreement among themselves (4 cables): (ok, value) with value =
+    n'(T - T(p, L)) / |n| (N), n the left null vector of G = dT/dp (4 x 3), n_i = (-1)^i det(G
+    without row i); ok False when G has no null vector (|n| = 0). H, V: the FPK's end forces (N),
+    L: unstretched lengths (m), T: the measured tower tensions (N), AX, AY: the anchors (m, {A}),
+    (px, py) the pose's horizontal position (m). Per cable, dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p)
+    of its span equations (controller/loop/estimator.py, PayloadEstimator._consistency)."""
+    g00 = g01 = g02 = g10 = g11 = g12 = g20 = g21 = g22 = g30 = g31 = g32 = 0.0
+    r0 = r1 = r2 = r3 = 0.0
+    for i in range(4):
+        Li = L[i]
+        _s, _h, sH, sV, _sL, hH, hV, _hL = span_jac(H[i], V[i], Li, w, inv_EA)
+        dx = AX[i] - px
+        dy = AY[i] - py
+        s = _hypot(dx, dy)
+        ux = dx / s
+        uy = dy / s
+        # span residuals (s(H,V) - s_geo(p), h(H,V) - h_geo(p)): d s_geo/dp = (-ux, -uy, 0), d h_geo/dp = (0, 0, -1)
+        det = sH * hV - sV * hH
+        vt = V[i] + w * Li
+        tt = _hypot(H[i], vt)
+        tH = H[i] / tt
+        tV = vt / tt
+        # (dH, dV) = J_HV^-1 (ds_geo, dh_geo): d(H,V)/dp_x = inv @ (-ux, 0), /dp_y = inv @ (-uy, 0), /dp_z = inv @ (0, -1)
+        i11 = hV / det
+        i12 = -sV / det
+        i21 = -hH / det
+        i22 = sH / det
+        a = tH * (i11 * -ux) + tV * (i21 * -ux)
+        b = tH * (i11 * -uy) + tV * (i21 * -uy)
+        c = tH * (i12 * -1.0) + tV * (i22 * -1.0)
+        r = T[i] - tt
+        if i == 0:
+            g00, g01, g02, r0 = a, b, c, r
+        elif i == 1:
+            g10, g11, g12, r1 = a, b, c, r
+        elif i == 2:
+            g20, g21, g22, r2 = a, b, c, r
+        else:
+            g30, g31, g32, r3 = a, b, c, r
+    n0 = _det3(g10, g11, g12, g20, g21, g22, g30, g31, g32)
+    n1 = -_det3(g00, g01, g02, g20, g21, g22, g30, g31, g32)
+    n2 = _det3(g00, g01, g02, g10, g11, g12, g30, g31, g32)
+    n3 = -_det3(g00, g01, g02, g10, g11, g12, g20, g21, g22)
+    nn = _sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    if not nn > 0.0:
+        return False, 0.0
+    return True, (n0 * r0 + n1 * r1 + n2 * r2 + n3 * r3) / nn
+
+
+def _det3(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float, c0: float, c1: float,
+          c2: float) -> float:
+    """det of the 3 x 3 matrix with rows a, b, c (first-row cofactors)."""
+    return a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
+
+
+def inv3(S, out) -> bool:
+    """:func:`adjugate_inverse3` (the entry point: filterpy's ``inv`` hook calls it)."""
+    return adjugate_inverse3(S, out)
+
+
+def adjugate_inverse3(S, out) -> bool:
+    """out := S^-1 for a 3 x 3 matrix S (the Kalman filter's innovation covariance) by its adjugate;
+    False (out untouched) when det S is 0 or not finite."""
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, e, f = S[1, 0], S[1, 1], S[1, 2]
+    g, h, k = S[2, 0], S[2, 1], S[2, 2]
+    c00 = e * k - f * h
+    c01 = f * g - d * k
+    c02 = d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if det == 0.0 or not math.isfinite(det):
+        return False
+    r = 1.0 / det
+    out[0, 0] = c00 * r
+    out[1, 0] = c01 * r
+    out[2, 0] = c02 * r
+    out[0, 1] = (c * h - b * k) * r
+    out[1, 1] = (a * k - c * g) * r
+    out[2, 1] = (b * g - a * h) * r
+    out[0, 2] = (b * f - c * e) * r
+    out[1, 2] = (c * d - a * f) * r
+    out[2, 2] = (a * e - b * d) * r
+    return True
+
+
+def kf_predict(F, B, u, Q, x, P, T, xn) -> None:
+    """A Kalman filter's prediction in filterpy's arithmetic (KalmanFilter.predict, fading memory 1):
+    x := F x + B u, P := F P F' + Q, in place (x (n, 1), P (n, n)); B (n, k), u (k, 1) (B = 0 for no
+    control input); T (n, n) and xn (n) scratch."""
+    n = P.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc += F[i, k] * x[k, 0]
+        bu = 0.0
+        for j in range(B.shape[1]):
+            bu += B[i, j] * u[j, 0]
+        xn[i] = acc + bu
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += F[i, k] * P[k, j]
+            T[i, j] = acc
+    for i in range(n):
+        x[i, 0] = xn[i]
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += T[i, k] * F[j, k]
+            P[i, j] = acc + Q[i, j]
+
+
+def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
+    """A Kalman filter's measurement update for a measurement of the state's first 3 components
+    (H = [I 0]) in filterpy's arithmetic (KalmanFilter.update, Joseph form), then P symmetrised:
+    y = z - H x, S = H P H' + R, SI = S^-1, K = P H' SI, x += K y, P = (I - K H) P (I - K H)' + K R K',
+    P := (P + P')/2. x (n, 1) and P (n, n) are updated in place; y (3, 1), S, SI (3, 3), K (n, 3)
+    receive what filterpy keeps; T (n, n) is scratch. Returns the NIS y' SI y, or nan with nothing
+    changed when S is singular or not finite."""
+    n = P.shape[0]
+    for i in range(3):
+        y[i, 0] = z[i, 0] - x[i, 0]
+        for j in range(3):
+            S[i, j] = P[i, j] + R[i, j]
+    if not adjugate_inverse3(S, SI):
+        return math.nan
+    for i in range(n):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += P[i, k] * SI[k, j]
+            K[i, j] = acc
+    for i in range(n):
+        acc = 0.0
+        for k in range(3):
+            acc += K[i, k] * y[k, 0]
+        x[i, 0] = x[i, 0] + acc
+    # T := (I - K H) P, then P := T (I - K H)' + K R K' (rows of I - K H: e_i' - K_i, in the first 3 columns).
+    for i in range(n):
+        for j in range(n):
+            acc = P[i, j]
+            for k in range(3):
+                acc -= K[i, k] * P[k, j]
+            T[i, j] = acc
+    for i in range(n):
+        for j in range(i, n):
+            acc = T[i, j]
+            for k in range(3):
+                acc -= T[i, k] * K[j, k]
+            kr = 0.0
+            for a in range(3):
+                ka = 0.0
+                for b in range(3):
+                    ka += K[i, b] * R[b, a]
+                kr += ka * K[j, a]
+            if j == i:
+                P[i, i] = acc + kr
+            else:
+                # (the mirror entry in the same order: T (I-KH)' and K R K' transposed)
+                acc2 = T[j, i]
+                for k in range(3):
+                    acc2 -= T[j, k] * K[i, k]
+                kr2 = 0.0
+                for a in range(3):
+                    ka = 0.0
+                    for b in range(3):
+                        ka += K[j, b] * R[b, a]
+                    kr2 += ka * K[i, a]
+                v = 0.5 * ((acc + kr) + (acc2 + kr2))
+                P[i, j] = v
+                P[j, i] = v
+    nis = 0.0
+    for j in range(3):
+        t = 0.0
+        for i in range(3):
+            t += y[i, 0] * SI[i, j]
+        nis += t * y[j, 0]
+    return nis
+
+
+ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
+                kf_update_position, fpk_track_step, kf_predict)
+HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
+           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual)
 
 # The entry points as plain Python (the same function objects).
 PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
@@ -577,3 +937,23 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
                 1.0, 1000.0, 1e-6, True, False, 0.05, 20.0)
     k.unscale(W, np.ones(n), np.empty(n), False)
     k.finish(W, np.zeros(n, dtype=np.int64), np.ones(n), 1.0, 1e-6, 1e-6, 1, 1e-7)
+    # ConsistentFPK's: float64 C arrays, Python bools and floats (both row counts).
+    z = np.concatenate([np.zeros(3), np.full(n, 100.0), np.full(n, 10.0)])
+    Lv = np.full(n, 10.0)
+    for with_t in (False, True):
+        rows = 3 + (3 if with_t else 2) * n
+        for jac in (True, False):
+            k.fpk_eval(z, Lv, Lv, with_t, jac, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0,
+                       0.0, 0.0, 0.0, np.zeros(rows), np.zeros(rows * (3 + 2 * n)))
+    nz = 3 + 2 * n
+    k.fpk_track_step(z, z.copy(), Lv, Lv, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0,
+                     np.zeros(3 + 3 * n), np.zeros((3 + 3 * n) * nz), np.zeros(nz * nz), np.zeros(nz), 0.01)
+    # PayloadEstimator's: float64 C arrays of 4 and Python floats; a C 3 x 3 array (filterpy's S).
+    v4 = np.full(4, 10.0)
+    k.tension_consistency(v4 * 10.0, v4, v4, v4, np.arange(4.0), np.arange(4.0) + 1.0, 0.5, 0.5, 1.0, 1e-6)
+    k.inv3(np.eye(3) * 2.0, np.empty((3, 3)))
+    for nx in (6, 7):  # PoseEstimator's and PayloadEstimator's filters
+        k.kf_predict(np.eye(nx), np.zeros((nx, 1)), np.ones((1, 1)), np.eye(nx), np.zeros((nx, 1)), np.eye(nx),
+                     np.zeros((nx, nx)), np.zeros(nx))
+        k.kf_update_position(np.zeros((nx, 1)), np.eye(nx), np.zeros((3, 1)), np.eye(3), np.zeros((3, 1)),
+                             np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx)))
