@@ -65,8 +65,9 @@ def test_limits_in_cycles_and_counts():
     lim = SafetyLimits.from_robot(ROBOT, PERIOD)
     assert (lim.slack_cycles, lim.overload_cycles, lim.break_cycles, lim.encoder_cycles) == (10, 5, 2, 10)
     assert lim.estimator_window_cycles == 50
-    # chi-square bound of the window mean at 1e-6: between the mean (1) and 10
-    assert 3.0 * 3.0 < lim.estimator_bound < 3.0 * 6.0
+    # chi-square bound of the window mean (3 dof x 50 samples) at 1e-6 is 4.94, times estimator_nis_scale (10)
+    from scipy.stats import chi2
+    assert lim.estimator_bound == pytest.approx(10.0 * chi2.isf(1e-6, 150) / 50)
     cpm = 65536 / (2 * math.pi * 0.25)
     assert lim.clamp_step_counts == pytest.approx(1.0 * PERIOD * cpm)
     assert lim.max_step_counts == pytest.approx(1.5 * 1.0 * PERIOD * cpm)
