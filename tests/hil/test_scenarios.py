@@ -107,7 +107,10 @@ def _thesis_duration_s(path: Path) -> float:
     from controller.loop.trajectory import load_trajectory
 
     o = RunOptions()
-    return float(load_trajectory(str(path), v_max=o.v_max, a_max=o.a_max).with_start(ROBOT.start_pose).duration_s)
+    # the controller's jerk limit too (motion.max_jerk_m_s3: ruckig times each leg, longer than the trapezoid)
+    j = ROBOT.raw.get("motion", {}).get("max_jerk_m_s3")
+    traj = load_trajectory(str(path), v_max=o.v_max, a_max=o.a_max, j_max=None if j is None else float(j))
+    return float(traj.with_start(ROBOT.start_pose).duration_s)
 
 
 def _wait_bound(proc: Proc, before: int, what: str) -> None:
