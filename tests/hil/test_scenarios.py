@@ -185,7 +185,10 @@ def full_run(vcan0, tmp_path_factory):
     emulator = _emulator(out / "emulator")
     dump = Candump(out)
     duration = math.ceil(_thesis_duration_s(_thesis_path(out)) + 1.0)
-    ctl = _controller(out, "full", duration)
+    # The emulator process runs the static plant in the guest (speed), a twin without inertia: the
+    # controller's inertial feed-forward and payload estimation are for a robot with mass, so this
+    # run leaves them off and checks the static twin's tracking bound (as the embedded rig's tests do).
+    ctl = _controller(out, "full", duration, "--feedforward", "off", "--mass-estimation", "off")
     try:
         rc = ctl.wait(PROC_TIMEOUT_S)
     finally:
