@@ -28,6 +28,9 @@ import numpy as np
 
 from protocol.robot import RobotDescription
 
+# Irvine's span and flexibility of one cable: the static plant's own (one implementation in the emulator)
+from .plant import _span
+
 
 @dataclass
 class Modes:
@@ -49,22 +52,6 @@ class Modes:
     V_N: np.ndarray
 
 
-def _span(H: float, V: float, L: float, w: float, c: float):
-    """Irvine's span (s, h) and flexibility (ds/dH, ds/dV = dh/dH, dh/dV) of one cable.
-
-    H > 0 horizontal tension, V vertical force at the end-effector end (positive = pulls up), L
-    unstretched length, w weight per metre, c = 1/EA (0: inextensible).
-    """
-    Vt = V + w * L
-    Te = math.hypot(H, V)
-    Tt = math.hypot(H, Vt)
-    dA = math.asinh(Vt / H) - math.asinh(V / H)
-    s = H * L * c + H / w * dA
-    h = (V * L + 0.5 * w * L * L) * c + (Tt - Te) / w
-    q = (Vt / Tt - V / Te) / w
-    return s, h, L * c + dA / w - q, H / w * (1.0 / Tt - 1.0 / Te), L * c + q
-
-
 def cable_forces(s: float, h: float, L: float, w: float, c: float, H0: float, V0: float,
                  tol_m: float = 1e-11, max_iter: int = 60) -> tuple[float, float, np.ndarray]:
     """(H, V) of a cable of length L spanning (s, h), by Newton from (H0, V0) close to the solution.
@@ -75,7 +62,7 @@ def cable_forces(s: float, h: float, L: float, w: float, c: float, H0: float, V0
     H, V = float(H0), float(V0)
     resid = math.inf
     for _ in range(max_iter):
-        ss, hh, fhh, fhv, fvv = _span(H, V, L, w, c)
+        ss, hh, fhh, fhv, fvv, _, _ = _span(H, V, L, w, c)
         rs, rh = ss - s, hh - h
         resid = abs(rs) + abs(rh)
         if resid <= tol_m:
@@ -94,7 +81,7 @@ def cable_forces(s: float, h: float, L: float, w: float, c: float, H0: float, V0
     else:
         if not resid <= 1e-7:
             raise RuntimeError(f"cable_forces: no convergence at span ({s}, {h}) m, L = {L} m")
-    _, _, fhh, fhv, fvv = _span(H, V, L, w, c)
+    _, _, fhh, fhv, fvv, _, _ = _span(H, V, L, w, c)
     det = fhh * fvv - fhv * fhv
     return H, V, np.array([[fvv, -fhv], [-fhv, fhh]]) / det
 

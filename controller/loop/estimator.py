@@ -155,6 +155,16 @@ class PoseEstimator:
         if self._track is not None:
             self._track.valid = False
 
+    def _update_measured(self, ok: bool) -> None:
+        """The measurement update with this cycle's FPK pose when ``ok``; else no update (nis NaN)."""
+        if not ok:
+            self.nis = math.nan
+            return
+        z = self._z
+        mp = self.measured_pose
+        z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
+        self._update_position()
+
     def _update_position(self) -> None:
         """The filter's measurement update with the position in ``self._z``, P symmetrised after it;
         sets ``nis``. A singular innovation covariance restarts P at the prior (counted).
@@ -277,13 +287,7 @@ class PoseEstimator:
         ok = self.measure(lengths, tensions)
         kf = self.kf
         self._predict()
-        if ok:
-            z = self._z
-            mp = self.measured_pose
-            z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
-            self._update_position()
-        else:
-            self.nis = math.nan
+        self._update_measured(ok)
         x = np.ravel(kf.x)
         self.pose[:] = x[:3]
         self.velocity[:] = x[3:6]
@@ -575,13 +579,7 @@ class PayloadEstimator(PoseEstimator):
         theta_before = self._theta
         p66 = float(kf.P[6, 6])
         self._predict()
-        if ok:
-            z = self._z
-            mp = self.measured_pose
-            z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
-            self._update_position()
-        else:
-            self.nis = math.nan
+        self._update_measured(ok)
         x = kf.x
         th = float(x[6, 0])
         if not use_mass:
