@@ -395,7 +395,9 @@ def test_b_emulator_killed_controller_detects_and_stops(vcan0, tmp_path):
         _settle_capture()
         capture = dump.stop()
     _no_traceback(ctl)
-    assert rc == 1, ctl.describe()  # a fault stop (run.py: 0 only when the run finished)
+    # a fault stop: 1 when the drives' heartbeat loss is seen first, 3 when their TPDOs' loss (a safety
+    # kind) is; under TCG either timeout can expire first (both name every drive)
+    assert rc in (1, 3), ctl.describe()
     summary, run_dir = run_dir_from_json(ctl.stdout())
     assert summary["stop_reason"] == "fault", summary
     assert summary["faults"], summary
