@@ -97,6 +97,21 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "rope_inertia_kg": ("vec3", "nonneg"),  # diagonal, kg ({A}): the ropes' share in the feed-forward
     },
     "motion": {"max_jerk_m_s3": ("float", "pos_or_inf")},
+    # Active damping through the cables (controller/loop/damping.py DampingParams has the defaults).
+    "damping": {
+        "gain_s": ("vec3", "nonneg"),            # K_d per axis, s: pose shift per m/s of velocity error
+        "integral_per_s": ("vec3", "nonneg"),    # K_i per axis, 1/s: the pose error's integral rate
+        "max_shift_m": ("float", "nonneg"),      # bound of each axis' shift, m
+        "integral_max_m": ("float", "nonneg"),   # bound of each axis' integral share, m
+        "max_rate_m_s": ("float", "pos"),        # bound of the shift's rate, m/s
+        "max_accel_m_s2": ("float", "pos"),      # bound of the shift's change of rate, m/s^2
+        "workspace_margin_m": ("float", "nonneg"),
+        "velocity_filter_s": ("float", "nonneg"),  # low-pass of the velocity error, s
+        "cable_gain_m_s_N": ("float", "nonneg"),   # collocated: pay-out rate per N of tension error, m/(s N)
+        "cable_highpass_s": ("float", "nonneg"),   # its high-pass of the tension error, s
+        "cable_leak_s": ("float", "nonneg"),       # its offset's return to zero, s
+        "cable_max_offset_m": ("float", "nonneg"), # bound of each cable's offset, m
+    },
     # Safety supervision (controller/loop/safety.py): debounce times, windows and tolerances. The
     # whole table is optional: a description without it gets SAFETY_DEFAULTS (recorded in run.json).
     "safety": {
@@ -121,7 +136,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "tpdo_reject_window_ms": ("float", "pos"),
     },
 }
-_OPTIONAL_TABLES = {"payload", "motion"}
+_OPTIONAL_TABLES = {"payload", "motion", "damping"}
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N")}
 

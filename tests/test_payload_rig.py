@@ -59,7 +59,7 @@ def test_a_platform_100_kg_heavier_than_the_model_static_plant(tmp_path):
 
 def _dyn(tmp_path, run_id, robot=ROBOT, plant_robot=None, hooks=None, scenario=None, duration=16.0, **kw):
     base = dict(rate_hz=100.0, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path),
-                run_id=run_id, feedforward=True, mass_estimation=True)
+                run_id=run_id, feedforward=True, mass_estimation=True, damping=True)
     base.update(kw)
     summary, ctl = run_embedded(robot, RunOptions(**base), rig_hooks=hooks, plant="dynamic",
                                 plant_robot=plant_robot, scenario=scenario)
@@ -75,7 +75,7 @@ def _rms(a):
 
 def test_dynamic_plant_feedforward_and_mass_estimation_track_within_1_mm_rms(tmp_path):
     on, rows_on = _dyn(tmp_path, "on")
-    off, rows_off = _dyn(tmp_path, "off", feedforward=False, mass_estimation=False)
+    off, rows_off = _dyn(tmp_path, "off", feedforward=False, mass_estimation=False, damping=False)
     assert on["stop_reason"] == off["stop_reason"] == "finished" and on["plant"] == "dynamic"
     tr_on, tr_off = _col(rows_on, "tracking_error_mm"), _col(rows_off, "tracking_error_mm")
     assert _rms(tr_on) <= 1.0 and np.nanmax(tr_on) <= 3.0

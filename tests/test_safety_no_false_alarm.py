@@ -30,8 +30,9 @@ def no_false_alarm(tmp, name, trajectory, duration_s=None, plant=PLANT):
     wait = 0.05 if name == "tpdo_loss" else 0.5
     s, _ = run_scenario(tmp, name, run_id=f"{name}-{trajectory}", plant=plant, duration_s=duration_s,
                         trajectory=trajectory, tpdo_wait_lockstep_s=wait,
-                        # as `cablebot run` runs by default: inertial feed-forward and the payload estimator on
-                        feedforward=True, mass_estimation=True)
+                        # as `cablebot run` runs by default: inertial feed-forward, the payload estimator
+                        # and the active damping on
+                        feedforward=True, mass_estimation=True, damping=True)
     return s
 
 

@@ -255,7 +255,7 @@ def estimator(tmp, plant="static"):
     # with the payload estimator (cablebot run's default): it latches the load cells out, and the
     # safety supervision stops the run (with mass estimation off see test_an_fpk_that_finds_no_pose...)
     s, _ = run_scenario(tmp, "estimator_anchor", plant_sets=["winch.2.anchor_m=[-42.393,28.323,7.6]"], plant=plant,
-                        mass_estimation=True, feedforward=True)
+                        mass_estimation=True, feedforward=True, damping=True)
     ev = events_of(s["run_dir"])
     c_run = [e for e in ev if e["kind"] == "start" and e["detail"].get("step") == "motion"][0]["cycle"]
     return s, c_run

@@ -50,6 +50,7 @@ from protocol.units import scaling_from_robot
 
 from controller.mechanics.allocation import make_allocator
 from controller.mechanics.allocation.solution import MAX_ITER_REACHED, SOLVED
+from controller.loop.damping import ActiveDamping, CableDamping, DampingParams
 from controller.loop.estimator import PayloadEstimator, PayloadParams, PoseEstimator
 from controller.mechanics.fpk import make_fpk
 from controller.mechanics.ipk import make_ipk
@@ -86,6 +87,9 @@ class CycleConfig:
     # The payload estimator (mass in the Kalman filter, from the load cells; consistent method):
     # its mass feeds the allocation and the IPK every cycle. Off: the model's mass for ever.
     mass_estimation: bool = False
+    # Active damping of the platform's modes (controller/loop/damping.py; with the payload
+    # estimator, whose Newton model gives the velocity): gains from the description's [damping].
+    damping: bool = False
     budgets_us: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -172,11 +176,31 @@ class ControlCycle:
         else:
             self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter,
                                            mass_kg=m.mass)
-        # Active damping of the platform's modes (with the payload estimator, whose Newton model gives
-        # the velocity): the wrench gains -C (v_est - v_planned), C = payload.damping_N_s_m (diagonal).
+        # The wrench's damping force (payload.damping_N_s_m, N s/m, default 0: unstable through the
+        # estimator at 250 N s/m, see DEFAULT_DAMPING_N_S_M); the pose-shift damping below replaces it.
         self.damping = np.asarray(_damping(robot), dtype=float) if self.mass_estimation else np.zeros(3)
         self.vel_now = [0.0, 0.0, 0.0]     # planned velocity at t_k, m/s
         self.damping_max_N = 0.1 * m.mass * m.g  # bound of the damping force per axis, N
+        # Active damping: the commanded pose shifted by the estimator's velocity (and pose) error
+        # (controller/loop/damping.py); on only with the payload estimator (its Newton velocity).
+        self.damping_params = DampingParams.from_robot(robot)
+        ws = robot.section("workspace") if hasattr(robot, "section") else None
+        bounds = ([ws["x_m"], ws["y_m"], ws["z_m"]] if ws is not None
+                  else [(-math.inf, math.inf)] * 3)
+        self.damper = ActiveDamping(self.damping_params, self.period_s, bounds,
+                                    enabled=bool(cfg.damping) and self.mass_estimation)
+        self.commanded = [0.0, 0.0, 0.0]   # the pose the IPK is solved for: desired + damping shift
+        dp = self.damping_params
+        self.cable_damper = CableDamping(n, dp.cable_gain_m_s_N, dp.cable_highpass_s, dp.cable_leak_s,
+                                         dp.cable_max_offset_m, dp.max_rate_m_s, dp.max_accel_m_s2, self.period_s,
+                                         enabled=bool(cfg.damping) and self.mass_estimation)
+        # The allocation's tower tensions (N) of the last cycles: the lengths commanded in cycle j are
+        # for the pose at t_{j+1} + lead = t_{j+d} (d = (period + lead) / period), so the load cells at
+        # t_k are compared with the tensions of cycle k - d, the ring's row d - 1 before its newest
+        # (the newest is cycle k - 1's; a ring allocated once).
+        self._T_delay = max(0, int(round((self.period_s + cfg.lead_s) / self.period_s)) - 1)
+        self._T_ring = np.full((self._T_delay + 1, n), np.nan)
+        self._T_k = 0
         self.accel_des = [0.0, 0.0, 0.0]   # planned acceleration at the commanded time, m/s^2
         self.accel_now = [0.0, 0.0, 0.0]   # planned acceleration at t_k (the estimator's inertia)
         self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
@@ -262,6 +286,12 @@ class ControlCycle:
         if self.mass_estimation:
             # the wrench's (low-passed) mass starts at the estimate weighed at rest, not the model's
             self.mass_used = float(self.estimator.mass_estimate)
+        # The dampers start from rest: the tensions allocated before (for the model's mass, before the
+        # robot was weighed) are no reference for the motion's (a step of the reference would be read
+        # as a tension change and paid out); the ring refills within (period + lead) / period cycles.
+        self.cable_damper.reset()
+        self.damper.reset()
+        self._T_ring[:] = np.nan
 
     def plan(self, t_s: float) -> None:
         """Desired pose for the next SYNC: p_des(t_{k+1} + lead) (hold the start pose until moving)."""
@@ -282,6 +312,24 @@ class ControlCycle:
             ad[0] = ad[1] = ad[2] = 0.0
             vn = self.vel_now
             vn[0] = vn[1] = vn[2] = 0.0
+        c = self.commanded
+        c[0], c[1], c[2] = d[0], d[1], d[2]
+        dm = self.damper
+        if dm.enabled and self.trajectory is not None:
+            # Fed back only on a measured pose with the load cells in (the Newton model's velocity is
+            # otherwise a prediction from the plan), and only once the motion has started.
+            est = self.estimator
+            trusted = (self.moving and est.measured and est.load_cells_consistent
+                       and not est.load_cells_latched)
+            dm.update(est.pose, est.velocity, self.desired_now, self.vel_now, trusted)
+            dm.apply(c)
+        cd = self.cable_damper
+        if cd.enabled:
+            est = self.estimator
+            trusted = (self.moving and est.measured and est.load_cells_consistent
+                       and not est.load_cells_latched)
+            ring = self._T_ring
+            cd.update(self.tensions, ring[(self._T_k - self._T_delay) % ring.shape[0]], trusted)
 
     def set_wrench(self) -> None:
         """The allocation's wrench for this cycle: b = m (g e_z + a) + M_r a - F (see the module docstring)."""
@@ -323,7 +371,7 @@ class ControlCycle:
 
     def allocate_and_ipk(self) -> None:
         """Allocation then IPK (split for the consistent method, timed as two stages)."""
-        p = self.desired
+        p = self.commanded
         ipk = self.ipk
         self.set_wrench()
         if self.split:
@@ -357,6 +405,13 @@ class ControlCycle:
             self.ipk_status = 0
             for i in range(self.n):
                 self.length_cmd[i] = float(L[i])
+            if self.cable_damper.enabled:
+                Tt = res.tensions_tower_N
+                self._T_k += 1
+                row = self._T_ring[self._T_k % self._T_ring.shape[0]]
+                for i in range(self.n):
+                    row[i] = float(Tt[i])
+                self.cable_damper.apply(self.length_cmd)
         else:
             self.ipk_status = 1       # hold the previous lengths; the record says so
             self.ipk_failures += 1
@@ -434,6 +489,12 @@ class ControlCycle:
             r[col[f"tension_meas_{j}"]] = self.tensions[i]
             r[col[f"length_cmd_{j}"]] = self.length_cmd[i]
             r[col[f"length_meas_{j}"]] = self.lengths[i]
+        cd = self.cable_damper
+        if "damping_active" in col:
+            off = cd.offset
+            for i in range(n):
+                r[col[f"damping_dl_{i + 1}"]] = off[i]
+            r[col["damping_active"]] = 1.0 if (cd.active or self.damper.active) else 0.0
         return r
 
 

@@ -71,6 +71,10 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
         "mass_true_kg",         # the plant's mass at the end-effector (effector + payload), kg (embedded rig)
     ]
+    # active damping (controller/loop/damping.py): each cable's length offset, m (paid out positive;
+    # 0 with --damping off), and whether the feedback ran this cycle (1) or was held off (0)
+    cols += _per_cable("damping_dl_", n_cables)
+    cols += ["damping_active"]
     return cols
 
 
@@ -78,7 +82,7 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected", "damping_")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")

@@ -75,6 +75,8 @@ class RunOptions:
     # library default keeps the static controller, which the static plant's tests measure).
     feedforward: bool = False
     mass_estimation: bool = False
+    # Active damping (controller/loop/damping.py; cli.md: `cablebot run --damping`, default on).
+    damping: bool = False
     run_id: str | None = None
     command: str = "cablebot run"
     plant: str | None = None        # the embedded rig's plant kind (recorded; None on a bus)
@@ -141,7 +143,8 @@ class Controller:
         # SYNC_{k+2}: plan one period beyond t_{k+1}. The drives' own loops are theirs to close.
         lead = self.period_s if opts.lead_s is None else opts.lead_s
         self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
-                               feedforward=opts.feedforward, mass_estimation=opts.mass_estimation)
+                               feedforward=opts.feedforward, mass_estimation=opts.mass_estimation,
+                               damping=opts.damping)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
         # A jerk limit (motion.max_jerk_m_s3) times the legs with ruckig: a continuous acceleration.
@@ -575,6 +578,7 @@ class Controller:
             "stop_after_s": getattr(self, "stop_after_s", math.nan),
             "mass_estimate_kg": mass_est,
             "feedforward": bool(self.cycle.feedforward),
+            "damping": bool(self.cycle.damper.enabled or self.cycle.cable_damper.enabled),
             "load_cell_rejects": int(getattr(self.cycle.estimator, "load_cell_rejects", 0)),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
