@@ -194,3 +194,21 @@ def test_lockstep_damping_shortens_the_ringing_after_a_100_kg_payload(tmp_path):
     assert 1e-4 < np.nanmax(np.abs(dl)) <= 0.02
     assert np.nanmax(np.abs(np.stack([c_off[f"damping_dl_{i}"] for i in range(1, 5)]))) == 0.0
     assert np.nanmean(c_on["damping_active"]) > 0.9
+
+
+def test_cli_damping_flag(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    def run(*extra):
+        out = subprocess.run([sys.executable, "-m", "controller", "run", "--lockstep", "--plant", "static",
+                              "--duration", "1", "--json", "--no-realtime", "--no-report", "--log-dir", str(tmp_path),
+                              *extra], capture_output=True, text=True, timeout=300)
+        return out
+
+    on, off = run(), run("--damping", "off")
+    assert on.returncode == 0 and off.returncode == 0, (on.stderr[-800:], off.stderr[-800:])
+    assert json.loads(on.stdout)["damping"] is True and json.loads(off.stdout)["damping"] is False
+    bad = run("--damping", "maybe")
+    assert bad.returncode == 2 and "--damping" in bad.stderr and "Traceback" not in bad.stderr
