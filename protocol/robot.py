@@ -111,6 +111,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "cable_highpass_s": ("float", "nonneg"),   # its high-pass of the tension error, s
         "cable_leak_s": ("float", "nonneg"),       # its offset's return to zero, s
         "cable_max_offset_m": ("float", "nonneg"), # bound of each cable's offset, m
+        "cable_vertical_inertia_N_s2_m": ("float", "finite"),  # tower tension per m/s^2 of planned a_z, N
     },
     # Safety supervision (controller/loop/safety.py): debounce times, windows and tolerances. The
     # whole table is optional: a description without it gets SAFETY_DEFAULTS (recorded in run.json).

@@ -133,8 +133,8 @@ def test_pose_correction_opposes_the_velocity_error_is_bounded_and_stays_in_the_
 
 def test_description_keys_defaults_and_validation():
     p = DampingParams.from_robot(ROBOT)
-    assert p.cable_gain_m_s_N == 5e-6 and p.gain_s == (0.0, 0.0, 0.0)
-    assert DampingParams.from_robot(load_robot("controller/deploy/robot.toml")).cable_gain_m_s_N == 5e-6
+    assert p.cable_gain_m_s_N == 2e-5 and p.cable_vertical_inertia_N_s2_m == 450.0 and p.gain_s == (0.0, 0.0, 0.0)
+    assert DampingParams.from_robot(load_robot("controller/deploy/robot.toml")).cable_gain_m_s_N == 2e-5
     r = ROBOT.with_overrides(["damping.cable_gain_m_s_N=1e-5", "damping.gain_s=[0,0,0.02]"])
     p = DampingParams.from_robot(r)
     assert p.cable_gain_m_s_N == 1e-5 and p.gain_s == (0.0, 0.0, 0.02)
@@ -183,12 +183,20 @@ def test_lockstep_damping_shortens_the_ringing_after_a_100_kg_payload(tmp_path):
     assert on["stop_reason"] == off["stop_reason"] == "finished" and on["damping"] and not off["damping"]
     assert on["safety"]["targets_clamped_cycles"] == 0  # the correction never reaches the drives' limits
     # today (off): the payload's arrival rings the 2 %-damped vertical mode for tens of seconds
-    # (measured: 25.0 mm off, 11.0 mm on, half the peak-to-peak of the vertical error over 18-22 s)
+    # (measured: 25.0 mm off, 0.6 mm on: half the peak-to-peak of the vertical error over 18-22 s,
+    # 11-15 s after the ramp ends)
     ring_off = _ringing_mm(c_off, 18.0, 22.0)
     assert ring_off > 15.0
-    # damping on: 11-15 s after the ramp the same window rings at most 0.6 as much
     ring_on = _ringing_mm(c_on, 18.0, 22.0)
-    assert ring_on < 0.6 * ring_off, (ring_on, ring_off)
+    assert ring_on < 0.15 * ring_off, (ring_on, ring_off)
+    # recovered: the tracking error back under 1.5 mm there (0.7 mm measured; 25 mm off)
+    late_on = (c_on["t"] >= 18.0) & (c_on["t"] < 22.0)
+    late_off = (c_off["t"] >= 18.0) & (c_off["t"] < 22.0)
+    assert np.nanmax(c_on["tracking_error_mm"][late_on]) < 1.5
+    assert np.nanmax(c_off["tracking_error_mm"][late_off]) > 10.0
+    # and the mass estimate is right there (the payload weighed while the platform settles)
+    me = c_on["mass_est_kg"][late_on] - c_on["mass_true_kg"][late_on]
+    assert abs(np.nanmean(me)) < 2.0
     # what it commanded is recorded, within its bound, and zero with damping off
     dl = np.stack([c_on[f"damping_dl_{i}"] for i in range(1, 5)])
     assert 1e-4 < np.nanmax(np.abs(dl)) <= 0.02

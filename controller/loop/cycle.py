@@ -30,6 +30,12 @@ Stages and their budgets (``CycleConfig.budgets_us``):
 - ipk:      the catenary lengths, warm-started from the last cycle's result: one allocate+finish
             round (one Newton step per cable), a further one only while the equilibrium residual
             exceeds ``ipk_tol_N``, at most ``ipk_outer_cap`` (the rounds are recorded);
+- (damping) with ``damping`` (and the payload estimator, whose load-cell gate it trusts): each cable's
+            length gains the collocated damper's offset (its load cell's high-passed tension error
+            against the allocation's tower tension for the same instant, plus the ropes' vertical
+            inertia at the planned acceleration), and the IPK's pose the estimator-velocity
+            correction (gain 0 by default); :mod:`controller.loop.damping`, the description's
+            ``[damping]``;
 - write:    lengths -> drive counts (targets of the RPDOs).
 
 If the IPK fails (non-finite or not converged within its cap) the previous targets are held and the
@@ -87,8 +93,8 @@ class CycleConfig:
     # The payload estimator (mass in the Kalman filter, from the load cells; consistent method):
     # its mass feeds the allocation and the IPK every cycle. Off: the model's mass for ever.
     mass_estimation: bool = False
-    # Active damping of the platform's modes (controller/loop/damping.py; with the payload
-    # estimator, whose Newton model gives the velocity): gains from the description's [damping].
+    # Active damping of the platform's modes (controller/loop/damping.py; with the payload estimator
+    # only, whose load-cell gate says when the load cells may be fed back): the description's [damping].
     damping: bool = False
     budgets_us: dict[str, float] = field(default_factory=dict)
 
@@ -181,8 +187,8 @@ class ControlCycle:
         self.damping = np.asarray(_damping(robot), dtype=float) if self.mass_estimation else np.zeros(3)
         self.vel_now = [0.0, 0.0, 0.0]     # planned velocity at t_k, m/s
         self.damping_max_N = 0.1 * m.mass * m.g  # bound of the damping force per axis, N
-        # Active damping: the commanded pose shifted by the estimator's velocity (and pose) error
-        # (controller/loop/damping.py); on only with the payload estimator (its Newton velocity).
+        # Active damping (controller/loop/damping.py), with the payload estimator only: the pose
+        # correction from its velocity (gain 0 by default) and the collocated per-cable damper.
         self.damping_params = DampingParams.from_robot(robot)
         ws = robot.section("workspace") if hasattr(robot, "section") else None
         bounds = ([ws["x_m"], ws["y_m"], ws["z_m"]] if ws is not None
@@ -199,8 +205,9 @@ class ControlCycle:
         # t_k are compared with the tensions of cycle k - d, the ring's row d - 1 before its newest
         # (the newest is cycle k - 1's; a ring allocated once).
         self._T_delay = max(0, int(round((self.period_s + cfg.lead_s) / self.period_s)) - 1)
-        self._T_ring = np.full((self._T_delay + 1, n), np.nan)
+        self._T_ring = [[math.nan] * n for _ in range(self._T_delay + 1)]  # (lists: cheaper per element)
         self._T_k = 0
+        self._rope_kz = float(dp.cable_vertical_inertia_N_s2_m)
         self.accel_des = [0.0, 0.0, 0.0]   # planned acceleration at the commanded time, m/s^2
         self.accel_now = [0.0, 0.0, 0.0]   # planned acceleration at t_k (the estimator's inertia)
         self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
@@ -291,7 +298,9 @@ class ControlCycle:
         # as a tension change and paid out); the ring refills within (period + lead) / period cycles.
         self.cable_damper.reset()
         self.damper.reset()
-        self._T_ring[:] = np.nan
+        for row in self._T_ring:
+            for i in range(self.n):
+                row[i] = math.nan
 
     def plan(self, t_s: float) -> None:
         """Desired pose for the next SYNC: p_des(t_{k+1} + lead) (hold the start pose until moving)."""
@@ -329,7 +338,14 @@ class ControlCycle:
             trusted = (self.moving and est.measured and est.load_cells_consistent
                        and not est.load_cells_latched)
             ring = self._T_ring
-            cd.update(self.tensions, ring[(self._T_k - self._T_delay) % ring.shape[0]], trusted)
+            # The reference: the allocation's tower tensions for t_k, plus what the ropes' own vertical
+            # inertia adds at the planned acceleration (the allocation, a force on the platform, leaves
+            # it out). (A reference scaled by the mass the estimator sees before the wrench's low-pass does, so
+            # that the payload's arrival is not yielded to, was measured: the peak drop 177 mm instead
+            # of 221, but the estimate swings with the ringing and the damping halved: 7.9 mm rms
+            # from 3 s after the ramp instead of 3.3. Not used.)
+            cd.update(self.tensions, ring[(self._T_k - self._T_delay) % len(ring)], trusted,
+                      self._rope_kz * self.accel_now[2])
 
     def set_wrench(self) -> None:
         """The allocation's wrench for this cycle: b = m (g e_z + a) + M_r a - F (see the module docstring)."""
@@ -408,7 +424,7 @@ class ControlCycle:
             if self.cable_damper.enabled:
                 Tt = res.tensions_tower_N
                 self._T_k += 1
-                row = self._T_ring[self._T_k % self._T_ring.shape[0]]
+                row = self._T_ring[self._T_k % len(self._T_ring)]
                 for i in range(self.n):
                     row[i] = float(Tt[i])
                 self.cable_damper.apply(self.length_cmd)

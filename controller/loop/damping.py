@@ -26,6 +26,14 @@ Safety (the correction is a feedback through a sensor chain that can fail):
   decays to zero at the rate limit (no jump) and the integral is released the same way;
 - only while the path is moving or holding (not before the motion starts).
 
+Two mechanisms, both here:
+
+- :class:`CableDamping` (on by default): collocated, each winch yields to its own load cell. Measured
+  on the dynamic plant it is the one that works (see its docstring and the description's comments);
+- :class:`ActiveDamping` (the pose correction above; gains 0 by default): the textbook Cartesian form,
+  limited today by the estimator's velocity, which echoes the commanded lengths (the FPK is
+  quasi-static): unstable at K_d = 0.05 s, while with the plant's true velocity 0.3 s damps well.
+
 Nothing here allocates on the cycle path: the state is a few floats in lists made once.
 """
 
@@ -51,6 +59,13 @@ class DampingParams:
     velocity_filter_s: time constant of a first-order low-pass on the velocity error, s (0: none).
         It bounds the loop gain at high frequency, where the estimator's velocity echoes the
         correction itself (see :meth:`ActiveDamping.update`).
+    cable_gain_m_s_N: the collocated damper's gain b, m/s of pay-out per N of tension error (0: off).
+    cable_highpass_s: time constant of its high-pass of the tension error, s.
+    cable_leak_s: time constant of its offset's return to 0, s.
+    cable_max_offset_m: bound of each cable's offset, m.
+    cable_vertical_inertia_N_s2_m: the tower tension per m/s^2 of planned vertical acceleration that
+        the ropes' own inertia adds (N s^2/m, each cable; identified from a run), part of the
+        reference so that the damper does not yield to the path's own accelerations.
     """
 
     gain_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -61,10 +76,11 @@ class DampingParams:
     max_accel_m_s2: float = 1.0
     workspace_margin_m: float = 0.0
     velocity_filter_s: float = 0.0
-    cable_gain_m_s_N: float = 5e-6
+    cable_gain_m_s_N: float = 2e-5
     cable_highpass_s: float = 0.3
     cable_leak_s: float = 1.0
     cable_max_offset_m: float = 0.02
+    cable_vertical_inertia_N_s2_m: float = 450.0
 
     @classmethod
     def from_robot(cls, robot: Any) -> "DampingParams":
@@ -174,9 +190,10 @@ class CableDamping:
 
     Per cable i, an offset dL_i (m, paid out positive) is added to the commanded length, with
 
-        d(dL_i)/dt = b (T_i - T_ref,i)_hp - dL_i / tau_leak
+        d(dL_i)/dt = b (T_i - T_ref,i - T_extra)_hp - dL_i / tau_leak
 
-    T_i the tower tension the load cell reads, T_ref,i the allocation's tower tension, ``_hp`` a
+    T_i the tower tension the load cell reads, T_ref,i the allocation's tower tension for the same
+    instant, T_extra what the ropes' inertia adds at the planned acceleration (the caller's), ``_hp`` a
     first-order high-pass (``highpass_s``) so that a static disagreement (a mass not yet in the
     wrench, the model's error) does not pay out the cable for ever. Sensor and actuator sit at the
     same place (the winch), and paying out while the tension rises absorbs power (dT d(dL)/dt >= 0):
@@ -210,7 +227,7 @@ class CableDamping:
             self._lp[i] = math.nan
         self.active = False
 
-    def update(self, T_meas: Sequence[float], T_ref: Sequence[float], trusted: bool) -> None:
+    def update(self, T_meas: Sequence[float], T_ref: Sequence[float], trusted: bool, T_extra: float = 0.0) -> None:
         """This cycle's offsets from the load cells' tower tensions ``T_meas`` (N) against the
         allocation's ``T_ref`` (N, computed for this instant); ``trusted``: the load cells may be fed
         back (else the offsets return to 0 within the rate and acceleration limits)."""
@@ -220,7 +237,7 @@ class CableDamping:
         ok = trusted
         if ok:
             for i in range(self.n):
-                e = float(T_meas[i]) - float(T_ref[i])
+                e = float(T_meas[i]) - float(T_ref[i]) - T_extra
                 if e - e != 0.0:  # NaN or inf: not fed back
                     ok = False
                     break
