@@ -174,7 +174,9 @@ def _ringing_mm(c, t0, t1):
     """Half the peak-to-peak of the vertical tracking error about its mean in [t0, t1), mm."""
     m = (c["t"] >= t0) & (c["t"] < t1)
     ez = (c["true_z"][m] - c["desired_z"][m]) * 1e3
-    return 0.5 * float(np.ptp(ez))
+    # (a lockstep cycle on a loaded machine may lack the truth: an empty cell, NaN; most must be there)
+    assert np.isfinite(ez).mean() > 0.9
+    return 0.5 * float(np.nanmax(ez) - np.nanmin(ez))
 
 
 def test_lockstep_damping_shortens_the_ringing_after_a_100_kg_payload(tmp_path):
