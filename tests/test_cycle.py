@@ -35,7 +35,8 @@ def _run(cfg, n):
 def test_one_ipk_round_per_cycle_at_the_loops_tolerance_commands_the_converged_lengths():
     n = 400  # 4 s at 100 Hz: the start of the path, accelerating
     o1, s1, L1 = _run(CycleConfig(rate_hz=100.0), n)
-    o2, s2, L2 = _run(CycleConfig(rate_hz=100.0, ipk_tol_N=1e-7), n)
+    # (1e-7 N is below what the loop's piqp tolerances leave, ~1e-5 N: tightened with them)
+    o2, s2, L2 = _run(CycleConfig(rate_hz=100.0, ipk_tol_N=1e-7, qp_eps_abs=1e-9, qp_eps_rel=1e-12), n)
     assert (s1 == 0).all() and (s2 == 0).all()
     assert (o1 == 1).mean() > 0.95 and o2.max() >= 2
     assert np.abs(L1 - L2).max() < 5e-6  # m: what the second round would have changed

@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 import pytest
+from types import SimpleNamespace
 
 pytest.importorskip("numba")
 
@@ -84,6 +85,14 @@ def test_one_code_two_executions():
     for name in ("span", "span_jac", "solve_given_H", "curvature_given_H", "inextensible_given_H", "tension_largest"):
         assert getattr(catenary, name) is getattr(kernels, name)
         assert not isinstance(getattr(catenary, name), numba.core.registry.CPUDispatcher)
+
+
+def _snapshot(r):
+    """The compared figures of a result, copied."""
+    return SimpleNamespace(lengths_m=r.lengths_m.copy(), tensions_N=r.tensions_N.copy(), H_N=r.H_N.copy(),
+                           V_N=r.V_N.copy(), allocation=SimpleNamespace(x=np.array(r.allocation.x)),
+                           iterations=r.iterations.copy(), status=r.status,
+                           equilibrium_residual_N=r.equilibrium_residual_N)
 
 
 @pytest.mark.parametrize("var", ["CABLEBOT_NO_JIT", "NUMBA_DISABLE_JIT"])
@@ -210,6 +219,14 @@ print(json.dumps(out))
 """
 
 
+def _snapshot(r):
+    """The compared figures of a result, copied."""
+    return SimpleNamespace(lengths_m=r.lengths_m.copy(), tensions_N=r.tensions_N.copy(), H_N=r.H_N.copy(),
+                           V_N=r.V_N.copy(), allocation=SimpleNamespace(x=np.array(r.allocation.x)),
+                           iterations=r.iterations.copy(), status=r.status,
+                           equilibrium_residual_N=r.equilibrium_residual_N)
+
+
 @pytest.mark.parametrize("var", ["CABLEBOT_NO_JIT", "NUMBA_DISABLE_JIT"])
 def test_a_process_with_the_jit_off_computes_what_the_compiled_loop_computes(models, path, var):
     steps = 600
@@ -224,10 +241,10 @@ def test_a_process_with_the_jit_off_computes_what_the_compiled_loop_computes(mod
     ours = []
     cap, tol, stol = loop_rounds()
     r = ipk.solve(path[0])
-    ours.append(r)
+    ours.append(_snapshot(r))
     for k in range(1, steps):
         r = loop_ipk(ipk, path[k], r, cap, tol, stol)
-        ours.append(r)
+        ours.append(_snapshot(r))  # (the loop's fused step reuses its two result buffers)
     ours += [ipk.solve(path[k]) for k in range(0, len(path), 4000)]
     assert len(ours) == len(theirs)
     for j, (a, b) in enumerate(zip(ours, theirs)):

@@ -125,6 +125,10 @@ def test_budget_table_matches_the_records(report):
     budgets = meta["budgets_us"] | {"cycle": meta["budgets_us"].get("cycle", meta["period_us"])}
     assert cycles["t_cycle_us"].size > 100 and np.ptp(cycles["t_cycle_us"]) > 0  # a real, varied recording
     for stage in STAGES + ("cycle",):
+        if f"t_{stage}_us" not in cycles:
+            # a stage added after this recording (t_safety_us): its row says it has no statistics
+            assert rows[stage][:6] == ["0", "-", "-", "-", "-", "-"], (stage, rows[stage])
+            continue
         v = cycles[f"t_{stage}_us"]
         n, vmin, p50, p99, p999, vmax, budget, over = rows[stage][:8]
         assert int(n) == v.size

@@ -68,7 +68,7 @@ def _run(prefix: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess
     """`cablebot run --duration 2` (paced) under ``prefix``; its completed process and run.json.
 
     A paced run on a shared VM can end in a supervision fault when the whole process is stalled for
-    longer than the drives' time-outs (README: the paced runs' overruns). Such a run (exit 1 with a
+    longer than the drives' time-outs (README: the paced runs' overruns). Such a run (exit 1 or 3 with a
     run folder) is tried once more; anything else, or a second fault, fails with both outputs.
     """
     tries = []
@@ -84,7 +84,7 @@ def _run(prefix: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess
             return proc, run
         tries.append(f"exit {proc.returncode}, stop {((run or {}).get('summary') or {}).get('stop_reason')}:\n"
                      f"{proc.stdout[-1500:]}{proc.stderr[-1500:]}")
-        if proc.returncode != 1 or run is None:
+        if proc.returncode not in (1, 3) or run is None:  # (1: a drive fault; 3: a safety one, e.g. a TPDO time-out)
             break
     pytest.fail("\n---\n".join(tries))
 

@@ -26,13 +26,13 @@ def test_floors_per_stage_and_per_call(model_path, monkeypatch):
     f = stage_floors(model, path, "quick")
     assert set(f) == {"estimate", "allocate", "ipk", "parts"}
     parts = f["parts"]
-    assert set(parts) == {"fpk_track_step", "tension_consistency", "kalman", "linearise", "piqp_update_solve",
-                          "finish"}
+    assert set(parts) == {"fpk_track_step", "tension_consistency", "kalman", "loop_allocate", "piqp_update_solve",
+                          "loop_finish"}
     assert all(isinstance(v, float) and v > 0 and math.isfinite(v) for v in parts.values())
     assert np.isclose(f["estimate"], parts["fpk_track_step"] + parts["tension_consistency"] + parts["kalman"],
                       atol=2e-3)
-    assert np.isclose(f["allocate"], parts["linearise"] + parts["piqp_update_solve"], atol=2e-3)
-    assert f["ipk"] == parts["finish"]
+    assert np.isclose(f["allocate"], parts["loop_allocate"] + parts["piqp_update_solve"], atol=2e-3)
+    assert f["ipk"] == parts["loop_finish"]
 
 
 def test_floors_say_why_without_the_jit(model_path, monkeypatch):

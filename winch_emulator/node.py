@@ -86,9 +86,20 @@ class CanAdapter:
     """All drives of ``rig`` on ``bus``. ``start()`` attaches the notifier and sends the boot-ups."""
 
     def __init__(self, bus: can.BusABC, rig: Rig, master_node_id: int | None = None,
-                 master_heartbeat_timeout_ms: int | None = None, heartbeat_ms: int | None = None) -> None:
+                 master_heartbeat_timeout_ms: int | None = None, heartbeat_ms: int | None = None,
+                 defer_advance: bool = False) -> None:
+        """``defer_advance`` (lockstep): compute each period's motion at the next SYNC, before the
+        drives latch and the TPDOs are sampled, instead of right after the TPDOs went out. The physics
+        and every frame's content are the same (the period [k, k+1] runs on the targets latched at SYNC
+        k either way); what moves is *when* the emulator computes. For the embedded rig, whose
+        emulator shares the controller's process and GIL: computed after the TPDOs, the plant's
+        sub-steps run while the loop computes and stretch its compute; computed before them, they run
+        while the loop waits for the TPDOs, and the loop computes alone. (A separate emulator process
+        keeps the default: there the plant runs on its own core while the loop computes.)"""
         self.bus = bus
         self.rig = rig
+        self.defer_advance = bool(defer_advance)
+        self._advance_pending = False
         self.lock = threading.RLock()
         self.now_us = 0
         self.period_us = max(1, int(round(rig.period_s * 1e6)))
@@ -304,6 +315,11 @@ class CanAdapter:
                 d.add_error(obj.EMCY_SYNC_LENGTH)
             return
         self.sync_received += 1
+        lockstep = self.rig.mode == LOCKSTEP
+        if lockstep and self._advance_pending:
+            # (defer_advance: the last period's motion, computed now; see __init__)
+            self._advance_pending = False
+            self._advance(self.period_us)
         for d in self.rig.drives:
             d.clear_error(obj.EMCY_SYNC_LENGTH)
         self.last_sync_us = self.now_us
@@ -324,8 +340,11 @@ class CanAdapter:
                 self._send(n.comm.tpdo_cob & obj.COB_ID_MASK, payload)
                 n.tpdo_sent += 1
         self._flush_emcy()
-        if self.rig.mode == LOCKSTEP:
-            self._advance(self.period_us)
+        if lockstep:
+            if self.defer_advance:
+                self._advance_pending = True
+            else:
+                self._advance(self.period_us)
 
     # --- time ----------------------------------------------------------------------------------------
     def _clock_tick(self, dt: float) -> None:

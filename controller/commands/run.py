@@ -165,7 +165,9 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     if scenario is not None:
         rig.scenario = ScenarioPlayer(scenario)
     rig_built = time.monotonic() - t0
-    adapter = CanAdapter(emu_bus, rig)
+    # The plant's period computed at the next SYNC, while the loop waits for the TPDOs, not while it
+    # computes (the two share this process's GIL; winch_emulator.node.CanAdapter, defer_advance).
+    adapter = CanAdapter(emu_bus, rig, defer_advance=True)
     ctl = None
     try:
         adapter.start()

@@ -38,7 +38,6 @@ cycle's record says so (``ipk_status`` 1). Nothing here allocates arrays of note
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -49,7 +48,6 @@ import numpy as np
 from protocol.units import scaling_from_robot
 
 from controller.mechanics.allocation import make_allocator
-from controller.mechanics.allocation.solution import MAX_ITER_REACHED, SOLVED
 from controller.loop.estimator import PayloadEstimator, PayloadParams, PoseEstimator
 from controller.mechanics.fpk import make_fpk
 from controller.mechanics.ipk import make_ipk
@@ -57,7 +55,7 @@ from controller.loop.clock import StageClock
 from controller.mechanics.model import RobotModel
 from controller.loop.records import STAGES, cycle_columns
 
-ST_READ, ST_EST, ST_PLAN, ST_ALLOC, ST_IPK, ST_WRITE = range(6)
+ST_READ, ST_EST, ST_PLAN, ST_ALLOC, ST_IPK, ST_WRITE, ST_SAFETY = range(7)
 
 
 @dataclass
@@ -69,6 +67,14 @@ class CycleConfig:
     allocator: str = "qp"
     qp_max_iter: int = 10          # piqp iteration cap in the loop
     qp_tol_eq_N: float = 1e-6      # a capped QP's |A x - b| must be below this to be accepted
+    # piqp's tolerances in the loop (N on the scaled allocation, whose tensions are ~1e4 N): 5
+    # interior-point iterations instead of the offline solver's 7 (1e-9 / 1e-12), the tensions
+    # within ~3e-5 N of those and the lengths within 1e-9 m (bench: the thesis path at 1 kHz), far
+    # below the loop's own ipk_tol_N and a count of the encoders (24 um); no Ruiz equilibration.
+    # (An ipk_tol_N below ~1e-4 N needs them tighter: the QP's residual enters the equilibrium's.)
+    qp_eps_abs: float = 1e-6
+    qp_eps_rel: float = 1e-9
+    qp_preconditioner_iter: int = 0
     ipk_outer_cap: int = 3         # allocate+finish rounds per cycle (each: 1 Newton step per cable)
     # Equilibrium residual (N) a round's result must reach to be commanded; a further round runs
     # only above it. One round from the last cycle's state (which carries the sensitivities) leaves
@@ -92,7 +98,8 @@ class CycleConfig:
         if not self.budgets_us:
             period_us = 1e6 / self.rate_hz
             # shares of the period; the rest is the bus (SYNC, TPDO wait, RPDOs) and slack
-            share = {"read": 0.02, "estimate": 0.12, "plan": 0.01, "allocate": 0.08, "ipk": 0.08, "write": 0.02}
+            share = {"read": 0.02, "estimate": 0.12, "plan": 0.01, "allocate": 0.08, "ipk": 0.08, "write": 0.02,
+                     "safety": 0.02}
             self.budgets_us = {k: v * period_us for k, v in share.items()}
 
     @property
@@ -100,31 +107,12 @@ class CycleConfig:
         return {"qp": self.qp_max_iter, "ipk_outer": self.ipk_outer_cap, "fpk": self.fpk_max_iter}
 
 
-class CappedQP:
-    """The piqp allocator under an iteration cap; a capped result is accepted when its residuals pass.
-
-    ``last_code`` / ``last_iterations`` keep piqp's own status of the last call for the records.
-    """
-
-    name = "qp"
-
-    def __init__(self, n: int, m: int, max_iter: int, tol_eq: float) -> None:
-        self.qp = make_allocator("qp", n, m, max_iter=max_iter)
-        self.tol_eq = tol_eq
-        self.last_code = 0
-        self.last_iterations = 0
-        self.accepted_capped = 0
-
-    def solve(self, A, b, lb, ub, ref=None):
-        s = self.qp.solve(A, b, lb, ub, ref)
-        self.last_code = s.code
-        self.last_iterations = s.iterations
-        if (s.code == MAX_ITER_REACHED and s.eq_residual <= self.tol_eq and s.bound_violation <= self.tol_eq
-                and np.all(np.isfinite(s.x))):
-            self.accepted_capped += 1
-            s = dataclasses.replace(s, code=SOLVED, detail="iteration cap reached; residuals pass",
-                                    tol_eq=max(s.tol_eq, self.tol_eq))
-        return s
+def loop_qp(n: int, cfg: "CycleConfig"):
+    """The loop's piqp allocator: capped at ``qp_max_iter`` (a capped result is accepted when its
+    residuals pass ``qp_tol_eq_N``), the loop's tolerances, its workspace set up once. Its
+    ``last_code`` / ``last_iterations`` keep piqp's own status of the last call for the records."""
+    return make_allocator("qp", n, 3, max_iter=cfg.qp_max_iter, eps_abs=cfg.qp_eps_abs, eps_rel=cfg.qp_eps_rel,
+                          accept_capped_tol=cfg.qp_tol_eq_N, preconditioner_iter=cfg.qp_preconditioner_iter)
 
 
 class ControlCycle:
@@ -143,10 +131,10 @@ class ControlCycle:
         self.cpm = self.scaling.counts_per_metre
         self.res_N = self.scaling.tension_resolution_N
         self.ipk = make_ipk(m, cfg.method, cfg.allocator)
-        self.qp: CappedQP | None = None
+        self.qp: Any = None
         if cfg.method == "consistent" and cfg.allocator == "qp":
-            self.qp = CappedQP(n, 3, cfg.qp_max_iter, cfg.qp_tol_eq_N)
-            self.ipk.allocator = self.qp
+            self.qp = loop_qp(n, cfg)
+            self.ipk.loop_qp = self.qp  # (the IPK's solve() keeps its own, tighter allocator)
         self.split = hasattr(self.ipk, "allocate") and hasattr(self.ipk, "finish")
         # The thesis FPK inverts the thesis IPK: with the loop's allocator, so that it inverts the
         # lengths this cycle commands (with another allocator it finds another model's pose).
@@ -229,9 +217,10 @@ class ControlCycle:
         return np.array(res.lengths_m, dtype=float)
 
     def lengths_to_counts(self, lengths: Sequence[float], out: list[int]) -> None:
-        cpm = self.cpm
+        cpm, off = self.cpm, self.offset_m
+        L = lengths.tolist() if hasattr(lengths, "tolist") else lengths  # (floats: numpy's scalars cost more)
         for i in range(self.n):
-            out[i] = int(round((lengths[i] - self.offset_m[i]) * cpm))
+            out[i] = int(round((L[i] - off[i]) * cpm))
 
     # ---- stages ----------------------------------------------------------------------------------------
     def read(self, positions: Sequence[int], tension_units: Sequence[int]) -> None:
@@ -327,19 +316,21 @@ class ControlCycle:
         ipk = self.ipk
         self.set_wrench()
         if self.split:
-            sol = ipk.allocate(p, self.prev)
+            # (the consistent IPK's fused step: one kernel and piqp, then one kernel; see ipk.py)
+            ipk.step_allocate(p, self.prev)
             self.clock.mark(ST_ALLOC)
-            res = ipk.finish(p, sol)
+            res = ipk.step_finish(p)
+            sol = res.allocation
             outer = 1
             cap, tol = self.cfg.ipk_outer_cap, self.cfg.ipk_tol_N
             stol = self.cfg.ipk_tol_span_m
             while outer < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > stol) and sol.ok:
-                sol = ipk.allocate(p, None, _keep_state=True)
+                sol = ipk.allocate(p, None, _keep_state=True, allocator=self.qp)
                 res = ipk.finish(p, sol)
                 outer += 1
             # Accepted at the loop's tolerance (the IPK's own ``converged`` is its offline one, 1e-6 N).
-            accepted = res.converged or (sol.ok and res.equilibrium_residual_N <= tol
-                                         and res.span_residual_m <= stol)
+            accepted = res.converged or (res.equilibrium_residual_N <= tol and res.span_residual_m <= stol
+                                         and sol.ok)
         else:
             self.clock.mark(ST_ALLOC)  # allocation is inside the method's solve
             res = ipk.solve(p, self.prev)
@@ -352,11 +343,10 @@ class ControlCycle:
         self.qp_fallback = fb
         self.fallbacks += fb
         L = res.lengths_m
-        if accepted and math.isfinite(float(L[0] + L[1] + L[2] + L[-1])):
+        if accepted and math.isfinite(sum(L.tolist())):
             self.prev = res
             self.ipk_status = 0
-            for i in range(self.n):
-                self.length_cmd[i] = float(L[i])
+            self.length_cmd[:] = L
         else:
             self.ipk_status = 1       # hold the previous lengths; the record says so
             self.ipk_failures += 1
@@ -366,6 +356,13 @@ class ControlCycle:
 
     def write(self) -> None:
         self.lengths_to_counts(self.length_cmd, self.target_counts)
+
+    def supervised(self) -> float:
+        """Close the safety stage (the supervision and the target clamp, run by the loop after
+        :meth:`compute`): the cycle's compute time from read to the final targets, us."""
+        c = self.clock
+        c.mark(ST_SAFETY)
+        return c.end()
 
     def hold_actual(self, positions: Sequence[int]) -> None:
         """Targets := actual positions (enabling: no jump when the drive starts following)."""
@@ -437,6 +434,21 @@ class ControlCycle:
         return r
 
 
+class _DriveImage:
+    """What the bus adapter (controller.loop.can_io.CanIO) holds of the drives' TPDOs, for
+    :func:`time_cycle_compute`'s safety stage: every drive answered this cycle, in OPERATION ENABLED
+    and following, at the counts and tension units of the perfect servo (the lists given)."""
+
+    def __init__(self, n: int, statusword: int, position: list, tension: list) -> None:
+        self.statusword = [statusword] * n
+        self.position = position
+        self.tension = tension
+        self.tpdo_cycle = [0] * n
+        self.tpdo_rejected = [0] * n
+        self.tpdo_bad_length = [0] * n
+        self.bad_frames = 0
+
+
 def _rope_inertia(robot: Any) -> np.ndarray:
     """payload.rope_inertia_kg of the description: a number (isotropic, kg), 3 numbers (the
     diagonal) or 3 x 3 (kg, frame {A}); default 0."""
@@ -474,15 +486,21 @@ DEFAULT_DAMPING_N_S_M = (0.0, 0.0, 0.0)
 def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000, method: str = "consistent",
                        trajectory: str = "thesis", warmup: int = 200, freeze_gc: bool = True,
                        cfg: CycleConfig | None = None) -> dict[str, Any]:
-    """Time one whole cycle's compute (read -> write) along a trajectory, without a bus.
+    """Time one whole cycle's compute (read -> write -> safety) along a trajectory, without a bus.
 
     The feedback of cycle k is the counts commanded in cycle k-1 (a perfect servo) and the allocated
-    tower tensions, so the estimator, allocation and IPK see what they see on the rig. Returns
-    ``{"p50_us", "p99_us", "max_us", "mean_us", "cycles", "ipk_iterations": {"mean", "max"},
-    "qp_fallbacks", "stages_p50_us": {...}}``. For ``cablebot bench`` and the benchmark script.
+    tower tensions, so the estimator, allocation and IPK see what they see on the rig; the safety
+    supervision (controller.loop.safety, the description's thresholds) reads them as the drives
+    would report them (fresh every cycle, OPERATION ENABLED and following) and clamps the targets,
+    as the loop's runner does. Returns ``{"p50_us", "p99_us", "max_us", "mean_us", "cycles",
+    "ipk_iterations": {"mean", "max"}, "qp_fallbacks", "stages_p50_us": {...}, "safety_detections"}``.
+    For ``cablebot bench`` and the benchmark script.
     """
     import gc
 
+    from protocol import cia402
+
+    from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
     from controller.loop.trajectory import load_trajectory
 
     # As `cablebot run` runs it: feed-forward and the payload estimator on (consistent method), the
@@ -497,12 +515,18 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
     cyc.start_motion(0.0, traj)
     pos = list(counts0)
     ten = [0] * cyc.n
+    period = 1.0 / rate_hz
+    safety = SafetyMonitor(robot.node_ids, SafetyLimits.from_robot(robot, period), cyc.model,
+                           CapacityTable(cyc.model, method, traj))
+    sw = (cia402.SW_READY_TO_SWITCH_ON | cia402.SW_SWITCHED_ON | cia402.SW_OPERATION_ENABLED
+          | cia402.SW_VOLTAGE_ENABLED | cia402.SW_QUICK_STOP | cia402.SW_FOLLOWS_COMMAND)
+    drives = _DriveImage(cyc.n, sw, pos, ten)
+    detections = 0
     total = warmup + n_cycles
     times = np.zeros(n_cycles)
     stages = np.zeros((n_cycles, len(STAGES)))
     iters = np.zeros((n_cycles, cyc.n))
     fb = 0
-    period = 1.0 / rate_hz
     was = gc.isenabled()
     try:
         for k in range(total):
@@ -510,8 +534,13 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
                 gc.collect()
                 gc.freeze()
                 gc.disable()
-            us = cyc.compute(k * period, pos, ten)
-            pos[:] = cyc.target_counts
+            drives.tpdo_cycle[:] = [k] * cyc.n
+            cyc.compute(k * period, pos, ten)
+            detections += safety.step(k, True, drives, cyc, k * period) is not None
+            targets = safety.clamp(cyc.target_counts, True)
+            safety.record_targets(k, targets)
+            us = cyc.supervised()
+            pos[:] = targets
             T = cyc.last_res.tensions_tower_N
             for i in range(cyc.n):
                 ten[i] = int(round(float(T[i]) / cyc.res_N)) if math.isfinite(float(T[i])) else 0
@@ -531,6 +560,6 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
         "max_us": float(times.max()), "mean_us": float(times.mean()), "cycles": n_cycles,
         "rate_hz": rate_hz, "method": method, "trajectory": trajectory,
         "ipk_iterations": {"mean": float(iters.mean()), "max": int(iters.max())},
-        "qp_fallbacks": fb,
+        "qp_fallbacks": fb, "safety_detections": detections,
         "stages_p50_us": {s: float(np.percentile(stages[:, k], 50)) for k, s in enumerate(STAGES)},
     }

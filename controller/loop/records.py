@@ -16,8 +16,9 @@ A run folder ``logs/<run id>/`` holds:
 
 from __future__ import annotations
 
-#: Stages of one cycle, in order (read -> estimate -> plan -> allocate -> IPK -> write).
-STAGES = ("read", "estimate", "plan", "allocate", "ipk", "write")
+#: Stages of one cycle, in order (read -> estimate -> plan -> allocate -> IPK -> write -> safety: the
+#: supervision of this cycle's readings and estimate and the clamp of the targets it sends).
+STAGES = ("read", "estimate", "plan", "allocate", "ipk", "write", "safety")
 
 
 def _per_cable(prefix: str, n: int) -> list[str]:
@@ -34,7 +35,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "skipped",          # periods skipped before this cycle because of an overrun
     ]
     cols += [f"t_{s}_us" for s in STAGES]
-    cols += ["t_cycle_us"]  # compute time read -> end of write
+    cols += ["t_cycle_us"]  # compute time read -> end of the safety stage (the targets are final)
     cols += [
         "ipk_iterations_max",   # largest per-cable Newton iteration count this cycle
         "ipk_iterations_sum",   # sum over cables
@@ -78,7 +79,7 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected", "t_safety_us")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")

@@ -467,6 +467,7 @@ class Controller:
             if phase in (ENABLING, RUNNING):
                 hold[:] = targets
             safety.record_targets(k, targets)
+            cyc.supervised()  # (the cycle's compute time now includes the safety stage)
             io.send_rpdos(group.controlword, targets)
             now = mono()
             if k % hb_cycles == 0 or now - last_hb >= hb_wall_s:

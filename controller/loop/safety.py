@@ -241,15 +241,16 @@ def static_mass_kg(res: Any, tensions: Sequence[float], model: Any) -> float:
     """
     if res is None:
         return math.nan
-    H, V, L, Tt = res.H_N, res.V_N, res.lengths_m, res.tensions_tower_N
+    V, L, Tt, T = (v.tolist() if hasattr(v, "tolist") else list(v)
+                   for v in (res.V_N, res.lengths_m, res.tensions_tower_N, tensions))
     w = float(model.w)
     total = 0.0
-    for i in range(len(tensions)):
-        t_model = float(Tt[i])
+    for i in range(len(T)):
+        t_model = Tt[i]
         if not (t_model > 0.0) or not math.isfinite(t_model):
             return math.nan
-        v_tower = float(V[i]) + w * float(L[i])
-        total += float(tensions[i]) * (v_tower / t_model) - w * float(L[i])
+        Li = L[i]
+        total += float(T[i]) * ((V[i] + w * Li) / t_model) - w * Li
     return (total + float(model.external_force[2])) / float(model.g)
 
 
@@ -269,12 +270,13 @@ class SafetyMonitor:
         self.low = [0] * n
         self.high = [0] * n
         self.taut_cycle = [-(10**9)] * n     # last fresh sample above taut_N
-        # encoder: rings of the targets sent (counts, float) and the positions read (NaN: not fresh)
+        # encoder: rings of the targets sent (counts, float) and the positions read (NaN: not fresh).
+        # (The rings are lists of per-cycle lists: indexing a float from Python costs a third of numpy's.)
         self._tw = lim.encoder_window_cycles + CSP_DELAY_CYCLES + 1
         self._pw = lim.encoder_window_cycles + 1
-        self.tgt_ring = np.full((self._tw, n), np.nan)
-        self.pos_ring = np.full((self._pw, n), np.nan)
-        self.follow_ring = np.zeros((self._tw, n), dtype=bool)
+        self.tgt_ring = [[math.nan] * n for _ in range(self._tw)]
+        self.pos_ring = [[math.nan] * n for _ in range(self._pw)]
+        self.follow_ring = [[False] * n for _ in range(self._tw)]
         self.enc = [0] * n
         self.enc_drift = [0.0] * n           # last drift, counts
         # frozen encoder: fresh samples in a row with the same count, and the targets' motion meanwhile
@@ -282,7 +284,7 @@ class SafetyMonitor:
         self.moved = [0.0] * n
         self._last_pos = [0] * n
         # estimator
-        self.nis_ring = np.full(lim.estimator_window_cycles, np.nan)
+        self.nis_ring = [math.nan] * lim.estimator_window_cycles
         self.nis_sum = 0.0
         self.nis_valid = 0
         self.est = 0
@@ -290,13 +292,13 @@ class SafetyMonitor:
         self.nis_mean = math.nan
         self._stale_k = -(10**9)             # last cycle with a TPDO missing
         # capacity
-        self.mass_ring = np.full(lim.capacity_window_cycles, np.nan)
+        self.mass_ring = [math.nan] * lim.capacity_window_cycles
         self.mass_sum = 0.0
         self.mass_valid = 0
         self.cap = 0
         self.mass_kg = math.nan              # window mean
         # tpdo rejections: ring of each drive's cumulative count per cycle
-        self.rej_ring = np.zeros((lim.reject_window_cycles + 1, n), dtype=np.int64)
+        self.rej_ring = [[0] * n for _ in range(lim.reject_window_cycles + 1)]
         # commanded-target clamp
         self.safe_targets = [0] * n
         self._prev_t = [0.0] * n
@@ -391,20 +393,26 @@ class SafetyMonitor:
         tj0 = (k - d - lim.encoder_window_cycles) % self._tw
         fe_bit = cia402.SW_FOLLOWING_ERROR
         follows_bit = cia402.SW_FOLLOWS_COMMAND
-        rj = k % self.rej_ring.shape[0]
-        rj0 = (k + 1) % self.rej_ring.shape[0]
+        rj = k % len(self.rej_ring)
+        rj0 = (k + 1) % len(self.rej_ring)
+        # this cycle's rows of the rings
+        rej_k, rej_0 = self.rej_ring[rj], self.rej_ring[rj0]
+        fol_k, fol_1, fol_0 = self.follow_ring[tj], self.follow_ring[tj1], self.follow_ring[tj0]
+        pos_k, pos_0 = self.pos_ring[pj], self.pos_ring[pj0]
+        tgt_1, tgt_0, tgt_p = self.tgt_ring[tj1], self.tgt_ring[tj0], self.tgt_ring[(k - d - 1) % self._tw]
+        tgt_0p = self.tgt_ring[(k - d - lim.encoder_window_cycles - 1) % self._tw]
         for i in range(n):
             nid = ids[i]
             # TPDO rejections within the window
-            self.rej_ring[rj, i] = io.tpdo_rejected[i]
-            if found is None and self.rej_ring[rj, i] - self.rej_ring[rj0, i] >= lim.reject_limit and k >= 0:
-                found = ("tpdo", nid, f"drive {nid}: {int(self.rej_ring[rj, i] - self.rej_ring[rj0, i])} TPDOs rejected "
+            rej_k[i] = io.tpdo_rejected[i]
+            if found is None and rej_k[i] - rej_0[i] >= lim.reject_limit and k >= 0:
+                found = ("tpdo", nid, f"drive {nid}: {int(rej_k[i] - rej_0[i])} TPDOs rejected "
                                       f"as implausible within {lim.reject_window_cycles} cycles")
             fresh = io.tpdo_cycle[i] == k
             sw = io.statusword[i]
             follows = running and bool(sw & follows_bit) and not (sw & fe_bit)
-            self.follow_ring[tj, i] = follows
-            self.pos_ring[pj, i] = float(io.position[i]) if fresh else math.nan
+            fol_k[i] = follows
+            pos_k[i] = float(io.position[i]) if fresh else math.nan
             if not fresh:
                 continue
             ten = float(T[i])
@@ -439,8 +447,8 @@ class SafetyMonitor:
                 self.high[i] = 0
             # frozen encoder: the count stands still while the targets (what the servo follows) move
             pos = io.position[i]
-            g1, g0 = self.tgt_ring[tj1, i], self.tgt_ring[tj0, i]
-            gp = self.tgt_ring[(k - d - 1) % self._tw, i]
+            g1, g0 = tgt_1[i], tgt_0[i]
+            gp = tgt_p[i]
             if pos == self._last_pos[i] and follows and g1 == g1 and gp == gp:
                 self.same[i] += 1
                 self.moved[i] += abs(g1 - gp)
@@ -454,15 +462,15 @@ class SafetyMonitor:
                 self.moved[i] = 0.0
             self._last_pos[i] = pos
             # slipping encoder: measured motion over the window against the targets' (CSP delay later)
-            p1, p0 = self.pos_ring[pj, i], self.pos_ring[pj0, i]
-            ok = (p0 == p0 and g1 == g1 and g0 == g0 and self.follow_ring[tj1, i] and self.follow_ring[tj0, i]
+            p1, p0 = pos_k[i], pos_0[i]
+            ok = (p0 == p0 and g1 == g1 and g0 == g0 and fol_1[i] and fol_0[i]
                   and follows)
             if ok:
                 drift = (g1 - g0) - (p1 - p0)
                 self.enc_drift[i] = drift
                 # A reading may come a period or two late (a TPDO delayed across the next SYNC counts
                 # as fresh there): allow two cycles of the targets' motion at either end of the window.
-                g0p = self.tgt_ring[(k - d - lim.encoder_window_cycles - 1) % self._tw, i]
+                g0p = tgt_0p[i]
                 allow = lim.encoder_tolerance_counts + 2.0 * (abs(g1 - gp) + abs(g0 - g0p)) if (
                     gp == gp and g0p == g0p) else math.inf
                 if abs(drift) > allow:
@@ -540,9 +548,9 @@ class SafetyMonitor:
 
     def record_targets(self, k: int, targets: Sequence[int]) -> None:
         """The targets actually sent in cycle ``k`` (after :meth:`clamp`), for the encoder check."""
-        tj = k % self._tw
+        row = self.tgt_ring[k % self._tw]
         for i in range(self.n):
-            self.tgt_ring[tj, i] = float(targets[i])
+            row[i] = float(targets[i])
 
     def mass_now(self, cyc: Any) -> float:
         """The mass the load cells show this cycle, kg: the static vertical balance of the measured

@@ -39,6 +39,17 @@ Python lists) when numba cannot be imported, with CABLEBOT_NO_JIT=1 or NUMBA_DIS
 ``jit=False``. piqp's DenseSolver call stays in Python. tests/test_kernels.py compares the two executions.
 A result's arrays are fresh (a result stays valid after later calls: the loop keeps it as its
 warm start).
+
+The loop's fused step (compiled execution, piqp allocator, warm start): ``step_allocate(p_k, prev)``
+then ``res = step_finish(p_k)`` computes the same as allocate + finish with four calls from Python
+(one kernel, piqp's update and solve, one kernel): kernels.loop_allocate (geometry, warm prediction,
+linearisation, piqp's data in one buffer) and kernels.loop_finish (the QP's residuals and acceptance,
+unscaling, the catenary steps, the result's copies). Its results live in two preallocated buffers
+used in turn, never the one holding the warm start it was given: a result stays valid until the
+second step after it (the loop keeps only the last one as its warm start). Whatever the fused step
+does not cover (a cold start, a QP result that is not usable as it is or needs polishing, other
+allocators, the JIT off) goes through allocate + finish, which give the same numbers
+(tests/test_ipk_step.py).
 """
 
 from __future__ import annotations
@@ -49,13 +60,16 @@ import numpy as np
 
 from protocol.errors import InputError
 
-from controller.mechanics.allocation import ExactAllocator, Solution, make_allocator
+from controller.mechanics.allocation import ExactAllocator, QPAllocator, Solution, make_allocator
 from controller.mechanics import kernels
-from controller.mechanics.allocation.solution import INFEASIBLE, NUMERICS, SOLVED
+from controller.mechanics.allocation.qp import _BIG, _CODES
+from controller.mechanics.allocation.solution import INFEASIBLE, MAX_ITER_REACHED, NUMERICS, SOLVED
 from controller.mechanics.catenary import SPAN_RTOL, inv_stiffness, solve_given_H
-from controller.mechanics.kernels import (R_AX, R_AY, R_AZ, R_D2L, R_D2V, R_G, R_H, R_HH, R_HXX, R_I11, R_I12,
-                                          R_I21, R_I22, R_K, R_L, R_LE, R_ML, R_P, R_REF, R_S, R_TE, R_TEN,
-                                          R_TLG, R_TT, R_UX, R_UY, R_V)
+from controller.mechanics.kernels import (P_BIG, P_BX, P_BY, P_BZ, P_CURV, P_HASREF, P_HMIN, P_IEA, P_INNER,
+                                          P_PMAX, P_PMIN, P_POLISH, P_PX, P_PY, P_PZ, P_RAD, P_RTOL, P_TMAX,
+                                          P_TMIN, P_TOLCAP, P_W, R_AX, R_AY, R_AZ, R_D2L, R_D2V, R_G, R_H,
+                                          R_HH, R_HXX, R_I11, R_I12, R_I21, R_I22, R_K, R_L, R_LE, R_ML, R_P,
+                                          R_REF, R_S, R_TE, R_TEN, R_TLG, R_TT, R_UX, R_UY, R_V)
 from controller.mechanics.model import RobotModel
 from controller.mechanics.results import IPKResult
 from controller.mechanics.straight import wrench_matrix
@@ -82,6 +96,21 @@ class StraightIPK:
         self._b = np.array(model.wrench_target)
         self._lb = np.full(model.n, model.Tmin)
         self._ub = np.full(model.n, model.Tmax)
+        # The chords' kernel (compiled when the JIT is on) and the anchors in its workspace rows.
+        kern = kernels.compiled()
+        self._k = kern if kern is not None else kernels.PYTHON
+        self._W = kernels.workspace(model.n, kern is not None)
+        for r, col in ((R_AX, 0), (R_AY, 1), (R_AZ, 2)):
+            self._W[r][:] = [float(a[col]) for a in model.anchors]
+
+    def lengths(self, pose) -> np.ndarray:
+        """The straight-line IPK proper: each cable's chord |P_i - p| (m) at the pose (m, {A}), a
+        fresh array (one compiled call: the cheapest thing the loop can call)."""
+        out = np.empty(self.model.n)
+        if hasattr(pose, "tolist"):
+            pose = pose.tolist()
+        self._k.chords(self._W, pose[0], pose[1], pose[2], out)
+        return out
 
     def solve(self, pose, warm: IPKResult | None = None) -> IPKResult:
         m = self.model
@@ -117,6 +146,9 @@ class ConsistentIPK:
         self.n = n
         self.allocator_name = allocator
         self.allocator = make_allocator(allocator, n, 3)
+        # The loop's allocator for step_allocate (e.g. piqp capped, at the loop's tolerances; the same
+        # objective as ``allocator``); None: ``allocator``. solve() always uses ``allocator``.
+        self.loop_qp = None
         self.fallback = ExactAllocator(n, 3) if n == 4 else None
         self._least = ExactAllocator(n, 3) if n == 4 else make_allocator("pi", n, 3)
         self.max_iter = int(max_iter)
@@ -171,6 +203,33 @@ class ConsistentIPK:
         self._sub = np.full(n, model.Tmax)
         self.step_scale = 1.0  # the last finish()'s step factor (1: the full Newton step)
         self.phase1_steps = 0  # allocations since the last cold/warm start that needed phase 1
+        # The fused step's parameters, piqp's data buffer (its slices are update()'s arrays) and the
+        # two result buffers (see the module docstring).
+        par = np.zeros(kernels.NPAR)
+        par[P_RAD], par[P_TMIN], par[P_TMAX], par[P_HMIN] = self.warm_radius, self._tmin, self._tmax, self.Hmin
+        par[P_PMIN], par[P_PMAX], par[P_CURV], par[P_BIG] = self.hess_min, self.hess_max, 1.0, _BIG
+        par[P_INNER], par[P_RTOL] = float(self.inner_iter), SPAN_RTOL
+        par[P_POLISH] = 1e-6 if self.fallback is not None else -math.inf  # (the tolerance of _polish)
+        par[P_BX], par[P_BY], par[P_BZ] = self._target
+        self._par = par
+        Q = np.zeros(kernels.q_size(n))
+        self._Q = Q
+        self._qc, self._qA, self._qb, self._qlb, self._qub, As, b, lbs, ubs, refs, lam = kernels.q_views(Q, n)
+        if self.jit:  # (the IPK's scaled problem lives in Q, where the fused step writes it)
+            self._As, self._b, self._lbs, self._ubs, self._refs, self.lam = As, b, lbs, ubs, refs, lam
+        self._bufs = (_StepBuffer(n), _StepBuffer(n)) if self.jit else ()
+        self._fast = False
+        self._step_sol: Solution | None = None
+        self._step_warm: IPKResult | None = None
+        self._step_code = 0
+        self._step_alloc: QPAllocator | None = None
+        self._tol_converged = self.tol_force * (1.0 + model.weight / 1000.0) * 10.0  # as _result's
+
+    def _step_qp(self):
+        """The fused step's piqp allocator, or None when the step cannot be fused (JIT off, another
+        allocator, a reference tension)."""
+        qp = self.loop_qp or self.allocator
+        return qp if (self.jit and type(qp) is QPAllocator and self.ref is None) else None
 
     def _vec(self, v):
         """A vector argument of a kernel in this execution's form: float64 ndarray or list of floats."""
@@ -193,6 +252,8 @@ class ConsistentIPK:
         self.target = t
         self._target = t
         self._sb[0], self._sb[1] = t[0], t[1]
+        par = self._par
+        par[P_BX], par[P_BY], par[P_BZ] = t
 
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
@@ -237,13 +298,15 @@ class ConsistentIPK:
         return self._k.warm_state(self._W, ST, float(self.warm_radius))
 
     # -- the two steps of a cycle ------------------------------------------------------------
-    def allocate(self, pose, warm: IPKResult | None = None, ref=None, _keep_state: bool = False) -> Solution:
+    def allocate(self, pose, warm: IPKResult | None = None, ref=None, _keep_state: bool = False,
+                 allocator=None) -> Solution:
         """The tension allocation of one Newton (SQP) step at ``pose`` (warm: the previous IPKResult).
 
         Returns the allocator's Solution in x = end-effector tensions, N (falls back to the exact
         allocator when the QP's result is not usable). When the linearised bounds admit no
         solution, the returned x is a phase-1 step (the allocation with the bounds relaxed just
-        enough, status infeasible) that :meth:`solve` follows toward the feasible set.
+        enough, status infeasible) that :meth:`solve` follows toward the feasible set. ``allocator``:
+        the QP's solver (default :attr:`allocator`; the loop passes its capped one, :attr:`loop_qp`).
         """
         if not _keep_state:
             self.iters[:] = self._zero_iters
@@ -265,11 +328,14 @@ class ConsistentIPK:
             return Solution(np.full(self.n, math.nan), NUMERICS, 0, math.inf, math.inf, solver=self.allocator_name,
                             detail=f"cable {bad + 1}'s state is not finite (H = {H:.3g} N, V = {V:.3g} N)")
         rs = self._refs if (curv or has_ref) else None
-        return self._allocate_solve(self._As, self._b, self._lbs, self._ubs, rs, r)
+        return self._allocate_solve(self._As, self._b, self._lbs, self._ubs, rs, r, allocator or self.allocator)
 
-    def _allocate_solve(self, As, b, lbs, ubs, rs, r) -> Solution:
+    def _allocate_solve(self, As, b, lbs, ubs, rs, r, allocator) -> Solution:
         """The scaled QP's solve, its fallback, phase-1 step and polish, back in x."""
-        sol = self.allocator.solve(As, b, lbs, ubs, rs)
+        return self._after_qp(allocator.solve(As, b, lbs, ubs, rs), As, b, lbs, ubs, rs, r, allocator)
+
+    def _after_qp(self, sol: Solution, As, b, lbs, ubs, rs, r, allocator) -> Solution:
+        """The scaled QP's solution sol: its fallback, phase-1 step and polish, back in x."""
         ok = sol.ok
         if not ok and self.fallback is not None and self.allocator_name != "pi":
             fb = self.fallback.solve(As, b, lbs, ubs, rs)
@@ -278,7 +344,7 @@ class ConsistentIPK:
                 sol = fb
                 ok = sol.ok
         if sol.code == INFEASIBLE or not _all_finite(sol.x):
-            sol = self._phase1(As, b, lbs, ubs, rs, sol)
+            sol = self._phase1(As, b, lbs, ubs, rs, sol, allocator)
         elif ok and sol.solver != "exact" and self.fallback is not None:
             self._polish(sol, As, b, lbs, ubs, rs)
         return self._unscale(sol, r)
@@ -300,7 +366,7 @@ class ConsistentIPK:
             sol.x, sol.eq_residual, sol.bound_violation = ex.x, ex.eq_residual, ex.bound_violation
             sol.detail = (sol.detail + "; " if sol.detail else "") + "active bound polished (exact)"
 
-    def _phase1(self, As, b, lbs, ubs, rs, sol: Solution) -> Solution:
+    def _phase1(self, As, b, lbs, ubs, rs, sol: Solution, allocator) -> Solution:
         """The linearised bounds leave no point: step to the allocation with the bounds relaxed
         just enough (around the point of least worst violation on the equilibrium's solution set)."""
         self.phase1_steps += 1
@@ -311,7 +377,7 @@ class ConsistentIPK:
         lo = np.minimum(lbs, y)
         hi = np.maximum(ubs, y)
         relax = max(max(float(lbs[i] - y[i]), float(y[i] - ubs[i])) for i in range(self.n))
-        step = self.allocator.solve(As, b, lo, hi, rs)
+        step = allocator.solve(As, b, lo, hi, rs)
         if not (step.ok and _all_finite(step.x)):
             step = least
         step.code = INFEASIBLE
@@ -358,6 +424,81 @@ class ConsistentIPK:
                          extra={"state": state, "multipliers": tuple(map(float, self.lam)),
                                 "hessian_diag": tuple(map(float, self.p)), "phase1_steps": self.phase1_steps})
 
+    # -- the loop's fused step ----------------------------------------------------------------------
+    def step_allocate(self, pose, warm: IPKResult | None = None) -> None:
+        """The allocate stage of the loop's step at ``pose`` (m, {A}) from ``warm`` (the previous
+        cycle's result): :meth:`allocate`'s work, left for :meth:`step_finish` to take. Compiled,
+        warm and on the piqp allocator it is one kernel and piqp's update + solve; otherwise
+        :meth:`allocate` itself (on :attr:`loop_qp`)."""
+        self._step_warm = warm
+        qp = self._step_qp()
+        st = warm.extra.get("state") if warm is not None else None
+        if qp is None or type(st) is not np.ndarray or st.shape != self._W.shape:
+            self._fast = False
+            self._step_sol = self.allocate(pose, warm, allocator=self.loop_qp)
+            return
+        par = self._par
+        if hasattr(pose, "tolist"):
+            pose = pose.tolist()
+        par[P_PX], par[P_PY], par[P_PZ] = pose[0], pose[1], pose[2]
+        # (w and 1/EA every step: whoever identifies the ropes may change them between cycles)
+        par[P_W], par[P_IEA], par[P_TOLCAP] = self.w, self.inv_EA, qp.accept_capped_tol
+        self.phase1_steps = 0
+        code = self._k.loop_allocate(self._W, st, self.iters, par, self._Q)
+        if code != -1:
+            # a warm state too far away (the cold start) or a cable not finite: the general path
+            self._fast = False
+            self._step_sol = self.allocate(pose, warm, allocator=qp)
+            return
+        S = qp.solver
+        S.update(None, self._qc, self._qA, self._qb, None, None, None, self._qlb, self._qub)
+        self._step_code = _CODES.get(S.solve().value, NUMERICS)
+        self._step_alloc = qp
+        self._fast = True
+
+    def step_finish(self, pose) -> IPKResult:
+        """The IPK stage of the loop's step (after :meth:`step_allocate` at the same pose): the
+        IPKResult, as :meth:`finish` of :meth:`allocate`'s solution gives it (in one of the two
+        step buffers; see the module docstring)."""
+        if not self._fast:
+            return self.finish(pose, self._step_sol)
+        self._fast = False
+        qp = self._step_alloc
+        y = qp.result_x
+        it = qp.result_info.iter
+        code0 = self._step_code
+        b0, b1 = self._bufs
+        buf = b1 if self._step_warm is b0.result else b0
+        flag, code, eq, viol, obj, alpha, span_res, fx, fy, fz, ok_x = self._k.loop_finish(
+            self._W, self.iters, y, code0, self._par, self._Q, buf.B, buf.iters)
+        qp.last_code = code0
+        qp.last_iterations = it
+        sol = buf.sol
+        if code != code0:  # a capped result accepted: its residuals pass
+            qp.accepted_capped += 1
+            detail, tol_eq = "iteration cap reached; residuals pass", max(1e-6, qp.accept_capped_tol)
+        else:
+            detail, tol_eq = "", 1e-6
+        if flag:
+            # not usable as it is (or an active bound to polish): the general path takes piqp's y
+            if code != SOLVED and not detail:
+                detail = f"piqp status {qp.result_info.status}"
+            s = Solution(np.array(y), code, it, eq, viol, solver=qp.name, detail=detail, tol_eq=tol_eq)
+            return self.finish(pose, self._after_qp(s, self._As, self._b, self._lbs, self._ubs, self._refs, None, qp))
+        self.step_scale = alpha
+        sol.code, sol.iterations, sol.eq_residual, sol.bound_violation, sol.objective = code, it, eq, viol, obj
+        if sol.detail != detail:
+            sol.detail, sol.tol_eq = detail, tol_eq
+        bx, by, bz = self._target
+        resid = math.hypot(fx - bx, fy - by, fz - bz)
+        res = buf.result
+        res.equilibrium_residual_N = resid
+        res.span_residual_m = span_res
+        converged = ok_x and resid <= self._tol_converged
+        res.converged = converged
+        res.status = "solved" if converged else ("allocation " + sol.status if not ok_x else "not converged")
+        return res
+
     def solve(self, pose, warm: IPKResult | None = None, ref=None) -> IPKResult:
         """Newton (SQP) steps, allocate + finish, until converged (or max_iter).
 
@@ -395,6 +536,26 @@ class ConsistentIPK:
         else:
             res.status = f"not converged after {self.max_iter} iterations"
         return res
+
+
+class _StepBuffer:
+    """One of the fused step's two result buffers: a workspace copy (the warm state), the result's
+    iterations, pose, multipliers and allocation, and the IPKResult whose arrays are views of them."""
+
+    def __init__(self, n: int) -> None:
+        nr = kernels.NROWS
+        self.B = B = np.zeros((nr + 3, n))  # (kernels.loop_finish's layout)
+        self.state = st = B[:nr]
+        self.iters = np.zeros(n, dtype=np.int64)
+        self.x = B[nr]
+        self.pose = B[nr + 1, :3]
+        self.lam = B[nr + 2, :3]
+        self.sol = Solution(self.x, SOLVED, 0, 0.0, 0.0, solver="qp")
+        self.result = IPKResult(self.pose, st[R_L], st[R_LE], st[R_TLG], st[R_TEN], st[R_TT], st[R_H], st[R_V],
+                                self.iters, 0.0, "solved", True, allocation=self.sol, method="consistent",
+                                outer_iterations=1, span_residual_m=0.0,
+                                extra={"state": st, "multipliers": self.lam, "hessian_diag": st[R_P],
+                                       "phase1_steps": 0})
 
 
 def _as_f64(v) -> np.ndarray:

@@ -499,6 +499,147 @@ def finish(W, ITERS, x, w: float, inv_EA: float, hmin_H: float, inner: int, rtol
     return alpha, span_res, fx, fy, fz
 
 
+# -- the loop's fused step (ConsistentIPK.step_allocate / step_finish) ------------------------------------
+# PAR, the step's scalar parameters (float64, one array so that a call passes few arguments: numba's
+# dispatch costs ~60 ns per argument, as much as a cable's linearisation):
+P_PX, P_PY, P_PZ, P_RAD, P_W, P_IEA = 0, 1, 2, 3, 4, 5  # pose (m), warm radius (m), w (N/m), 1/EA (1/N)
+P_BX, P_BY, P_BZ, P_TMIN, P_TMAX, P_HMIN = 6, 7, 8, 9, 10, 11  # wrench b (N), tension bounds (N), H floor (N)
+P_PMIN, P_PMAX, P_CURV, P_HASREF, P_BIG = 12, 13, 14, 15, 16  # Hessian clamp, flags (0/1), piqp's "no bound"
+P_TOLCAP, P_INNER, P_RTOL, P_POLISH = 17, 18, 19, 20  # capped-QP acceptance (N; 0: none), Newton steps, tol
+NPAR = 21
+# Q, the allocation's data in one buffer (its slices are the arrays ConsistentIPK and piqp's
+# DenseSolver.update use): piqp's c (n), A (3 x n, column-major), b (3), x_l (n), x_u (n); then the
+# IPK's scaled problem As (3 x n, column-major), b (3), lbs, ubs, refs (n each) and the multipliers
+# lam (3). B, a result buffer (NROWS + 3, n): the workspace's copy (rows 0..NROWS-1, the warm
+# state), the allocation's x (row NROWS), the pose (row NROWS + 1, first 3) and lam (row NROWS + 2).
+
+
+def q_size(n: int) -> int:
+    """Length of the Q buffer for n cables."""
+    return 12 * n + 9
+
+
+def q_views(Q, n: int):
+    """The arrays in Q: (c, A, b, x_l, x_u) of piqp, then (As, b, lbs, ubs, refs, lam) of the IPK."""
+    o = 6 * n + 3
+    return (Q[0:n], Q[n:4 * n].reshape((n, 3)).T, Q[4 * n:4 * n + 3], Q[4 * n + 3:5 * n + 3],
+            Q[5 * n + 3:6 * n + 3], Q[o:o + 3 * n].reshape((n, 3)).T, Q[o + 3 * n:o + 3 * n + 3],
+            Q[o + 3 * n + 3:o + 4 * n + 3], Q[o + 4 * n + 3:o + 5 * n + 3], Q[o + 5 * n + 3:o + 6 * n + 3],
+            Q[o + 6 * n + 3:o + 6 * n + 6])
+
+
+def loop_allocate(W, ST, ITERS, PAR, Q) -> int:
+    """The allocate stage of the loop's step in one call: :func:`geometry` at the pose, the warm
+    prediction from the previous cycle's state ST (:func:`warm_state`), :func:`linearise` (into the
+    IPK's arrays in Q, as ConsistentIPK.allocate) and piqp's data in Q (c = -refs, the bounds
+    clipped to +-PAR[P_BIG] as QPAllocator does; NaN kept). ITERS is zeroed.
+
+    Returns -1 (Q ready for piqp), -2 (the warm state is too far: the caller starts cold) or the
+    index of the first cable whose state is not finite (nothing written to piqp's data then)."""
+    n = len(ITERS)
+    c, A, qb, xl, xu, As, b, lbs, ubs, refs, lam = q_views(Q, n)
+    for i in range(n):
+        ITERS[i] = 0
+    geometry(W, PAR[P_PX], PAR[P_PY], PAR[P_PZ])
+    if not warm_state(W, ST, PAR[P_RAD]):
+        return -2
+    bad = linearise(W, As, b, lbs, ubs, refs, lam, PAR[P_W], PAR[P_IEA], PAR[P_BX], PAR[P_BY], PAR[P_BZ],
+                    PAR[P_TMIN], PAR[P_TMAX], PAR[P_HMIN], PAR[P_CURV] != 0.0, PAR[P_HASREF] != 0.0,
+                    PAR[P_PMIN], PAR[P_PMAX])
+    if bad >= 0:
+        return bad
+    big = PAR[P_BIG]
+    for i in range(n):
+        c[i] = -refs[i]
+        A[0, i], A[1, i], A[2, i] = As[0, i], As[1, i], As[2, i]
+        lo, hi = lbs[i], ubs[i]
+        xl[i] = big if lo > big else (-big if lo < -big else lo)
+        xu[i] = big if hi > big else (-big if hi < -big else hi)
+    qb[0], qb[1], qb[2] = b[0], b[1], b[2]
+    return -1
+
+
+def loop_finish(W, ITERS, y, code: int, PAR, Q, B, BITERS):
+    """The IPK stage of the loop's step in one call, on piqp's solution y (scaled, status ``code``
+    in the Solution's codes): the residuals of the scaled QP (|As y - b|, 2-norm; the largest bound
+    violation), the capped QP's acceptance (a MAX_ITER_REACHED result whose residuals are below
+    PAR[P_TOLCAP] N counts as solved), then, when the result is usable as it is (solved, residuals
+    within 1e-6 relative as Solution.ok, finite, and no bound within the polishing distance, where
+    ConsistentIPK polishes with the exact allocator): :func:`unscale` into B's x, :func:`finish`,
+    and the result's copies into B (the workspace, the pose, lam) and BITERS (ITERS).
+
+    Returns (flag, code, eq, viol, obj, alpha, span_res, fx, fy, fz, ok_x): flag 0 = finished (W, B
+    written; viol and obj in x; ok_x: Solution.ok of the unscaled x); 1 = the general path must take
+    the solution y (nothing written; eq and viol of y)."""
+    n = len(ITERS)
+    _, _, _, _, _, As, b, lbs, ubs, _, lam = q_views(Q, n)
+    sq = 0.0
+    for r in range(3):
+        e = -b[r]
+        for i in range(n):
+            e += As[r, i] * y[i]
+        sq += e * e
+    eq = _sqrt(sq)
+    viol = 0.0
+    ymax = 0.0
+    near = False
+    finite = True
+    ptol = PAR[P_POLISH]
+    for i in range(n):
+        yi = y[i]
+        if not (abs(yi) < math.inf):
+            finite = False
+        lo, hi = lbs[i], ubs[i]
+        v = lo - yi
+        v2 = yi - hi
+        if v2 > v:
+            v = v2
+        if v > viol:
+            viol = v
+        if abs(yi) > ymax:
+            ymax = abs(yi)
+        tol = ptol * (1.0 + abs(yi))
+        if yi - lo <= tol or hi - yi <= tol:
+            near = True
+    tcap = PAR[P_TOLCAP]
+    tol_eq = 1e-6
+    if code == -1 and tcap > 0.0 and eq <= tcap and viol <= tcap and finite:
+        code = 1  # MAX_ITER_REACHED accepted: the residuals pass (QPAllocator's accept_capped_tol)
+        if tcap > tol_eq:
+            tol_eq = tcap
+    scale = 1.0 + ymax
+    if not (code == 1 and finite and not near and eq <= tol_eq * scale and viol <= 1e-6 * scale):
+        return 1, code, eq, viol, math.nan, 1.0, 0.0, 0.0, 0.0, 0.0, False
+    nr = len(W)
+    x = B[nr]
+    viol, obj = unscale(W, y, x, PAR[P_HASREF] != 0.0)
+    xmax = 0.0
+    for i in range(n):
+        if abs(x[i]) > xmax:
+            xmax = abs(x[i])
+    ok_x = eq <= tol_eq * (1.0 + xmax) and viol <= 1e-6 * (1.0 + xmax)  # Solution.ok in x
+    alpha, span_res, fx, fy, fz = finish(W, ITERS, x, PAR[P_W], PAR[P_IEA], PAR[P_HMIN], int(PAR[P_INNER]),
+                                         PAR[P_RTOL])
+    for r in range(nr):
+        Wr, Br = W[r], B[r]
+        for i in range(n):
+            Br[i] = Wr[i]
+    for i in range(n):
+        BITERS[i] = ITERS[i]
+    Bp, Bl = B[nr + 1], B[nr + 2]
+    Bp[0], Bp[1], Bp[2] = PAR[P_PX], PAR[P_PY], PAR[P_PZ]
+    Bl[0], Bl[1], Bl[2] = lam[0], lam[1], lam[2]
+    return 0, code, eq, viol, obj, alpha, span_res, fx, fy, fz, ok_x
+
+
+def chords(W, px: float, py: float, pz: float, out) -> None:
+    """The straight-line IPK: each cable's chord |P_i - p| (m) into out (anchors: W's rows AX, AY, AZ)."""
+    AX, AY, AZ = W[R_AX], W[R_AY], W[R_AZ]
+    for i in range(len(out)):
+        dx, dy, dz = AX[i] - px, AY[i] - py, AZ[i] - pz
+        out[i] = _sqrt(dx * dx + dy * dy + dz * dz)
+
+
 # -- the two executions ----------------------------------------------------------------------------
 # -- the consistent FPK's residual and Jacobian -----------------------------------------------------
 def norm2(r) -> float:
@@ -859,9 +1000,11 @@ def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
 
 
 ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
-                kf_update_position, fpk_track_step, kf_predict)
+                kf_update_position, fpk_track_step, kf_predict, loop_allocate, loop_finish, chords)
 HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
-           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual)
+           tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual,
+           # (entry points that the fused step calls: compiled into it as well)
+           geometry, warm_state, linearise, unscale, finish, q_views)
 
 # The entry points as plain Python (the same function objects).
 PYTHON = SimpleNamespace(**{f.__name__: f for f in ENTRY_POINTS})
@@ -937,6 +1080,16 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
                 1.0, 1000.0, 1e-6, True, False, 0.05, 20.0)
     k.unscale(W, np.ones(n), np.empty(n), False)
     k.finish(W, np.zeros(n, dtype=np.int64), np.ones(n), 1.0, 1e-6, 1e-6, 1, 1e-7)
+    # The fused step's (piqp's solution x is a read-only view: numba types it apart).
+    par = np.zeros(NPAR)
+    par[P_RAD], par[P_W], par[P_IEA], par[P_TMAX], par[P_BIG], par[P_INNER] = 0.5, 1.0, 1e-6, 1000.0, 1e30, 1.0
+    its = np.zeros(n, dtype=np.int64)
+    Q = np.zeros(q_size(n))
+    k.loop_allocate(W, W.copy(), its, par, Q)
+    y = np.ones(n)
+    y.flags.writeable = False
+    k.loop_finish(W, its, y, 1, par, Q, np.zeros((NROWS + 3, n)), its.copy())
+    k.chords(W, 0.0, 0.0, 0.0, np.empty(n))
     # ConsistentFPK's: float64 C arrays, Python bools and floats (both row counts).
     z = np.concatenate([np.zeros(3), np.full(n, 100.0), np.full(n, 10.0)])
     Lv = np.full(n, 10.0)

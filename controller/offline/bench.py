@@ -279,15 +279,26 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
 
     # Straight-line IPK and the thesis method on this project's Newton.
     # (The thesis method uses its LP, as the thesis did; the straight line the loop's QP.)
-    for name, method, alloc in (("ipk_straight", "straight", "qp"), ("ipk_thesis_newton", "thesis", "lp")):
+    # "ipk_straight" is the straight-line IPK proper, the chords (StraightIPK.lengths: one compiled
+    # call, the simplest thing the loop can call, a gauge of the overhead of a call); with its
+    # tension allocation (the loop's piqp QP on the straight-line wrench matrix) it is
+    # "ipk_straight_with_allocation".
+    straight = make_ipk(model, method="straight", allocator="qp")
+    starting("ipk_straight")
+    def chords_at(k: int) -> int:
+        straight.lengths(path[k])
+        return 0  # (a closed form: no iterations)
+
+    solvers["ipk_straight"] = time_call("ipk_straight", cycling(chords_at), profile)
+    for name, method, alloc in (("ipk_straight_with_allocation", "straight", "qp"), ("ipk_thesis_newton", "thesis", "lp")):
         ipk = make_ipk(model, method=method, allocator=alloc)
         starting(name)
         solvers[name] = time_call(name, cycling(lambda k, ipk=ipk: ipk.solve(path[k]).iterations), profile)
 
     # Consistent IPK, cold (no warm start), and warm along the 1 kHz path in three forms:
     # "warm" = solve(pose, warm=previous result), allocate + finish repeated to the solver's
-    # tolerance (1e-7 N); "loop_warm" = what the controller loop runs (allocate + finish, a second
-    # or third round only while the residual exceeds the loop's CycleConfig tolerances); "step_warm" = exactly one
+    # tolerance (1e-7 N); "loop_warm" = what the controller loop runs (its allocator, the fused step, a
+    # second or third round only while the residual exceeds the loop's CycleConfig tolerances); "step_warm" = exactly one
     # allocate + finish (the equilibrium residual it leaves is recorded).
     warm_iters: dict[str, np.ndarray] = {}
     warm_resid: dict[str, float] = {}
@@ -301,7 +312,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         for form in ("warm", "loop_warm", "step_warm") if kind == "elastic" else ("loop_warm",):
             name = f"ipk_consistent_{form}_{kind}"
             starting(name)
-            t, its, lens, resid = _warm_pass(ipk, path, form)
+            t, its, lens, resid = _warm_pass(loop_consistent_ipk(m) if form == "loop_warm" else ipk, path, form)
             solvers[name] = t
             warm_iters[name] = its
             warm_resid[name] = resid
@@ -372,7 +383,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
     params = ThesisParams.from_robot(robot)
     base_poses = path[:: max(1, npath // 400)]
     nb = len(base_poses)
-    ipk_step = make_ipk(models["elastic"], method="consistent", allocator="qp")
+    ipk_step = loop_consistent_ipk(models["elastic"])
     ipk_full = make_ipk(models["elastic"], method="consistent", allocator="qp")
     ipk_exact = make_ipk(models["elastic"], method="consistent", allocator="exact")
     walk = {"k": 0, "dir": 1, "step": ipk_step.solve(path[0]), "full": ipk_full.solve(path[0]),
@@ -463,16 +474,19 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "notes": [
             "times per call in microseconds (time.perf_counter_ns), gc collected, frozen and disabled while timing",
             "speedup_vs_scipy_thesis = p50(scipy_thesis) / p50(ipk_consistent_loop_warm), measured side by side in "
-            "alternating blocks of this run (speedup_measurement): allocate (piqp QP) + finish warm from the "
-            "previous 1 kHz sample, a further round only while the residual exceeds the loop's tolerance, as the "
-            "controller loop runs it (elastic model); "
+            "alternating blocks of this run (speedup_measurement): the loop's fused step (allocate: one kernel and "
+            "piqp at the loop's tolerances; IPK: one kernel) warm from the previous 1 kHz sample, a further round "
+            "only while the residual exceeds the loop's tolerance, as the controller loop runs it (elastic model); "
             "ipk_warm_iterations are that form's, per cable per cycle, over one whole pass of the trajectory; "
             "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead; "
             "speedup_vs_scipy_thesis_exact_allocator the loop's form with the closed-form one-redundancy allocator "
             "in place of piqp",
             "floor_us: each cycle stage's compiled code alone (controller.mechanics.kernels; piqp's update + solve "
-            "for the allocation) on preallocated arrays with the loop's data, p50 per call summed per stage "
-            "(parts: per call); compare cycle_compute_detail.stages_p50_us",
+            "for the allocation, at the loop's settings) on preallocated arrays with the loop's data, p50 per call "
+            "summed per stage (parts: per call); compare cycle_compute_detail.stages_p50_us",
+            "ipk_straight: the straight-line IPK proper (the chords, one compiled call: a gauge of a call's "
+            "overhead); ipk_straight_with_allocation: the chords with the loop's piqp QP on the straight-line "
+            "wrench matrix (what `--method straight` runs per cycle)",
             "scipy_thesis iterations are MINPACK function evaluations per cable (fsolve reports no iteration count)",
             "scipy_thesis starts fsolve from (T x_end/Le, T z_end/Le, Le), which reproduces the thesis' values; "
             "scipy_thesis_code_guess from the thesis code's (10, -10, Le), which can land on a wrong branch",
@@ -490,15 +504,28 @@ def loop_rounds() -> tuple[int, float, float]:
     return int(cfg.ipk_outer_cap), float(cfg.ipk_tol_N), float(getattr(cfg, "ipk_tol_span_m", 1e-9))
 
 
+def loop_consistent_ipk(model):
+    """The consistent IPK with the allocator the controller loop gives it (controller.loop.cycle.loop_qp:
+    piqp capped, at the loop's tolerances), so that the bench times what the loop runs."""
+    from controller.loop.cycle import CycleConfig, loop_qp
+    from controller.mechanics.ipk import make_ipk
+
+    ipk = make_ipk(model, method="consistent", allocator="qp")
+    ipk.loop_qp = loop_qp(model.n, CycleConfig(rate_hz=1000.0))
+    return ipk
+
+
 def loop_ipk(ipk, pose, prev, cap: int, tol: float, span_tol: float = 1e-9):
-    """The consistent IPK as the controller loop runs it: allocate + finish warm from the previous
-    cycle's result, repeated (at most ``cap`` rounds) while the equilibrium residual exceeds ``tol``
-    N or the catenaries' own residual exceeds ``span_tol`` m (controller/loop/cycle.py, allocate_and_ipk)."""
-    sol = ipk.allocate(pose, prev)
-    res = ipk.finish(pose, sol)
+    """The consistent IPK as the controller loop runs it: the fused step (step_allocate +
+    step_finish) warm from the previous cycle's result, then allocate + finish again (at most ``cap``
+    rounds in all) while the equilibrium residual exceeds ``tol`` N or the catenaries' own residual
+    exceeds ``span_tol`` m (controller/loop/cycle.py, allocate_and_ipk)."""
+    ipk.step_allocate(pose, prev)
+    res = ipk.step_finish(pose)
+    sol = res.allocation
     rounds = 1
     while rounds < cap and (res.equilibrium_residual_N > tol or res.span_residual_m > span_tol) and sol.ok:
-        sol = ipk.allocate(pose, None, _keep_state=True)
+        sol = ipk.allocate(pose, None, _keep_state=True, allocator=ipk.loop_qp)
         res = ipk.finish(pose, sol)
         rounds += 1
     return res
@@ -572,39 +599,41 @@ def stage_floors(model, path: np.ndarray, profile: str = "full") -> dict:
     JIT is off (CABLEBOT_NO_JIT=1: there is no compiled code to time)."""
     from controller.mechanics import kernels
     from controller.mechanics.fpk import ConsistentFPK
-    from controller.mechanics.ipk import ConsistentIPK
 
     k = kernels.compiled()
     if k is None:
         return {"reason": kernels.jit_off_reason()}
-    ipk = ConsistentIPK(model, "qp")
+    ipk = loop_consistent_ipk(model)
     fpk = ConsistentFPK(model)
-    r = ipk.solve(path[0])
+    r0 = ipk.solve(path[0])
     p = path[1]
-    ipk._geometry(p)
-    ipk._warm_state(r)
-    W, lam = ipk._W, ipk.lam
-    bx, by, bz = ipk._target
-    qp = ipk.allocator
+    # The fused step's two kernels and piqp between them, on the loop's data at p warm from path[0]
+    # (controller.mechanics.ipk.ConsistentIPK.step_allocate / step_finish without their Python).
+    W, QB, par, its = ipk._W, ipk._Q, ipk._par, ipk.iters
+    ST = r0.extra["state"].copy()
+    ipk.step_allocate(p, r0)
+    par_p = par.copy()
+    qp = ipk.loop_qp
     S = qp.solver
-    sol = ipk.allocate(p, r)
-    y = ipk._vec(sol.x)
+    y = qp.result_x
+    code = int(ipk._step_code)
+    W1 = W.copy()
+    RB, bits = np.zeros((kernels.NROWS + 3, model.n)), np.zeros(model.n, dtype=np.int64)
 
-    def linearise():
-        k.linearise(W, ipk._As, ipk._b, ipk._lbs, ipk._ubs, ipk._refs, lam, ipk.w, ipk.inv_EA, bx, by, bz,
-                    ipk._tmin, ipk._tmax, ipk.Hmin, True, False, ipk.hess_min, ipk.hess_max)
+    def loop_allocate():
+        k.loop_allocate(W, ST, its, par_p, QB)
 
     def piqp_solve():
-        S.update(None, qp._c, qp._A, qp._b, None, None, None, qp._lb, qp._ub)
+        S.update(None, ipk._qc, ipk._qA, ipk._qb, None, None, None, ipk._qlb, ipk._qub)
         S.solve()
 
-    W0 = W.copy()
+    def loop_finish():
+        W[:] = W1  # (the state after loop_allocate: each call finishes the same step)
+        k.loop_finish(W, its, y, code, par_p, QB, RB, bits)
 
-    def finish():
-        W[:] = W0
-        k.finish(W, ipk.iters, y, ipk.w, ipk.inv_EA, ipk.Hmin, 1, kernels.SPAN_RTOL)
-
-    res = ipk.finish(p, sol)
+    loop_allocate()
+    piqp_solve()
+    res = ipk.step_finish(p)
     n, nu = model.n, 3 + 2 * model.n
     z = np.concatenate([np.asarray(p, dtype=float), res.H_N, res.V_N])
     L, T = np.array(res.lengths_m), np.array(res.tensions_tower_N)
@@ -633,12 +662,12 @@ def stage_floors(model, path: np.ndarray, profile: str = "full") -> dict:
 
     parts = {}
     for name, fn in (("fpk_track_step", fpk_step), ("tension_consistency", consistency), ("kalman", kalman),
-                     ("linearise", linearise), ("piqp_update_solve", piqp_solve), ("finish", finish)):
+                     ("loop_allocate", loop_allocate), ("piqp_update_solve", piqp_solve), ("loop_finish", loop_finish)):
         parts[name] = round(time_call(name, fn, profile).p50_us, 3)
     return {
         "estimate": round(parts["fpk_track_step"] + parts["tension_consistency"] + parts["kalman"], 3),
-        "allocate": round(parts["linearise"] + parts["piqp_update_solve"], 3),
-        "ipk": parts["finish"],
+        "allocate": round(parts["loop_allocate"] + parts["piqp_update_solve"], 3),
+        "ipk": parts["loop_finish"],
         "parts": parts,
     }
 

@@ -5,7 +5,11 @@
 piqp minimises 1/2 x'Px + c'x, so P = I and c = -ref. The solver and its KKT factorisation buffers
 are created in __init__ for the problem size; solve() only calls update() and solve(). With a low
 max_iter piqp returns an x inside the bounds whose equalities hold only approximately, so the
-Solution carries |A x - b| and callers must check ``ok`` (and fall back to ExactAllocator).
+Solution carries |A x - b| and callers must check ``ok`` (and fall back to ExactAllocator), unless
+``accept_capped_tol`` is set: then a result stopped by the cap whose residuals |A x - b| and bound
+violation are both below it (N) is accepted as solved (the loop's capped QP: the cap bounds the
+time, the residuals say whether the answer is good enough). ``last_code`` / ``last_iterations``
+keep piqp's own status of the last call for the records, ``accepted_capped`` counts acceptances.
 """
 
 from __future__ import annotations
@@ -49,11 +53,16 @@ class QPAllocator:
     name = "qp"
 
     def __init__(self, n: int = 4, m: int = 3, max_iter: int = 30, eps_abs: float = 1e-9,
-                 eps_rel: float = 1e-12):
+                 eps_rel: float = 1e-12, accept_capped_tol: float = 0.0, preconditioner_iter: int | None = None):
         # eps_rel scales with the problem's norms (tensions of 1e4 N): at 1e-10 piqp stops with
         # |A x - b| up to ~1e-7 N once an upper bound is finite (tension.max_N), just above the
         # consistent IPK's 1e-7 N, which then never converges there (e.g. (4, 2, 4) at 55.8 kN).
         self.n, self.m = n, m
+        self.max_iter = int(max_iter)
+        self.accept_capped_tol = float(accept_capped_tol)
+        self.last_code = 0
+        self.last_iterations = 0
+        self.accepted_capped = 0
         self._P = np.asfortranarray(np.eye(n))
         self._c = np.zeros(n)
         self._A = np.zeros((m, n), order="F")
@@ -66,11 +75,21 @@ class QPAllocator:
         s.eps_abs = eps_abs
         s.eps_rel = eps_rel
         s.verbose = False
+        if preconditioner_iter is not None:
+            # piqp's Ruiz equilibration on every update (10 sweeps by default): ~1.2 us of a 4-tension
+            # QP whose rows are unit-scale already (the loop turns it off; offline keeps piqp's default)
+            s.preconditioner_iter = int(preconditioner_iter)
         # A well-posed placeholder problem of the right size; every solve() overwrites all data.
         self._A[:, :m] = np.eye(m)
         self._lb[:] = -_BIG
         self._ub[:] = _BIG
         self.solver.setup(self._P, self._c, self._A, self._b, None, None, None, self._lb, self._ub)
+        # piqp's result, its x and its info, taken once: pybind11 returns them as views of the solver's
+        # own members (reference_internal), which stay where they are until the next setup(), so
+        # they read each solve()'s values (tests/test_ipk_step.py checks it against fresh ones).
+        res = self.solver.result
+        self.result_x = res.x
+        self.result_info = res.info
 
     def solve(self, A, b, lb, ub, ref=None) -> Solution:
         # The problem's data go into the buffers piqp was set up with (no new arrays), and the
@@ -96,8 +115,7 @@ class QPAllocator:
         # update(P, c, A, b, G, h_l, h_u, x_l, x_u), positional (keywords cost ~1 us in pybind11).
         solver.update(None, c, Ab, bb, None, None, None, lbv, ubv)
         code = _CODES.get(solver.solve().value, NUMERICS)  # (.value: cheaper than int() on a pybind11 enum)
-        res = solver.result
-        x = np.array(res.x)  # (a copy: res.x views piqp's own buffer)
+        x = np.array(self.result_x)  # (a copy: result_x views piqp's own buffer)
         xl = x.tolist()
         eq, viol = residuals_floats(Ab.tolist(), xl, bb.tolist(), lbl, ubl)
         if all(map(math.isfinite, xl)):
@@ -108,6 +126,13 @@ class QPAllocator:
                 obj = sum(map(_mul, d, d))
         else:
             obj = math.nan
-        info = res.info
-        return Solution(x, code, int(info.iter), eq, viol, solver=self.name, objective=obj,
+        info = self.result_info
+        iters = int(info.iter)
+        self.last_code, self.last_iterations = code, iters
+        tcap = self.accept_capped_tol
+        if code == MAX_ITER_REACHED and tcap > 0.0 and eq <= tcap and viol <= tcap and obj == obj:
+            self.accepted_capped += 1
+            return Solution(x, SOLVED, iters, eq, viol, solver=self.name, objective=obj,
+                            detail="iteration cap reached; residuals pass", tol_eq=max(1e-6, tcap))
+        return Solution(x, code, iters, eq, viol, solver=self.name, objective=obj,
                         detail="" if code == SOLVED else f"piqp status {info.status}")
