@@ -24,13 +24,18 @@ Stages and their budgets (``CycleConfig.budgets_us``):
             platform with inertia the cables must accelerate it as well as hold it: without the term
             the commanded lengths are those of static equilibrium and the platform lags and rings
             on its soft vertical mode whenever the path accelerates;
-- allocate: the tension allocation of the consistent IPK (piqp under ``qp_max_iter``; a capped
-            result is accepted only when its residuals pass, otherwise the exact one-redundancy
-            solution replaces it: the fallback cannot overrun);
+- allocate: the tension allocation of the consistent IPK (piqp under ``qp_max_iter`` at the loop's
+            tolerances, :func:`loop_qp`; a capped result is accepted only when its residuals pass,
+            otherwise the exact one-redundancy solution replaces it: the fallback cannot overrun);
+            the IPK's fused step (``ConsistentIPK.step_allocate``: one compiled kernel, then piqp);
 - ipk:      the catenary lengths, warm-started from the last cycle's result: one allocate+finish
-            round (one Newton step per cable), a further one only while the equilibrium residual
-            exceeds ``ipk_tol_N``, at most ``ipk_outer_cap`` (the rounds are recorded);
-- write:    lengths -> drive counts (targets of the RPDOs).
+            round (one Newton step per cable; ``step_finish``: one kernel), a further one only while
+            the equilibrium residual exceeds ``ipk_tol_N``, at most ``ipk_outer_cap`` (the rounds are
+            recorded);
+- write:    lengths -> drive counts (targets of the RPDOs);
+- safety:   closed by :meth:`ControlCycle.supervised` after the runner's safety supervision
+            (controller/loop/safety.py) and target clamp, so that ``t_cycle_us`` is the time from the
+            readings to the targets that go out.
 
 If the IPK fails (non-finite or not converged within its cap) the previous targets are held and the
 cycle's record says so (``ipk_status`` 1). Nothing here allocates arrays of note, writes files or logs.
