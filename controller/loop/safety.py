@@ -230,6 +230,11 @@ class CapacityTable:
         return f"{self.labels[j]} ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})"
 
 
+def _floats(v) -> list:
+    """The values of an ndarray or sequence as a list of Python floats (cheap to index)."""
+    return v.tolist() if hasattr(v, "tolist") else list(v)
+
+
 def static_mass_kg(res: Any, tensions: Sequence[float], model: Any) -> float:
     """The end-effector mass (kg) the measured tower tensions hold in static vertical balance.
 
@@ -241,8 +246,7 @@ def static_mass_kg(res: Any, tensions: Sequence[float], model: Any) -> float:
     """
     if res is None:
         return math.nan
-    V, L, Tt, T = (v.tolist() if hasattr(v, "tolist") else list(v)
-                   for v in (res.V_N, res.lengths_m, res.tensions_tower_N, tensions))
+    V, L, Tt, T = _floats(res.V_N), _floats(res.lengths_m), _floats(res.tensions_tower_N), _floats(tensions)
     w = float(model.w)
     total = 0.0
     for i in range(len(T)):
@@ -401,86 +405,92 @@ class SafetyMonitor:
         pos_k, pos_0 = self.pos_ring[pj], self.pos_ring[pj0]
         tgt_1, tgt_0, tgt_p = self.tgt_ring[tj1], self.tgt_ring[tj0], self.tgt_ring[(k - d - 1) % self._tw]
         tgt_0p = self.tgt_ring[(k - d - lim.encoder_window_cycles - 1) % self._tw]
+        # (locals: the loop below runs for every drive every cycle)
+        low, high, taut, same, moved = self.low, self.high, self.taut_cycle, self.same, self.moved
+        last_pos, enc, enc_drift = self._last_pos, self.enc, self.enc_drift
+        slack_N, taut_N, max_N = lim.slack_N, lim.taut_N, lim.max_N
+        tpr, tpc, sws, poss = io.tpdo_rejected, io.tpdo_cycle, io.statusword, io.position
+        Tl = T.tolist() if hasattr(T, "tolist") else T
         for i in range(n):
             nid = ids[i]
             # TPDO rejections within the window
-            rej_k[i] = io.tpdo_rejected[i]
+            rej_k[i] = tpr[i]
             if found is None and rej_k[i] - rej_0[i] >= lim.reject_limit and k >= 0:
                 found = ("tpdo", nid, f"drive {nid}: {int(rej_k[i] - rej_0[i])} TPDOs rejected "
                                       f"as implausible within {lim.reject_window_cycles} cycles")
-            fresh = io.tpdo_cycle[i] == k
-            sw = io.statusword[i]
+            fresh = tpc[i] == k
+            sw = sws[i]
             follows = running and bool(sw & follows_bit) and not (sw & fe_bit)
             fol_k[i] = follows
-            pos_k[i] = float(io.position[i]) if fresh else math.nan
+            pos_k[i] = float(poss[i]) if fresh else math.nan
             if not fresh:
                 continue
-            ten = float(T[i])
+            ten = float(Tl[i])
             if not running:
-                if ten >= lim.taut_N:
-                    self.taut_cycle[i] = k
+                if ten >= taut_N:
+                    taut[i] = k
                 continue
             # tension: slack / break / overload
-            if ten < lim.slack_N:
-                self.low[i] += 1
-                collapse = k - self.taut_cycle[i] <= lim.break_window_cycles + self.low[i]
-                if self.low[i] >= lim.break_cycles and (collapse or est_over):
+            if ten < slack_N:
+                low[i] += 1
+                collapse = k - taut[i] <= lim.break_window_cycles + low[i]
+                if low[i] >= lim.break_cycles and (collapse or est_over):
                     why = (f"fell from above {lim.taut_N:.0f} N within {lim.break_window_cycles} cycles"
                            if collapse else f"estimator NIS window mean {self.nis_mean:.1f} > bound {lim.estimator_bound:.2f}")
                     det = ("cable-break", nid, f"drive {nid}: cable break: load cell {ten:.0f} N, below tension.slack_N "
-                                              f"{lim.slack_N:.0f} N for {self.low[i]} samples; it {why}")
+                                              f"{lim.slack_N:.0f} N for {low[i]} samples; it {why}")
                     if found is None or found[0] in ("slack", "tpdo"):
                         found = det
-                elif self.low[i] >= lim.slack_cycles and found is None:
+                elif low[i] >= lim.slack_cycles and found is None:
                     found = ("slack", nid, f"drive {nid}: slack cable: load cell {ten:.0f} N below tension.slack_N "
-                                           f"{lim.slack_N:.0f} N for {self.low[i]} samples")
+                                           f"{lim.slack_N:.0f} N for {low[i]} samples")
             else:
-                self.low[i] = 0
-                if ten >= lim.taut_N:
-                    self.taut_cycle[i] = k
-            if ten > lim.max_N:
-                self.high[i] += 1
-                if self.high[i] >= lim.overload_cycles and found is None:
+                low[i] = 0
+                if ten >= taut_N:
+                    taut[i] = k
+            if ten > max_N:
+                high[i] += 1
+                if high[i] >= lim.overload_cycles and found is None:
                     found = ("overload", nid, f"drive {nid}: overload: load cell {ten:.0f} N above tension.max_N "
-                                              f"{lim.max_N:.0f} N for {self.high[i]} samples")
+                                              f"{lim.max_N:.0f} N for {high[i]} samples")
             else:
-                self.high[i] = 0
+                high[i] = 0
             # frozen encoder: the count stands still while the targets (what the servo follows) move
-            pos = io.position[i]
+            pos = poss[i]
             g1, g0 = tgt_1[i], tgt_0[i]
             gp = tgt_p[i]
-            if pos == self._last_pos[i] and follows and g1 == g1 and gp == gp:
-                self.same[i] += 1
-                self.moved[i] += abs(g1 - gp)
-                if (self.same[i] >= lim.encoder_cycles and self.moved[i] > lim.freeze_counts
+            if pos == last_pos[i] and follows and g1 == g1 and gp == gp:
+                same[i] += 1
+                moved[i] += abs(g1 - gp)
+                if (same[i] >= lim.encoder_cycles and moved[i] > lim.freeze_counts
                         and found is None):
-                    found = ("encoder", nid, f"drive {nid}: encoder frozen: the same count {pos} for {self.same[i]} "
-                                             f"samples while its targets moved {self.moved[i]:.0f} counts (drive following, "
+                    found = ("encoder", nid, f"drive {nid}: encoder frozen: the same count {pos} for {same[i]} "
+                                             f"samples while its targets moved {moved[i]:.0f} counts (drive following, "
                                              f"no following error)")
             else:
-                self.same[i] = 0
-                self.moved[i] = 0.0
-            self._last_pos[i] = pos
+                same[i] = 0
+                moved[i] = 0.0
+            last_pos[i] = pos
             # slipping encoder: measured motion over the window against the targets' (CSP delay later)
             p1, p0 = pos_k[i], pos_0[i]
             ok = (p0 == p0 and g1 == g1 and g0 == g0 and fol_1[i] and fol_0[i]
                   and follows)
             if ok:
                 drift = (g1 - g0) - (p1 - p0)
-                self.enc_drift[i] = drift
+                enc_drift[i] = drift
                 # A reading may come a period or two late (a TPDO delayed across the next SYNC counts
                 # as fresh there): allow two cycles of the targets' motion at either end of the window.
                 g0p = tgt_0p[i]
                 allow = lim.encoder_tolerance_counts + 2.0 * (abs(g1 - gp) + abs(g0 - g0p)) if (
                     gp == gp and g0p == g0p) else math.inf
                 if abs(drift) > allow:
-                    self.enc[i] += 1
-                    if self.enc[i] >= lim.encoder_cycles and found is None:
+                    enc[i] += 1
+                    if enc[i] >= lim.encoder_cycles and found is None:
                         found = ("encoder", nid, f"drive {nid}: encoder disagrees with the servo: it moved "
                                                  f"{p1 - p0:+.0f} counts in {lim.encoder_window_cycles} cycles while "
                                                  f"its targets moved {g1 - g0:+.0f} (drive following, no following error)")
                 else:
-                    self.enc[i] = 0
+                    enc[i] = 0
         # -- estimator: run-wide, when no drive is to blame --------------------------------------------
         if est_over and running:
             self.est += 1
