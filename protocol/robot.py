@@ -97,6 +97,23 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "rope_inertia_kg": ("vec3", "nonneg"),  # diagonal, kg ({A}): the ropes' share in the feed-forward
     },
     "motion": {"max_jerk_m_s3": ("float", "pos_or_inf")},
+    # Optional table (every key optional; controller/loop/rope_identification.py RopeIdParams has the
+    # defaults): the online identification of the ropes' EA and weight per metre.
+    "rope_identification": {
+        "window_s": ("float", "pos"),
+        "sigma_tension_N": ("float", "pos"),
+        "sigma_force_N": ("float", "pos"),
+        "prior_sigma": ("float", "pos"),
+        "apply_sigma_weight": ("float", "pos"),
+        "apply_sigma_ea": ("float", "pos"),
+        "freeze_sigma_weight": ("float", "pos"),
+        "rate_per_s": ("float", "pos"),
+        "ea_scale_min": ("float", "pos"),
+        "ea_scale_max": ("float", "pos"),
+        "weight_scale_min": ("float", "pos"),
+        "weight_scale_max": ("float", "pos"),
+        "gate": ("float", "pos"),
+    },
     # Safety supervision (controller/loop/safety.py): debounce times, windows and tolerances. The
     # whole table is optional: a description without it gets SAFETY_DEFAULTS (recorded in run.json).
     "safety": {
@@ -121,7 +138,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "tpdo_reject_window_ms": ("float", "pos"),
     },
 }
-_OPTIONAL_TABLES = {"payload", "motion"}
+_OPTIONAL_TABLES = {"payload", "motion", "rope_identification"}
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N")}
 

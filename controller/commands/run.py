@@ -62,6 +62,9 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
                    help="the planned acceleration's inertial force m a in the allocation's wrench (default on)")
     p.add_argument("--mass-estimation", default="on", choices=("on", "off"),
                    help="estimate the payload online from the load cells; the allocation and the IPK use it (default on)")
+    p.add_argument("--rope-identification", default="off", choices=("on", "off"),
+                   help="identify the ropes' EA and weight per metre online from the encoders and load cells; the "
+                        "IPK, the FPK and the encoder reference use them (needs --mass-estimation on; default off)")
     g = p.add_argument_group("the embedded rig's robot (without --interface; on a bus give them to python -m winch_emulator)")
     g.add_argument("--plant", choices=("static", "dynamic"), default=None,
                    help="static: in equilibrium at every SYNC; dynamic (default): MoorDyn cables and the effector's mass")
@@ -267,6 +270,7 @@ def main(args: argparse.Namespace) -> int:
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
                       feedforward=args.feedforward == "on", mass_estimation=args.mass_estimation == "on",
+                      rope_identification=args.rope_identification == "on",
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)

@@ -51,6 +51,7 @@ from protocol.units import scaling_from_robot
 from controller.mechanics.allocation import make_allocator
 from controller.mechanics.allocation.solution import MAX_ITER_REACHED, SOLVED
 from controller.loop.estimator import PayloadEstimator, PayloadParams, PoseEstimator
+from controller.loop.rope_identification import RopeIdentifier, RopeIdParams
 from controller.mechanics.fpk import make_fpk
 from controller.mechanics.ipk import make_ipk
 from controller.loop.clock import StageClock
@@ -86,6 +87,10 @@ class CycleConfig:
     # The payload estimator (mass in the Kalman filter, from the load cells; consistent method):
     # its mass feeds the allocation and the IPK every cycle. Off: the model's mass for ever.
     mass_estimation: bool = False
+    # Online identification of the ropes' EA and weight per metre from the lengths and tensions
+    # (controller/loop/rope_identification.py; with mass_estimation): fed to the IPK, the FPKs and
+    # the encoder reference every cycle. Off: the model's rope for ever.
+    rope_identification: bool = False
     budgets_us: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -172,6 +177,10 @@ class ControlCycle:
         else:
             self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter,
                                            mass_kg=m.mass)
+        self.rope_id: RopeIdentifier | None = None
+        if cfg.rope_identification and self.mass_estimation and n == 4 and math.isfinite(m.EA):
+            self.rope_id = RopeIdentifier(m, self.period_s, RopeIdParams.from_robot(robot),
+                                          hold_s=self.payload_params.load_cell_hold_s)
         # Active damping of the platform's modes (with the payload estimator, whose Newton model gives
         # the velocity): the wrench gains -C (v_est - v_planned), C = payload.damping_N_s_m (diagonal).
         self.damping = np.asarray(_damping(robot), dtype=float) if self.mass_estimation else np.zeros(3)
@@ -251,6 +260,10 @@ class ControlCycle:
             else:
                 a[0] = a[1] = a[2] = 0.0
             self.estimator.update(self.lengths, self.tensions, a)
+            rid = self.rope_id
+            if rid is not None and rid.step(self.estimator, self.lengths, self.tensions, a, self.g, self.F_ext,
+                                            self.moving):
+                self._apply_rope()
         else:
             self.estimator.update(self.lengths, self.tensions if use else None)
 
@@ -262,6 +275,22 @@ class ControlCycle:
         if self.mass_estimation:
             # the wrench's (low-passed) mass starts at the estimate weighed at rest, not the model's
             self.mass_used = float(self.estimator.mass_estimate)
+        if self.rope_id is not None:
+            # the encoder reference as it stands (at rest, the start pose) is the model's rope's
+            H0 = self.prev.H_N if self.prev is not None else [0.5 * float(t) for t in self.tensions]
+            self.rope_id.start(self.start_pose, self.tensions, self.offset_m, H0)
+
+    def _apply_rope(self) -> None:
+        """The identified rope (weight per metre, compliance) into the IPK and the FPKs, and the
+        encoder reference moved with it (rope_identification.py): parameters in place, nothing built."""
+        rid = self.rope_id
+        w, ie = rid.w, rid.inv_EA
+        self.ipk.set_rope(w, ie)
+        self.fpk.set_rope(w, ie)
+        self.est_fpk.set_rope(w, ie)
+        ref = rid.offset_ref
+        for i in range(self.n):
+            self.offset_m[i] = ref[i] + rid.reference_shift(i)
 
     def plan(self, t_s: float) -> None:
         """Desired pose for the next SYNC: p_des(t_{k+1} + lead) (hold the start pose until moving)."""
@@ -421,6 +450,10 @@ class ControlCycle:
         r[col["nis"]] = est.nis
         if "mass_est_kg" in col:
             r[col["mass_est_kg"]] = est.mass_estimate
+        if "ea_scale" in col:
+            rid = self.rope_id
+            r[col["ea_scale"]] = rid.ea_scale if rid is not None else 1.0
+            r[col["rope_weight_scale"]] = rid.omega if rid is not None else 1.0
         dn = self.desired_now
         r[col["desired_x"]], r[col["desired_y"]], r[col["desired_z"]] = dn[0], dn[1], dn[2]
         p = est.pose

@@ -474,11 +474,11 @@ class PayloadEstimator(PoseEstimator):
             Lb[:] = lengths
             Tb[:] = tensions
             ok, v = self._k.tension_consistency(tr.H_N, tr.V_N, Lb, Tb, self._AX, self._AY, float(p[0]),
-                                                float(p[1]), fpk.model.w, fpk.inv_EA)
+                                                float(p[1]), fpk.w, fpk.inv_EA)
         else:
             ok, v = self._k.tension_consistency(tr.H_N.tolist(), tr.V_N.tolist(), [float(x) for x in lengths],
                                                 [float(x) for x in tensions], self._AX, self._AY, float(p[0]),
-                                                float(p[1]), fpk.model.w, fpk.inv_EA)
+                                                float(p[1]), fpk.w, fpk.inv_EA)
         if not ok:
             return 0.0
         stat = v / fpk.sigma_T

@@ -70,6 +70,8 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "tpdo_rejected",        # TPDOs dropped so far (wrong length) or rejected as implausible (safety.py), all drives
         "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
         "mass_true_kg",         # the plant's mass at the end-effector (effector + payload), kg (embedded rig)
+        "ea_scale",             # identified rope EA / the model's (--rope-identification on; off: 1)
+        "rope_weight_scale",    # identified rope weight per metre / the model's (--rope-identification on; off: 1)
     ]
     return cols
 
@@ -78,7 +80,8 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected", "ea_scale",
+                         "rope_weight_scale")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")

@@ -75,6 +75,7 @@ class RunOptions:
     # library default keeps the static controller, which the static plant's tests measure).
     feedforward: bool = False
     mass_estimation: bool = False
+    rope_identification: bool = False  # the ropes' EA and weight identified online (cli.md: default on)
     run_id: str | None = None
     command: str = "cablebot run"
     plant: str | None = None        # the embedded rig's plant kind (recorded; None on a bus)
@@ -141,7 +142,8 @@ class Controller:
         # SYNC_{k+2}: plan one period beyond t_{k+1}. The drives' own loops are theirs to close.
         lead = self.period_s if opts.lead_s is None else opts.lead_s
         self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
-                               feedforward=opts.feedforward, mass_estimation=opts.mass_estimation)
+                               feedforward=opts.feedforward, mass_estimation=opts.mass_estimation,
+                               rope_identification=opts.rope_identification)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
         # A jerk limit (motion.max_jerk_m_s3) times the legs with ruckig: a continuous acceleration.
@@ -523,6 +525,18 @@ class Controller:
             if skipped:
                 rec.event(t_rec, k, "overrun", None, {"skipped": skipped})
 
+    def _rope_summary(self) -> dict[str, Any] | None:
+        """The identified rope at the end of the run (null when the identification is off)."""
+        rid = getattr(self.cycle, "rope_id", None)
+        if rid is None:
+            return None
+        fin = lambda v: float(v) if math.isfinite(v) else None  # noqa: E731
+        return {"ea_scale": rid.ea_scale, "rope_weight_scale": rid.omega,
+                "target_ea_scale": fin(1.0 / rid.target[0]) if rid.target[0] > 0 else None,
+                "target_rope_weight_scale": fin(rid.target[1]),
+                "sigma": [fin(rid.sigma[0]), fin(rid.sigma[1])],
+                "cycles_used": int(rid.used), "cycles_rejected": int(rid.rejected), "held": bool(rid.latched)}
+
     def _summary(self, rec: Recorder, reason: str) -> dict[str, Any]:
         kept = rec.kept()
         t = kept.get("t_cycle_us", np.zeros(0))
@@ -576,6 +590,7 @@ class Controller:
             "mass_estimate_kg": mass_est,
             "feedforward": bool(self.cycle.feedforward),
             "load_cell_rejects": int(getattr(self.cycle.estimator, "load_cell_rejects", 0)),
+            "rope_identification": self._rope_summary(),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
         }

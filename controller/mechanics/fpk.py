@@ -112,6 +112,8 @@ class ConsistentFPK:
         # count as tracking: 5x the 2 mm a cycle moves at most, so its second-order error stays
         # far below the estimator's noise; larger steps go on to the full iteration.
         self.track_step_m = track_step_m
+        # The rope's weight per metre (N/m) and compliance (1/N): the model's unless set_rope changes them.
+        self.w = float(model.w)
         self.inv_EA = inv_stiffness(model.EA)
         self._straight = StraightFPK(model)
         self._ipk = ConsistentIPK(model, "exact" if n == 4 else "qp")
@@ -156,6 +158,14 @@ class ConsistentFPK:
         self._target = (float(bx), float(by), float(bz))
         self._ipk.set_wrench(bx, by, bz)
 
+    def set_rope(self, w: float, inv_EA: float) -> None:
+        """The rope's weight per metre w (N/m) and compliance inv_EA = 1/EA (1/N) from now on, in
+        place of the model's (the loop's online rope identification); also its cold-start IPK's.
+        Allocation-free."""
+        self.w = float(w)
+        self.inv_EA = float(inv_EA)
+        self._ipk.set_rope(w, inv_EA)
+
     # -- residual and Jacobian ----------------------------------------------------------------
     def _eval(self, z, L, Tm, jac: bool = True) -> float:
         """Weighted residual (rows: 2n spans, 3 equilibrium[, n tower tensions]) at z into the
@@ -175,10 +185,10 @@ class ConsistentFPK:
                 Tc[:] = Tm
             else:
                 Tc = Lc
-            return self._k.fpk_eval(zc, Lc, Tc, withT, jac, self._AX, self._AY, self._AZ, self.model.w,
+            return self._k.fpk_eval(zc, Lc, Tc, withT, jac, self._AX, self._AY, self._AZ, self.w,
                                     self.inv_EA, wl, wf, wt, bx, by, bz, self._rw[withT], self._Jflat[withT])
         rl, Jl = self._rl[withT], self._Jl[withT]
-        norm = self._k.fpk_eval(z, L, Tm if withT else L, withT, jac, self._AX, self._AY, self._AZ, self.model.w,
+        norm = self._k.fpk_eval(z, L, Tm if withT else L, withT, jac, self._AX, self._AY, self._AZ, self.w,
                                 self.inv_EA, wl, wf, wt, bx, by, bz, rl, Jl)
         if jac:
             self._Jflat[withT][:] = Jl
@@ -313,7 +323,7 @@ class ConsistentFPK:
             wl, wf, wt = self._wts_T
             bx, by, bz = self._target
             code, norm0, norm1 = self._k.fpk_track_step(
-                zs, zt, Lc, Tc, self._AX, self._AY, self._AZ, self.model.w, self.inv_EA, wl, wf, wt, bx, by, bz,
+                zs, zt, Lc, Tc, self._AX, self._AY, self._AZ, self.w, self.inv_EA, wl, wf, wt, bx, by, bz,
                 self._rw[True], self._Jflat[True], self._Nflat, self._g, self.track_step_m)
             if code == 0 and _isfinite(norm1) and (norm1 <= norm0 * (1.0 + 1e-9) or norm1 <= self._floor_T):
                 zs[:] = zt

@@ -194,6 +194,12 @@ class ConsistentIPK:
         self._target = t
         self._sb[0], self._sb[1] = t[0], t[1]
 
+    def set_rope(self, w: float, inv_EA: float) -> None:
+        """The rope's weight per metre w (N/m) and compliance inv_EA = 1/EA (1/N; 0 = inextensible)
+        from now on, in place of the model's (the loop's online rope identification). Allocation-free."""
+        self.w = float(w)
+        self.inv_EA = float(inv_EA)
+
     # -- geometry and state ----------------------------------------------------------------
     def _geometry(self, pose) -> None:
         if hasattr(pose, "tolist"):

@@ -1,0 +1,545 @@
+"""Online identification of the ropes' compliance (1/EA) and weight per metre from lengths and tensions.
+
+Why: the controller's IPK computes unstretched lengths with the model's EA and w. A rope softer than
+the model (EA 20 % low) stretches T L (1/EA_true - 1/EA_model) more (tens of mm over the thesis'
+56 m at 10 kN) and the platform hangs low by that; the FPK with the same wrong EA is biased the same
+way, so the pose estimate cannot see it. A heavier rope (w 10 % high) sags differently, and the
+payload estimate takes part of its extra weight as payload, which does not put the lengths right.
+What can see both: each cycle the controller measures 4 unstretched lengths (encoders) and 4 tower
+tensions (load cells) for 3 coordinates and one mass; a wrong EA or w makes the 8 readings
+inconsistent with any one pose and mass, in a pattern that changes along a path.
+
+Parameters (frame-free scales of the model's values):
+
+    c     = inv_EA_est / inv_EA_model   (compliance scale; ``ea_scale`` = 1/c is what is recorded)
+    omega = w_est / w_model             (``rope_weight_scale``)
+
+Measurement model, per cycle k (quasi-static catenaries; mechanics.md, "Consistent catenary model"),
+after eliminating each cable's (H_i, V_i) through its two span equations at the pose p and the
+length L_i:
+
+    tension rows (4):      e_T,i = (T_tower,i(p, L_i; theta) - T_meas,i) / sigma_T
+    equilibrium rows (3):  e_F   = (sum_i f_i(p, L_i; theta) + F - m (g e_z + a)) / sigma_F
+
+with L_i = L0_i(theta) + (counts_i - counts0_i) mpc: the encoder reference itself depends on theta
+(at rest at the start pose p0 each rope carries the tower tension T0_i it was referenced with, and
+the length that makes a rope of parameters theta reach its tower with T0_i is L0_i(theta): a
+quadratic fit of that per-cable solve, made once when the motion starts). a is the planned
+acceleration, F the known external force, m the mass. p (3) and m (1) are this cycle's nuisance
+unknowns: the 7 rows are projected on the orthogonal complement of their 4 columns (Schur
+complement, as in bundle adjustment), which leaves 3 rows per cycle that no pose and no mass can
+explain: a payload or an acceleration error does not move theta. Linearised at this cycle's theta_k,
+each cycle gives a pseudo-measurement of theta,
+
+    Bp_k theta = Bp_k theta_k - rp_k       (Bp = P B, rp = P r, P the projector, B = de/dtheta),
+
+accumulated by exponentially weighted least squares (information form, time constant ``window_s``)
+with a weak prior at the model's values (``prior_sigma``):
+
+    Lambda = lambda Lambda + Bp'Bp + (1 - lambda) Lambda_0,   g = lambda g + Bp'(Bp theta_k - rp_k) + (1 - lambda) Lambda_0 theta_0
+
+and the target theta* = Lambda^-1 g. The applied theta (what the IPK, the FPKs and the encoder
+reference use) follows the target at most ``rate_per_s`` per second, within the bounds
+[``ea_scale_min``, ``ea_scale_max``] and [``weight_scale_min``, ``weight_scale_max``], each only while its
+target's standard deviation (from Lambda^-1) is below ``apply_sigma_ea`` / ``apply_sigma_weight``. The target is kept apart
+from the applied value so that the rate limit does not bias the least squares.
+
+Guards: a cycle is used only while moving, with a converged FPK on the load cells, when the
+estimator's load-cell consistency gate passes (a bad load cell: ``load_cells_consistent`` False or
+latched out) and its reduced innovation (chi-square, 3 dof in units of the sigmas) is below
+``gate``. On a rejected load cell the identification holds, and what the applied theta moved since
+the load cells last agreed well is rolled back (as the estimator rolls back the mass); a latched-out
+load cell holds it for the rest of the run. The per-cable arithmetic (span Jacobians, the 7 x 4
+projection by Cholesky) is one compiled call (numba, unless the JIT is off: kernels.jit_off_reason).
+
+The rope's own dynamics (MoorDyn's waves, drag) are not in the model; on the dynamic plant they are
+zero-mean noise of tens of N on the tension rows, averaged over the window.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from controller.mechanics import kernels
+from controller.mechanics.kernels import solve_given_H, span_jac
+
+NROWS = 7  # 4 tower tensions + 3 equilibrium rows (4 cables)
+
+
+@dataclass
+class RopeIdParams:
+    """The robot description's ``[rope_identification]`` table (every key optional).
+
+    window_s: time constant of the forgetting of old cycles, s.
+    sigma_tension_N: standard deviation of a tower tension against the quasi-static model, N (the
+        load cell's noise and, mostly, the ropes' dynamics).
+    sigma_force_N: standard deviation of the end-effector's quasi-static balance, N.
+    prior_sigma: standard deviation of the prior of each scale at 1 (the model's value).
+    apply_sigma_weight / apply_sigma_ea: each scale follows its target only while the target's
+        standard deviation is below this (otherwise it holds).
+    freeze_sigma_weight: the weight scale's target is frozen once its standard deviation is below this.
+    rate_per_s: the most each scale moves per second.
+    ea_scale_min / ea_scale_max, weight_scale_min / weight_scale_max: bounds of the scales.
+    gate: a cycle whose reduced residual (chi-square, 3 dof, in sigmas) exceeds this is not used.
+    """
+
+    window_s: float = 10.0
+    sigma_tension_N: float = 20.0
+    sigma_force_N: float = 200.0
+    prior_sigma: float = 0.3
+    # Measured on the dynamic plant (thesis path): the weight scale's standard deviation falls below
+    # 0.01 within ~8 s of motion and its target stays within 0.02 of the truth; the EA's stays
+    # 0.05-0.3 and its target wanders 0.3-4 (the ropes' dynamics in the tension rows), so it is
+    # applied only when it is well determined.
+    apply_sigma_weight: float = 0.02
+    apply_sigma_ea: float = 0.03
+    # A constant once determined: below this standard deviation the weight scale's target is frozen
+    # (fed back without end the identification drifted in the thesis path's last legs, 0.89 with no
+    # mismatch, chi-square 15-80: a loop through the ropes, as the mass estimate's without its low-pass).
+    freeze_sigma_weight: float = 0.003
+    rate_per_s: float = 0.01
+    ea_scale_min: float = 0.5
+    ea_scale_max: float = 2.0
+    weight_scale_min: float = 0.7
+    weight_scale_max: float = 1.5
+    gate: float = 400.0
+
+    @classmethod
+    def from_robot(cls, robot: Any) -> "RopeIdParams":
+        raw = getattr(robot, "raw", {}) or {}
+        tab = raw.get("rope_identification", {}) or {}
+        return cls(**{k: float(v) for k, v in tab.items() if k in cls.__dataclass_fields__})
+
+
+def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx, acy, acz, Fx, Fy, Fz,
+                 sT, sF, mscale, A, B, r, N):
+    """This cycle's 7 rows (module docstring) projected off the pose and the mass: B (7 x 2) and r (7)
+    are left holding Bp = P B and rp = P r. Returns the reduced chi-square rp'rp (3 dof, in sigmas;
+    NaN when the rows are not finite or the 4 x 4 system is singular).
+
+    px, py, pz: the pose (m, {A}); H, V: the FPK's end forces (N, 4), L: lengths (m), T: measured
+    tower tensions (N); AX, AY, AZ: anchors (m); w, ie: this cycle's weight (N/m) and compliance
+    (1/N); w_m, ie_m: the model's; D (4 x 2): dL_i/d(c, omega) of the encoder reference (m);
+    m (kg), (acx, acy, acz) = g e_z + a (m/s^2), F (N); sT, sF (N); mscale: the mass column's unit
+    (kg). A (7 x 4) and N (4 x 4) are scratch."""
+    fx = fy = fz = 0.0
+    for k in range(NROWS):
+        for j in range(4):
+            A[k, j] = 0.0
+        B[k, 0] = 0.0
+        B[k, 1] = 0.0
+    exx = exy = eyy = 0.0
+    for i in range(4):
+        Li = L[i]
+        Hi = H[i]
+        Vi = V[i]
+        dx = AX[i] - px
+        dy = AY[i] - py
+        s = math.hypot(dx, dy)
+        ux = dx / s
+        uy = dy / s
+        hg = AZ[i] - pz
+        ss, hh, sH, sV, sL, hH, hV, hL = span_jac(Hi, Vi, Li, w, ie)
+        det = sH * hV - sV * hH
+        i11 = hV / det
+        i12 = -sV / det
+        i21 = -hH / det
+        i22 = sH / det
+        # One Newton step on (H, V): the spans through p with this L (the FPK's are least squares)
+        es = ss - s
+        eh = hh - hg
+        Hi -= i11 * es + i12 * eh
+        Vi -= i21 * es + i22 * eh
+        ss, hh, sH, sV, sL, hH, hV, hL = span_jac(Hi, Vi, Li, w, ie)
+        det = sH * hV - sV * hH
+        i11 = hV / det
+        i12 = -sV / det
+        i21 = -hH / det
+        i22 = sH / det
+        vt = Vi + w * Li
+        tt = math.hypot(Hi, vt)
+        tH = Hi / tt
+        tV = vt / tt
+        # d(H, V)/dp = J^-1 d(s_geo, h_geo)/dp with d s_geo = -(ux, uy, 0) dp, d h_geo = -dp_z
+        Hpx = -i11 * ux
+        Vpx = -i21 * ux
+        Hpy = -i11 * uy
+        Vpy = -i21 * uy
+        Hpz = -i12
+        Vpz = -i22
+        A[i, 0] = (tH * Hpx + tV * Vpx) / sT
+        A[i, 1] = (tH * Hpy + tV * Vpy) / sT
+        A[i, 2] = (tH * Hpz + tV * Vpz) / sT
+        # the spans' derivatives in the parameters at fixed (H, V): directly and through L = L0(theta) + ...
+        ra = tt / Hi
+        sc = ss - Hi * Li * ie
+        hc = hh - (Vi * Li + 0.5 * w * Li * Li) * ie
+        s_w = -sc / w + Li / (w * ra)
+        h_w = -hc / w + Li * vt / (w * tt) + 0.5 * Li * Li * ie
+        for q in range(2):
+            dL = D[i, q]
+            if q == 0:
+                fs = ie_m * Hi * Li + sL * dL
+                fh = ie_m * (Vi * Li + 0.5 * w * Li * Li) + hL * dL
+                dw = 0.0
+            else:
+                fs = w_m * s_w + sL * dL
+                fh = w_m * h_w + hL * dL
+                dw = w_m
+            dH = -(i11 * fs + i12 * fh)
+            dV = -(i21 * fs + i22 * fh)
+            B[i, q] = (tH * dH + tV * (dV + w * dL + Li * dw)) / sT
+            B[4, q] += dH * ux / sF
+            B[5, q] += dH * uy / sF
+            B[6, q] += dV / sF
+        r[i] = (tt - T[i]) / sT
+        fx += Hi * ux
+        fy += Hi * uy
+        fz += Vi
+        A[4, 0] += Hpx * ux / sF
+        A[4, 1] += Hpy * ux / sF
+        A[4, 2] += Hpz * ux / sF
+        A[5, 0] += Hpx * uy / sF
+        A[5, 1] += Hpy * uy / sF
+        A[5, 2] += Hpz * uy / sF
+        A[6, 0] += Vpx / sF
+        A[6, 1] += Vpy / sF
+        A[6, 2] += Vpz / sF
+        q_ = Hi / s
+        exx -= q_ * uy * uy
+        exy += q_ * ux * uy
+        eyy -= q_ * ux * ux
+    A[4, 0] += exx / sF
+    A[4, 1] += exy / sF
+    A[5, 0] += exy / sF
+    A[5, 1] += eyy / sF
+    A[4, 3] = -acx * mscale / sF
+    A[5, 3] = -acy * mscale / sF
+    A[6, 3] = -acz * mscale / sF
+    r[4] = (fx + Fx - m * acx) / sF
+    r[5] = (fy + Fy - m * acy) / sF
+    r[6] = (fz + Fz - m * acz) / sF
+    # Normal equations of the nuisance columns with 3 right-hand sides (B's 2 and r): N = [A'A | A'B A'r]
+    # scaled by the diagonal (Jacobi) so that the Cholesky sees O(1) numbers.
+    for a in range(4):
+        for b in range(4):
+            acc = 0.0
+            for k in range(NROWS):
+                acc += A[k, a] * A[k, b]
+            N[a, b] = acc
+    for a in range(4):
+        if not N[a, a] > 0.0:
+            return math.nan
+    sc0 = math.sqrt(N[0, 0])
+    sc1 = math.sqrt(N[1, 1])
+    sc2 = math.sqrt(N[2, 2])
+    sc3 = math.sqrt(N[3, 3])
+    scl = (sc0, sc1, sc2, sc3)
+    for a in range(4):
+        for b in range(4):
+            N[a, b] /= scl[a] * scl[b]
+    # Cholesky N = R'R in place (upper), then the projections of B's columns and r: x = P v = v - A N^-1 A' v
+    for a in range(4):
+        acc = N[a, a]
+        for k in range(a):
+            acc -= N[k, a] * N[k, a]
+        if not acc > 1e-12:
+            return math.nan
+        d = math.sqrt(acc)
+        N[a, a] = d
+        for b in range(a + 1, 4):
+            acc = N[a, b]
+            for k in range(a):
+                acc -= N[k, a] * N[k, b]
+            N[a, b] = acc / d
+    chi = 0.0
+    for col in range(3):
+        # v = B[:, col] or r
+        y = [0.0, 0.0, 0.0, 0.0]
+        for a in range(4):
+            acc = 0.0
+            for k in range(NROWS):
+                v = B[k, col] if col < 2 else r[k]
+                acc += A[k, a] * v
+            y[a] = acc / scl[a]
+        # solve R'R x = y
+        for a in range(4):
+            acc = y[a]
+            for k in range(a):
+                acc -= N[k, a] * y[k]
+            y[a] = acc / N[a, a]
+        for a in range(3, -1, -1):
+            acc = y[a]
+            for k in range(a + 1, 4):
+                acc -= N[a, k] * y[k]
+            y[a] = acc / N[a, a]
+        for a in range(4):
+            y[a] /= scl[a]
+        # the projected column, into the scratch column N[:, 4] is too short: write it back in place
+        for k in range(NROWS):
+            acc = 0.0
+            for a in range(4):
+                acc += A[k, a] * y[a]
+            if col < 2:
+                B[k, col] -= acc
+            else:
+                r[k] -= acc
+    for k in range(NROWS):
+        chi += r[k] * r[k]
+    return chi
+
+
+_COMPILED: list = []
+
+
+def _kernel():
+    """reduced_rows compiled by numba (kernels' policy: None when the JIT is off), once per process."""
+    if kernels.compiled() is None:  # (also registers span_jac as jitable for the compiled call)
+        return None
+    if not _COMPILED:
+        import numba
+
+        k = numba.njit(cache=True, fastmath=False, nogil=True)(reduced_rows)
+        # compiled (or loaded from the cache) here, with the loop's argument types, never on a cycle
+        v4 = np.full(4, 10.0)
+        k(0.0, 0.0, 0.0, v4 * 1000.0, v4, v4 * 5.0, v4 * 1000.0, np.arange(4.0) + 20.0, np.arange(4.0) + 30.0,
+          v4, 24.0, 5e-8, 24.0, 5e-8, np.zeros((4, 2)), 100.0, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0,
+          100.0, np.zeros((NROWS, 4)), np.zeros((NROWS, 2)), np.zeros(NROWS), np.zeros((4, 4)))
+        _COMPILED.append(k)
+    return _COMPILED[0]
+
+
+def reference_length(s: float, h: float, T0: float, w: float, ie: float, H0: float,
+                     max_iter: int = 30) -> float:
+    """The unstretched length (m) of a rope of weight w (N/m) and compliance ie (1/N) that spans
+    (s, h) (m) with tension T0 (N) at its tower end: Newton on H (start H0) with each H's catenary."""
+    H = H0
+    V = L = math.nan
+    for _ in range(max_iter):
+        V, L, dV, dLdH, *_ = solve_given_H(H, s, h, w, ie, V, L, 1e-12, 20)
+        vt = V + w * L
+        tt = math.hypot(H, vt)
+        f = tt - T0
+        dT = (H + vt * (dV + w * dLdH)) / tt
+        step = f / dT
+        H -= step
+        if abs(step) < 1e-9 * H:
+            break
+    V, L, *_ = solve_given_H(H, s, h, w, ie, V, L, 1e-12, 20)
+    return L
+
+
+class RopeIdentifier:
+    """The online identification of (c, omega) (module docstring). Build once; all buffers here."""
+
+    def __init__(self, model: Any, dt: float, params: RopeIdParams | None = None,
+                 hold_s: float = 1.0) -> None:
+        self.p = pp = params or RopeIdParams()
+        self.model = model
+        self.n = n = model.n
+        if n != 4:
+            raise ValueError("rope identification is written for 4 cables")
+        self.dt = float(dt)
+        self.w_m = float(model.w)
+        self.ie_m = 0.0 if math.isinf(model.EA) else 1.0 / float(model.EA)
+        self.lam = math.exp(-self.dt / max(pp.window_s, self.dt))
+        self.AX = np.array([float(a[0]) for a in model.anchors])
+        self.AY = np.array([float(a[1]) for a in model.anchors])
+        self.AZ = np.array([float(a[2]) for a in model.anchors])
+        self._A = np.zeros((NROWS, 4))
+        self._B = np.zeros((NROWS, 2))
+        self._r = np.zeros(NROWS)
+        self._N = np.zeros((4, 4))
+        self._D = np.zeros((n, 2))
+        self._L = np.zeros(n)
+        self._T = np.zeros(n)
+        self._H = np.zeros(n)
+        self._V = np.zeros(n)
+        self.Lam = np.zeros((2, 2))
+        self.g = np.zeros(2)
+        self._lam0 = 1.0 / pp.prior_sigma**2
+        # c bounds from the EA scale's: c = 1 / ea_scale
+        self.c_min, self.c_max = 1.0 / pp.ea_scale_max, 1.0 / pp.ea_scale_min
+        self.rate = pp.rate_per_s * self.dt
+        self._hold_cycles = max(1, int(round(hold_s / self.dt)))
+        k = _kernel()
+        self._k = k if k is not None else reduced_rows
+        self._jit = k is not None
+        # the quadratic model of the reference lengths in (c, omega): dL0 = b.d + d'Q d/2 per cable
+        self._b = np.zeros((n, 2))
+        self._Q = np.zeros((n, 3))   # (qcc, qww, qcw)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the model's parameters, no information (a new run)."""
+        self.c = 1.0
+        self.omega = 1.0
+        self.target = [1.0, 1.0]
+        self.sigma = [math.inf, math.inf]
+        self.Lam[:] = 0.0
+        self.Lam[0, 0] = self.Lam[1, 1] = self._lam0
+        self.g[0] = self.g[1] = self._lam0
+        self.chi2 = math.nan
+        self.used = 0
+        self.rejected = 0
+        self.started = False
+        self._trusted = (1.0, 1.0)
+        self._hold = 0
+        self.latched = False
+        self.weight_frozen = False
+        self.offset_ref: list[float] = [0.0] * self.n
+
+    # ---- the reference -------------------------------------------------------------------------
+    def start(self, pose0, tensions0, offsets, H0) -> None:
+        """Motion starts: the encoder reference (``offsets``, m, at rest at ``pose0`` with tower
+        tensions ``tensions0``, N) is taken as the model's; fit L0_i(c, omega) (module docstring).
+        H0: a horizontal tension per cable to start the per-cable solves from (N)."""
+        self.offset_ref = [float(v) for v in offsets]
+        self.bracket = [0.0] * self.n
+        hc, hw = 0.1, 0.05
+        px, py, pz = (float(v) for v in pose0)
+        for i in range(self.n):
+            s = math.hypot(self.AX[i] - px, self.AY[i] - py)
+            h = self.AZ[i] - pz
+            T0 = float(tensions0[i])
+            Hs = float(H0[i])
+
+            def L0(c, om):
+                return reference_length(s, h, T0, self.w_m * om, self.ie_m * c, Hs)
+
+            f0 = L0(1.0, 1.0)
+            fcp, fcm = L0(1.0 + hc, 1.0), L0(1.0 - hc, 1.0)
+            fwp, fwm = L0(1.0, 1.0 + hw), L0(1.0, 1.0 - hw)
+            fcw = L0(1.0 + hc, 1.0 + hw)
+            self._b[i, 0] = (fcp - fcm) / (2 * hc)
+            self._b[i, 1] = (fwp - fwm) / (2 * hw)
+            self._Q[i, 0] = (fcp - 2 * f0 + fcm) / hc**2
+            self._Q[i, 1] = (fwp - 2 * f0 + fwm) / hw**2
+            self._Q[i, 2] = (fcw - fcp - fwp + f0) / (hc * hw)
+            self.bracket[i] = f0
+        self.started = True
+        self._update_D()
+
+    def reference_shift(self, i: int) -> float:
+        """L0_i(c, omega) - L0_i(1, 1), m (the quadratic model)."""
+        dc, dw = self.c - 1.0, self.omega - 1.0
+        b, Q = self._b[i], self._Q[i]
+        return b[0] * dc + b[1] * dw + 0.5 * Q[0] * dc * dc + 0.5 * Q[1] * dw * dw + Q[2] * dc * dw
+
+    def _update_D(self) -> None:
+        dc, dw = self.c - 1.0, self.omega - 1.0
+        for i in range(self.n):
+            b, Q = self._b[i], self._Q[i]
+            self._D[i, 0] = b[0] + Q[0] * dc + Q[2] * dw
+            self._D[i, 1] = b[1] + Q[1] * dw + Q[2] * dc
+
+    @property
+    def w(self) -> float:
+        return self.w_m * self.omega
+
+    @property
+    def inv_EA(self) -> float:
+        return self.ie_m * self.c
+
+    @property
+    def ea_scale(self) -> float:
+        return 1.0 / self.c
+
+    # ---- one cycle -----------------------------------------------------------------------------
+    def step(self, est: Any, lengths, tensions, accel, g: float, F_ext, moving: bool) -> bool:
+        """One cycle after the estimator's update: accumulate this cycle's rows when usable, move the
+        applied parameters toward the target. Returns whether the applied parameters changed."""
+        if not self.started or self.latched:
+            return False
+        if getattr(est, "load_cells_latched", False):
+            self.latched = True
+            return self._rollback()
+        if not getattr(est, "load_cells_consistent", True):
+            # a load cell disagrees: hold, and undo what the parameters moved while it built up
+            self._hold = self._hold_cycles
+            self.rejected += 1
+            return self._rollback()
+        if self._hold > 0:
+            self._hold -= 1
+            return False
+        tr = getattr(est, "_track", None)
+        if not (moving and getattr(est, "measured", False) and tr is not None and tr.converged):
+            return False
+        p = tr.pose_m
+        Lb, Tb, Hb, Vb = self._L, self._T, self._H, self._V
+        Lb[:] = lengths
+        Tb[:] = tensions
+        Hb[:] = tr.H_N
+        Vb[:] = tr.V_N
+        ax, ay, az = (float(v) for v in accel) if accel is not None else (0.0, 0.0, 0.0)
+        m = float(est.mass_estimate)
+        pp = self.p
+        c, om = self.c, self.omega
+        chi = self._k(float(p[0]), float(p[1]), float(p[2]), Hb, Vb, Lb, Tb, self.AX, self.AY, self.AZ,
+                      self.w_m * om, self.ie_m * c, self.w_m, self.ie_m, self._D, m, ax, ay, g + az,
+                      float(F_ext[0]), float(F_ext[1]), float(F_ext[2]), pp.sigma_tension_N, pp.sigma_force_N,
+                      100.0, self._A, self._B, self._r, self._N)
+        self.chi2 = chi
+        if not (chi == chi) or chi > pp.gate:
+            self.rejected += 1
+            return False
+        # accumulate the pseudo-measurement Bp theta = Bp theta_k - rp (module docstring)
+        B, r = self._B, self._r
+        lam = self.lam
+        b00 = float(B[:, 0] @ B[:, 0])
+        b01 = float(B[:, 0] @ B[:, 1])
+        b11 = float(B[:, 1] @ B[:, 1])
+        y = B[:, 0] * c + B[:, 1] * om - r
+        g0 = float(B[:, 0] @ y)
+        g1 = float(B[:, 1] @ y)
+        L0 = self._lam0 * (1.0 - lam)
+        Lam, gv = self.Lam, self.g
+        Lam[0, 0] = lam * Lam[0, 0] + b00 + L0
+        Lam[0, 1] = Lam[1, 0] = lam * Lam[0, 1] + b01
+        Lam[1, 1] = lam * Lam[1, 1] + b11 + L0
+        gv[0] = lam * gv[0] + g0 + L0
+        gv[1] = lam * gv[1] + g1 + L0
+        self.used += 1
+        det = Lam[0, 0] * Lam[1, 1] - Lam[0, 1] * Lam[1, 0]
+        if not det > 0.0:
+            return False
+        t0 = (Lam[1, 1] * gv[0] - Lam[0, 1] * gv[1]) / det
+        t1 = (Lam[0, 0] * gv[1] - Lam[1, 0] * gv[0]) / det
+        s0, s1 = math.sqrt(Lam[1, 1] / det), math.sqrt(Lam[0, 0] / det)
+        if self.weight_frozen:
+            t1, s1 = self.target[1], self.sigma[1]
+        elif s1 <= pp.freeze_sigma_weight:
+            self.weight_frozen = True
+        self.target[0], self.target[1] = t0, t1
+        self.sigma[0], self.sigma[1] = s0, s1
+        if est.load_cell_stat <= 0.25 * getattr(getattr(est, "params", None), "load_cell_gate", math.inf):
+            self._trusted = (c, om)
+        if self.sigma[0] > pp.apply_sigma_ea:
+            t0 = self.c
+        if self.sigma[1] > pp.apply_sigma_weight:
+            t1 = self.omega
+        return self._move(t0, t1)
+
+    def _move(self, t0: float, t1: float) -> bool:
+        lim = self.rate
+        c = self.c + min(max(t0 - self.c, -lim), lim)
+        om = self.omega + min(max(t1 - self.omega, -lim), lim)
+        c = min(max(c, self.c_min), self.c_max)
+        om = min(max(om, self.p.weight_scale_min), self.p.weight_scale_max)
+        if not (math.isfinite(c) and math.isfinite(om)) or (c == self.c and om == self.omega):
+            return False
+        self.c, self.omega = c, om
+        self._update_D()
+        return True
+
+    def _rollback(self) -> bool:
+        c, om = self._trusted
+        if c == self.c and om == self.omega:
+            return False
+        self.c, self.omega = c, om
+        self._update_D()
+        return True
