@@ -107,6 +107,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "apply_sigma_weight": ("float", "pos"),
         "apply_sigma_ea": ("float", "pos"),
         "freeze_sigma_weight": ("float", "pos"),
+        "weight_deadband": ("float", "nonneg"),
         "rate_per_s": ("float", "pos"),
         "ea_scale_min": ("float", "pos"),
         "ea_scale_max": ("float", "pos"),

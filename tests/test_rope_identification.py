@@ -68,8 +68,9 @@ def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows():
     H, V = _spans(m, p, Lk, w_m * om, ie_m * c, res.H_N, res.V_N)
     A, B, r, N = np.zeros((NROWS, 4)), np.zeros((NROWS, 2)), np.zeros(NROWS), np.zeros((4, 4))
     # (the FPK's end forces are a least-squares fit: start them off the spans; the kernel steps back)
-    chi = reduced_rows(p[0], p[1], p[2], H + 5.0, V - 3.0, Lk, T, AX, AY, AZ, w_m * om, ie_m * c, w_m, ie_m, D,
-                       mass, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0, 100.0, A, B, r, N)
+    chi, b00, b01, b11, g0, g1 = reduced_rows(p[0], p[1], p[2], H + 5.0, V - 3.0, Lk, T, AX, AY, AZ, w_m * om,
+                                              ie_m * c, w_m, ie_m, D, mass, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 20.0,
+                                              20.0, 100.0, A, B, r, N, c, om)
     e = 1e-6
     An = np.zeros((7, 4))
     for k in range(3):
@@ -84,6 +85,18 @@ def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows():
     assert np.abs(P @ Bn - B).max() < 1e-4 * np.abs(B).max()
     assert np.abs(P @ r0 - r).max() < 1e-4 * max(1.0, np.abs(r).max())
     assert chi == pytest.approx(float((P @ r0) @ (P @ r0)), rel=1e-4)
+    Bp = P @ Bn
+    y = Bp @ np.array([c, om]) - P @ r0
+    assert [b00, b01, b11] == pytest.approx([Bp[:, 0] @ Bp[:, 0], Bp[:, 0] @ Bp[:, 1], Bp[:, 1] @ Bp[:, 1]], rel=1e-3)
+    assert [g0, g1] == pytest.approx([Bp[:, 0] @ y, Bp[:, 1] @ y], rel=1e-3)
+    # the compiled kernel (numba, unless the JIT is off) agrees with the plain Python one
+    from controller.loop.rope_identification import _kernel
+
+    k = _kernel()
+    if k is not None:
+        out = k(p[0], p[1], p[2], H + 5.0, V - 3.0, Lk, T, AX, AY, AZ, w_m * om, ie_m * c, w_m, ie_m, D, mass, 0.0,
+                0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0, 100.0, A, B, r, N, c, om)
+        assert list(out) == pytest.approx([chi, b00, b01, b11, g0, g1], rel=1e-9)
 
 
 def test_the_reference_length_is_the_ipk_length_for_its_tower_tension():
@@ -123,8 +136,8 @@ def test_a_softer_heavier_rope_than_the_model_is_identified_and_tracked_closer(t
     assert abs(w[-1] - 1.10) < 0.03 and on["rope_identification"]["rope_weight_scale"] == pytest.approx(w[-1])
     assert np.all((w >= 0.7) & (w <= 1.5)) and np.all((ea >= 0.5) & (ea <= 2.0))
     assert np.allclose(_col(rows_off, "rope_weight_scale"), 1.0)
-    # moving at its rate limit (0.01 per second, description)
-    assert np.nanmax(np.abs(np.diff(w))) <= 0.01 * 0.01 + 1e-12
+    # moving at most at its rate limit (0.02 per second, description)
+    assert np.nanmax(np.abs(np.diff(w))) <= 0.02 * 0.01 + 1e-12
     t = _col(rows_on, "t_s") - _col(rows_on, "t_s")[0]
     late = t >= 15.0
     tr_on, tr_off = _col(rows_on, "tracking_error_mm"), _col(rows_off, "tracking_error_mm")
@@ -136,11 +149,15 @@ def test_a_softer_heavier_rope_than_the_model_is_identified_and_tracked_closer(t
     assert abs(np.nanmean(m_on[late]) - ROBOT.mass) < 0.5 * abs(np.nanmean(m_off[late]) - ROBOT.mass)
 
 
-def test_with_no_mismatch_the_identified_scales_stay_near_1(tmp_path):
+def test_with_no_mismatch_the_scales_stay_near_1_and_the_path_is_tracked_as_without(tmp_path):
     on, rows = _dyn(tmp_path, "same", rope_identification=True)
     assert on["stop_reason"] == "finished"
+    rid = on["rope_identification"]
+    assert rid["cycles_used"] > 1000 and abs(rid["target_rope_weight_scale"] - 1.0) < 0.03
     assert np.nanmax(np.abs(_col(rows, "rope_weight_scale") - 1.0)) < 0.03
     assert np.nanmax(np.abs(_col(rows, "ea_scale") - 1.0)) < 0.05
+    tr = _col(rows, "tracking_error_mm")
+    assert math.sqrt(np.nanmean(tr * tr)) <= 1.0 and np.nanmax(tr) <= 3.0
 
 
 def test_one_load_cell_20_percent_high_holds_the_identified_rope(tmp_path):

@@ -82,6 +82,7 @@ class RopeIdParams:
     apply_sigma_weight / apply_sigma_ea: each scale follows its target only while the target's
         standard deviation is below this (otherwise it holds).
     freeze_sigma_weight: the weight scale's target is frozen once its standard deviation is below this.
+    weight_deadband: a weight-scale target within this of 1 is not applied (the scale holds at 1).
     rate_per_s: the most each scale moves per second.
     ea_scale_min / ea_scale_max, weight_scale_min / weight_scale_max: bounds of the scales.
     gate: a cycle whose reduced residual (chi-square, 3 dof, in sigmas) exceeds this is not used.
@@ -101,7 +102,13 @@ class RopeIdParams:
     # (fed back without end the identification drifted in the thesis path's last legs, 0.89 with no
     # mismatch, chi-square 15-80: a loop through the ropes, as the mass estimate's without its low-pass).
     freeze_sigma_weight: float = 0.003
-    rate_per_s: float = 0.01
+    # The identification's systematic error on the dynamic plant (MoorDyn's lumped masses and the
+    # ropes' dynamics against the quasi-static model): with no mismatch the weight scale's target
+    # reached 1.023 and settled at 1.002-1.008, and fed back those 1-2 % cost 6-10 mm of tracking
+    # (0.3 m of pose per unit of the scale). A target closer to 1 than this is not distinguished
+    # from that error: the scale holds at 1 (the description's rope).
+    weight_deadband: float = 0.03
+    rate_per_s: float = 0.02
     ea_scale_min: float = 0.5
     ea_scale_max: float = 2.0
     weight_scale_min: float = 0.7
@@ -116,10 +123,11 @@ class RopeIdParams:
 
 
 def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx, acy, acz, Fx, Fy, Fz,
-                 sT, sF, mscale, A, B, r, N):
+                 sT, sF, mscale, A, B, r, N, th0, th1):
     """This cycle's 7 rows (module docstring) projected off the pose and the mass: B (7 x 2) and r (7)
-    are left holding Bp = P B and rp = P r. Returns the reduced chi-square rp'rp (3 dof, in sigmas;
-    NaN when the rows are not finite or the 4 x 4 system is singular).
+    are left holding Bp = P B and rp = P r. Returns (chi, b00, b01, b11, g0, g1): the reduced
+    chi-square rp'rp (3 dof, in sigmas; NaN when the rows are not finite or the 4 x 4 system is
+    singular), Bp'Bp and Bp'(Bp theta_k - rp) with theta_k = (th0, th1), this cycle's parameters.
 
     px, py, pz: the pose (m, {A}); H, V: the FPK's end forces (N, 4), L: lengths (m), T: measured
     tower tensions (N); AX, AY, AZ: anchors (m); w, ie: this cycle's weight (N/m) and compliance
@@ -231,9 +239,10 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
             for k in range(NROWS):
                 acc += A[k, a] * A[k, b]
             N[a, b] = acc
+    nan = math.nan
     for a in range(4):
         if not N[a, a] > 0.0:
-            return math.nan
+            return nan, nan, nan, nan, nan, nan
     sc0 = math.sqrt(N[0, 0])
     sc1 = math.sqrt(N[1, 1])
     sc2 = math.sqrt(N[2, 2])
@@ -248,7 +257,7 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
         for k in range(a):
             acc -= N[k, a] * N[k, a]
         if not acc > 1e-12:
-            return math.nan
+            return nan, nan, nan, nan, nan, nan
         d = math.sqrt(acc)
         N[a, a] = d
         for b in range(a + 1, 4):
@@ -288,9 +297,18 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
                 B[k, col] -= acc
             else:
                 r[k] -= acc
+    b00 = b01 = b11 = g0 = g1 = 0.0
     for k in range(NROWS):
         chi += r[k] * r[k]
-    return chi
+        u = B[k, 0]
+        v = B[k, 1]
+        b00 += u * u
+        b01 += u * v
+        b11 += v * v
+        y = u * th0 + v * th1 - r[k]
+        g0 += u * y
+        g1 += v * y
+    return chi, b00, b01, b11, g0, g1
 
 
 _COMPILED: list = []
@@ -308,7 +326,7 @@ def _kernel():
         v4 = np.full(4, 10.0)
         k(0.0, 0.0, 0.0, v4 * 1000.0, v4, v4 * 5.0, v4 * 1000.0, np.arange(4.0) + 20.0, np.arange(4.0) + 30.0,
           v4, 24.0, 5e-8, 24.0, 5e-8, np.zeros((4, 2)), 100.0, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0,
-          100.0, np.zeros((NROWS, 4)), np.zeros((NROWS, 2)), np.zeros(NROWS), np.zeros((4, 4)))
+          100.0, np.zeros((NROWS, 4)), np.zeros((NROWS, 2)), np.zeros(NROWS), np.zeros((4, 4)), 1.0, 1.0)
         _COMPILED.append(k)
     return _COMPILED[0]
 
@@ -479,23 +497,16 @@ class RopeIdentifier:
         m = float(est.mass_estimate)
         pp = self.p
         c, om = self.c, self.omega
-        chi = self._k(float(p[0]), float(p[1]), float(p[2]), Hb, Vb, Lb, Tb, self.AX, self.AY, self.AZ,
+        chi, b00, b01, b11, g0, g1 = self._k(float(p[0]), float(p[1]), float(p[2]), Hb, Vb, Lb, Tb, self.AX, self.AY, self.AZ,
                       self.w_m * om, self.ie_m * c, self.w_m, self.ie_m, self._D, m, ax, ay, g + az,
                       float(F_ext[0]), float(F_ext[1]), float(F_ext[2]), pp.sigma_tension_N, pp.sigma_force_N,
-                      100.0, self._A, self._B, self._r, self._N)
+                      100.0, self._A, self._B, self._r, self._N, c, om)
         self.chi2 = chi
-        if not (chi == chi) or chi > pp.gate:
+        if not (chi == chi and b00 + b11 + g0 + g1 == b00 + b11 + g0 + g1) or chi > pp.gate:
             self.rejected += 1
             return False
         # accumulate the pseudo-measurement Bp theta = Bp theta_k - rp (module docstring)
-        B, r = self._B, self._r
         lam = self.lam
-        b00 = float(B[:, 0] @ B[:, 0])
-        b01 = float(B[:, 0] @ B[:, 1])
-        b11 = float(B[:, 1] @ B[:, 1])
-        y = B[:, 0] * c + B[:, 1] * om - r
-        g0 = float(B[:, 0] @ y)
-        g1 = float(B[:, 1] @ y)
         L0 = self._lam0 * (1.0 - lam)
         Lam, gv = self.Lam, self.g
         Lam[0, 0] = lam * Lam[0, 0] + b00 + L0
@@ -522,6 +533,8 @@ class RopeIdentifier:
             t0 = self.c
         if self.sigma[1] > pp.apply_sigma_weight:
             t1 = self.omega
+        elif abs(t1 - 1.0) <= pp.weight_deadband:
+            t1 = 1.0
         return self._move(t0, t1)
 
     def _move(self, t0: float, t1: float) -> bool:
