@@ -170,3 +170,38 @@ def test_one_load_cell_20_percent_high_holds_the_identified_rope(tmp_path):
     rid = on["rope_identification"]
     assert rid["held"] and rid["cycles_used"] == 0
     assert np.allclose(_col(rows, "ea_scale"), 1.0) and np.allclose(_col(rows, "rope_weight_scale"), 1.0)
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--rope-identification", "on", "--mass-estimation", "off"], "--rope-identification on: needs --mass-estimation on"),
+    (["--rope-identification", "on", "--set", "cable.axial_stiffness_N=inf"], "cable.axial_stiffness_N is inf"),
+    (["--set", "rope_identification.rate_per_s=0"], "rope_identification.rate_per_s: must be > 0"),
+    (["--set", "rope_identification.colour=red"], "rope_identification.colour: unknown key"),
+])
+def test_bad_rope_identification_options_exit_2_with_one_line(argv, says, tmp_path, capsys):
+    from controller.cli import main as cablebot
+
+    try:
+        code = cablebot(["run", "--lockstep", "--log-dir", str(tmp_path / "logs"), *argv])
+    except SystemExit as exc:
+        code = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and says in err[0], err
+    assert not (tmp_path / "logs").exists()
+
+
+def test_the_flag_reaches_the_cycle_and_the_summary(tmp_path, capsys):
+    import json
+
+    from controller.cli import main as cablebot
+
+    code = cablebot(["run", "--lockstep", "--duration", "1.0", "--json", "--no-report", "--log-dir", str(tmp_path),
+                     "--run-id", "r", "--rope-identification", "on"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    summary = json.loads(out.out)
+    rid = summary["rope_identification"]
+    assert rid["ea_scale"] == 1.0 and rid["rope_weight_scale"] == 1.0 and not rid["held"]
+    with open(tmp_path / "r" / "cycles.csv") as f:
+        header = f.readline().strip().split(",")
+    assert "ea_scale" in header and "rope_weight_scale" in header

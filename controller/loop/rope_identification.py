@@ -53,7 +53,26 @@ load cell holds it for the rest of the run. The per-cable arithmetic (span Jacob
 projection by Cholesky) is one compiled call (numba, unless the JIT is off: kernels.jit_off_reason).
 
 The rope's own dynamics (MoorDyn's waves, drag) are not in the model; on the dynamic plant they are
-zero-mean noise of tens of N on the tension rows, averaged over the window.
+noise of tens of N on the tension rows, averaged over the window, and not only noise (below).
+
+Measured (embedded rig, lockstep, dynamic plant of 20 segments, thesis path at 100 Hz, feed-forward
+and mass estimation on; cycles.csv of each run):
+
+- plant EA -20 % and density +10 %: tracking 31.0 / 38.6 mm rms / max without, 14.0 / 19.9 mm with
+  (weight scale 1.086 for the plant's 1.10, EA held at 1); the mass estimate, 287 kg at rest (the
+  heavier ropes' weight taken as payload), back to 263 kg (258.6 true) once the weight is identified;
+- density +10 % alone: 4.3 / 11.5 mm (33 / 44 without: the error before the path has shown the
+  weight, ~8 s); EA -20 % alone: 12.4 / 16.6 mm (as without: EA is held);
+- no mismatch: 0.81 / 2.67 mm, both scales 1 (the weight target 1.006, inside the deadband).
+
+What limits it: the EA. Its target wanders 0.3-4 (no mismatch: 0.43-1.19; mismatch: 0.55-0.9 for
+the true 0.8) with standard deviations 0.04-0.3 along the path: its signature (each rope's stretch
+change T L - T0 L0 times the compliance error, mostly taken up by the pose) is a few N in the one
+tension combination no pose explains, the size of the quasi-static model's error on the dynamic
+plant (the ropes' waves; the lumped plant's tower tensions are also 5.5-6.7 N below the continuous
+rope's, half a segment's weight). Applied even once well determined (sigma < 0.1, after the weight)
+it made the no-mismatch run 1.4-1.7 / 4.7-5.6 mm. A weight error of 0.01 costs ~3 mm (0.3 m of pose
+per unit of the scale), which the deadband and the freeze keep from the no-mismatch case.
 """
 
 from __future__ import annotations
@@ -529,7 +548,8 @@ class RopeIdentifier:
         self.sigma[0], self.sigma[1] = s0, s1
         if est.load_cell_stat <= 0.25 * getattr(getattr(est, "params", None), "load_cell_gate", math.inf):
             self._trusted = (c, om)
-        if self.sigma[0] > pp.apply_sigma_ea:
+        if self.sigma[0] > pp.apply_sigma_ea or not self.weight_frozen:
+            # (the EA's target is biased while the weight's is not yet right: it follows only after)
             t0 = self.c
         if self.sigma[1] > pp.apply_sigma_weight:
             t1 = self.omega

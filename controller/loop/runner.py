@@ -114,6 +114,11 @@ def check_options(robot: Any, opts: RunOptions) -> None:
         raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
     if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
         raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
+    if opts.rope_identification and not (opts.mass_estimation and opts.method == "consistent"):
+        # (the identification eliminates the mass per cycle and reads the payload estimator's FPK)
+        raise InputError("--rope-identification on: needs --mass-estimation on and --method consistent")
+    if opts.rope_identification and not math.isfinite(float(robot.axial_stiffness)):
+        raise InputError("--rope-identification on: cable.axial_stiffness_N is inf (an inextensible rope has no EA to identify)")
     # The master's heartbeat goes out at most once per cycle, so the drives' consumer timeout
     # (0x1016, written from bus.master_heartbeat_timeout_ms) must cover two heartbeat intervals
     # at this rate, or the drives would see a healthy master as lost in a normal run.
