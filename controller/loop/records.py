@@ -80,11 +80,13 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected", "ea_scale",
-                         "rope_weight_scale")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
+
+# (the rope identification's columns, added after the above)
+ADDED_COLUMN_PREFIXES += ("ea_scale", "rope_weight_scale")
 
 EVENT_KINDS = (
     "start",        # the cyclic phase began
