@@ -205,3 +205,30 @@ def test_the_flag_reaches_the_cycle_and_the_summary(tmp_path, capsys):
     with open(tmp_path / "r" / "cycles.csv") as f:
         header = f.readline().strip().split(",")
     assert "ea_scale" in header and "rope_weight_scale" in header
+
+
+def test_a_load_cell_going_20_percent_high_mid_path_holds_what_was_identified(tmp_path):
+    plant = ROBOT.with_overrides(MISMATCH)
+
+    def bad_later(rig, adapter, ctl):
+        cell = rig.load_cells[1]
+        read = cell.read
+
+        def bad_read(t):
+            cyc = ctl.cycle  # (the test reads the controller's motion clock to time the plant's fault)
+            if cyc.moving and cyc._t_now - cyc.t_run0 > 14.0:
+                cell.gain = 1.2  # drive 2's load cell reads 20 % high from 14 s of motion on
+            return read(t)
+
+        cell.read = bad_read
+
+    on, rows = _dyn(tmp_path, "badlate", plant_robot=plant, hooks=bad_later, duration=17.0, rope_identification=True)
+    assert on["stop_reason"] == "fault" and on["faults"][0]["kind"] == "estimator"
+    rid = on["rope_identification"]
+    assert rid["held"] and rid["cycles_used"] > 1000 and rid["cycles_rejected"] > 0
+    t = _col(rows, "t_s") - _col(rows, "t_s")[0]
+    w = _col(rows, "rope_weight_scale")
+    before = w[np.nonzero(t <= 14.0)[0][-1]]
+    assert abs(before - 1.10) < 0.03          # identified before the cell went bad
+    assert np.nanmax(np.abs(w[t > 14.0] - before)) < 1e-9  # and held from then on, not driven by the cell
+    assert np.allclose(_col(rows, "ea_scale"), 1.0)
