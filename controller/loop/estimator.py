@@ -72,6 +72,21 @@ cycle (controller/loop/cycle.py, ``payload.mass_filter_s``). On the dynamic plan
 lag the platform (the ropes' own waves), and the quasi-static catenaries of the measurement with them:
 along the thesis path the estimate stays within 5 kg of the truth (measured), and fed back at its own
 bandwidth it made the loop through the ropes run away, hence the low-pass.
+
+Known limit on the dynamic plant (measured in offline replays of recorded runs and in lockstep runs):
+the tower tensions differ from the quasi-static catenaries at the platform's true pose by 60-170 N rms
+along the sweep and up to 480 N while a payload rings the platform (the ropes weigh twice the platform;
+their waves, not the platform's acceleration, carry most of it: a regression on the platform's
+acceleration and its lags leaves 40-130 N), while the platform-end force of those catenaries at the
+true pose matches m (a + g) within 15-34 N rms vertically. The model above believes the tensions to
+5 N and u to ~12 N (``accel_process``): at the sweep's far corners, where a kilogram moves a tension
+by only 5-18 N and the lengths put the platform 2.4 mm lower per kg, the mass wanders by 20-40 kg, the
+load-cell gate trips (its statistic in 5 N units), the held mass is stale and the lengths-only pose
+50-80 mm off: the safety supervision's NIS window then stops the sweep after 62-77 s (with or without
+a scenario). A tension noise of 100 N with a slower mass held the pose within 4 mm for the first 72 s
+and then followed the four tensions' common 2.5 Hz swing at (-35, -21) m; a separate vertical filter
+[z, vz, m] on the tensions' residuals reached 130 s and broke the weighing at rest. What is missing is
+a model of the ropes' own tension dynamics (a state per rope mode).
 """
 
 from __future__ import annotations
