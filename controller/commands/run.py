@@ -65,6 +65,9 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--damping", default="on", choices=("on", "off"),
                    help="active damping of the platform's modes through the cables (with --mass-estimation on; "
                         "gains: the description's [damping]; default on)")
+    p.add_argument("--rope-identification", default="off", choices=("on", "off"),
+                   help="identify the ropes' EA and weight per metre online from the encoders and load cells; the "
+                        "IPK, the FPK and the encoder reference use them (needs --mass-estimation on; default off)")
     g = p.add_argument_group("the embedded rig's robot (without --interface; on a bus give them to python -m winch_emulator)")
     g.add_argument("--plant", choices=("static", "dynamic"), default=None,
                    help="static: in equilibrium at every SYNC; dynamic (default): MoorDyn cables and the effector's mass")
@@ -168,7 +171,9 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     if scenario is not None:
         rig.scenario = ScenarioPlayer(scenario)
     rig_built = time.monotonic() - t0
-    adapter = CanAdapter(emu_bus, rig)
+    # The plant's period computed at the next SYNC, while the loop waits for the TPDOs, not while it
+    # computes (the two share this process's GIL; winch_emulator.node.CanAdapter, defer_advance).
+    adapter = CanAdapter(emu_bus, rig, defer_advance=True)
     ctl = None
     try:
         adapter.start()
@@ -271,6 +276,7 @@ def main(args: argparse.Namespace) -> int:
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,
                       feedforward=args.feedforward == "on", mass_estimation=args.mass_estimation == "on",
                       damping=args.damping == "on",
+                      rope_identification=args.rope_identification == "on",
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)

@@ -16,8 +16,9 @@ A run folder ``logs/<run id>/`` holds:
 
 from __future__ import annotations
 
-#: Stages of one cycle, in order (read -> estimate -> plan -> allocate -> IPK -> write).
-STAGES = ("read", "estimate", "plan", "allocate", "ipk", "write")
+#: Stages of one cycle, in order (read -> estimate -> plan -> allocate -> IPK -> write -> safety: the
+#: supervision of this cycle's readings and estimate and the clamp of the targets it sends).
+STAGES = ("read", "estimate", "plan", "allocate", "ipk", "write", "safety")
 
 
 def _per_cable(prefix: str, n: int) -> list[str]:
@@ -34,7 +35,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "skipped",          # periods skipped before this cycle because of an overrun
     ]
     cols += [f"t_{s}_us" for s in STAGES]
-    cols += ["t_cycle_us"]  # compute time read -> end of write
+    cols += ["t_cycle_us"]  # compute time read -> end of the safety stage (the targets are final)
     cols += [
         "ipk_iterations_max",   # largest per-cable Newton iteration count this cycle
         "ipk_iterations_sum",   # sum over cables
@@ -70,6 +71,8 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "tpdo_rejected",        # TPDOs dropped so far (wrong length) or rejected as implausible (safety.py), all drives
         "phase",                # 0 enabling, 1 running, 2 quick stop, 3 shutdown, 4 done
         "mass_true_kg",         # the plant's mass at the end-effector (effector + payload), kg (embedded rig)
+        "ea_scale",             # identified rope EA / the model's (--rope-identification on; off: 1)
+        "rope_weight_scale",    # identified rope weight per metre / the model's (--rope-identification on; off: 1)
     ]
     # active damping (controller/loop/damping.py): each cable's length offset, m (paid out positive;
     # 0 with --damping off), and whether the feedback ran this cycle (1) or was held off (0)
@@ -82,10 +85,14 @@ CYCLE_COLUMNS = cycle_columns(4)
 
 #: Columns and run.json keys added after the first recorded runs: a run folder recorded before them
 #: lacks them and is still complete (the report shows what they hold when they are there).
-ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected", "damping_")
+ADDED_COLUMN_PREFIXES = ("true_v", "tension_true_", "mass_true_kg", "mass_est_kg", "tpdo_rejected", "t_safety_us",
+                         "damping_")
 ADDED_RUN_JSON_KEYS = ("plant", "plant_robot", "scenario")
 
 EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
+
+# (the rope identification's columns, added after the above)
+ADDED_COLUMN_PREFIXES += ("ea_scale", "rope_weight_scale")
 
 EVENT_KINDS = (
     "start",        # the cyclic phase began

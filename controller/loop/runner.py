@@ -77,6 +77,7 @@ class RunOptions:
     mass_estimation: bool = False
     # Active damping (controller/loop/damping.py; cli.md: `cablebot run --damping`, default on).
     damping: bool = False
+    rope_identification: bool = False  # the ropes' EA and weight identified online (cli.md: default on)
     run_id: str | None = None
     command: str = "cablebot run"
     plant: str | None = None        # the embedded rig's plant kind (recorded; None on a bus)
@@ -115,6 +116,11 @@ def check_options(robot: Any, opts: RunOptions) -> None:
         raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
     if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
         raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
+    if opts.rope_identification and not (opts.mass_estimation and opts.method == "consistent"):
+        # (the identification eliminates the mass per cycle and reads the payload estimator's FPK)
+        raise InputError("--rope-identification on: needs --mass-estimation on and --method consistent")
+    if opts.rope_identification and not math.isfinite(float(robot.axial_stiffness)):
+        raise InputError("--rope-identification on: cable.axial_stiffness_N is inf (an inextensible rope has no EA to identify)")
     # The master's heartbeat goes out at most once per cycle, so the drives' consumer timeout
     # (0x1016, written from bus.master_heartbeat_timeout_ms) must cover two heartbeat intervals
     # at this rate, or the drives would see a healthy master as lost in a normal run.
@@ -144,7 +150,7 @@ class Controller:
         lead = self.period_s if opts.lead_s is None else opts.lead_s
         self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
                                feedforward=opts.feedforward, mass_estimation=opts.mass_estimation,
-                               damping=opts.damping)
+                               damping=opts.damping, rope_identification=opts.rope_identification)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
         # A jerk limit (motion.max_jerk_m_s3) times the legs with ruckig: a continuous acceleration.
@@ -470,6 +476,7 @@ class Controller:
             if phase in (ENABLING, RUNNING):
                 hold[:] = targets
             safety.record_targets(k, targets)
+            cyc.supervised()  # (the cycle's compute time now includes the safety stage)
             io.send_rpdos(group.controlword, targets)
             now = mono()
             if k % hb_cycles == 0 or now - last_hb >= hb_wall_s:
@@ -526,6 +533,18 @@ class Controller:
             if skipped:
                 rec.event(t_rec, k, "overrun", None, {"skipped": skipped})
 
+    def _rope_summary(self) -> dict[str, Any] | None:
+        """The identified rope at the end of the run (null when the identification is off)."""
+        rid = getattr(self.cycle, "rope_id", None)
+        if rid is None:
+            return None
+        fin = lambda v: float(v) if math.isfinite(v) else None  # noqa: E731
+        return {"ea_scale": rid.ea_scale, "rope_weight_scale": rid.omega,
+                "target_ea_scale": fin(1.0 / rid.target[0]) if rid.target[0] > 0 else None,
+                "target_rope_weight_scale": fin(rid.target[1]),
+                "sigma": [fin(rid.sigma[0]), fin(rid.sigma[1])],
+                "cycles_used": int(rid.used), "cycles_rejected": int(rid.rejected), "held": bool(rid.latched)}
+
     def _summary(self, rec: Recorder, reason: str) -> dict[str, Any]:
         kept = rec.kept()
         t = kept.get("t_cycle_us", np.zeros(0))
@@ -580,6 +599,7 @@ class Controller:
             "feedforward": bool(self.cycle.feedforward),
             "damping": bool(self.cycle.damper.enabled or self.cycle.cable_damper.enabled),
             "load_cell_rejects": int(getattr(self.cycle.estimator, "load_cell_rejects", 0)),
+            "rope_identification": self._rope_summary(),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
         }

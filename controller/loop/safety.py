@@ -230,6 +230,11 @@ class CapacityTable:
         return f"{self.labels[j]} ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})"
 
 
+def _floats(v) -> list:
+    """The values of an ndarray or sequence as a list of Python floats (cheap to index)."""
+    return v.tolist() if hasattr(v, "tolist") else list(v)
+
+
 def static_mass_kg(res: Any, tensions: Sequence[float], model: Any) -> float:
     """The end-effector mass (kg) the measured tower tensions hold in static vertical balance.
 
@@ -241,15 +246,15 @@ def static_mass_kg(res: Any, tensions: Sequence[float], model: Any) -> float:
     """
     if res is None:
         return math.nan
-    H, V, L, Tt = res.H_N, res.V_N, res.lengths_m, res.tensions_tower_N
+    V, L, Tt, T = _floats(res.V_N), _floats(res.lengths_m), _floats(res.tensions_tower_N), _floats(tensions)
     w = float(model.w)
     total = 0.0
-    for i in range(len(tensions)):
-        t_model = float(Tt[i])
+    for i in range(len(T)):
+        t_model = Tt[i]
         if not (t_model > 0.0) or not math.isfinite(t_model):
             return math.nan
-        v_tower = float(V[i]) + w * float(L[i])
-        total += float(tensions[i]) * (v_tower / t_model) - w * float(L[i])
+        Li = L[i]
+        total += float(T[i]) * ((V[i] + w * Li) / t_model) - w * Li
     return (total + float(model.external_force[2])) / float(model.g)
 
 
@@ -269,12 +274,13 @@ class SafetyMonitor:
         self.low = [0] * n
         self.high = [0] * n
         self.taut_cycle = [-(10**9)] * n     # last fresh sample above taut_N
-        # encoder: rings of the targets sent (counts, float) and the positions read (NaN: not fresh)
+        # encoder: rings of the targets sent (counts, float) and the positions read (NaN: not fresh).
+        # (The rings are lists of per-cycle lists: indexing a float from Python costs a third of numpy's.)
         self._tw = lim.encoder_window_cycles + CSP_DELAY_CYCLES + 1
         self._pw = lim.encoder_window_cycles + 1
-        self.tgt_ring = np.full((self._tw, n), np.nan)
-        self.pos_ring = np.full((self._pw, n), np.nan)
-        self.follow_ring = np.zeros((self._tw, n), dtype=bool)
+        self.tgt_ring = [[math.nan] * n for _ in range(self._tw)]
+        self.pos_ring = [[math.nan] * n for _ in range(self._pw)]
+        self.follow_ring = [[False] * n for _ in range(self._tw)]
         self.enc = [0] * n
         self.enc_drift = [0.0] * n           # last drift, counts
         # frozen encoder: fresh samples in a row with the same count, and the targets' motion meanwhile
@@ -282,7 +288,7 @@ class SafetyMonitor:
         self.moved = [0.0] * n
         self._last_pos = [0] * n
         # estimator
-        self.nis_ring = np.full(lim.estimator_window_cycles, np.nan)
+        self.nis_ring = [math.nan] * lim.estimator_window_cycles
         self.nis_sum = 0.0
         self.nis_valid = 0
         self.est = 0
@@ -290,13 +296,13 @@ class SafetyMonitor:
         self.nis_mean = math.nan
         self._stale_k = -(10**9)             # last cycle with a TPDO missing
         # capacity
-        self.mass_ring = np.full(lim.capacity_window_cycles, np.nan)
+        self.mass_ring = [math.nan] * lim.capacity_window_cycles
         self.mass_sum = 0.0
         self.mass_valid = 0
         self.cap = 0
         self.mass_kg = math.nan              # window mean
         # tpdo rejections: ring of each drive's cumulative count per cycle
-        self.rej_ring = np.zeros((lim.reject_window_cycles + 1, n), dtype=np.int64)
+        self.rej_ring = [[0] * n for _ in range(lim.reject_window_cycles + 1)]
         # commanded-target clamp
         self.safe_targets = [0] * n
         self._prev_t = [0.0] * n
@@ -391,88 +397,100 @@ class SafetyMonitor:
         tj0 = (k - d - lim.encoder_window_cycles) % self._tw
         fe_bit = cia402.SW_FOLLOWING_ERROR
         follows_bit = cia402.SW_FOLLOWS_COMMAND
-        rj = k % self.rej_ring.shape[0]
-        rj0 = (k + 1) % self.rej_ring.shape[0]
+        rj = k % len(self.rej_ring)
+        rj0 = (k + 1) % len(self.rej_ring)
+        # this cycle's rows of the rings
+        rej_k, rej_0 = self.rej_ring[rj], self.rej_ring[rj0]
+        fol_k, fol_1, fol_0 = self.follow_ring[tj], self.follow_ring[tj1], self.follow_ring[tj0]
+        pos_k, pos_0 = self.pos_ring[pj], self.pos_ring[pj0]
+        tgt_1, tgt_0, tgt_p = self.tgt_ring[tj1], self.tgt_ring[tj0], self.tgt_ring[(k - d - 1) % self._tw]
+        tgt_0p = self.tgt_ring[(k - d - lim.encoder_window_cycles - 1) % self._tw]
+        # (locals: the loop below runs for every drive every cycle)
+        low, high, taut, same, moved = self.low, self.high, self.taut_cycle, self.same, self.moved
+        last_pos, enc, enc_drift = self._last_pos, self.enc, self.enc_drift
+        slack_N, taut_N, max_N = lim.slack_N, lim.taut_N, lim.max_N
+        tpr, tpc, sws, poss = io.tpdo_rejected, io.tpdo_cycle, io.statusword, io.position
+        Tl = T.tolist() if hasattr(T, "tolist") else T
         for i in range(n):
             nid = ids[i]
             # TPDO rejections within the window
-            self.rej_ring[rj, i] = io.tpdo_rejected[i]
-            if found is None and self.rej_ring[rj, i] - self.rej_ring[rj0, i] >= lim.reject_limit and k >= 0:
-                found = ("tpdo", nid, f"drive {nid}: {int(self.rej_ring[rj, i] - self.rej_ring[rj0, i])} TPDOs rejected "
+            rej_k[i] = tpr[i]
+            if found is None and rej_k[i] - rej_0[i] >= lim.reject_limit and k >= 0:
+                found = ("tpdo", nid, f"drive {nid}: {int(rej_k[i] - rej_0[i])} TPDOs rejected "
                                       f"as implausible within {lim.reject_window_cycles} cycles")
-            fresh = io.tpdo_cycle[i] == k
-            sw = io.statusword[i]
+            fresh = tpc[i] == k
+            sw = sws[i]
             follows = running and bool(sw & follows_bit) and not (sw & fe_bit)
-            self.follow_ring[tj, i] = follows
-            self.pos_ring[pj, i] = float(io.position[i]) if fresh else math.nan
+            fol_k[i] = follows
+            pos_k[i] = float(poss[i]) if fresh else math.nan
             if not fresh:
                 continue
-            ten = float(T[i])
+            ten = float(Tl[i])
             if not running:
-                if ten >= lim.taut_N:
-                    self.taut_cycle[i] = k
+                if ten >= taut_N:
+                    taut[i] = k
                 continue
             # tension: slack / break / overload
-            if ten < lim.slack_N:
-                self.low[i] += 1
-                collapse = k - self.taut_cycle[i] <= lim.break_window_cycles + self.low[i]
-                if self.low[i] >= lim.break_cycles and (collapse or est_over):
+            if ten < slack_N:
+                low[i] += 1
+                collapse = k - taut[i] <= lim.break_window_cycles + low[i]
+                if low[i] >= lim.break_cycles and (collapse or est_over):
                     why = (f"fell from above {lim.taut_N:.0f} N within {lim.break_window_cycles} cycles"
                            if collapse else f"estimator NIS window mean {self.nis_mean:.1f} > bound {lim.estimator_bound:.2f}")
                     det = ("cable-break", nid, f"drive {nid}: cable break: load cell {ten:.0f} N, below tension.slack_N "
-                                              f"{lim.slack_N:.0f} N for {self.low[i]} samples; it {why}")
+                                              f"{lim.slack_N:.0f} N for {low[i]} samples; it {why}")
                     if found is None or found[0] in ("slack", "tpdo"):
                         found = det
-                elif self.low[i] >= lim.slack_cycles and found is None:
+                elif low[i] >= lim.slack_cycles and found is None:
                     found = ("slack", nid, f"drive {nid}: slack cable: load cell {ten:.0f} N below tension.slack_N "
-                                           f"{lim.slack_N:.0f} N for {self.low[i]} samples")
+                                           f"{lim.slack_N:.0f} N for {low[i]} samples")
             else:
-                self.low[i] = 0
-                if ten >= lim.taut_N:
-                    self.taut_cycle[i] = k
-            if ten > lim.max_N:
-                self.high[i] += 1
-                if self.high[i] >= lim.overload_cycles and found is None:
+                low[i] = 0
+                if ten >= taut_N:
+                    taut[i] = k
+            if ten > max_N:
+                high[i] += 1
+                if high[i] >= lim.overload_cycles and found is None:
                     found = ("overload", nid, f"drive {nid}: overload: load cell {ten:.0f} N above tension.max_N "
-                                              f"{lim.max_N:.0f} N for {self.high[i]} samples")
+                                              f"{lim.max_N:.0f} N for {high[i]} samples")
             else:
-                self.high[i] = 0
+                high[i] = 0
             # frozen encoder: the count stands still while the targets (what the servo follows) move
-            pos = io.position[i]
-            g1, g0 = self.tgt_ring[tj1, i], self.tgt_ring[tj0, i]
-            gp = self.tgt_ring[(k - d - 1) % self._tw, i]
-            if pos == self._last_pos[i] and follows and g1 == g1 and gp == gp:
-                self.same[i] += 1
-                self.moved[i] += abs(g1 - gp)
-                if (self.same[i] >= lim.encoder_cycles and self.moved[i] > lim.freeze_counts
+            pos = poss[i]
+            g1, g0 = tgt_1[i], tgt_0[i]
+            gp = tgt_p[i]
+            if pos == last_pos[i] and follows and g1 == g1 and gp == gp:
+                same[i] += 1
+                moved[i] += abs(g1 - gp)
+                if (same[i] >= lim.encoder_cycles and moved[i] > lim.freeze_counts
                         and found is None):
-                    found = ("encoder", nid, f"drive {nid}: encoder frozen: the same count {pos} for {self.same[i]} "
-                                             f"samples while its targets moved {self.moved[i]:.0f} counts (drive following, "
+                    found = ("encoder", nid, f"drive {nid}: encoder frozen: the same count {pos} for {same[i]} "
+                                             f"samples while its targets moved {moved[i]:.0f} counts (drive following, "
                                              f"no following error)")
             else:
-                self.same[i] = 0
-                self.moved[i] = 0.0
-            self._last_pos[i] = pos
+                same[i] = 0
+                moved[i] = 0.0
+            last_pos[i] = pos
             # slipping encoder: measured motion over the window against the targets' (CSP delay later)
-            p1, p0 = self.pos_ring[pj, i], self.pos_ring[pj0, i]
-            ok = (p0 == p0 and g1 == g1 and g0 == g0 and self.follow_ring[tj1, i] and self.follow_ring[tj0, i]
+            p1, p0 = pos_k[i], pos_0[i]
+            ok = (p0 == p0 and g1 == g1 and g0 == g0 and fol_1[i] and fol_0[i]
                   and follows)
             if ok:
                 drift = (g1 - g0) - (p1 - p0)
-                self.enc_drift[i] = drift
+                enc_drift[i] = drift
                 # A reading may come a period or two late (a TPDO delayed across the next SYNC counts
                 # as fresh there): allow two cycles of the targets' motion at either end of the window.
-                g0p = self.tgt_ring[(k - d - lim.encoder_window_cycles - 1) % self._tw, i]
+                g0p = tgt_0p[i]
                 allow = lim.encoder_tolerance_counts + 2.0 * (abs(g1 - gp) + abs(g0 - g0p)) if (
                     gp == gp and g0p == g0p) else math.inf
                 if abs(drift) > allow:
-                    self.enc[i] += 1
-                    if self.enc[i] >= lim.encoder_cycles and found is None:
+                    enc[i] += 1
+                    if enc[i] >= lim.encoder_cycles and found is None:
                         found = ("encoder", nid, f"drive {nid}: encoder disagrees with the servo: it moved "
                                                  f"{p1 - p0:+.0f} counts in {lim.encoder_window_cycles} cycles while "
                                                  f"its targets moved {g1 - g0:+.0f} (drive following, no following error)")
                 else:
-                    self.enc[i] = 0
+                    enc[i] = 0
         # -- estimator: run-wide, when no drive is to blame --------------------------------------------
         if est_over and running:
             self.est += 1
@@ -540,9 +558,9 @@ class SafetyMonitor:
 
     def record_targets(self, k: int, targets: Sequence[int]) -> None:
         """The targets actually sent in cycle ``k`` (after :meth:`clamp`), for the encoder check."""
-        tj = k % self._tw
+        row = self.tgt_ring[k % self._tw]
         for i in range(self.n):
-            self.tgt_ring[tj, i] = float(targets[i])
+            row[i] = float(targets[i])
 
     def mass_now(self, cyc: Any) -> float:
         """The mass the load cells show this cycle, kg: the static vertical balance of the measured
