@@ -5,7 +5,8 @@ Runs the main job (`cablebot run`'s embedded rig: the controller with feed-forwa
 the emulated drives and plant in this process, real-time pacing, SCHED_FIFO and mlockall where
 granted) ``--runs`` times for ``--seconds`` each, and reports from every run folder's cycles.csv the
 whole cycle's compute (t_cycle_us: read to the final targets, the safety stage included) p50 / p99 /
-max, its stages' p50, the wait for the TPDOs, the cycle-start lateness and the overruns.
+max, its stages' p50, the wait for the TPDOs, the cycle-start lateness and the overruns, and the
+machine's own timer latency measured beside each run by cyclictest (rt-tests, when installed).
 
 ``--compare`` adds, after them, as many runs with the emulator computing each period's plant right
 after the TPDOs instead of at the next SYNC (``CanAdapter(defer_advance=False)``, the arrangement
@@ -52,9 +53,19 @@ def one_run(robot, seconds: float, rate_hz: float, plant: str, log_dir: str, run
     def arrange(rig, adapter, ctl):
         adapter.defer_advance = deferred
 
+    from controller.report.cyclictest import finish_cyclictest, start_cyclictest
+
     opts = RunOptions(rate_hz=rate_hz, duration_s=seconds, paced=True, realtime=True, log_dir=log_dir,
-                      run_id=run_id, feedforward=True, mass_estimation=True)
-    summary, _ = run_embedded(robot, opts, rig_hooks=arrange, plant=plant)
+                      run_id=run_id, feedforward=True, mass_estimation=True, damping=True)
+    # The machine's own timer latency beside the run (cyclictest at the loop's priority and period):
+    # an overrun on a machine whose timer wakes up that late is the machine's, not the loop's.
+    ct_dir = Path(log_dir) / f"{run_id}-cyclictest"
+    ct_dir.mkdir(parents=True, exist_ok=True)
+    ct = start_cyclictest(ct_dir, duration_s=seconds + 5.0, interval_us=int(round(1e6 / rate_hz)), priority=50)
+    try:
+        summary, _ = run_embedded(robot, opts, rig_hooks=arrange, plant=plant)
+    finally:
+        machine = finish_cyclictest(ct)
     with open(Path(summary["run_dir"]) / "cycles.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if r.get("phase") == "1"]  # the motion phase
     t = _column(rows, "t_cycle_us")
@@ -69,6 +80,9 @@ def one_run(robot, seconds: float, rate_hz: float, plant: str, log_dir: str, run
                           if _column(rows, c).size},
         "t_wait_us_p50": float(np.percentile(wait, 50)) if wait.size else None,
         "lateness_us_p99": float(np.percentile(late, 99)) if late.size else None,
+        "lateness_us_max": float(late.max()) if late.size else None,
+        "machine_latency_us": ({k: machine.get(k) for k in ("min_us", "avg_us", "max_us")}
+                               if machine.get("available", True) and "max_us" in machine else machine),
         "realtime": summary.get("realtime"),
     }
 
@@ -103,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{rid}: {r['stop_reason']}, {r['cycles']} cycles, {r['overruns']} overruns; t_cycle p50 "
                       f"{t.get('p50', float('nan')):.0f} us, p99 {t.get('p99', float('nan')):.0f} us, max "
                       f"{t.get('max', float('nan')):.0f} us; TPDO wait p50 {r['t_wait_us_p50'] or float('nan'):.0f} us; "
+                      f"lateness max {r['lateness_us_max'] or float('nan'):.0f} us (cyclictest beside it: max "
+                      f"{(r['machine_latency_us'] or {}).get('max_us', float('nan'))} us); "
                       f"stages p50 {', '.join(f'{k} {v:.0f}' for k, v in r['stages_p50_us'].items())}", flush=True)
     load = os.getloadavg()
     out = {"runs": runs, "rate_hz": a.rate, "seconds": a.seconds, "plant": a.plant,

@@ -367,7 +367,7 @@ class ControlCycle:
             # that the payload's arrival is not yielded to, was measured: the peak drop 177 mm instead
             # of 221, but the estimate swings with the ringing and the damping halved: 7.9 mm rms
             # from 3 s after the ramp instead of 3.3. Not used.)
-            cd.update(self.tensions, ring[(self._T_k - self._T_delay) % len(ring)], trusted,
+            cd.update(self.tensions.tolist(), ring[(self._T_k - self._T_delay) % len(ring)], trusted,
                       self._rope_kz * self.accel_now[2])
 
     def set_wrench(self) -> None:
@@ -441,17 +441,15 @@ class ControlCycle:
         self.qp_fallback = fb
         self.fallbacks += fb
         L = res.lengths_m
-        if accepted and math.isfinite(sum(L.tolist())):
+        Ll = L.tolist()  # (floats: numpy's scalars cost more per element)
+        if accepted and math.isfinite(sum(Ll)):
             self.prev = res
             self.ipk_status = 0
-            self.length_cmd[:] = L
             if self.cable_damper.enabled:
-                Tt = res.tensions_tower_N
                 self._T_k += 1
-                row = self._T_ring[self._T_k % len(self._T_ring)]
-                for i in range(self.n):
-                    row[i] = float(Tt[i])
-                self.cable_damper.apply(self.length_cmd)
+                self._T_ring[self._T_k % len(self._T_ring)][:] = res.tensions_tower_N.tolist()
+                self.cable_damper.apply(Ll)
+            self.length_cmd[:] = Ll
         else:
             self.ipk_status = 1       # hold the previous lengths; the record says so
             self.ipk_failures += 1
@@ -618,9 +616,9 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
     from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
     from controller.loop.trajectory import load_trajectory
 
-    # As `cablebot run` runs it: feed-forward and the payload estimator on (consistent method), the
-    # description's jerk limit.
-    cfg = cfg or CycleConfig(rate_hz=rate_hz, method=method, feedforward=True, mass_estimation=True)
+    # As `cablebot run` runs it: feed-forward, the payload estimator and the active damping on
+    # (consistent method), the description's jerk limit.
+    cfg = cfg or CycleConfig(rate_hz=rate_hz, method=method, feedforward=True, mass_estimation=True, damping=True)
     cyc = ControlCycle(robot, cfg)
     j_max = (getattr(robot, "raw", {}) or {}).get("motion", {}).get("max_jerk_m_s3")
     traj = load_trajectory(trajectory, j_max=None if j_max is None else float(j_max)).with_start(cyc.start_pose)
