@@ -471,15 +471,15 @@ class PayloadEstimator(PoseEstimator):
             self.fpk_failures += 1
         return ok
 
-    def _consistency(self, lengths: np.ndarray, tensions: np.ndarray) -> float:
+    def _consistency(self, lengths: np.ndarray, tensions: np.ndarray, tr: Any) -> float:
         """How far the tower tensions disagree among themselves, in standard deviations.
 
         With the lengths, the tensions at a pose are T(p, L): 4 readings of 3 coordinates. The
         readings' residual at the FPK pose along the left null vector n of G = dT/dp (4 x 3) is
         what no pose explains: n'(T_meas - T(p, L)) / (sigma_T |n|). A mass or acceleration the
         model gets wrong moves the pose (G's range) and does not show here; one cell off does.
-        G per cable from its catenary: dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p) of its span equations."""
-        tr = self._track
+        G per cable from its catenary: dT/dp = (dT/dH, dT/dV) (-J_HV^-1 J_p) of its span equations.
+        ``tr``: the FPK track whose pose and cable forces it is evaluated at."""
         if len(self.anchors) != 4:
             return 0.0
         fpk = self.fpk
@@ -536,9 +536,23 @@ class PayloadEstimator(PoseEstimator):
         Fe = self.F_ext
         fpk = self.fpk
         fpk.set_wrench(m * ax - Fe[0], m * ay - Fe[1], m * (self.g + az) - Fe[2])
-        ok = tensions is not None and not self.load_cells_latched and self.measure(lengths, tensions)
-        self.load_cell_stat = self._consistency(lengths, tensions) if ok else math.inf
-        consistent = ok and self.load_cell_stat <= self.params.load_cell_gate
+        cells = tensions is not None and not self.load_cells_latched
+        ok = cells and self.measure(lengths, tensions)
+        lengths_done = lengths_ok = False
+        if ok:
+            self.load_cell_stat = self._consistency(lengths, tensions, self._track)
+        elif cells:
+            # The FPK with the tensions found no pose within its cap: near the pond's edge the ropes'
+            # own dynamics can keep it from converging for seconds while every reading is right
+            # (measured on the sweep at y = -22 m: its residual 13-80 at the cap). Whether the load cells
+            # disagree is judged at the lengths' pose, not by that; the mass is not measured this cycle.
+            lengths_done = True
+            lengths_ok = self._measure_lengths(lengths)
+            self.load_cell_stat = self._consistency(lengths, tensions, self._track_L) if lengths_ok else math.inf
+        else:
+            self.load_cell_stat = math.inf
+        rejected = not self.load_cell_stat <= self.params.load_cell_gate
+        consistent = ok and not rejected
         # Hysteresis: after a disagreement the tensions stay out for load_cell_hold_s (a cell that
         # is off now and then must not switch the measurement back and forth every cycle). A
         # disagreement that lasts load_cell_hold_s latches: the load cells are out for the run (how
@@ -552,7 +566,9 @@ class PayloadEstimator(PoseEstimator):
                 self.kf.x[6, 0] = self._theta
                 self.mass_estimate = self._mass_trusted
             self._bad_left = self._hold_cycles
-            if tensions is not None:
+            if not rejected:
+                self._bad_run = 0  # (no pose with the tensions, but the cells agree at the lengths' pose)
+            elif tensions is not None:
                 self.load_cell_rejects += 1
                 self._bad_run += 1
                 if self._bad_run >= self._hold_cycles:
@@ -562,10 +578,12 @@ class PayloadEstimator(PoseEstimator):
             if self._bad_left > 0:
                 self._bad_left -= 1
         use_mass = consistent and self._bad_left == 0
+        # (False too in a cycle whose FPK with the tensions did not converge: the tensions were not used,
+        # and the supervision's innovation window and the dampers treat it as they treat a gated one)
         self.load_cells_consistent = consistent
         if not use_mass:
             # Without the tensions: the pose from the lengths (held mass, planned inertia), mass held.
-            ok = self._measure_lengths(lengths)
+            ok = lengths_ok if lengths_done else self._measure_lengths(lengths)
         self.measured = ok
         if use_mass:
             use_mass = self._cable_force()
