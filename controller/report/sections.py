@@ -98,7 +98,7 @@ def budget_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
             continue
         rows.append([r.name, str(s.n), fmt(s.min), fmt(s.p50), fmt(s.p99), fmt(s.p999), fmt(s.max),
                      fmt(r.budget_us), str(r.over_budget), _pct(r.share_of_period_p99)])
-    doc.add(Para(f"Compute time per stage and for the whole cycle (read to end of write), us, over "
+    doc.add(Para(f"Compute time per stage and for the whole cycle (read to the final targets: the safety stage included), us, over "
                  f"{data.n_cycles} cycles; period {fmt(period)} us. Percentiles are linear interpolations "
                  f"(numpy). \"over\" counts the cycles above the budget."))
     wait = budget.stats(data.col("t_wait_us"))
