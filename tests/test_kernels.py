@@ -87,14 +87,6 @@ def test_one_code_two_executions():
         assert not isinstance(getattr(catenary, name), numba.core.registry.CPUDispatcher)
 
 
-def _snapshot(r):
-    """The compared figures of a result, copied."""
-    return SimpleNamespace(lengths_m=r.lengths_m.copy(), tensions_N=r.tensions_N.copy(), H_N=r.H_N.copy(),
-                           V_N=r.V_N.copy(), allocation=SimpleNamespace(x=np.array(r.allocation.x)),
-                           iterations=r.iterations.copy(), status=r.status,
-                           equilibrium_residual_N=r.equilibrium_residual_N)
-
-
 @pytest.mark.parametrize("var", ["CABLEBOT_NO_JIT", "NUMBA_DISABLE_JIT"])
 def test_default_is_compiled_and_env_switch_falls_back(models, monkeypatch, var):
     assert ConsistentIPK(models["elastic"]).jit
