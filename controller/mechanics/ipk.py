@@ -63,7 +63,7 @@ from protocol.errors import InputError
 from controller.mechanics.allocation import ExactAllocator, QPAllocator, Solution, make_allocator
 from controller.mechanics import kernels
 from controller.mechanics.allocation.qp import _BIG, _CODES
-from controller.mechanics.allocation.solution import INFEASIBLE, MAX_ITER_REACHED, NUMERICS, SOLVED
+from controller.mechanics.allocation.solution import INFEASIBLE, NUMERICS, SOLVED
 from controller.mechanics.catenary import SPAN_RTOL, inv_stiffness, solve_given_H
 from controller.mechanics.kernels import (P_BIG, P_BX, P_BY, P_BZ, P_CURV, P_HASREF, P_HMIN, P_IEA, P_INNER,
                                           P_PMAX, P_PMIN, P_POLISH, P_PX, P_PY, P_PZ, P_RAD, P_RTOL, P_TMAX,
