@@ -372,6 +372,14 @@ def test_kalman_update_kernel_is_filterpys_update(nx):
             for a, b in zip(out[:4], (kf.y, kf.S, kf.SI, kf.K)):
                 assert np.allclose(a, b, rtol=1e-11, atol=1e-13)
             assert abs(nis - nis_ref) <= 1e-11 * (1.0 + nis_ref)
+        # the validation gate's NIS of the same prior, without the update
+        for f in (kernels.position_nis, k.position_nis):
+            x, P = x0.copy(), P0.copy()
+            nis = f(x, P, z, R, np.zeros((3, 3)), np.zeros((3, 3)))
+            assert abs(nis - nis_ref) <= 1e-11 * (1.0 + nis_ref)
+            assert np.array_equal(x, x0) and np.array_equal(P, P0)
+    for f in (kernels.position_nis, k.position_nis):
+        assert math.isnan(f(x0, np.ones((nx, nx)), z, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3))))
     x, P = x0.copy(), np.ones((nx, nx))
     assert math.isnan(k.kf_update_position(x, P, z, np.zeros((3, 3)), *[np.zeros(s) for s in
                                            ((3, 1), (3, 3), (3, 3), (nx, 3), (nx, nx))]))

@@ -164,3 +164,58 @@ def test_payload_keys_are_validated():
     with pytest.raises(InputError):
         load_robot(overrides=["payload.nonsense=1"])
     assert math.isclose(PayloadParams.from_robot(ROBOT).mass_max_kg, 3.0 * MODEL.mass)
+
+
+def _settled(est, L, T, cycles=200, seed=3):
+    rng = np.random.default_rng(seed)
+    for _ in range(cycles):
+        est.update(L, T + rng.normal(0.0, 5.0, 4), (0.0, 0.0, 0.0))
+    return rng
+
+
+@pytest.mark.parametrize("gate", [25.0, 0.0])
+def test_a_wave_in_the_tower_tensions_is_rejected_by_the_validation_gate(gate):
+    """A 400 N, 2.5 Hz swing common to the four tower tensions (the ropes' own waves on the dynamic
+    plant) while the platform stands still: with the validation gate the pose with the tensions is
+    rejected as an outlier, the cycle measured from the lengths and the mass held; without it (gate 0)
+    the swing is taken for mass and pose. The difference is what the gate is for."""
+    est = _estimator(innovation_gate=gate)
+    L, T = _measurement(MODEL.mass)
+    rng = _settled(est, L, T)
+    m0 = est.mass_estimate
+    dm = dp = 0.0
+    for k in range(30):
+        wave = 400.0 * math.sin(2.0 * math.pi * 2.5 * k * DT)
+        est.update(L, T + wave + rng.normal(0.0, 5.0, 4), (0.0, 0.0, 0.0))
+        dm = max(dm, abs(est.mass_estimate - m0))
+        dp = max(dp, float(np.linalg.norm(est.pose - POSE)))
+    if gate > 0.0:
+        assert est.innovation_rejects > 0 and est.innovation_releases == 0
+        assert dm < 6.0 and dp < 15e-3          # measured: 4.3 kg, 10.9 mm
+    else:
+        assert est.innovation_rejects == 0
+        assert dm > 10.0 and dp > 25e-3         # measured: 13.4 kg, 32.4 mm
+    assert est.load_cell_rejects == 0           # the cells agree among themselves all along
+
+
+@pytest.mark.parametrize("extra", [50.0, 100.0])
+def test_a_payload_put_on_at_once_is_released_through_the_gate_and_weighed(extra):
+    """A step of payload (no ramp) fails the validation gate like a wave; a rejection that lasts
+    innovation_release_s is let in with the mass's variance raised, and the platform is weighed.
+    Without the release (innovation_release_s huge) the mass would stay the old one for ever."""
+    for release_s, weighed in ((0.5, True), (1e9, False)):
+        est = _estimator(innovation_release_s=release_s)
+        L, T0 = _measurement(MODEL.mass)
+        rng = _settled(est, L, T0, cycles=100, seed=2)
+        heavy = MODEL.mass + extra
+        settled = ConsistentFPK(MODEL.replace(mass=heavy)).solve(L)
+        _, T = _measurement(heavy, settled.pose_m)
+        for _ in range(200):
+            est.update(L, T + rng.normal(0.0, 5.0, 4), None)
+        assert est.innovation_rejects >= min(est._release_cycles, 200)
+        if weighed:
+            assert est.innovation_releases >= 1
+            assert abs(est.mass_estimate - heavy) < 1.0                      # measured: 0.2-0.4 kg at 2 s
+            assert np.linalg.norm(est.pose - settled.pose_m) < 2e-3
+        else:
+            assert est.innovation_releases == 0 and abs(est.mass_estimate - MODEL.mass) < 1.0

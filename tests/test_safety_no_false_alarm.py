@@ -3,8 +3,9 @@ ramped in over 1 s run to "finished" with ``faults: []`` (lockstep, embedded rig
 
 The plant is the command line's default (``default_plant_kind()``: the dynamic MoorDyn plant when this
 build has it, else the static twin; the run records which). The thesis path runs whole (27 s); the
-sweep (893 s, about 2 minutes of lockstep per run) is cut at 30 s here (``finished`` at --duration);
-``python tests/test_safety_no_false_alarm.py`` runs the whole sweep for the README.
+sweep (928 s, about 7 minutes of lockstep per run) runs whole with the gust and the payload, and is cut
+at 30 s (``finished`` at --duration) with every scenario; ``python tests/test_safety_no_false_alarm.py``
+gives the README's table.
 With TPDOs lost the lockstep loop waits 50 ms for the missing one instead of 0.5 s (the in-process
 emulator answers within a millisecond; a TPDO not there by then is lost).
 """
@@ -48,6 +49,17 @@ def test_sweep_runs_without_a_fault(tmp_path, name):
     s = no_false_alarm(tmp_path, name, "sweep", duration_s=30.0)
     assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
     assert s["safety"]["targets_clamped_cycles"] == 0
+
+
+@pytest.mark.parametrize("name", ("gust", "payload_50kg"))
+def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
+    """The whole sweep (928 s of emulated time through the four far corners, ~7 minutes each): before
+    the estimator's validation gate these stopped on a false `estimator` fault after 62-246 s (the
+    ropes' waves in the tower tensions taken for the pose). The gate must have worked in it."""
+    s = no_false_alarm(tmp_path, name, "sweep")
+    assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
+    assert s["safety"]["targets_clamped_cycles"] == 0
+    assert s["innovation_rejects"] > 0
 
 
 if __name__ == "__main__":

@@ -67,6 +67,17 @@ robot description's ``[payload]`` table):
   would come and go, and a mass fed from it ran away on the dynamic plant). ``load_cell_rejects`` counts those
   cycles and ``load_cells_consistent`` says whether this one passed (for supervision).
 
+Validation gate (``innovation_gate``, ``innovation_release_s``, ``innovation_release_kg``): before the
+update, the pose with the tensions is tested against the prediction, its normalised innovation
+squared y' S^-1 y (3 degrees of freedom; a consistent filter passes 25 with probability 1 - 1.5e-5
+per cycle). Above the gate it is an outlier, the ropes' own waves in the tower tensions (the known
+limit below), and the cycle is measured as a gated one: the prediction redone with the planned
+motion, the pose from the lengths alone, the mass held. A rejection that lasts
+``innovation_release_s`` is no wave: the platform has changed (a payload put on or dropped at once);
+the tensions are then let in with the mass's standard deviation raised to ``innovation_release_kg``,
+so that the filter moves to the new mass. ``innovation_rejects`` and ``innovation_releases`` count
+them (run.json's summary).
+
 ``mass_estimate`` (kg) is what the allocation and the IPK use every cycle, through a low-pass in the
 cycle (controller/loop/cycle.py, ``payload.mass_filter_s``). On the dynamic plant the tower tensions
 lag the platform (the ropes' own waves), and the quasi-static catenaries of the measurement with them:
@@ -327,6 +338,10 @@ class PayloadParams:
     load_cell_window_s: time constant of the mean of the disagreement the gate looks at, s.
     load_cell_gate: the load cells' disagreement (standard deviations of one reading, along what no
         pose explains) above which the tensions are not used (see the module docstring).
+    innovation_gate: the validation gate on the pose with the tensions, its normalised innovation
+        squared (3 dof; 0: no gate); innovation_release_s: how long a rejection lasts before it is
+        taken for a change of the platform, s; innovation_release_kg: the mass's standard deviation
+        then, kg (the module docstring).
     """
 
     mass_min_kg: float = math.nan
@@ -340,6 +355,9 @@ class PayloadParams:
     # mean on a swinging platform (a false `estimator` stop after a 300 N gust on the sweep).
     r_pos_m: float = 2e-3
     force_sigma_N: float = 25.0
+    innovation_gate: float = 25.0
+    innovation_release_s: float = 0.5
+    innovation_release_kg: float = 50.0
     load_cell_gate: float = 6.0
     load_cell_hold_s: float = 1.0
     load_cell_window_s: float = 0.5
@@ -428,6 +446,15 @@ class PayloadEstimator(PoseEstimator):
         self._stat_alpha = 1.0 - math.exp(-self.dt / max(pp.load_cell_window_s, self.dt))
         self.load_cells_latched = False       # the load cells disagreed for load_cell_hold_s: out for the run
         self.measured = False                 # this cycle's pose was measured (else only predicted)
+        self.innovation_rejected = False      # this cycle's pose with the tensions failed the validation gate
+        self.innovation_rejects = 0
+        self.innovation_releases = 0
+        self._reject_run = 0
+        self._open_left = 0
+        self._release_cycles = max(1, int(round(pp.innovation_release_s / self.dt)))
+        self._release_var = (pp.innovation_release_kg / mass_kg**2) ** 2
+        self._x_save = np.zeros((7, 1))
+        self._P_save = np.zeros((7, 7))
         self.reset(pose0, mass_kg=mass_kg)
 
     def reset(self, pose: Sequence[float], mass_kg: float | None = None) -> None:
@@ -524,6 +551,31 @@ class PayloadEstimator(PoseEstimator):
         u[0], u[1], u[2] = fx + Fe[0], fy + Fe[1], fz + Fe[2]
         return math.isfinite(fx + fy + fz)
 
+    def _set_input(self, use_mass: bool, ax: float, ay: float, az: float) -> None:
+        """The prediction's force column of theta (F[:, 6]): the measured cable force (the mean of
+        this and the last cycle's) when ``use_mass``, else the planned motion with the held mass."""
+        F = self.kf.F
+        u, up = self._force, self._force_prev
+        dt = self.dt
+        if use_mass:
+            if up[0] != up[0]:  # first force: no mean yet
+                up[0], up[1], up[2] = u[0], u[1], u[2]
+            for a in range(3):
+                um = 0.5 * (u[a] + up[a])
+                F[a, 6] = 0.5 * dt * dt * um
+                F[a + 3, 6] = dt * um
+                up[a] = u[a]
+            self.force_N[:] = u
+        else:
+            # No force measured: the planned motion stands in for it (theta u - g = a, with the held mass).
+            m = 1.0 / self._theta
+            acc = (ax, ay, az + self.g)
+            for a in range(3):
+                um = m * acc[a]
+                F[a, 6] = 0.5 * dt * dt * um
+                F[a + 3, 6] = dt * um
+            up[0] = math.nan
+
     def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None) -> bool:
         """One cycle: FPK (equilibrium with m_hat (g + a)), predict with Newton's law, update.
 
@@ -588,30 +640,48 @@ class PayloadEstimator(PoseEstimator):
         if use_mass:
             use_mass = self._cable_force()
         kf = self.kf
-        F = kf.F
-        u, up = self._force, self._force_prev
-        dt = self.dt
-        if use_mass:
-            if up[0] != up[0]:  # first force: no mean yet
-                up[0], up[1], up[2] = u[0], u[1], u[2]
-            for a in range(3):
-                um = 0.5 * (u[a] + up[a])
-                F[a, 6] = 0.5 * dt * dt * um
-                F[a + 3, 6] = dt * um
-                up[a] = u[a]
-            self.force_N[:] = u
-        else:
-            # No force measured: the planned motion stands in for it (theta u - g = a, with the held mass).
-            m = 1.0 / self._theta
-            acc = (ax, ay, az + self.g)
-            for a in range(3):
-                um = m * acc[a]
-                F[a, 6] = 0.5 * dt * dt * um
-                F[a + 3, 6] = dt * um
-            up[0] = math.nan
+        self._set_input(use_mass, ax, ay, az)
         theta_before = self._theta
         p66 = float(kf.P[6, 6])
+        gate = self.params.innovation_gate
+        check = use_mass and ok and gate > 0.0
+        if check:
+            self._x_save[:] = kf.x
+            self._P_save[:] = kf.P
         self._predict()
+        self.innovation_rejected = False
+        if check:
+            z, mp = self._z, self.measured_pose
+            z[0, 0], z[1, 0], z[2, 0] = mp[0], mp[1], mp[2]
+            nis_T = self._k.position_nis(kf.x, kf.P, z, self._R, self._kf_S, self._kf_SI)
+            if self._open_left > 0:
+                self._open_left -= 1  # (released: the gate stays open while the filter re-acquires)
+            elif nis_T <= gate:
+                self._reject_run = 0
+            elif self._reject_run >= self._release_cycles:
+                # Rejected for innovation_release_s on end: no wave lasts that long, the platform has
+                # changed (a payload put on or dropped at once). The tensions are let in, for as long
+                # again, with the mass's variance raised to the release's, so that the filter moves
+                # to the new mass.
+                self._reject_run = 0
+                self._open_left = self._release_cycles
+                self.innovation_releases += 1
+                P = kf.P
+                P[6, 6] = max(float(P[6, 6]), self._release_var)
+            else:
+                self._reject_run += 1
+                # The pose with the tensions is an outlier against the prediction (the ropes' waves
+                # in the tower tensions, see the module docstring): this cycle is measured from the
+                # lengths alone with the mass held, as a gated one.
+                self.innovation_rejected = True
+                self.innovation_rejects += 1
+                kf.x[:] = self._x_save
+                kf.P[:] = self._P_save
+                use_mass = False
+                self._set_input(False, ax, ay, az)
+                self._predict()
+                ok = lengths_ok if lengths_done else self._measure_lengths(lengths)
+                self.measured = ok
         self._update_measured(ok)
         x = kf.x
         th = float(x[6, 0])

@@ -599,6 +599,10 @@ class Controller:
             "feedforward": bool(self.cycle.feedforward),
             "damping": bool(self.cycle.damper.enabled or self.cycle.cable_damper.enabled),
             "load_cell_rejects": int(getattr(self.cycle.estimator, "load_cell_rejects", 0)),
+            # cycles whose pose with the tensions failed the estimator's validation gate, and the
+            # releases of a lasting rejection (controller/loop/estimator.py)
+            "innovation_rejects": int(getattr(self.cycle.estimator, "innovation_rejects", 0)),
+            "innovation_releases": int(getattr(self.cycle.estimator, "innovation_releases", 0)),
             "rope_identification": self._rope_summary(),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},

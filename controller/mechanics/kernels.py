@@ -931,6 +931,22 @@ def kf_predict(F, B, u, Q, x, P, T, xn) -> None:
             P[i, j] = acc + Q[i, j]
 
 
+def position_nis(x, P, z, R, S, SI) -> float:
+    """The normalised innovation squared y' S^-1 y of a position measurement z (3, 1) of the state's
+    first 3 components (H = [I 0]) against the prior x (n, 1), P (n, n), with noise R (3, 3), without
+    updating anything (a validation gate); S, SI (3, 3) scratch. nan when S is singular."""
+    for i in range(3):
+        for j in range(3):
+            S[i, j] = P[i, j] + R[i, j]
+    if not adjugate_inverse3(S, SI):
+        return math.nan
+    y0 = z[0, 0] - x[0, 0]
+    y1 = z[1, 0] - x[1, 0]
+    y2 = z[2, 0] - x[2, 0]
+    return (y0 * (SI[0, 0] * y0 + SI[0, 1] * y1 + SI[0, 2] * y2) + y1 * (SI[1, 0] * y0 + SI[1, 1] * y1 + SI[1, 2] * y2)
+            + y2 * (SI[2, 0] * y0 + SI[2, 1] * y1 + SI[2, 2] * y2))
+
+
 def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
     """A Kalman filter's measurement update for a measurement of the state's first 3 components
     (H = [I 0]) in filterpy's arithmetic (KalmanFilter.update, Joseph form), then P symmetrised:
@@ -1000,7 +1016,7 @@ def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
 
 
 ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
-                kf_update_position, fpk_track_step, kf_predict, loop_allocate, loop_finish, chords)
+                kf_update_position, position_nis, fpk_track_step, kf_predict, loop_allocate, loop_finish, chords)
 HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
            tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual,
            # (entry points that the fused step calls: compiled into it as well)
@@ -1110,3 +1126,4 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
                      np.zeros((nx, nx)), np.zeros(nx))
         k.kf_update_position(np.zeros((nx, 1)), np.eye(nx), np.zeros((3, 1)), np.eye(3), np.zeros((3, 1)),
                              np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx)))
+        k.position_nis(np.zeros((nx, 1)), np.eye(nx), np.zeros((3, 1)), np.eye(3), np.zeros((3, 3)), np.zeros((3, 3)))
