@@ -15,10 +15,13 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from test_safety_rig import run_scenario  # noqa: E402
+from test_safety_rig import col, rows_of, run_scenario  # noqa: E402
+
+from controller.loop.estimator import SOURCE_REJECTED  # noqa: E402
 
 from protocol.robot import load_robot  # noqa: E402
 from winch_emulator.rig import default_plant_kind  # noqa: E402
@@ -60,17 +63,21 @@ def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
     assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
     assert s["safety"]["targets_clamped_cycles"] == 0
     assert s["innovation_rejects"] > 0
+    # every rejected cycle is in the records, measured from the lengths alone
+    source = col(rows_of(tmp_path / f"{name}-sweep"), "estimate_source")
+    assert int(np.sum(source == SOURCE_REJECTED)) == s["innovation_rejects"]
 
 
 if __name__ == "__main__":
     # python tests/test_safety_no_false_alarm.py OUT_DIR [SWEEP_S_WITH_TPDO_LOSS]: the README's table
     # (the whole sweep, except with TPDO loss, whose lockstep waits make it long: cut at that many s)
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "logs/safety-nfa")
-    cut = float(sys.argv[2]) if len(sys.argv) > 2 else 120.0
+    cut = float(sys.argv[2]) if len(sys.argv) > 2 else 300.0
     for traj in ("thesis", "sweep"):
         for name in SCENARIOS:
             d = cut if (traj == "sweep" and name == "tpdo_loss") else None
             s = no_false_alarm(out, name, traj, duration_s=d)
+            te = s["tracking_error_mm"]
             print(f"| {traj}{'' if d is None else f' (first {d:g} s)'} | {name} | {s.get('plant')} | {s['stop_reason']} | "
-                  f"{s['faults']} | {s['cycles']} | {s['tracking_error_mm']['max']:.1f} | {s['pose_error_mm']['max']:.1f} | "
-                  f"{s['safety']['targets_clamped_cycles']} |", flush=True)
+                  f"{s['faults']} | {s['cycles']} | {te['rms']:.2f} / {te['max']:.1f} | {s['pose_error_mm']['max']:.1f} | "
+                  f"{s['safety']['targets_clamped_cycles']} | {s['innovation_rejects']} |", flush=True)

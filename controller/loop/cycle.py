@@ -519,6 +519,8 @@ class ControlCycle:
             r[col["qp_residual"]] = sol.eq_residual
         r[col["qp_fallback"]] = self.qp_fallback
         r[col["nis"]] = est.nis
+        if "estimate_source" in col:
+            r[col["estimate_source"]] = est.source
         if "mass_est_kg" in col:
             r[col["mass_est_kg"]] = est.mass_estimate
         if "ea_scale" in col:

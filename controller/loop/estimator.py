@@ -93,11 +93,16 @@ true pose matches m (a + g) within 15-34 N rms vertically. The model above belie
 5 N and u to ~12 N (``accel_process``): at the sweep's far corners, where a kilogram moves a tension
 by only 5-18 N and the lengths put the platform 2.4 mm lower per kg, the mass wanders by 20-40 kg, the
 load-cell gate trips (its statistic in 5 N units), the held mass is stale and the lengths-only pose
-50-80 mm off: the safety supervision's NIS window then stops the sweep after 62-77 s (with or without
-a scenario). A tension noise of 100 N with a slower mass held the pose within 4 mm for the first 72 s
+50-80 mm off: the safety supervision's NIS window then stopped the sweep after 62-77 s (with or
+without a scenario; later, with the damping, after 151-246 s, when the FPK with the tensions
+re-converged tens of mm from the lengths' pose). A tension noise of 100 N with a slower mass held the pose within 4 mm for the first 72 s
 and then followed the four tensions' common 2.5 Hz swing at (-35, -21) m; a separate vertical filter
 [z, vz, m] on the tensions' residuals reached 130 s and broke the weighing at rest. What is missing is
 a model of the ropes' own tension dynamics (a state per rope mode).
+Since the validation gate those outliers no longer reach the filter: the whole sweep (929 s) with a
+300 N gust or +50 kg runs to the end without a fault, the estimate within 31-34 mm of the truth there
+(the lengths' pose with a mass held a few kg off; tests/test_safety_no_false_alarm.py). The ropes'
+tension dynamics remain unmodelled.
 """
 
 from __future__ import annotations
@@ -110,6 +115,9 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from controller.mechanics import kernels
+
+# PoseEstimator.source: what a cycle's pose measurement was
+SOURCE_NONE, SOURCE_LENGTHS, SOURCE_TENSIONS, SOURCE_REJECTED = 0, 1, 2, 3
 
 
 class PoseEstimator:
@@ -164,6 +172,10 @@ class PoseEstimator:
         self.linalg_errors = 0
         self.fpk_failures = 0
         self.fpk_status = ""
+        #: What this cycle's measurement was (records: ``estimate_source``): SOURCE_NONE (predicted
+        #: only), SOURCE_LENGTHS, SOURCE_TENSIONS (lengths and tower tensions), SOURCE_REJECTED (the
+        #: lengths alone, the pose with the tensions having failed the validation gate).
+        self.source = SOURCE_NONE
         self._warm: Any = None
         # The loop's FPK state, allocated once (None: the FPK has no warm-step method).
         self._track = fpk.new_track() if hasattr(fpk, "track") and hasattr(fpk, "new_track") else None
@@ -311,6 +323,7 @@ class PoseEstimator:
         """One estimator cycle: FPK, predict, update. Returns whether a measurement was used.
         (``accel``, the planned acceleration, is not used by this static estimator.)"""
         ok = self.measure(lengths, tensions)
+        self.source = SOURCE_NONE if not ok else SOURCE_LENGTHS if tensions is None else SOURCE_TENSIONS
         kf = self.kf
         self._predict()
         self._update_measured(ok)
@@ -683,6 +696,8 @@ class PayloadEstimator(PoseEstimator):
                 ok = lengths_ok if lengths_done else self._measure_lengths(lengths)
                 self.measured = ok
         self._update_measured(ok)
+        self.source = (SOURCE_NONE if not ok else SOURCE_TENSIONS if use_mass
+                       else SOURCE_REJECTED if self.innovation_rejected else SOURCE_LENGTHS)
         x = kf.x
         th = float(x[6, 0])
         if not use_mass:

@@ -73,6 +73,8 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "mass_true_kg",         # the plant's mass at the end-effector (effector + payload), kg (embedded rig)
         "ea_scale",             # identified rope EA / the model's (--rope-identification on; off: 1)
         "rope_weight_scale",    # identified rope weight per metre / the model's (--rope-identification on; off: 1)
+        "estimate_source",      # the estimator's measurement: 0 none (predicted), 1 the lengths alone, 2 the lengths
+                                # and tower tensions, 3 the lengths alone after the validation gate rejected 2
     ]
     # active damping (controller/loop/damping.py): each cable's length offset, m (paid out positive;
     # 0 with --damping off), and whether the feedback ran this cycle (1) or was held off (0)
@@ -93,6 +95,8 @@ EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
 
 # (the rope identification's columns, added after the above)
 ADDED_COLUMN_PREFIXES += ("ea_scale", "rope_weight_scale")
+# (the estimator's measurement source, added with its validation gate)
+ADDED_COLUMN_PREFIXES += ("estimate_source",)
 
 EVENT_KINDS = (
     "start",        # the cyclic phase began
