@@ -219,3 +219,30 @@ def test_a_payload_put_on_at_once_is_released_through_the_gate_and_weighed(extra
             assert np.linalg.norm(est.pose - settled.pose_m) < 2e-3
         else:
             assert est.innovation_releases == 0 and abs(est.mass_estimate - MODEL.mass) < 1.0
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_a_cycle_with_a_missing_tpdo_only_predicts(told):
+    """The platform moving at 0.2 m/s along x; every 4th cycle drive 2's TPDO is missing, so its
+    length and tension are the last cycle's (2 mm behind). Told so (``fresh=False``), the filter only
+    predicts in that cycle: the pose stays within 0.2 mm and the mass put. Not told, it measures a
+    pose from the stale length: 1 mm off (measured 1.0 against 0.04 mm)."""
+    est = _estimator()
+    rng = np.random.default_rng(4)
+    prev = None
+    for k in range(400):
+        p = POSE + np.array([0.2 * k * DT, 0.0, 0.0])
+        L, T = (a.copy() for a in _measurement(MODEL.mass, p))
+        stale = k % 4 == 3 and prev is not None
+        if stale:
+            L[1], T[1] = prev[0][1], prev[1][1]
+        prev = _measurement(MODEL.mass, p)
+        measured = est.update(L, T + rng.normal(0.0, 5.0, 4), (0.0, 0.0, 0.0), fresh=not (stale and told))
+        if stale and told:
+            assert not measured and est.source == 0 and math.isnan(est.nis)
+    err = float(np.linalg.norm(est.pose - p))
+    assert est.load_cell_rejects == 0
+    if told:
+        assert err < 2e-4 and abs(est.mass_estimate - MODEL.mass) < 0.1
+    else:
+        assert err > 5e-4

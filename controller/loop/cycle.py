@@ -219,6 +219,7 @@ class ControlCycle:
         self.t_run0 = 0.0                  # trajectory time origin (s on the loop's grid)
         self.moving = False
         self._t_now = 0.0
+        self.fresh = True  # every TPDO of this cycle arrived (compute)
         # state
         self.offset_m = [0.0] * n          # length = counts * mpc + offset (start-pose reference)
         self.lengths = np.zeros(n)
@@ -284,13 +285,13 @@ class ControlCycle:
                 self.trajectory.accel_at(self._t_now - self.t_run0, a)
             else:
                 a[0] = a[1] = a[2] = 0.0
-            self.estimator.update(self.lengths, self.tensions, a)
+            self.estimator.update(self.lengths, self.tensions, a, self.fresh)
             rid = self.rope_id
-            if rid is not None and rid.step(self.estimator, self.lengths, self.tensions, a, self.g, self.F_ext,
-                                            self.moving):
+            if rid is not None and self.fresh and rid.step(self.estimator, self.lengths, self.tensions, a, self.g,
+                                                           self.F_ext, self.moving):
                 self._apply_rope()
         else:
-            self.estimator.update(self.lengths, self.tensions if use else None)
+            self.estimator.update(self.lengths, self.tensions if use else None, None, self.fresh)
 
     def start_motion(self, t_s: float, trajectory: Any) -> None:
         """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
@@ -351,14 +352,15 @@ class ControlCycle:
             # Fed back only on a measured pose with the load cells in (the Newton model's velocity is
             # otherwise a prediction from the plan), and only once the motion has started.
             est = self.estimator
-            trusted = (self.moving and est.measured and est.load_cells_consistent
+            trusted = (self.moving and (est.measured or not self.fresh) and est.load_cells_consistent
                        and not est.load_cells_latched)
             dm.update(est.pose, est.velocity, self.desired_now, self.vel_now, trusted)
             dm.apply(c)
         cd = self.cable_damper
         if cd.enabled:
             est = self.estimator
-            trusted = (self.moving and est.measured and est.load_cells_consistent
+            # (a cycle with a TPDO missing keeps the trust: its readings are a cycle old, not wrong)
+            trusted = (self.moving and (est.measured or not self.fresh) and est.load_cells_consistent
                        and not est.load_cells_latched)
             ring = self._T_ring
             # The reference: the allocation's tower tensions for t_k, plus what the ropes' own vertical
@@ -472,11 +474,13 @@ class ControlCycle:
         for i in range(self.n):
             self.target_counts[i] = int(positions[i])
 
-    def compute(self, t_s: float, positions: Sequence[int], tension_units: Sequence[int]) -> float:
-        """read -> estimate -> plan -> allocate -> IPK -> write; returns the compute time, us."""
+    def compute(self, t_s: float, positions: Sequence[int], tension_units: Sequence[int], fresh: bool = True) -> float:
+        """read -> estimate -> plan -> allocate -> IPK -> write; returns the compute time, us.
+        ``fresh``: every drive's TPDO of this cycle arrived (False: some reading is a cycle or more old)."""
         c = self.clock
         c.begin()
         self._t_now = t_s
+        self.fresh = fresh
         self.read(positions, tension_units)
         c.mark(ST_READ)
         self.estimate()

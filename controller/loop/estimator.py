@@ -319,18 +319,31 @@ class PoseEstimator:
             self.fpk_failures += 1
         return ok
 
-    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None) -> bool:
+    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None,
+               fresh: bool = True) -> bool:
         """One estimator cycle: FPK, predict, update. Returns whether a measurement was used.
-        (``accel``, the planned acceleration, is not used by this static estimator.)"""
+        (``accel``, the planned acceleration, is not used by this static estimator.) ``fresh``
+        False: a drive's TPDO of this cycle is missing, its reading a cycle or more old; the filter
+        then only predicts (a stale length is a pose error of up to a cycle's motion)."""
+        if not fresh:
+            self._predict()
+            self.nis = math.nan
+            self.source = SOURCE_NONE
+            self._store_state()
+            return False
         ok = self.measure(lengths, tensions)
         self.source = SOURCE_NONE if not ok else SOURCE_LENGTHS if tensions is None else SOURCE_TENSIONS
         kf = self.kf
         self._predict()
         self._update_measured(ok)
-        x = np.ravel(kf.x)
+        self._store_state()
+        return ok
+
+    def _store_state(self) -> None:
+        """pose, velocity := the filter's state."""
+        x = np.ravel(self.kf.x)
         self.pose[:] = x[:3]
         self.velocity[:] = x[3:6]
-        return ok
 
 
 @dataclass
@@ -589,14 +602,36 @@ class PayloadEstimator(PoseEstimator):
                 F[a + 3, 6] = dt * um
             up[0] = math.nan
 
-    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None) -> bool:
+    def update(self, lengths: np.ndarray, tensions: np.ndarray | None = None, accel: Any = None,
+               fresh: bool = True) -> bool:
         """One cycle: FPK (equilibrium with m_hat (g + a)), predict with Newton's law, update.
 
         ``accel``: the planned acceleration now (m/s^2, {A}; None = 0). Returns whether a pose
-        measurement was used."""
+        measurement was used. ``fresh`` False (a drive's TPDO of this cycle missing, its length and
+        tension a cycle or more old): the filter predicts with the planned motion and the mass held,
+        nothing is measured, and the load cells' verdicts (consistent, latched, the hold) stay as
+        they were: one stale reading would otherwise show as a disagreement of hundreds of newtons
+        (a rope's stiffness is ~360 N per mm) and hold the load cells out for load_cell_hold_s."""
         ax = ay = az = 0.0
         if accel is not None:
             ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
+        if not fresh:
+            kf = self.kf
+            self._set_input(False, ax, ay, az)
+            p66 = float(kf.P[6, 6])
+            self._predict()
+            P = kf.P
+            P[6, :] = 0.0
+            P[:, 6] = 0.0
+            P[6, 6] = p66
+            kf.x[6, 0] = self._theta
+            self.nis = math.nan
+            self.innovation_rejected = False
+            self.source = SOURCE_NONE
+            xr = kf.x[:, 0]
+            self.pose[:] = xr[:3]
+            self.velocity[:] = xr[3:6]
+            return False
         m = self.mass_estimate
         Fe = self.F_ext
         fpk = self.fpk

@@ -456,7 +456,7 @@ class Controller:
                 run_started = True
                 cyc.start_motion(t_s, traj)
                 rec.event(t_rec, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
-            us = cyc.compute(t_s, io.position, io.tension)
+            us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n)
             # Safety supervision on this cycle's readings and estimate: a detection quick-stops every
             # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
             det = safety.step(k, phase == RUNNING, io, cyc, t_s - cyc.t_run0 if run_started else 0.0)
