@@ -133,6 +133,10 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "weight_scale_min": ("float", "pos"),
         "weight_scale_max": ("float", "pos"),
         "gate": ("float", "pos"),
+        "pretension_N": ("float", "nonneg"),
+        "pretension_s": ("float", "pos"),
+        "ea_rate_per_s": ("float", "pos"),
+        "ea_deadband": ("float", "nonneg"),
     },
     # Safety supervision (controller/loop/safety.py): debounce times, windows and tolerances. The
     # whole table is optional: a description without it gets SAFETY_DEFAULTS (recorded in run.json).

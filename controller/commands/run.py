@@ -68,6 +68,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--rope-identification", default="off", choices=("on", "off"),
                    help="identify the ropes' EA and weight per metre online from the encoders and load cells; the "
                         "IPK, the FPK and the encoder reference use them (needs --mass-estimation on; default off)")
+    p.add_argument("--rope-calibration", default="off", choices=("on", "off"),
+                   help="before the path, at rest at the start pose, raise and lower the ropes' internal force "
+                        "(the description's [rope_identification] pretension_N over pretension_s) and keep what "
+                        "it shows of the rope for the identification (needs --rope-identification on; default off)")
     g = p.add_argument_group("the embedded rig's robot (without --interface; on a bus give them to python -m winch_emulator)")
     g.add_argument("--plant", choices=("static", "dynamic"), default=None,
                    help="static: in equilibrium at every SYNC; dynamic (default): MoorDyn cables and the effector's mass")
@@ -277,6 +281,7 @@ def main(args: argparse.Namespace) -> int:
                       feedforward=args.feedforward == "on", mass_estimation=args.mass_estimation == "on",
                       damping=args.damping == "on",
                       rope_identification=args.rope_identification == "on",
+                      rope_calibration=args.rope_calibration == "on",
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)

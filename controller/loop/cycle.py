@@ -112,6 +112,10 @@ class CycleConfig:
     # (controller/loop/rope_identification.py; with mass_estimation): fed to the IPK, the FPKs and
     # the encoder reference every cycle. Off: the model's rope for ever.
     rope_identification: bool = False
+    # The pretension calibration before the path (with rope_identification): at rest at the start
+    # pose the internal force is raised and lowered, and what it shows of the rope is kept for the
+    # identification (rope_identification.py, the description's [rope_identification] pretension_*).
+    rope_calibration: bool = False
     budgets_us: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -215,6 +219,16 @@ class ControlCycle:
         self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
         tau = float(((getattr(robot, "raw", {}) or {}).get("payload", {}) or {}).get("mass_filter_s", DEFAULT_MASS_FILTER_S))
         self._mass_alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-self.period_s / tau)
+        # The pretension calibration before the path (rope_identification.py, RopeIdParams.pretension_N):
+        # its duration, s (0 without it or the rope identification), its amplitude, N, its start on the
+        # loop's clock, s, and the allocation's reference tensions it sets, N (a buffer).
+        rp = self.rope_id.p if self.rope_id is not None else None
+        on = rp is not None and cfg.rope_calibration and rp.pretension_N > 0.0
+        self.cal_s = float(rp.pretension_s) if on else 0.0
+        self.cal_N = float(rp.pretension_N) if rp is not None else 0.0
+        self._cal_t0 = 0.0
+        self._cal_ref = np.zeros(n)
+        self.calibrating = False
         self.trajectory = trajectory
         self.t_run0 = 0.0                  # trajectory time origin (s on the loop's grid)
         self.moving = False
@@ -281,7 +295,8 @@ class ControlCycle:
         if self.mass_estimation:
             a = self.accel_now
             if self.moving and self.trajectory is not None:
-                self.trajectory.accel_at(self._t_now - self.t_run0, a)
+                # (max: the path waits at its start while the pretension calibration runs)
+                self.trajectory.accel_at(max(self._t_now - self.t_run0, 0.0), a)
             else:
                 a[0] = a[1] = a[2] = 0.0
             self.estimator.update(self.lengths, self.tensions, a)
@@ -295,7 +310,11 @@ class ControlCycle:
     def start_motion(self, t_s: float, trajectory: Any) -> None:
         """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
         self.trajectory = trajectory
-        self.t_run0 = t_s
+        # With the pretension calibration the path starts cal_s later: the platform is held at the
+        # start pose meanwhile (the trajectory's time is clamped at 0) and the run lasts that longer.
+        self.t_run0 = t_s + self.cal_s
+        self._cal_t0 = t_s
+        self.calibrating = self.cal_s > 0.0
         self.moving = True
         if self.mass_estimation:
             # the wrench's (low-passed) mass starts at the estimate weighed at rest, not the model's
@@ -330,14 +349,16 @@ class ControlCycle:
         d = self.desired
         ad = self.accel_des
         if self.moving and self.trajectory is not None:
-            tc = t_s + self.period_s + self.cfg.lead_s - self.t_run0
+            # (clamped at 0: before the path's start, the pretension calibration, the start pose held)
+            tc = max(t_s + self.period_s + self.cfg.lead_s - self.t_run0, 0.0)
+            tn = max(t_s - self.t_run0, 0.0)
             self.trajectory.pose_at(tc, d)
             if self.feedforward:
                 self.trajectory.accel_at(tc, ad)
             # the pose the plant should have now: what tracking is measured against
-            self.trajectory.pose_at(t_s - self.t_run0, self.desired_now)
+            self.trajectory.pose_at(tn, self.desired_now)
             if self.mass_estimation:
-                self.trajectory.velocity_at(t_s - self.t_run0, self.vel_now)
+                self.trajectory.velocity_at(tn, self.vel_now)
         elif self.trajectory is not None:
             self.trajectory.pose_at(0.0, d)
             self.trajectory.pose_at(0.0, self.desired_now)
@@ -412,6 +433,8 @@ class ControlCycle:
         """Allocation then IPK (split for the consistent method, timed as two stages)."""
         p = self.commanded
         ipk = self.ipk
+        if self.calibrating:
+            self._pretension(ipk)
         self.set_wrench()
         if self.split:
             # (the consistent IPK's fused step: one kernel and piqp, then one kernel; see ipk.py)
@@ -456,6 +479,45 @@ class ControlCycle:
             if math.isfinite(float(np.sum(L))) and self.split:
                 self.prev = res       # keep the Newton state moving towards the new pose
         self.last_res = res
+
+    def _pretension(self, ipk: Any) -> None:
+        """The pretension calibration's reference tension for this cycle (RopeIdParams.pretension_N):
+        the allocation's objective |T_e - r|^2 with r = pretension_N x s(t) x (+1, -1, +1, -1), s a
+        smooth 0 -> 1 -> 0 over the middle three fifths of ``cal_s`` (at rest before and after); the model's
+        objective (r = None, the same as r = 0) once it is over. At a fixed pose the 4 tensions have
+        one free combination, the internal force; with the towers above the platform it is not
+        "all up" (that would lift it) but alternates around the frame: the cables in the
+        description's order around it, 1 and 3 up, 2 and 4 down. The allocation projects r on it.
+        For the commanded time (t_{k+1} + lead): the lengths the drives reach then."""
+        u = (self._t_now + self.period_s + self.cfg.lead_s - self._cal_t0) / self.cal_s
+        rid, est = self.rope_id, self.estimator
+        if u >= 1.0:
+            ipk.ref = None
+            self.calibrating = False
+            est.hold_mass = False
+            rid.end_calibration()
+            return
+        # Five fifths: at rest, up, held, down, at rest. The first at rest with the load cells' gate
+        # as on the path: a bad cell shows there (a rope the model has wrong does not: the encoder
+        # reference was taken there) and the supervision stops the run; from the second on the gate
+        # is off and the mass held (the disagreement is the calibration's signal). The ramps are
+        # raised cosines: their rate is continuous, so they do not ring the ropes.
+        first = u < 0.2
+        rid.calibrating = not first
+        est.hold_mass = not first
+        if first or u >= 0.8:
+            s = 0.0
+        elif u < 0.4:
+            s = 0.5 - 0.5 * math.cos(5.0 * math.pi * (u - 0.2))
+        elif u < 0.6:
+            s = 1.0
+        else:
+            s = 0.5 + 0.5 * math.cos(5.0 * math.pi * (u - 0.6))
+        a = s * self.cal_N
+        r = self._cal_ref
+        for i in range(self.n):
+            r[i] = a if i % 2 == 0 else -a
+        ipk.ref = r
 
     def write(self) -> None:
         self.lengths_to_counts(self.length_cmd, self.target_counts)

@@ -438,6 +438,9 @@ class PayloadEstimator(PoseEstimator):
         self._Lbuf = np.zeros(len(self.anchors))
         self._Tbuf = np.zeros(len(self.anchors))
         self.load_cell_stat = 0.0             # the load cells' disagreement, standard deviations
+        # Set by the loop while the pretension calibration runs (cycle.py): the pose from the lengths
+        # alone, the mass held, the load cells' disagreement not gated (it is the calibration's signal).
+        self.hold_mass = False
         self._hold_cycles = max(1, int(round(pp.load_cell_hold_s / self.dt)))
         self._bad_left = 0
         self._bad_run = 0                     # consecutive disagreeing cycles
@@ -604,6 +607,10 @@ class PayloadEstimator(PoseEstimator):
         else:
             self.load_cell_stat = math.inf
         rejected = not self.load_cell_stat <= self.params.load_cell_gate
+        if self.hold_mass:
+            # The pretension calibration (cycle.py): the disagreement is what it provokes (a rope the
+            # model has wrong shows there), not a bad cell; the tensions place neither pose nor mass.
+            rejected = False
         consistent = ok and not rejected
         # Hysteresis: after a disagreement the tensions stay out for load_cell_hold_s (a cell that
         # is off now and then must not switch the measurement back and forth every cycle). A
@@ -629,7 +636,7 @@ class PayloadEstimator(PoseEstimator):
             self._bad_run = 0
             if self._bad_left > 0:
                 self._bad_left -= 1
-        use_mass = consistent and self._bad_left == 0
+        use_mass = consistent and self._bad_left == 0 and not self.hold_mass
         # (False too in a cycle whose FPK with the tensions did not converge: the tensions were not used,
         # and the supervision's innovation window and the dampers treat it as they treat a gated one)
         self.load_cells_consistent = consistent

@@ -104,7 +104,12 @@ class RopeIdParams:
     weight_deadband: a weight-scale target within this of 1 is not applied (the scale holds at 1).
     rate_per_s: the most each scale moves per second.
     ea_scale_min / ea_scale_max, weight_scale_min / weight_scale_max: bounds of the scales.
-    gate: a cycle whose reduced residual (chi-square, 3 dof, in sigmas) exceeds this is not used.
+    gate: a cycle whose reduced residual (chi-square, 3 dof, in sigmas) exceeds this is not used
+        (on the path; the calibration's rows are all used: its residual is the signal).
+    pretension_N, pretension_s: the pretension calibration's amplitude (N, each tower tension's
+        reference) and duration (s); pretension_N = 0: none.
+    ea_rate_per_s: the most the compliance scale moves per second (rate_per_s: the weight's).
+    ea_deadband: a compliance-scale target within this of 1 is not applied (c holds at 1).
     """
 
     window_s: float = 10.0
@@ -133,6 +138,22 @@ class RopeIdParams:
     weight_scale_min: float = 0.7
     weight_scale_max: float = 1.5
     gate: float = 400.0
+    # The pretension calibration (`cablebot run --rope-calibration on`, controller/loop/cycle.py): before
+    # the path, at rest at the start pose,
+    # the internal force (the allocation's reference tension +-pretension_N, cables 1 and 3 up, 2 and 4
+    # down) is raised and lowered again over ``pretension_s`` (fifths: at rest with the load cells'
+    # gate on, up, held, down, at rest). It is the one tension combination no pose explains, and at rest the
+    # ropes' waves have died down: there a wrong rope shows hundreds of N (the thesis path gives the
+    # compliance a few N, the size of the waves' errors). 0: no calibration (module docstring).
+    pretension_N: float = 2000.0
+    pretension_s: float = 20.0
+    # The most the compliance scale c moves per second (rate_per_s is the weight's).
+    ea_rate_per_s: float = 0.1
+    # The calibration's systematic error (the dynamic plant's lumped masses against the continuous
+    # model): with no mismatch its combination put c at 1.032 (EA 0.969), and applied that cost
+    # 2.1 / 6.9 mm of tracking (0.8 / 2.7 without). A compliance target closer to 1 than this is
+    # not distinguished from that error: c holds at 1 (the description's EA).
+    ea_deadband: float = 0.05
 
     @classmethod
     def from_robot(cls, robot: Any) -> "RopeIdParams":
@@ -402,6 +423,9 @@ class RopeIdentifier:
         # c bounds from the EA scale's: c = 1 / ea_scale
         self.c_min, self.c_max = 1.0 / pp.ea_scale_max, 1.0 / pp.ea_scale_min
         self.rate = pp.rate_per_s * self.dt
+        self.rate_c = pp.ea_rate_per_s * self.dt
+        self.Lam_cal = np.zeros((2, 2))   # the pretension calibration's information (never forgotten)
+        self.g_cal = np.zeros(2)
         self._hold_cycles = max(1, int(round(hold_s / self.dt)))
         k = _kernel()
         self._k = k if k is not None else reduced_rows
@@ -428,6 +452,11 @@ class RopeIdentifier:
         self._hold = 0
         self.latched = False
         self.weight_frozen = False
+        # the pretension calibration runs (cycle.py sets it): rows into Lam_cal, nothing applied
+        self.calibrating = False
+        self.Lam_cal[:] = 0.0
+        self.g_cal[:] = 0.0
+        self._cal_info = False
         self.offset_ref: list[float] = [0.0] * self.n
 
     # ---- the reference -------------------------------------------------------------------------
@@ -492,10 +521,11 @@ class RopeIdentifier:
         applied parameters toward the target. Returns whether the applied parameters changed."""
         if not self.started or self.latched:
             return False
+        cal = self.calibrating
         if getattr(est, "load_cells_latched", False):
             self.latched = True
             return self._rollback()
-        if not getattr(est, "load_cells_consistent", True):
+        if not cal and not getattr(est, "load_cells_consistent", True):
             # a load cell disagrees: hold, and undo what the parameters moved while it built up
             self._hold = self._hold_cycles
             self.rejected += 1
@@ -521,45 +551,101 @@ class RopeIdentifier:
                       float(F_ext[0]), float(F_ext[1]), float(F_ext[2]), pp.sigma_tension_N, pp.sigma_force_N,
                       100.0, self._A, self._B, self._r, self._N, c, om)
         self.chi2 = chi
-        if not (chi == chi and b00 + b11 + g0 + g1 == b00 + b11 + g0 + g1) or chi > pp.gate:
+        if not (chi == chi and b00 + b11 + g0 + g1 == b00 + b11 + g0 + g1) or (chi > pp.gate and not cal):
             self.rejected += 1
             return False
         # accumulate the pseudo-measurement Bp theta = Bp theta_k - rp (module docstring)
-        lam = self.lam
-        L0 = self._lam0 * (1.0 - lam)
-        Lam, gv = self.Lam, self.g
-        Lam[0, 0] = lam * Lam[0, 0] + b00 + L0
-        Lam[0, 1] = Lam[1, 0] = lam * Lam[0, 1] + b01
-        Lam[1, 1] = lam * Lam[1, 1] + b11 + L0
-        gv[0] = lam * gv[0] + g0 + L0
-        gv[1] = lam * gv[1] + g1 + L0
+        if cal:
+            # The calibration's rows (at rest, the pretension's): kept apart and never forgotten (its
+            # excitation is not repeated on the path), added to the path's window below.
+            Lc, gc = self.Lam_cal, self.g_cal
+            Lc[0, 0] += b00
+            Lc[0, 1] += b01
+            Lc[1, 0] += b01
+            Lc[1, 1] += b11
+            gc[0] += g0
+            gc[1] += g1
+        else:
+            lam = self.lam
+            L0 = self._lam0 * (1.0 - lam)
+            Lw, gw = self.Lam, self.g
+            Lw[0, 0] = lam * Lw[0, 0] + b00 + L0
+            Lw[0, 1] = Lw[1, 0] = lam * Lw[0, 1] + b01
+            Lw[1, 1] = lam * Lw[1, 1] + b11 + L0
+            gw[0] = lam * gw[0] + g0 + L0
+            gw[1] = lam * gw[1] + g1 + L0
         self.used += 1
-        det = Lam[0, 0] * Lam[1, 1] - Lam[0, 1] * Lam[1, 0]
+        # The targets from the path's window (the weight's always: what it was without the calibration)
+        Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
+        det = Lw[0, 0] * Lw[1, 1] - Lw[0, 1] * Lw[1, 0]
         if not det > 0.0:
             return False
-        t0 = (Lam[1, 1] * gv[0] - Lam[0, 1] * gv[1]) / det
-        t1 = (Lam[0, 0] * gv[1] - Lam[1, 0] * gv[0]) / det
-        s0, s1 = math.sqrt(Lam[1, 1] / det), math.sqrt(Lam[0, 0] / det)
+        t0 = (Lw[1, 1] * gw[0] - Lw[0, 1] * gw[1]) / det
+        t1 = (Lw[0, 0] * gw[1] - Lw[1, 0] * gw[0]) / det
+        s0, s1 = math.sqrt(Lw[1, 1] / det), math.sqrt(Lw[0, 0] / det)
         if self.weight_frozen:
             t1, s1 = self.target[1], self.sigma[1]
-        elif s1 <= pp.freeze_sigma_weight:
+        elif s1 <= pp.freeze_sigma_weight and not cal:
             self.weight_frozen = True
+        # With the calibration's combination the compliance is taken given the weight (its
+        # conditional on the weight's target, from the path's rows and the calibration's): the
+        # calibration ties c to omega, and the path shows omega.
+        cal_info = self._cal_info
+        if cal_info:
+            l00, l01, h0 = Lw[0, 0] + Lc[0, 0], Lw[0, 1] + Lc[0, 1], gw[0] + gc[0]
+            t0 = (h0 - l01 * t1) / l00
+            s0 = 1.0 / math.sqrt(l00)
         self.target[0], self.target[1] = t0, t1
         self.sigma[0], self.sigma[1] = s0, s1
         if est.load_cell_stat <= 0.25 * getattr(getattr(est, "params", None), "load_cell_gate", math.inf):
             self._trusted = (c, om)
-        if self.sigma[0] > pp.apply_sigma_ea or not self.weight_frozen:
-            # (the EA's target is biased while the weight's is not yet right: it follows only after)
-            t0 = self.c
+        if cal:
+            return False  # (nothing applied at rest: the rows stay linearised at the model's rope)
         if self.sigma[1] > pp.apply_sigma_weight:
             t1 = self.omega
         elif abs(t1 - 1.0) <= pp.weight_deadband:
             t1 = 1.0
+        if self.sigma[0] > pp.apply_sigma_ea or not (self.weight_frozen or cal_info and s1 <= pp.apply_sigma_weight):
+            # (the EA's target is biased while the weight's is not yet right: it follows only after,
+            # or, with the calibration's combination, once the weight's target is well determined)
+            t0 = self.c
+        elif cal_info:
+            # the compliance given the weight that is applied (with the weight held at 1 by its
+            # deadband, the conditional on its target would put the target's error into c)
+            t0 = (h0 - l01 * t1) / l00
+            if abs(t0 - 1.0) <= pp.ea_deadband:
+                t0 = 1.0
         return self._move(t0, t1)
+
+    def end_calibration(self) -> None:
+        """The pretension calibration is over (cycle.py): from now on the path's rows.
+
+        Of its information only the best-determined combination of (c, omega) is kept (the
+        eigenvector of the larger eigenvalue of Lam_cal, at the value the calibration with the prior
+        gives it). Why: at one pose the internal force shows the ropes' tension-to-length ratio,
+        axial stretch and sag together, i.e. one combination (measured: omega + ~0.23 c, through the
+        truth); along the other the rows linearised at the model's rope put the estimate 30 of its
+        own standard deviations off (c 3.9 for the true 1.25), so that one is left to the path."""
+        self.calibrating = False
+        Lc, gc = self.Lam_cal, self.g_cal
+        ev, V = np.linalg.eigh(Lc)
+        lam_max = float(ev[1])
+        if not lam_max > 0.0:
+            Lc[:] = 0.0
+            gc[:] = 0.0
+            return
+        v = V[:, 1]
+        theta = np.linalg.solve(self.Lam + Lc, self.g + gc)
+        d = float(v @ theta)
+        self._cal_info = True
+        Lc[:] = lam_max * np.outer(v, v)
+        gc[:] = lam_max * d * v
 
     def _move(self, t0: float, t1: float) -> bool:
         lim = self.rate
-        c = self.c + min(max(t0 - self.c, -lim), lim)
+        # (the compliance's own rate: 1/EA moves the lengths by T L d(1/EA), a few mm for the whole
+        # 25 %, where the weight's sag moves them by tens: the weight's rate would take 12 s for it)
+        c = self.c + min(max(t0 - self.c, -self.rate_c), self.rate_c)
         om = self.omega + min(max(t1 - self.omega, -lim), lim)
         c = min(max(c, self.c_min), self.c_max)
         om = min(max(om, self.p.weight_scale_min), self.p.weight_scale_max)

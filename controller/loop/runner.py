@@ -78,6 +78,8 @@ class RunOptions:
     # Active damping (controller/loop/damping.py; cli.md: `cablebot run --damping`, default on).
     damping: bool = False
     rope_identification: bool = False  # the ropes' EA and weight identified online (cli.md: default on)
+    # the pretension calibration at rest before the path (with rope_identification; default off)
+    rope_calibration: bool = False
     run_id: str | None = None
     command: str = "cablebot run"
     plant: str | None = None        # the embedded rig's plant kind (recorded; None on a bus)
@@ -119,6 +121,8 @@ def check_options(robot: Any, opts: RunOptions) -> None:
     if opts.rope_identification and not (opts.mass_estimation and opts.method == "consistent"):
         # (the identification eliminates the mass per cycle and reads the payload estimator's FPK)
         raise InputError("--rope-identification on: needs --mass-estimation on and --method consistent")
+    if opts.rope_calibration and not opts.rope_identification:
+        raise InputError("--rope-calibration on: needs --rope-identification on (it calibrates the identified rope)")
     if opts.rope_identification and not math.isfinite(float(robot.axial_stiffness)):
         raise InputError("--rope-identification on: cable.axial_stiffness_N is inf (an inextensible rope has no EA to identify)")
     # The master's heartbeat goes out at most once per cycle, so the drives' consumer timeout
@@ -150,7 +154,8 @@ class Controller:
         lead = self.period_s if opts.lead_s is None else opts.lead_s
         self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
                                feedforward=opts.feedforward, mass_estimation=opts.mass_estimation,
-                               damping=opts.damping, rope_identification=opts.rope_identification)
+                               damping=opts.damping, rope_identification=opts.rope_identification,
+                               rope_calibration=opts.rope_calibration)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
         # A jerk limit (motion.max_jerk_m_s3) times the legs with ruckig: a continuous acceleration.
