@@ -149,6 +149,26 @@ def test_a_softer_heavier_rope_than_the_model_is_identified_and_tracked_closer(t
     assert abs(np.nanmean(m_on[late]) - ROBOT.mass) < 0.5 * abs(np.nanmean(m_off[late]) - ROBOT.mass)
 
 
+def test_the_pretension_calibration_identifies_the_softer_rope_before_the_path(tmp_path):
+    from controller.loop.rope_identification import RopeIdParams
+
+    cal_s = RopeIdParams().pretension_s
+    plant = ROBOT.with_overrides(MISMATCH)
+    on, rows = _dyn(tmp_path, "cal", plant_robot=plant, duration=22.0 + cal_s, rope_identification=True,
+                    rope_calibration=True)
+    assert on["stop_reason"] == "finished"
+    t = _col(rows, "t_s") - _col(rows, "t_s")[0]
+    ea, w = _col(rows, "ea_scale"), _col(rows, "rope_weight_scale")
+    # at rest, during the calibration, nothing is applied (its rows are linearised at the model's rope)
+    assert np.allclose(ea[t < cal_s], 1.0) and np.allclose(w[t < cal_s], 1.0)
+    # the compliance, from the calibration's combination given the weight the path shows (EA -20 %)
+    assert abs(ea[-1] - 0.8) < 0.06 and abs(w[-1] - 1.10) < 0.03
+    tr = _col(rows, "tracking_error_mm")
+    late = t >= cal_s + 15.0
+    # without the calibration the EA is held at 1: 12-18 mm there (the module docstring)
+    assert np.nanmean(tr[late]) < 8.0
+
+
 def test_with_no_mismatch_the_scales_stay_near_1_and_the_path_is_tracked_as_without(tmp_path):
     on, rows = _dyn(tmp_path, "same", rope_identification=True)
     assert on["stop_reason"] == "finished"
