@@ -65,7 +65,10 @@ robot description's ``[payload]`` table):
   disagreement lasting ``load_cell_hold_s`` latches (``load_cells_latched``): the tensions stay out
   for the rest of the run (how much one bad cell shows depends on the pose, so along a path it
   would come and go, and a mass fed from it ran away on the dynamic plant). ``load_cell_rejects`` counts those
-  cycles and ``load_cells_consistent`` says whether this one passed (for supervision).
+  cycles and ``load_cells_consistent`` says whether this one passed (for supervision). While the
+  loop's pretension calibration raises the internal force (``hold_mass``, cycle.py; off otherwise) the
+  gate is not applied and the pose comes from the lengths with the mass held: the disagreement a rope
+  the model has wrong shows then is the calibration's signal (a bad cell is caught before, at rest).
 
 Validation gate (``innovation_gate``, ``innovation_release_s``, ``innovation_release_kg``): before the
 update, the pose with the tensions is tested against the prediction, its normalised innovation

@@ -44,6 +44,23 @@ reference use) follows the target at most ``rate_per_s`` per second, within the 
 target's standard deviation (from Lambda^-1) is below ``apply_sigma_ea`` / ``apply_sigma_weight``. The target is kept apart
 from the applied value so that the rate limit does not bias the least squares.
 
+The pretension calibration (``cablebot run --rope-calibration on``; cycle.py runs it, ``pretension_N``
+over ``pretension_s``): before the path, at rest at the start pose, the allocation's reference tension
+is +-pretension_N (cables 1 and 3 up, 2 and 4 down: at a fixed pose the 4 tensions have one free
+combination, the internal force, and with the towers above the platform it alternates), raised and
+lowered with raised cosines between two rests. The first rest has the load cells' gate on (a bad
+cell shows there, a wrong rope does not: the reference was taken there); from then on the payload
+estimator holds the mass and does not gate the cells (the disagreement is the signal), and this
+identification collects every cycle's rows, never forgotten and linearised at the model's rope, into
+Lam_cal, applying nothing. At one pose the internal force shows the ropes' tension-to-length ratio,
+stretch and sag together, i.e. one combination of (c, omega): measured v = (0.22, 0.976) with the
+mismatch below, (0.185, 0.983) without, passing within 0.02 of the truth; along the other direction
+its estimate was 30 of its standard deviations off (c 3.9, omega 0.48 for the plant's 1.25, 1.10), so
+only the best-determined combination is kept (Lam_cal's larger eigenvalue). On the path the weight
+comes from the path's rows as without the calibration, and the compliance is the conditional on the
+weight that is applied (c = (h0 - l01 omega) / l00 of the path's and the calibration's information),
+within ``ea_deadband`` of 1 held at 1, at most ``ea_rate_per_s``.
+
 Guards: a cycle is used only while moving, with a converged FPK on the load cells, when the
 estimator's load-cell consistency gate passes (a bad load cell: ``load_cells_consistent`` False or
 latched out) and its reduced innovation (chi-square, 3 dof in units of the sigmas) is below
@@ -64,6 +81,21 @@ and mass estimation on; cycles.csv of each run):
 - density +10 % alone: 4.3 / 11.5 mm (33 / 44 without: the error before the path has shown the
   weight, ~8 s); EA -20 % alone: 12.4 / 16.6 mm (as without: EA is held);
 - no mismatch: 0.81 / 2.67 mm, both scales 1 (the weight target 1.006, inside the deadband).
+
+With the pretension calibration (``--rope-calibration on``, 2000 N over 20 s; the figures over the
+whole run, calibration included, then the path alone):
+
+- plant EA -20 % and density +10 %: 4.63 / 16.5 mm (path 5.48 / 16.5; at rest during the calibration
+  2.13 / 4.30), EA 0.822 for 0.80, weight 1.086 for 1.10, mass estimate 262.6 kg at the end;
+- no mismatch: 0.73 / 2.87 mm, both scales 1 (targets: EA 1.036 inside its deadband, weight 1.009).
+
+What limits it then: (1) the weight, which the start pose cannot show: at rest the rope's weight and
+the payload differ only in the horizontal balance, 2-4 N per 0.1 of omega (the vertical: 28 kg of
+payload per 0.1), so it is found on the path's vertical leg as without the calibration (its standard
+deviation below apply_sigma_weight ~4 s into the path) and the first leg builds 12-16 mm before;
+(2) the compliance follows the weight through the calibration's combination, c = (d - 0.976 omega) /
+0.22, so the weight's systematic error on the dynamic plant (1.083-1.089 for 1.10) comes back 4.4
+times in c (EA 0.82-0.84 for 0.80), and the steady error on the path's last 20 s is 4.7-5.1 mm.
 
 What limits it: the EA. Its target wanders 0.3-4 (no mismatch: 0.43-1.19; mismatch: 0.55-0.9 for
 the true 0.8) with standard deviations 0.04-0.3 along the path: its signature (each rope's stretch
