@@ -717,7 +717,7 @@ class PayloadEstimator(PoseEstimator):
             elif nis_T <= gate:
                 self._reject_run = 0
             elif self._reject_run >= self._release_cycles:
-                # Rejected for innovation_release_s on end: no wave lasts that long, the platform has
+                # Rejected for innovation_release_s in a row: no wave lasts that long, the platform has
                 # changed (a payload put on or dropped at once). The tensions are let in, for as long
                 # again, with the mass's variance raised to the release's, so that the filter moves
                 # to the new mass.
