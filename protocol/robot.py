@@ -137,6 +137,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "pretension_s": ("float", "pos"),
         "ea_rate_per_s": ("float", "pos"),
         "ea_deadband": ("float", "nonneg"),
+        "calibration_mass_kg": ("float", "nonneg"),
     },
     # Safety supervision (controller/loop/safety.py): debounce times, windows and tolerances. The
     # whole table is optional: a description without it gets SAFETY_DEFAULTS (recorded in run.json).

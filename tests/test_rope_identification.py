@@ -41,7 +41,8 @@ def _spans(m, p, L, w, ie, H0, V0):
     return H, V
 
 
-def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows():
+@pytest.mark.parametrize("nn", [4, 3])  # projected off the pose and the mass, or the pose alone (mass known)
+def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows(nn):
     m, res = _model_case()
     p = np.array(res.pose_m)
     AX, AY, AZ = (m.anchors[:, k].copy() for k in range(3))
@@ -70,7 +71,7 @@ def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows():
     # (the FPK's end forces are a least-squares fit: start them off the spans; the kernel steps back)
     chi, b00, b01, b11, g0, g1 = reduced_rows(p[0], p[1], p[2], H + 5.0, V - 3.0, Lk, T, AX, AY, AZ, w_m * om,
                                               ie_m * c, w_m, ie_m, D, mass, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 20.0,
-                                              20.0, 100.0, A, B, r, N, c, om)
+                                              20.0, 100.0, A, B, r, N, c, om, nn)
     e = 1e-6
     An = np.zeros((7, 4))
     for k in range(3):
@@ -80,11 +81,15 @@ def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows():
     An[:, 3] = (rows(p, c, om, mass + 100 * e) - rows(p, c, om, mass - 100 * e)) / (2 * e)
     Bn = np.column_stack([(rows(p, c + e, om, mass) - rows(p, c - e, om, mass)) / (2 * e),
                           (rows(p, c, om + e, mass) - rows(p, c, om - e, mass)) / (2 * e)])
+    An = An[:, :nn]
     P = np.eye(7) - An @ np.linalg.solve(An.T @ An, An.T)
     r0 = rows(p, c, om, mass)
     assert np.abs(P @ Bn - B).max() < 1e-4 * np.abs(B).max()
-    assert np.abs(P @ r0 - r).max() < 1e-4 * max(1.0, np.abs(r).max())
-    assert chi == pytest.approx(float((P @ r0) @ (P @ r0)), rel=1e-4)
+    # (the kernel's one Newton step from the offset end forces leaves ~0.02 N in the vertical balance,
+    # which the mass column takes up when it is projected off; from the exact forces both agree to 1e-4)
+    tol = 1e-4 if nn == 4 else 5e-4
+    assert np.abs(P @ r0 - r).max() < tol * max(1.0, np.abs(r).max())
+    assert chi == pytest.approx(float((P @ r0) @ (P @ r0)), rel=tol)
     Bp = P @ Bn
     y = Bp @ np.array([c, om]) - P @ r0
     assert [b00, b01, b11] == pytest.approx([Bp[:, 0] @ Bp[:, 0], Bp[:, 0] @ Bp[:, 1], Bp[:, 1] @ Bp[:, 1]], rel=1e-3)
@@ -95,7 +100,7 @@ def test_the_reduced_rows_are_the_projected_derivatives_of_the_rows():
     k = _kernel()
     if k is not None:
         out = k(p[0], p[1], p[2], H + 5.0, V - 3.0, Lk, T, AX, AY, AZ, w_m * om, ie_m * c, w_m, ie_m, D, mass, 0.0,
-                0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0, 100.0, A, B, r, N, c, om)
+                0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0, 100.0, A, B, r, N, c, om, nn)
         assert list(out) == pytest.approx([chi, b00, b01, b11, g0, g1], rel=1e-9)
 
 
@@ -110,11 +115,11 @@ def test_the_reference_length_is_the_ipk_length_for_its_tower_tension():
 
 # ---- lockstep on the embedded rig: the dynamic plant, the thesis path's first 22 s at 100 Hz -----------
 
-def _dyn(tmp_path, run_id, plant_robot=None, hooks=None, duration=22.0, **kw):
+def _dyn(tmp_path, run_id, plant_robot=None, hooks=None, duration=22.0, robot=ROBOT, **kw):
     base = dict(rate_hz=100.0, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path),
                 run_id=run_id, feedforward=True, mass_estimation=True)
     base.update(kw)
-    summary, _ = run_embedded(ROBOT, RunOptions(**base), rig_hooks=hooks, plant="dynamic", plant_robot=plant_robot)
+    summary, _ = run_embedded(robot, RunOptions(**base), rig_hooks=hooks, plant="dynamic", plant_robot=plant_robot)
     with open(Path(summary["run_dir"]) / "cycles.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["phase"] == "1"]
     return summary, rows
@@ -149,14 +154,42 @@ def test_a_softer_heavier_rope_than_the_model_is_identified_and_tracked_closer(t
     assert abs(np.nanmean(m_on[late]) - ROBOT.mass) < 0.5 * abs(np.nanmean(m_off[late]) - ROBOT.mass)
 
 
-def test_the_pretension_calibration_identifies_the_softer_rope_before_the_path(tmp_path):
+def test_the_calibration_with_the_known_mass_identifies_both_scales_at_rest_and_tracks_within_5_mm(tmp_path):
     from controller.loop.rope_identification import RopeIdParams
 
     cal_s = RopeIdParams().pretension_s
     plant = ROBOT.with_overrides(MISMATCH)
-    on, rows = _dyn(tmp_path, "cal", plant_robot=plant, duration=22.0 + cal_s, rope_identification=True,
+    on, rows = _dyn(tmp_path, "calm", plant_robot=plant, duration=22.0 + cal_s, rope_identification=True,
                     rope_calibration=True)
     assert on["stop_reason"] == "finished"
+    t = _col(rows, "t_s") - _col(rows, "t_s")[0]
+    ea, w = _col(rows, "ea_scale"), _col(rows, "rope_weight_scale")
+    # the platform carries the description's mass at start-up (calibration_mass_kg's default): at rest
+    # the weighed mass shows the heavier rope, the pretension the softer one; both are applied before
+    # the path starts and kept for the run
+    assert on["rope_identification"]["calibrated"]
+    at_start = np.searchsorted(t, cal_s)
+    assert abs(ea[at_start] - 0.8) < 0.04 and abs(w[at_start] - 1.10) < 0.015
+    assert ea[-1] == ea[at_start] and w[-1] == w[at_start]
+    assert np.nanmax(np.abs(np.diff(w))) <= 0.02 * 0.01 + 1e-12  # at the weight's rate limit
+    # at rest the held mass is what the readings weigh with the applied rope: the platform stays put
+    tr = _col(rows, "tracking_error_mm")
+    assert np.nanmax(tr[t < cal_s]) < 3.0
+    # the issue's mismatch figure, calibration and path alike (4.6 / 16.5 mm with the mass unknown)
+    assert math.sqrt(np.nanmean(tr * tr)) <= 2.0 and np.nanmax(tr) <= 5.0
+    m = _col(rows, "mass_est_kg")
+    assert abs(np.nanmean(m[t > cal_s + 5.0]) - ROBOT.mass) < 5.0
+
+
+def test_the_pretension_calibration_with_the_mass_unknown_takes_the_weight_from_the_path(tmp_path):
+    from controller.loop.rope_identification import RopeIdParams
+
+    cal_s = RopeIdParams().pretension_s
+    plant = ROBOT.with_overrides(MISMATCH)
+    robot = ROBOT.with_overrides(["rope_identification.calibration_mass_kg=0"])
+    on, rows = _dyn(tmp_path, "cal", plant_robot=plant, duration=22.0 + cal_s, rope_identification=True,
+                    rope_calibration=True, robot=robot)
+    assert on["stop_reason"] == "finished" and not on["rope_identification"]["calibrated"]
     t = _col(rows, "t_s") - _col(rows, "t_s")[0]
     ea, w = _col(rows, "ea_scale"), _col(rows, "rope_weight_scale")
     # at rest, during the calibration, nothing is applied (its rows are linearised at the model's rope)
@@ -178,6 +211,25 @@ def test_with_no_mismatch_the_scales_stay_near_1_and_the_path_is_tracked_as_with
     assert np.nanmax(np.abs(_col(rows, "ea_scale") - 1.0)) < 0.05
     tr = _col(rows, "tracking_error_mm")
     assert math.sqrt(np.nanmean(tr * tr)) <= 1.0 and np.nanmax(tr) <= 3.0
+
+
+def test_with_no_mismatch_the_calibration_with_the_known_mass_keeps_the_rope_and_the_tracking(tmp_path):
+    from controller.loop.rope_identification import RopeIdParams
+
+    cal_s = RopeIdParams().pretension_s
+    on, rows = _dyn(tmp_path, "calsame", duration=22.0 + cal_s, rope_identification=True, rope_calibration=True)
+    assert on["stop_reason"] == "finished"
+    w, ea = _col(rows, "rope_weight_scale"), _col(rows, "ea_scale")
+    # (while the pretension rises the targets rest on a few seconds' rows: 0.99-1.016 and 0.967-1.046
+    # measured, the platform held within 1.1 mm meanwhile; then 0.999 and 0.979 for the run)
+    assert np.nanmax(np.abs(w - 1.0)) < 0.025 and np.nanmax(np.abs(ea - 1.0)) < 0.07
+    assert abs(w[-1] - 1.0) < 0.01 and abs(ea[-1] - 1.0) < 0.04
+    tr = _col(rows, "tracking_error_mm")
+    assert math.sqrt(np.nanmean(tr * tr)) <= 1.0 and np.nanmax(tr) <= 3.0
+    m = _col(rows, "mass_est_kg")
+    t = _col(rows, "t_s") - _col(rows, "t_s")[0]
+    path = t > cal_s
+    assert abs(np.nanmean(m[path]) - ROBOT.mass) < 1.5 and np.nanmax(np.abs(m[path] - ROBOT.mass)) < 6.0
 
 
 def test_one_load_cell_20_percent_high_holds_the_identified_rope(tmp_path):

@@ -228,6 +228,7 @@ class ControlCycle:
         self.cal_N = float(rp.pretension_N) if rp is not None else 0.0
         self._cal_t0 = 0.0
         self._cal_ref = np.zeros(n)
+        self._cal_mass0 = math.nan         # the mass weighed at rest when the calibration's hold began, kg
         self.calibrating = False
         self.trajectory = trajectory
         self.t_run0 = 0.0                  # trajectory time origin (s on the loop's grid)
@@ -300,11 +301,20 @@ class ControlCycle:
                 self.trajectory.accel_at(max(self._t_now - self.t_run0, 0.0), a)
             else:
                 a[0] = a[1] = a[2] = 0.0
-            self.estimator.update(self.lengths, self.tensions, a, self.fresh)
+            est = self.estimator
+            est.update(self.lengths, self.tensions, a, self.fresh)
             rid = self.rope_id
-            if rid is not None and self.fresh and rid.step(self.estimator, self.lengths, self.tensions, a, self.g,
+            if rid is not None and self.fresh and rid.step(est, self.lengths, self.tensions, a, self.g,
                                                            self.F_ext, self.moving):
                 self._apply_rope()
+                if est.hold_mass and rid.mass_known == rid.mass_known:
+                    # The calibration with the known mass applies the rope at rest: the held mass is
+                    # what the same readings weigh with it (a heavier rope than the model: less of the
+                    # weighed mass is payload), so the commanded lengths at the start pose stay put,
+                    # and it is the known mass once the rope is right.
+                    m = self._cal_mass0 + rid.weighed_shift(self.g)
+                    est.set_mass(m)
+                    self.mass_used = est.mass_estimate
         else:
             self.estimator.update(self.lengths, self.tensions if use else None, None, self.fresh)
 
@@ -505,6 +515,8 @@ class ControlCycle:
         # is off and the mass held (the disagreement is the calibration's signal). The ramps are
         # raised cosines: their rate is continuous, so they do not ring the ropes.
         first = u < 0.2
+        if not first and not est.hold_mass:
+            self._cal_mass0 = est.mass_estimate  # (the mass weighed at rest, the model's rope)
         rid.calibrating = not first
         est.hold_mass = not first
         if first or u >= 0.8:

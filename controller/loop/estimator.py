@@ -513,6 +513,14 @@ class PayloadEstimator(PoseEstimator):
         self._track.valid = False
         self._track_L.valid = False
 
+    def set_mass(self, mass_kg: float) -> None:
+        """The end-effector's mass is known (kg; the pretension calibration with a known mass,
+        cycle.py): the estimate is set there (within the bounds), its variance kept."""
+        th = min(max(1.0 / float(mass_kg), self.theta_min), self.theta_max)
+        self._theta = th
+        self.kf.x[6, 0] = th
+        self.mass_estimate = self._mass_trusted = 1.0 / th
+
     def _measure_lengths(self, lengths: np.ndarray) -> bool:
         """The FPK from the lengths alone (its own warm state): ``measured_pose``; converged?"""
         tr = self._track_L

@@ -61,6 +61,20 @@ comes from the path's rows as without the calibration, and the compliance is the
 weight that is applied (c = (h0 - l01 omega) / l00 of the path's and the calibration's information),
 within ``ea_deadband`` of 1 held at 1, at most ``ea_rate_per_s``.
 
+With the end-effector's mass known during the calibration (``calibration_mass_kg``; by default the
+description's: the platform empty at start-up) the weight no longer needs the path. The calibration's
+rows are then projected off the pose alone (``reduced_rows``' nn = 3, 4 rows per cycle, the mass the
+known one): at rest the vertical balance shows the ropes' weight (0.1 of omega is the weight of 28 kg
+there) and the pretension their compliance, so both scales are determined at rest. They are
+accumulated (never forgotten) with the rows linearised at the applied scales, applied during the
+calibration as each target's standard deviation falls below its ``apply_sigma_*``, and fixed for the
+run when it ends (the path's rows are not used then). While the scales move the platform stays at
+rest: the estimator's held mass is set every cycle to what the readings at rest weigh with the
+applied rope, the mass weighed before plus ``weighed_shift`` (the change of the ropes' vertical pulls
+at the tower tensions measured there, a quadratic model per cable as the reference's), which is the
+known mass once the rope is right. A payload on the platform at start-up would then be taken for rope
+weight: set ``calibration_mass_kg`` to the real mass, or 0 (not known: the behaviour above).
+
 Guards: a cycle is used only while moving, with a converged FPK on the load cells, when the
 estimator's load-cell consistency gate passes (a bad load cell: ``load_cells_consistent`` False or
 latched out) and its reduced innovation (chi-square, 3 dof in units of the sigmas) is below
@@ -89,7 +103,12 @@ whole run, calibration included, then the path alone):
   2.13 / 4.30), EA 0.822 for 0.80, weight 1.086 for 1.10, mass estimate 262.6 kg at the end;
 - no mismatch: 0.73 / 2.87 mm, both scales 1 (targets: EA 1.036 inside its deadband, weight 1.009).
 
-What limits it then: (1) the weight, which the start pose cannot show: at rest the rope's weight and
+With the mass known (the default since; the same mismatch, and the runs above with
+``calibration_mass_kg = 0``): 1.10 / 3.98 mm over the whole run, calibration included (the path after
+it 0.52-3.98 mm), EA 0.823 for 0.80 and weight 1.108 for 1.10 at the path's start, the mass estimate
+256 kg on the path; with no mismatch 0.75 / 2.43 mm, EA 0.979, weight 0.999.
+
+What limits it with the mass unknown: (1) the weight, which the start pose cannot show: at rest the rope's weight and
 the payload differ only in the horizontal balance, 2-4 N per 0.1 of omega (the vertical: 28 kg of
 payload per 0.1), so it is found on the path's vertical leg as without the calibration (its standard
 deviation below apply_sigma_weight ~4 s into the path) and the first leg builds 12-16 mm before;
@@ -186,6 +205,12 @@ class RopeIdParams:
     # 2.1 / 6.9 mm of tracking (0.8 / 2.7 without). A compliance target closer to 1 than this is
     # not distinguished from that error: c holds at 1 (the description's EA).
     ea_deadband: float = 0.05
+    # The end-effector's mass during the pretension calibration, kg: NaN (the default) the
+    # description's (the platform empty at start-up), 0 not known. Known, the calibration's rows keep
+    # the end-effector's balance (only the pose is projected off), so at rest the ropes' weight shows
+    # in it instead of reading as payload, and both scales are identified before the path and kept
+    # for the run (module docstring). Not known: the weight from the path's rows, as without it.
+    calibration_mass_kg: float = math.nan
 
     @classmethod
     def from_robot(cls, robot: Any) -> "RopeIdParams":
@@ -195,7 +220,7 @@ class RopeIdParams:
 
 
 def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx, acy, acz, Fx, Fy, Fz,
-                 sT, sF, mscale, A, B, r, N, th0, th1):
+                 sT, sF, mscale, A, B, r, N, th0, th1, nn):
     """This cycle's 7 rows (module docstring) projected off the pose and the mass: B (7 x 2) and r (7)
     are left holding Bp = P B and rp = P r. Returns (chi, b00, b01, b11, g0, g1): the reduced
     chi-square rp'rp (3 dof, in sigmas; NaN when the rows are not finite or the 4 x 4 system is
@@ -205,7 +230,9 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
     tower tensions (N); AX, AY, AZ: anchors (m); w, ie: this cycle's weight (N/m) and compliance
     (1/N); w_m, ie_m: the model's; D (4 x 2): dL_i/d(c, omega) of the encoder reference (m);
     m (kg), (acx, acy, acz) = g e_z + a (m/s^2), F (N); sT, sF (N); mscale: the mass column's unit
-    (kg). A (7 x 4) and N (4 x 4) are scratch."""
+    (kg). A (7 x 4) and N (4 x 4) are scratch. nn: the nuisance columns projected off, 4 (the pose
+    and the mass) or 3 (the pose alone: the mass m is known, and the balance's rows then show the
+    ropes' weight, which at rest otherwise reads as payload)."""
     fx = fy = fz = 0.0
     for k in range(NROWS):
         for j in range(4):
@@ -305,26 +332,22 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
     r[6] = (fz + Fz - m * acz) / sF
     # Normal equations of the nuisance columns with 3 right-hand sides (B's 2 and r): N = [A'A | A'B A'r]
     # scaled by the diagonal (Jacobi) so that the Cholesky sees O(1) numbers.
-    for a in range(4):
-        for b in range(4):
+    for a in range(nn):
+        for b in range(nn):
             acc = 0.0
             for k in range(NROWS):
                 acc += A[k, a] * A[k, b]
             N[a, b] = acc
     nan = math.nan
-    for a in range(4):
+    for a in range(nn):
         if not N[a, a] > 0.0:
             return nan, nan, nan, nan, nan, nan
-    sc0 = math.sqrt(N[0, 0])
-    sc1 = math.sqrt(N[1, 1])
-    sc2 = math.sqrt(N[2, 2])
-    sc3 = math.sqrt(N[3, 3])
-    scl = (sc0, sc1, sc2, sc3)
-    for a in range(4):
-        for b in range(4):
+    scl = (math.sqrt(N[0, 0]), math.sqrt(N[1, 1]), math.sqrt(N[2, 2]), math.sqrt(abs(N[3, 3])))
+    for a in range(nn):
+        for b in range(nn):
             N[a, b] /= scl[a] * scl[b]
     # Cholesky N = R'R in place (upper), then the projections of B's columns and r: x = P v = v - A N^-1 A' v
-    for a in range(4):
+    for a in range(nn):
         acc = N[a, a]
         for k in range(a):
             acc -= N[k, a] * N[k, a]
@@ -332,7 +355,7 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
             return nan, nan, nan, nan, nan, nan
         d = math.sqrt(acc)
         N[a, a] = d
-        for b in range(a + 1, 4):
+        for b in range(a + 1, nn):
             acc = N[a, b]
             for k in range(a):
                 acc -= N[k, a] * N[k, b]
@@ -341,29 +364,29 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
     for col in range(3):
         # v = B[:, col] or r
         y = [0.0, 0.0, 0.0, 0.0]
-        for a in range(4):
+        for a in range(nn):
             acc = 0.0
             for k in range(NROWS):
                 v = B[k, col] if col < 2 else r[k]
                 acc += A[k, a] * v
             y[a] = acc / scl[a]
         # solve R'R x = y
-        for a in range(4):
+        for a in range(nn):
             acc = y[a]
             for k in range(a):
                 acc -= N[k, a] * y[k]
             y[a] = acc / N[a, a]
-        for a in range(3, -1, -1):
+        for a in range(nn - 1, -1, -1):
             acc = y[a]
-            for k in range(a + 1, 4):
+            for k in range(a + 1, nn):
                 acc -= N[a, k] * y[k]
             y[a] = acc / N[a, a]
-        for a in range(4):
+        for a in range(nn):
             y[a] /= scl[a]
         # the projected column, into the scratch column N[:, 4] is too short: write it back in place
         for k in range(NROWS):
             acc = 0.0
-            for a in range(4):
+            for a in range(nn):
                 acc += A[k, a] * y[a]
             if col < 2:
                 B[k, col] -= acc
@@ -398,7 +421,7 @@ def _kernel():
         v4 = np.full(4, 10.0)
         k(0.0, 0.0, 0.0, v4 * 1000.0, v4, v4 * 5.0, v4 * 1000.0, np.arange(4.0) + 20.0, np.arange(4.0) + 30.0,
           v4, 24.0, 5e-8, 24.0, 5e-8, np.zeros((4, 2)), 100.0, 0.0, 0.0, 9.81, 0.0, 0.0, 0.0, 20.0, 20.0,
-          100.0, np.zeros((NROWS, 4)), np.zeros((NROWS, 2)), np.zeros(NROWS), np.zeros((4, 4)), 1.0, 1.0)
+          100.0, np.zeros((NROWS, 4)), np.zeros((NROWS, 2)), np.zeros(NROWS), np.zeros((4, 4)), 1.0, 1.0, 4)
         _COMPILED.append(k)
     return _COMPILED[0]
 
@@ -407,6 +430,13 @@ def reference_length(s: float, h: float, T0: float, w: float, ie: float, H0: flo
                      max_iter: int = 30) -> float:
     """The unstretched length (m) of a rope of weight w (N/m) and compliance ie (1/N) that spans
     (s, h) (m) with tension T0 (N) at its tower end: Newton on H (start H0) with each H's catenary."""
+    return reference_span(s, h, T0, w, ie, H0, max_iter)[0]
+
+
+def reference_span(s: float, h: float, T0: float, w: float, ie: float, H0: float,
+                   max_iter: int = 30) -> tuple[float, float, float]:
+    """:func:`reference_length`'s rope: (L, H, V), its unstretched length (m) and the force it pulls
+    the end-effector with, horizontal towards the tower and vertical (N, up)."""
     H = H0
     V = L = math.nan
     for _ in range(max_iter):
@@ -420,7 +450,7 @@ def reference_length(s: float, h: float, T0: float, w: float, ie: float, H0: flo
         if abs(step) < 1e-9 * H:
             break
     V, L, *_ = solve_given_H(H, s, h, w, ie, V, L, 1e-12, 20)
-    return L
+    return L, H, V
 
 
 class RopeIdentifier:
@@ -458,6 +488,9 @@ class RopeIdentifier:
         self.rate_c = pp.ea_rate_per_s * self.dt
         self.Lam_cal = np.zeros((2, 2))   # the pretension calibration's information (never forgotten)
         self.g_cal = np.zeros(2)
+        # the end-effector's mass the calibration may assume, kg (NaN: not known; RopeIdParams)
+        mk = float(pp.calibration_mass_kg)
+        self.mass_known = float(model.mass) if mk != mk else (mk if mk > 0.0 else math.nan)
         self._hold_cycles = max(1, int(round(hold_s / self.dt)))
         k = _kernel()
         self._k = k if k is not None else reduced_rows
@@ -465,6 +498,8 @@ class RopeIdentifier:
         # the quadratic model of the reference lengths in (c, omega): dL0 = b.d + d'Q d/2 per cable
         self._b = np.zeros((n, 2))
         self._Q = np.zeros((n, 3))   # (qcc, qww, qcw)
+        self._bV = np.zeros((n, 2))  # the same of each rope's vertical pull on the end-effector, N
+        self._QV = np.zeros((n, 3))
         self.reset()
 
     def reset(self) -> None:
@@ -489,6 +524,8 @@ class RopeIdentifier:
         self.Lam_cal[:] = 0.0
         self.g_cal[:] = 0.0
         self._cal_info = False
+        # the calibration with the known mass is over: both scales fixed at its targets for the run
+        self.calibrated = False
         self.offset_ref: list[float] = [0.0] * self.n
 
     # ---- the reference -------------------------------------------------------------------------
@@ -506,26 +543,37 @@ class RopeIdentifier:
             T0 = float(tensions0[i])
             Hs = float(H0[i])
 
-            def L0(c, om):
-                return reference_length(s, h, T0, self.w_m * om, self.ie_m * c, Hs)
+            def span(c, om):
+                return reference_span(s, h, T0, self.w_m * om, self.ie_m * c, Hs)
 
-            f0 = L0(1.0, 1.0)
-            fcp, fcm = L0(1.0 + hc, 1.0), L0(1.0 - hc, 1.0)
-            fwp, fwm = L0(1.0, 1.0 + hw), L0(1.0, 1.0 - hw)
-            fcw = L0(1.0 + hc, 1.0 + hw)
-            self._b[i, 0] = (fcp - fcm) / (2 * hc)
-            self._b[i, 1] = (fwp - fwm) / (2 * hw)
-            self._Q[i, 0] = (fcp - 2 * f0 + fcm) / hc**2
-            self._Q[i, 1] = (fwp - 2 * f0 + fwm) / hw**2
-            self._Q[i, 2] = (fcw - fcp - fwp + f0) / (hc * hw)
-            self.bracket[i] = f0
+            # L0_i and V_i at the centre and at the stencil's points: their quadratic models
+            pts = [span(1.0, 1.0), span(1.0 + hc, 1.0), span(1.0 - hc, 1.0), span(1.0, 1.0 + hw),
+                   span(1.0, 1.0 - hw), span(1.0 + hc, 1.0 + hw)]
+            for q, (b, Q) in enumerate(((self._b, self._Q), (self._bV, self._QV))):
+                f0, fcp, fcm, fwp, fwm, fcw = (pt[2 * q] for pt in pts)  # (L: index 0, V: index 2)
+                b[i, 0] = (fcp - fcm) / (2 * hc)
+                b[i, 1] = (fwp - fwm) / (2 * hw)
+                Q[i, 0] = (fcp - 2 * f0 + fcm) / hc**2
+                Q[i, 1] = (fwp - 2 * f0 + fwm) / hw**2
+                Q[i, 2] = (fcw - fcp - fwp + f0) / (hc * hw)
+            self.bracket[i] = pts[0][0]
         self.started = True
         self._update_D()
 
     def reference_shift(self, i: int) -> float:
         """L0_i(c, omega) - L0_i(1, 1), m (the quadratic model)."""
+        return self._quad(self._b[i], self._Q[i])
+
+    def weighed_shift(self, g: float) -> float:
+        """What the applied rope changes the end-effector's weighed mass at the start pose by, kg:
+        sum_i (V_i(c, omega) - V_i(1, 1)) / g, V_i the vertical pull of the rope that reaches its
+        tower with the tension measured at rest there (quadratic models, as the reference's). A
+        heavier rope than the model carries more of the tower's tension itself: the same readings
+        weigh the end-effector lighter. (The mass the allocation needs at rest there with this rope.)"""
+        return sum(self._quad(self._bV[i], self._QV[i]) for i in range(self.n)) / g
+
+    def _quad(self, b, Q) -> float:
         dc, dw = self.c - 1.0, self.omega - 1.0
-        b, Q = self._b[i], self._Q[i]
         return b[0] * dc + b[1] * dw + 0.5 * Q[0] * dc * dc + 0.5 * Q[1] * dw * dw + Q[2] * dc * dw
 
     def _update_D(self) -> None:
@@ -553,7 +601,13 @@ class RopeIdentifier:
         applied parameters toward the target. Returns whether the applied parameters changed."""
         if not self.started or self.latched:
             return False
+        if self.calibrated:
+            # (identified at rest with the known mass: a rope does not change along a run; what is
+            # left is to reach the targets at the rate limits, then nothing)
+            return self._move(self.target[0], self.target[1])
         cal = self.calibrating
+        # with the known mass the calibration keeps the balance's rows (only the pose projected off)
+        known = cal and self.mass_known == self.mass_known
         if getattr(est, "load_cells_latched", False):
             self.latched = True
             return self._rollback()
@@ -575,13 +629,13 @@ class RopeIdentifier:
         Hb[:] = tr.H_N
         Vb[:] = tr.V_N
         ax, ay, az = (float(v) for v in accel) if accel is not None else (0.0, 0.0, 0.0)
-        m = float(est.mass_estimate)
+        m = self.mass_known if known else float(est.mass_estimate)
         pp = self.p
         c, om = self.c, self.omega
         chi, b00, b01, b11, g0, g1 = self._k(float(p[0]), float(p[1]), float(p[2]), Hb, Vb, Lb, Tb, self.AX, self.AY, self.AZ,
                       self.w_m * om, self.ie_m * c, self.w_m, self.ie_m, self._D, m, ax, ay, g + az,
                       float(F_ext[0]), float(F_ext[1]), float(F_ext[2]), pp.sigma_tension_N, pp.sigma_force_N,
-                      100.0, self._A, self._B, self._r, self._N, c, om)
+                      100.0, self._A, self._B, self._r, self._N, c, om, 3 if known else 4)
         self.chi2 = chi
         if not (chi == chi and b00 + b11 + g0 + g1 == b00 + b11 + g0 + g1) or (chi > pp.gate and not cal):
             self.rejected += 1
@@ -607,6 +661,8 @@ class RopeIdentifier:
             gw[0] = lam * gw[0] + g0 + L0
             gw[1] = lam * gw[1] + g1 + L0
         self.used += 1
+        if known:
+            return self._calibration_step(est)
         # The targets from the path's window (the weight's always: what it was without the calibration)
         Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
         det = Lw[0, 0] * Lw[1, 1] - Lw[0, 1] * Lw[1, 0]
@@ -649,6 +705,28 @@ class RopeIdentifier:
                 t0 = 1.0
         return self._move(t0, t1)
 
+    def _calibration_step(self, est: Any) -> bool:
+        """The calibration with the known mass, after this cycle's rows: the targets from all of its
+        information (and the path's window: the prior, the first fifth at rest), each scale applied
+        once its standard deviation is below its ``apply_sigma_*``. The rows are linearised at the
+        applied scales (as on the path): each cycle's pseudo-measurement is taken nearer the truth."""
+        pp = self.p
+        Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
+        l00, l01, l11 = Lw[0, 0] + Lc[0, 0], Lw[0, 1] + Lc[0, 1], Lw[1, 1] + Lc[1, 1]
+        h0, h1 = gw[0] + gc[0], gw[1] + gc[1]
+        det = l00 * l11 - l01 * l01
+        if not det > 0.0:
+            return False
+        t0 = (l11 * h0 - l01 * h1) / det
+        t1 = (l00 * h1 - l01 * h0) / det
+        self.target[0], self.target[1] = t0, t1
+        self.sigma[0], self.sigma[1] = math.sqrt(l11 / det), math.sqrt(l00 / det)
+        if self.sigma[1] > pp.apply_sigma_weight:
+            t1 = self.omega
+        if self.sigma[0] > pp.apply_sigma_ea:
+            t0 = self.c
+        return self._move(t0, t1)
+
     def end_calibration(self) -> None:
         """The pretension calibration is over (cycle.py): from now on the path's rows.
 
@@ -660,6 +738,10 @@ class RopeIdentifier:
         own standard deviations off (c 3.9 for the true 1.25), so that one is left to the path."""
         self.calibrating = False
         Lc, gc = self.Lam_cal, self.g_cal
+        if self.mass_known == self.mass_known and Lc[0, 0] + Lc[1, 1] > 0.0:
+            # with the known mass both scales were identified at rest: fixed at their targets
+            self.calibrated = True
+            return
         ev, V = np.linalg.eigh(Lc)
         lam_max = float(ev[1])
         if not lam_max > 0.0:

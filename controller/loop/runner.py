@@ -548,7 +548,8 @@ class Controller:
                 "target_ea_scale": fin(1.0 / rid.target[0]) if rid.target[0] > 0 else None,
                 "target_rope_weight_scale": fin(rid.target[1]),
                 "sigma": [fin(rid.sigma[0]), fin(rid.sigma[1])],
-                "cycles_used": int(rid.used), "cycles_rejected": int(rid.rejected), "held": bool(rid.latched)}
+                "cycles_used": int(rid.used), "cycles_rejected": int(rid.rejected), "held": bool(rid.latched),
+                "calibrated": bool(rid.calibrated)}
 
     def _summary(self, rec: Recorder, reason: str) -> dict[str, Any]:
         kept = rec.kept()
