@@ -379,20 +379,18 @@ class ControlCycle:
         c = self.commanded
         c[0], c[1], c[2] = d[0], d[1], d[2]
         dm = self.damper
-        if dm.enabled and self.trajectory is not None:
-            # Fed back only on a measured pose with the load cells in (the Newton model's velocity is
-            # otherwise a prediction from the plan), and only once the motion has started.
+        cd = self.cable_damper
+        if dm.enabled or cd.enabled:
+            # Both dampers are fed back only on a measured pose with the load cells in (the Newton
+            # model's velocity is otherwise a prediction from the plan), and only once the motion has
+            # started. (A cycle with a TPDO missing keeps the trust: its readings are a cycle old, not wrong.)
             est = self.estimator
             trusted = (self.moving and (est.measured or not self.fresh) and est.load_cells_consistent
                        and not est.load_cells_latched)
+        if dm.enabled and self.trajectory is not None:
             dm.update(est.pose, est.velocity, self.desired_now, self.vel_now, trusted)
             dm.apply(c)
-        cd = self.cable_damper
         if cd.enabled:
-            est = self.estimator
-            # (a cycle with a TPDO missing keeps the trust: its readings are a cycle old, not wrong)
-            trusted = (self.moving and (est.measured or not self.fresh) and est.load_cells_consistent
-                       and not est.load_cells_latched)
             ring = self._T_ring
             # The reference: the allocation's tower tensions for t_k, plus what the ropes' own vertical
             # inertia adds at the planned acceleration (the allocation, a force on the platform, leaves

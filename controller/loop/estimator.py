@@ -642,9 +642,7 @@ class PayloadEstimator(PoseEstimator):
             self.nis = math.nan
             self.innovation_rejected = False
             self.source = SOURCE_NONE
-            xr = kf.x[:, 0]
-            self.pose[:] = xr[:3]
-            self.velocity[:] = xr[3:6]
+            self._store_state()
             return False
         m = self.mass_estimate
         Fe = self.F_ext
@@ -778,7 +776,5 @@ class PayloadEstimator(PoseEstimator):
         x[6, 0] = th
         self._theta = th
         self.mass_estimate = 1.0 / th
-        xr = x[:, 0]
-        self.pose[:] = xr[:3]
-        self.velocity[:] = xr[3:6]
+        self._store_state()
         return ok
