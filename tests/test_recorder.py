@@ -1,4 +1,5 @@
-"""The recorder: ring buffer -> run folder, no row lost on close, drops counted instead of blocking."""
+"""The recorder: ring buffer -> run folder, no row lost on close; a paced loop's full ring drops and counts
+instead of blocking, a lockstep one waits for the drainer."""
 
 import csv
 import json
@@ -51,6 +52,33 @@ def test_a_full_ring_drops_and_counts_instead_of_blocking(tmp_path):
     rec.close()
     rows = list(csv.DictReader(open(tmp_path / "run" / "cycles.csv")))
     assert [int(r["cycle"]) for r in rows] == list(range(8))
+
+
+def test_a_lockstep_recorder_waits_for_the_drainer_instead_of_dropping(tmp_path):
+    # capacity 8, the drainer every 20 ms: 400 rows pushed at once outrun it 50 times over
+    rec = Recorder(tmp_path / "run", capacity=8, drain_period_s=0.02, block_when_full=True)
+    rec.start()
+    for k in range(400):
+        rec.push(_row(rec, k))
+    rec.close()
+    assert rec.dropped_rows == 0 and rec.full_waits > 0
+    rows = list(csv.DictReader(open(tmp_path / "run" / "cycles.csv")))
+    assert [int(r["cycle"]) for r in rows] == list(range(400))
+    # the same pushes with a paced recorder (the default) drop and count
+    fast = Recorder(tmp_path / "paced", capacity=8, drain_period_s=0.02)
+    fast.start()
+    for k in range(400):
+        fast.push(_row(fast, k))
+    fast.close()
+    assert fast.dropped_rows > 0 and fast.rows_on_disk + fast.dropped_rows == 400
+
+
+def test_a_lockstep_recorder_whose_drainer_is_not_running_drops_rather_than_hangs(tmp_path):
+    rec = Recorder(tmp_path / "run", capacity=8, block_when_full=True)  # never started
+    for k in range(20):
+        rec.push(_row(rec, k))
+    assert rec.dropped_rows == 12
+    rec.close()
 
 
 def test_can_frames_are_written_in_candump_format(tmp_path):

@@ -13,8 +13,11 @@ empties the ring every ``drain_period_s`` into ``logs/<run id>/`` (schema: :mod:
 :meth:`Recorder.close` drains everything that was pushed, flushes and closes the files; the run
 command calls it in a ``finally`` (Ctrl-C, SIGTERM turned into an exception, or any error). Each
 drain ends with a flush, so even a killed process loses at most one drain period.
-If the loop outruns the drainer, the ring does not block the loop: rows are dropped and counted
-(``dropped_rows`` in the summary and in ``run.json``).
+If the loop outruns the drainer, the ring does not block a paced loop: rows are dropped and counted
+(``dropped_rows`` in the summary and in ``run.json``). A lockstep run has no deadline to keep
+(``block_when_full``, the runner's choice when not paced): the loop then waits for the drainer instead,
+and every row is kept (a lockstep loop outruns the drainer's formatting of ~100 columns a row: a run of
+36,500 cycles had lost 32,000 rows, and its summary was computed from the rest).
 """
 
 from __future__ import annotations
@@ -85,7 +88,8 @@ class Recorder:
     """
 
     def __init__(self, run_dir: str | Path, columns: Sequence[str] = CYCLE_COLUMNS, capacity: int = 16384,
-                 drain_period_s: float = 0.05, keep: Iterable[str] = (), can_log: bool = True) -> None:
+                 drain_period_s: float = 0.05, keep: Iterable[str] = (), can_log: bool = True,
+                 block_when_full: bool = False) -> None:
         self.run_dir = Path(run_dir)
         self.columns = list(columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
@@ -94,6 +98,9 @@ class Recorder:
         self._written = 0   # rows pushed (producer counter)
         self._read = 0      # rows drained (consumer counter)
         self.dropped_rows = 0
+        self.block_when_full = bool(block_when_full)
+        self.full_waits = 0            # pushes that waited for the drainer (block_when_full)
+        self._drained = threading.Event()
         self._events: deque[tuple] = deque()
         self._can: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
         self.drain_period_s = drain_period_s
@@ -125,8 +132,20 @@ class Recorder:
         """Copy one cycle row into the ring (drop and count it when the ring is full)."""
         w = self._written
         if w - self._read >= self.capacity:
-            self.dropped_rows += 1
-            return
+            th = self._thread
+            if not (self.block_when_full and th is not None and th.is_alive()):
+                self.dropped_rows += 1
+                return
+            # Lockstep: no deadline; wait for the drainer (while it lives) rather than lose the row.
+            self.full_waits += 1
+            while w - self._read >= self.capacity:
+                self._drained.clear()
+                if w - self._read < self.capacity:
+                    break
+                if not th.is_alive():
+                    self.dropped_rows += 1
+                    return
+                self._drained.wait(self.drain_period_s)
         self._ring[w % self.capacity] = row
         self._written = w + 1
 
@@ -176,6 +195,7 @@ class Recorder:
                     self._kept.append(block[:, self._keep_idx])
                 n = w - r
                 self.rows_on_disk += n
+                self._drained.set()
             while self._events:
                 t_s, cycle, kind, node, detail = self._events.popleft()
                 if kind not in EVENT_KINDS:

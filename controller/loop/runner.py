@@ -193,7 +193,7 @@ class Controller:
         run_id = opts.run_id or new_run_id()
         run_dir = Path(opts.log_dir) / run_id
         rec = Recorder(run_dir, self.columns, keep=SUMMARY_COLUMNS,
-                       capacity=max(4096, int(4 * opts.rate_hz)))
+                       capacity=max(4096, int(4 * opts.rate_hz)), block_when_full=not opts.paced)
         self.recorder = rec
         bus_cfg = self.robot.section("bus")
         rec.write_run_json(
