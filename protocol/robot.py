@@ -96,6 +96,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "load_cell_hold_s": ("float", "nonneg"),
         "load_cell_window_s": ("float", "pos"),
         "mass_filter_s": ("float", "nonneg"),   # low-pass of the mass the wrench uses, s
+        "tension_inertia_N_s2_m": ("float", "nonneg"),  # ropes' vertical inertia off each tower tension (estimate)
         "damping_N_s_m": ("vec3", "nonneg"),    # active damping gains, N s/m ({A})
         "rope_inertia_kg": ("vec3", "nonneg"),  # diagonal, kg ({A}): the ropes' share in the feed-forward
     },

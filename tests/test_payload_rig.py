@@ -85,6 +85,23 @@ def test_dynamic_plant_feedforward_and_mass_estimation_track_within_1_mm_rms(tmp
     assert np.nanmax(np.abs(m - ROBOT.mass)) < 8.0  # the estimate stays near the true (= model) mass
 
 
+def test_the_estimator_can_take_the_ropes_vertical_inertia_off_the_load_cells(tmp_path):
+    # payload.tension_inertia_N_s2_m (off by default): the thesis path's vertical legs accelerate the
+    # 560 kg of rope too, which the tower tensions carry and the quasi-static catenaries do not explain.
+    kz = ROBOT.with_overrides(["payload.tension_inertia_N_s2_m=450"])
+    on, rows_on = _dyn(tmp_path, "kz", robot=kz, plant_robot=ROBOT, duration=None)
+    off, rows_off = _dyn(tmp_path, "nokz", duration=None)
+    assert on["stop_reason"] == off["stop_reason"] == "finished"
+    pe_on, pe_off = _col(rows_on, "pose_error_mm"), _col(rows_off, "pose_error_mm")
+    # measured 0.60 / 1.54 mm rms / max with it, 2.05 / 6.27 without
+    assert _rms(pe_on) <= 1.0 and np.nanmax(pe_on) <= 3.0
+    assert np.nanmax(pe_off) > 2.0 * np.nanmax(pe_on) and _rms(pe_off) > 2.0 * _rms(pe_on)
+    m_on, m_off = _col(rows_on, "mass_est_kg"), _col(rows_off, "mass_est_kg")
+    assert np.nanmax(np.abs(m_on - ROBOT.mass)) < 3.5 < np.nanmax(np.abs(m_off - ROBOT.mass))
+    tr = _col(rows_on, "tracking_error_mm")
+    assert _rms(tr) <= 1.0 and np.nanmax(tr) <= 3.0
+
+
 def test_dynamic_plant_a_100_kg_payload_ramped_in_during_the_motion(tmp_path):
     from winch_emulator.scenario import load_scenario
 

@@ -214,6 +214,8 @@ class ControlCycle:
         self._T_ring = [[math.nan] * n for _ in range(self._T_delay + 1)]  # (lists: cheaper per element)
         self._T_k = 0
         self._rope_kz = float(dp.cable_vertical_inertia_N_s2_m)
+        self._T_qs = np.zeros(n)           # the tensions less the ropes' vertical inertia (estimate), N
+        self._est_kz = float(self.payload_params.tension_inertia_N_s2_m)
         self.accel_des = [0.0, 0.0, 0.0]   # planned acceleration at the commanded time, m/s^2
         self.accel_now = [0.0, 0.0, 0.0]   # planned acceleration at t_k (the estimator's inertia)
         self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
@@ -301,11 +303,19 @@ class ControlCycle:
                 self.trajectory.accel_at(max(self._t_now - self.t_run0, 0.0), a)
             else:
                 a[0] = a[1] = a[2] = 0.0
+            T = self.tensions
+            if self._est_kz > 0.0:
+                # The tower tensions less what the ropes' own vertical inertia adds at the planned
+                # acceleration (payload.tension_inertia_N_s2_m, off by default: PayloadParams).
+                Tq = self._T_qs
+                kz = self._est_kz * a[2]
+                for i in range(self.n):
+                    Tq[i] = T[i] - kz
+                T = Tq
             est = self.estimator
-            est.update(self.lengths, self.tensions, a, self.fresh)
+            est.update(self.lengths, T, a, self.fresh)
             rid = self.rope_id
-            if rid is not None and self.fresh and rid.step(est, self.lengths, self.tensions, a, self.g,
-                                                           self.F_ext, self.moving):
+            if rid is not None and self.fresh and rid.step(est, self.lengths, T, a, self.g, self.F_ext, self.moving):
                 self._apply_rope()
                 if est.hold_mass and rid.mass_known == rid.mass_known:
                     # The calibration with the known mass applies the rope at rest: the held mass is

@@ -29,7 +29,10 @@ The end-effector's mass m (kg: platform + payload) is a state of the same filter
     process     v_k+1 = v_k + dt (theta u - g e_z) + w_v,   p_k+1 = p_k + dt v_k + dt^2/2 (theta u - g e_z)
                 theta_k+1 = theta_k + w_theta              (a random walk: the payload grows, or is dropped)
     input       u = sum_i f_i + F: the cables' force on the end-effector (N, {A}), from the FPK's
-                catenaries at the measured lengths and tower tensions (f_i = H_i u_i + V_i e_z), plus
+                catenaries at the measured lengths and tower tensions (f_i = H_i u_i + V_i e_z; the
+                loop passes the tensions less k_z a_z per tower when ``tension_inertia_N_s2_m`` =
+                k_z > 0, the ropes' own vertical inertia at the planned acceleration, which the
+                quasi-static catenaries do not explain: cycle.py; off by default), plus
                 the known external force F; the mean of this and the last cycle's (the force acting
                 over the step)
     measurement z = FPK pose (3), H = [I 0 0], R = r_pos^2 I
@@ -367,6 +370,13 @@ class PayloadParams:
     load_cell_window_s: time constant of the mean of the disagreement the gate looks at, s.
     load_cell_gate: the load cells' disagreement (standard deviations of one reading, along what no
         pose explains) above which the tensions are not used (see the module docstring).
+    tension_inertia_N_s2_m: taken off each tower tension per m/s^2 of planned vertical acceleration
+        before the FPK, N s^2/m (the ropes' own vertical inertia; 0: off, the default). Measured on the
+        dynamic plant with 450 (the cable damper's identified value): the pose estimate 0.60 / 1.54 mm
+        rms / max off the truth along the thesis path instead of 2.05 / 6.27, the mass within 2.1 kg
+        instead of 4.8; but the tracking worse where the biased mass had been a (lagged) feed-forward
+        of the ropes' inertia: 100 kg heavier robot 0.94 / 2.74 mm instead of 0.47 / 1.55, 250 Hz
+        1.41 / 3.73 instead of 0.95 / 2.51 (100 Hz default 0.87 / 2.57 against 0.84 / 2.82).
     innovation_gate: the validation gate on the pose with the tensions, its normalised innovation
         squared (3 dof; 0: no gate); innovation_release_s: how long a rejection lasts before it is
         taken for a change of the platform, s; innovation_release_kg: the mass's standard deviation
@@ -384,6 +394,7 @@ class PayloadParams:
     # mean on a swinging platform (a false `estimator` stop after a 300 N gust on the sweep).
     r_pos_m: float = 2e-3
     force_sigma_N: float = 25.0
+    tension_inertia_N_s2_m: float = 0.0
     innovation_gate: float = 25.0
     innovation_release_s: float = 0.5
     innovation_release_kg: float = 50.0
