@@ -70,8 +70,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
                         "IPK, the FPK and the encoder reference use them (needs --mass-estimation on; default off)")
     p.add_argument("--rope-calibration", default="off", choices=("on", "off"),
                    help="before the path, at rest at the start pose, raise and lower the ropes' internal force "
-                        "(the description's [rope_identification] pretension_N over pretension_s) and keep what "
-                        "it shows of the rope for the identification (needs --rope-identification on; default off)")
+                        "(the description's [rope_identification] pretension_N over pretension_s) and identify the "
+                        "rope there, taking the platform to carry the description's mass (empty; a payload already "
+                        "on: set [rope_identification] calibration_mass_kg, 0 = not known) (needs "
+                        "--rope-identification on; default off)")
     g = p.add_argument_group("the embedded rig's robot (without --interface; on a bus give them to python -m winch_emulator)")
     g.add_argument("--plant", choices=("static", "dynamic"), default=None,
                    help="static: in equilibrium at every SYNC; dynamic (default): MoorDyn cables and the effector's mass")
