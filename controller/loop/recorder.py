@@ -129,7 +129,8 @@ class Recorder:
 
     # ---- producer side (the loop): no I/O, no formatting ------------------------------------
     def push(self, row: np.ndarray) -> None:
-        """Copy one cycle row into the ring (drop and count it when the ring is full)."""
+        """Copy one cycle row into the ring. When it is full: drop and count the row, or, with
+        ``block_when_full`` and the drainer running, wait for the drainer."""
         w = self._written
         if w - self._read >= self.capacity:
             th = self._thread
@@ -139,13 +140,12 @@ class Recorder:
             # Lockstep: no deadline; wait for the drainer (while it lives) rather than lose the row.
             self.full_waits += 1
             while w - self._read >= self.capacity:
-                self._drained.clear()
-                if w - self._read < self.capacity:
-                    break
                 if not th.is_alive():
                     self.dropped_rows += 1
                     return
+                # (a drain between the check and the wait is not lost: the wait times out)
                 self._drained.wait(self.drain_period_s)
+                self._drained.clear()
         self._ring[w % self.capacity] = row
         self._written = w + 1
 

@@ -342,7 +342,7 @@ def reduced_rows(px, py, pz, H, V, L, T, AX, AY, AZ, w, ie, w_m, ie_m, D, m, acx
     for a in range(nn):
         if not N[a, a] > 0.0:
             return nan, nan, nan, nan, nan, nan
-    scl = (math.sqrt(N[0, 0]), math.sqrt(N[1, 1]), math.sqrt(N[2, 2]), math.sqrt(abs(N[3, 3])))
+    scl = (math.sqrt(N[0, 0]), math.sqrt(N[1, 1]), math.sqrt(N[2, 2]), math.sqrt(N[3, 3]) if nn == 4 else 1.0)
     for a in range(nn):
         for b in range(nn):
             N[a, b] /= scl[a] * scl[b]
