@@ -158,3 +158,44 @@ def test_dynamic_plant_100_kg_heavier_than_the_model_from_the_start(tmp_path):
     with open(Path(on["run_dir"]) / "events.jsonl") as f:
         weighed = [line for line in f if "mass estimated at rest" in line]
     assert len(weighed) >= 2  # weighed, reference set again, weighed again
+
+
+def test_the_payload_floor_an_oracle_mass_still_rings_on_the_heavy_ropes_and_not_on_light_ones(tmp_path):
+    """The +100 kg ramp's floor (controller/commands/payload_floor.py): told the plant's true mass every
+    cycle (no estimator lag, no low-pass), the wrench's quasi-static lengths still leave the platform
+    and its ropes (which weigh twice the platform) ringing above the issue's 1 mm 3 s after the ramp;
+    with ropes a tenth as dense the same oracle is under 1 mm within 3 s, and the estimate within 2 kg
+    within 2 s: the floor is the ropes', not the estimator's."""
+    from controller.commands.payload_floor import Arrangement, figures, run_one
+
+    def one(arr, run_id):
+        summary, rows = run_one(ROBOT, arr, 100.0, 1.0, 6.0, 16.0, 100.0, str(tmp_path), run_id)
+        assert summary["stop_reason"] == "finished", (arr, summary["stop_reason"])
+        return figures(rows, None)
+
+    est = one(Arrangement("estimate", False), "floor_est")
+    oracle = one(Arrangement("oracle", True), "floor_oracle")
+    light = one(Arrangement("oracle, ropes x0.1", True, 0.1), "floor_light")
+    assert abs(est["ramp_end_s"] - 7.0) < 0.05 and abs(oracle["ramp_end_s"] - 7.0) < 0.05
+    # the oracle removes the estimate's lag (the drop while the payload arrives: 221 mm with the
+    # estimate, 14 mm told the mass) ...
+    assert oracle["peak_mm"] < 0.15 * est["peak_mm"]
+    # ... but the ringing 3 s after the ramp stays above the target (measured 7.2 mm max from 3 s),
+    assert oracle["max_mm_from_3s"] > 3.0
+    assert oracle["under_mm_after_s"]["1.0"] is None or oracle["under_mm_after_s"]["1.0"] > 3.0
+    # and the estimator, running beside it, swings with it (2.04 kg from 2 s after; 0.41 on light ropes)
+    assert oracle["mass_err_max_kg_from_2s"] > 3.0 * light["mass_err_max_kg_from_2s"]
+    # light ropes: the same oracle meets both of the issue's payload targets
+    assert light["under_mm_after_s"]["1.0"] is not None and light["under_mm_after_s"]["1.0"] <= 3.0
+    assert light["max_mm_from_3s"] < 1.0
+    assert light["mass_within_2kg_after_s"] is not None and light["mass_within_2kg_after_s"] <= 2.0
+
+
+def test_the_payload_floor_study_rejects_bad_input(capsys):
+    from controller.commands.payload_floor import main
+
+    assert main(["--seconds", "8"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: payload_floor: --seconds") and "\n" not in err
+    assert main(["--mass-kg", "nan"]) == 2
+    assert "--mass-kg" in capsys.readouterr().err

@@ -17,7 +17,8 @@ Stages and their budgets (``CycleConfig.budgets_us``):
             p_des(t)). Nothing else about the drives' loops is assumed: a CSP drive follows its
             interpolated demand with its own velocity feedforward;
 - (wrench)  the allocation's wrench b = m (g e_z + a) + M_r a - F with m the estimated mass through a
-            low-pass of ``payload.mass_filter_s`` (the model's with ``mass_estimation`` off), M_r the
+            low-pass of ``payload.mass_filter_s`` (the model's with ``mass_estimation`` off; ``known_mass_kg``
+            when that is set, a study's oracle), M_r the
             ropes' share (``payload.rope_inertia_kg``, default 0: measured on the dynamic plant, 150 kg
             made the tracking worse) and a the planned acceleration at the commanded time (the
             inertial feed-forward; a = 0 with ``feedforward`` off), set on the IPK every cycle. On a
@@ -219,6 +220,12 @@ class ControlCycle:
         self.accel_des = [0.0, 0.0, 0.0]   # planned acceleration at the commanded time, m/s^2
         self.accel_now = [0.0, 0.0, 0.0]   # planned acceleration at t_k (the estimator's inertia)
         self.mass_used = float(m.mass)     # the mass of this cycle's wrench, kg
+        # The end-effector's mass known from outside the loop, kg (NaN: not known, the default). When
+        # finite the wrench uses it instead of the estimate's low-pass (the estimator runs on, and its
+        # estimate is recorded): the payload-floor study's oracle sets it from the plant's truth every
+        # cycle (controller/commands/payload_floor.py), to measure what perfect knowledge of the mass
+        # leaves to the ropes' dynamics.
+        self.known_mass_kg = math.nan
         tau = float(((getattr(robot, "raw", {}) or {}).get("payload", {}) or {}).get("mass_filter_s", DEFAULT_MASS_FILTER_S))
         self._mass_alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-self.period_s / tau)
         # The pretension calibration before the path (rope_identification.py, RopeIdParams.pretension_N):
@@ -413,7 +420,10 @@ class ControlCycle:
 
     def set_wrench(self) -> None:
         """The allocation's wrench for this cycle: b = m (g e_z + a) + M_r a - F (see the module docstring)."""
-        if self.mass_estimation:
+        km = self.known_mass_kg
+        if km == km:  # a mass known from outside (not NaN)
+            m = km
+        elif self.mass_estimation:
             # The wrench's mass: the estimate through a first-order low-pass (payload.mass_filter_s).
             # Fed back at the estimator's own bandwidth the mass closes a loop through the ropes'
             # dynamics (IPK -> lengths -> platform and ropes -> tower tensions -> mass) that the
