@@ -191,7 +191,7 @@ def test_the_payload_floor_an_oracle_mass_still_rings_on_the_heavy_ropes_and_not
     assert light["mass_within_2kg_after_s"] is not None and light["mass_within_2kg_after_s"] <= 2.0
 
 
-def test_the_payload_floor_study_rejects_bad_input(capsys):
+def test_the_payload_floor_study_rejects_bad_input(capsys, tmp_path):
     from controller.commands.payload_floor import main
 
     assert main(["--seconds", "8"]) == 2
@@ -199,3 +199,5 @@ def test_the_payload_floor_study_rejects_bad_input(capsys):
     assert err.startswith("error: payload_floor: --seconds") and "\n" not in err
     assert main(["--mass-kg", "nan"]) == 2
     assert "--mass-kg" in capsys.readouterr().err
+    assert main(["--rate", "5000", "--log-dir", str(tmp_path)]) == 2  # the loop's own check, before any run
+    assert "--rate" in capsys.readouterr().err and not any(tmp_path.iterdir())

@@ -219,8 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     end_ref = None
     code = 0
     for k, arr in enumerate(arrangements(a.rope_scale)):
-        summary, rows = run_one(robot, arr, a.mass_kg, a.ramp_s, a.at_s, a.seconds, a.rate, a.log_dir,
-                                f"payload_floor_{k}")
+        try:
+            summary, rows = run_one(robot, arr, a.mass_kg, a.ramp_s, a.at_s, a.seconds, a.rate, a.log_dir,
+                                    f"payload_floor_{k}")
+        except InputError as exc:  # e.g. a rate the loop does not take, a scenario the robot rejects
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         fig = figures(rows, end_ref if arr.from_start else None)
         if not arr.from_start and end_ref is None:
             end_ref = fig["ramp_end_s"]
