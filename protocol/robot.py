@@ -165,7 +165,13 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
     },
 }
 _OPTIONAL_TABLES = {"payload", "motion", "damping", "rope_identification"}
-_WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {"node_id": ("int", "pos"), "anchor_m": ("vec3", "finite")}
+_WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {
+    "node_id": ("int", "pos"), "anchor_m": ("vec3", "finite"),
+    # Optional: this winch's load cell's calibration error, instead of the [load_cell] table's gain and
+    # offset_N (the emulated plant's; `--plant-set winch.2.load_cell_gain=1.2`: one cell 20 % high).
+    "load_cell_gain": ("float", "pos"), "load_cell_offset_N": ("float", "finite"),
+}
+_WINCH_OPTIONAL = {"load_cell_gain", "load_cell_offset_N"}
 _OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N")}
 
 #: Values of keys a description may leave out (descriptions written before the safety supervision
@@ -430,6 +436,8 @@ def validate(raw: dict[str, Any]) -> None:
                 raise InputError(f"winch.{i}.{name}: unknown key")
         for name, (kind, constraint) in _WINCH_SCHEMA.items():
             if name not in w:
+                if name in _WINCH_OPTIONAL:
+                    continue
                 raise InputError(f"winch.{i}.{name}: missing")
             _check_value(f"winch.{i}.{name}", w[name], kind, constraint)
         if not 1 <= w["node_id"] <= 127:

@@ -128,10 +128,9 @@ def test_dynamic_plant_a_100_kg_payload_ramped_in_during_the_motion(tmp_path):
 
 
 def test_dynamic_plant_one_load_cell_20_percent_high_is_rejected_and_the_mass_held(tmp_path):
-    def bad_cell(rig, adapter, ctl):
-        rig.load_cells[1].gain = 1.2  # drive 2's load cell reads 20 % high from the start
-
-    on, rows = _dyn(tmp_path, "bad", hooks=bad_cell)
+    # drive 2's load cell reads 20 % high from the start (`--plant-set winch.2.load_cell_gain=1.2`)
+    bad = ROBOT.with_overrides(["winch.2.load_cell_gain=1.2"], "--plant-set")
+    on, rows = _dyn(tmp_path, "bad", plant_robot=bad)
     # The estimator rejects the cell and latches the load cells out; the safety supervision then
     # stops the run in control, run-wide ("estimator": no pose explains lengths and tensions).
     assert on["stop_reason"] == "fault", on["stop_reason"]

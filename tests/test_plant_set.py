@@ -3,12 +3,14 @@ controller's model; `--plant` chooses the plant; both are recorded. Lockstep, em
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from controller.cli import main as cablebot
+from protocol.errors import InputError
 from protocol.robot import load_robot
 from protocol.units import scaling_from_robot
 from winch_emulator.run_cli import main as emulator
@@ -104,6 +106,22 @@ def test_the_load_cell_applies_its_gain_and_offset():
     assert plain.read(10000.0) == sc.tension_to_units(10000.0)
 
 
+def test_one_winchs_load_cell_has_its_own_gain_and_offset():
+    robot = load_robot(None, ["load_cell.noise_N=0", "load_cell.gain=1.05", "winch.2.load_cell_gain=1.2",
+                              "winch.3.load_cell_offset_N=40"])
+    sc = scaling_from_robot(robot)
+    cells = [LoadCell.from_robot(robot, sc, make_rng(0, i), i) for i in range(4)]
+    reads = [c.read(10000.0) for c in cells]
+    assert reads[0] == reads[3] == sc.tension_to_units(1.05 * 10000.0)
+    assert reads[1] == sc.tension_to_units(1.2 * 10000.0)
+    assert reads[2] == sc.tension_to_units(1.05 * 10000.0 + 40.0)
+    for bad, msg in (("winch.2.load_cell_gain=0", "winch.2.load_cell_gain: must be > 0"),
+                     ("winch.2.load_cell_offset_N=inf", "winch.2.load_cell_offset_N: must be finite"),
+                     ("winch.2.load_cell_gains=1.1", "unknown key 'load_cell_gains' of a winch")):
+        with pytest.raises(InputError, match=re.escape(msg)):
+            load_robot(None, [bad])
+
+
 def test_a_load_cell_gain_on_the_plant_reaches_the_controllers_readings(tmp_path, capsys):
     summary, run_dir = _run(tmp_path, capsys, "--plant", "static", "--plant-set", "load_cell.gain=1.1",
                             "--plant-set", "load_cell.noise_N=0")
@@ -111,6 +129,21 @@ def test_a_load_cell_gain_on_the_plant_reaches_the_controllers_readings(tmp_path
         rows = [r for r in csv.DictReader(f) if r["phase"] == "1"]
     ratio = np.median([float(r["tension_meas_1"]) / float(r["tension_true_1"]) for r in rows])
     assert ratio == pytest.approx(1.1, abs=2e-3)
+
+
+def test_one_drives_load_cell_gain_on_the_plant_reaches_that_drives_readings_only(tmp_path, capsys):
+    summary, run_dir = _run(tmp_path, capsys, "--plant", "static", "--plant-set", "winch.2.load_cell_gain=1.1",
+                            "--plant-set", "load_cell.noise_N=0")
+    run = json.loads((run_dir / "run.json").read_text())
+    assert run["plant_robot"]["winch"][1]["load_cell_gain"] == 1.1
+    assert "load_cell_gain" not in run["robot"]["winch"][1]  # the controller's model does not know it
+    with open(run_dir / "cycles.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["phase"] == "1"]
+    ratio = [np.median([float(r[f"tension_meas_{i}"]) / float(r[f"tension_true_{i}"]) for r in rows])
+             for i in range(1, 5)]
+    assert ratio[1] == pytest.approx(1.1, abs=2e-3)
+    for i in (0, 2, 3):
+        assert ratio[i] == pytest.approx(1.0, abs=2e-3)
 
 
 def test_the_report_shows_the_plants_truth_beside_the_estimate(tmp_path, capsys):

@@ -134,7 +134,7 @@ class Rig:
         params = drive_params_from_robot(robot, self.scaling, period_s)
         self.drives = [Drive402(params, float(self.scaling.metres_to_counts(L))) for L in lengths0]
         self.encoders = [Encoder() for _ in range(self.n)]
-        self.load_cells = [LoadCell.from_robot(robot, self.scaling, make_rng(seed, i)) for i in range(self.n)]
+        self.load_cells = [LoadCell.from_robot(robot, self.scaling, make_rng(seed, i), i) for i in range(self.n)]
         self.hooks = [FaultHooks(seed=seed, stream=i) for i in range(self.n)]
         self.plant_state: Any = None
         self.tensions_N = np.zeros(self.n)

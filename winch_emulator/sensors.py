@@ -50,10 +50,17 @@ class LoadCell:
         self.offset_N = float(offset_N)
 
     @classmethod
-    def from_robot(cls, robot, scaling: Scaling, rng: np.random.Generator) -> "LoadCell":
-        """The load cell of a robot description's ``load_cell`` table."""
+    def from_robot(cls, robot, scaling: Scaling, rng: np.random.Generator, cable: int | None = None) -> "LoadCell":
+        """The load cell of a robot description's ``load_cell`` table; with ``cable`` (0-based) the
+        winch's own ``load_cell_gain`` / ``load_cell_offset_N`` where it has them (one cell
+        miscalibrated: ``--plant-set winch.2.load_cell_gain=1.2``)."""
         cell = robot.section("load_cell")
-        return cls(float(cell["noise_N"]), scaling, rng, float(cell.get("gain", 1.0)), float(cell.get("offset_N", 0.0)))
+        gain, offset = float(cell.get("gain", 1.0)), float(cell.get("offset_N", 0.0))
+        if cable is not None:
+            w = robot.raw["winch"][cable]
+            gain = float(w.get("load_cell_gain", gain))
+            offset = float(w.get("load_cell_offset_N", offset))
+        return cls(float(cell["noise_N"]), scaling, rng, gain, offset)
 
     def read(self, tension_N: float) -> int:
         noise = self.rng.normal(0.0, self.noise_N) if self.noise_N > 0 else 0.0
