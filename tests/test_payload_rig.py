@@ -200,3 +200,15 @@ def test_the_payload_floor_study_rejects_bad_input(capsys, tmp_path):
     assert "--mass-kg" in capsys.readouterr().err
     assert main(["--rate", "5000", "--log-dir", str(tmp_path)]) == 2  # the loop's own check, before any run
     assert "--rate" in capsys.readouterr().err and not any(tmp_path.iterdir())
+
+
+def test_the_payload_floor_times_stay_under_to_the_end_and_skip_cycles_without_a_value():
+    from controller.commands.payload_floor import _stays_below
+
+    t = np.arange(10.0)
+    x = np.array([9.0, 9.0, 3.0, 0.5, np.nan, 0.5, 2.0, 0.5, 0.5, 0.5])
+    assert _stays_below(t, x, 1.0, 2.0) == 5.0     # from t = 7 on (the NaN at t = 4 is no evidence)
+    assert _stays_below(t, x, 5.0, 0.0) == 2.0
+    assert _stays_below(t, x, 10.0, 0.0) == 0.0
+    x[-1] = 1.5
+    assert _stays_below(t, x, 1.0, 2.0) is None    # above the limit at the run's end: not settled

@@ -1,9 +1,10 @@
 """`python -m controller.commands.payload_floor [--mass-kg KG] [--ramp-s S] [--at-s S] [--seconds S]
-[--rate HZ] [--rope-scale F] [--log-dir DIR] [--figure PNG] [--json]`: what a payload's arrival leaves
+[--rate HZ] [--rope-scale F] [--paced] [--log-dir DIR] [--figure PNG] [--json]`: what a payload's arrival leaves
 to the ropes' dynamics, measured against an oracle.
 
 A payload ramped onto the platform during the motion (default +100 kg over 1 s at 6 s on the thesis
-path, the embedded rig's dynamic plant, lockstep) is run in these arrangements, each a run folder:
+path, the embedded rig's dynamic plant, lockstep; ``--paced``: in real time) is run in these
+arrangements, each a run folder:
 
 - ``estimate``: ``cablebot run``'s defaults (feed-forward, the payload estimator, the dampers);
 - ``oracle``: the same, but the wrench (the allocation and the IPK) is told the plant's true mass at
@@ -72,9 +73,10 @@ def _column(rows: list[dict], name: str) -> np.ndarray:
 
 
 def _stays_below(t: np.ndarray, x: np.ndarray, limit: float, t0: float) -> float | None:
-    """Seconds after ``t0`` from which ``x`` stays below ``limit`` to the end (None: not by the end)."""
+    """Seconds after ``t0`` from which ``x`` stays below ``limit`` to the end (None: not by the end).
+    A cycle without a value (NaN: no truth recorded for it, e.g. a paced rig late once) counts as neither."""
     after = t >= t0
-    bad = np.nonzero(after & ~(x < limit))[0]
+    bad = np.nonzero(after & (x >= limit))[0]
     if len(bad) == 0:
         return 0.0
     if bad[-1] == len(t) - 1:
@@ -117,8 +119,9 @@ def figures(rows: list[dict], ramp_end_s: float | None) -> dict[str, Any]:
 
 
 def run_one(base: Any, arr: Arrangement, mass_kg: float, ramp_s: float, at_s: float, seconds: float,
-            rate_hz: float, log_dir: str, run_id: str) -> tuple[dict[str, Any], list[dict]]:
-    """One arrangement on the embedded rig (dynamic plant, lockstep): (run.json's summary, phase-1 rows)."""
+            rate_hz: float, log_dir: str, run_id: str, paced: bool = False) -> tuple[dict[str, Any], list[dict]]:
+    """One arrangement on the embedded rig (dynamic plant; lockstep, or in real time with ``paced``):
+    (run.json's summary, phase-1 rows)."""
     from controller.commands.run import run_embedded
     from controller.loop.runner import RunOptions
     from winch_emulator.scenario import parse_scenario
@@ -135,7 +138,8 @@ def run_one(base: Any, arr: Arrangement, mass_kg: float, ramp_s: float, at_s: fl
 
     def oracle(rig, adapter, ctl) -> None:
         # The plant's mass at each SYNC (the instant the TPDOs sample), given to the wrench before the
-        # cycle computes (the lockstep rig answers a SYNC before the loop reads its TPDOs).
+        # cycle computes (the rig answers a SYNC before the loop reads its TPDOs; paced, the emulator's
+        # thread sets one float that the loop's thread reads).
         sync = rig.sync
         cycle = ctl.cycle
 
@@ -148,7 +152,7 @@ def run_one(base: Any, arr: Arrangement, mass_kg: float, ramp_s: float, at_s: fl
 
         rig.sync = sync_and_tell
 
-    opts = RunOptions(rate_hz=rate_hz, duration_s=seconds, paced=False, realtime=False, log_dir=log_dir,
+    opts = RunOptions(rate_hz=rate_hz, duration_s=seconds, paced=paced, realtime=False, log_dir=log_dir,
                       run_id=run_id, feedforward=True, mass_estimation=True, damping=True)
     summary, _ = run_embedded(robot, opts, rig_hooks=oracle if arr.oracle else None, plant="dynamic",
                               plant_robot=plant_robot, scenario=scenario)
@@ -198,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=20.0, help="each run's duration, s (default 20)")
     p.add_argument("--rate", type=float, default=100.0, help="cycle rate, Hz (default 100)")
     p.add_argument("--rope-scale", type=float, default=0.1, help="the light ropes' density scale (default 0.1)")
+    p.add_argument("--paced", action="store_true", help="run in real time (default: lockstep)")
     p.add_argument("--log-dir", default="logs/payload_floor", help="parent of the run folders")
     p.add_argument("--figure", metavar="PNG", help="write the figure there")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -221,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, arr in enumerate(arrangements(a.rope_scale)):
         try:
             summary, rows = run_one(robot, arr, a.mass_kg, a.ramp_s, a.at_s, a.seconds, a.rate, a.log_dir,
-                                    f"payload_floor_{k}")
+                                    f"payload_floor_{k}", a.paced)
         except InputError as exc:  # e.g. a rate the loop does not take, a scenario the robot rejects
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -245,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         draw(results, series, a.figure)
     if a.json:
         print(json.dumps({"payload_kg": a.mass_kg, "ramp_s": a.ramp_s, "at_s": a.at_s, "rate_hz": a.rate,
+                          "paced": a.paced,
                           "runs": results}, indent=1))
     return code
 
