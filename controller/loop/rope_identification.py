@@ -453,6 +453,15 @@ def reference_span(s: float, h: float, T0: float, w: float, ie: float, H0: float
     return L, H, V
 
 
+def _solve_info(l00: float, l01: float, l11: float, h0: float, h1: float) -> tuple[float, float, float, float] | None:
+    """The scales (c, omega) of a 2 x 2 symmetric information system Lam theta = h, and their standard
+    deviations sqrt(diag(Lam^-1)): (t0, t1, s0, s1); None when Lam is not positive definite."""
+    det = l00 * l11 - l01 * l01
+    if not det > 0.0:
+        return None
+    return ((l11 * h0 - l01 * h1) / det, (l00 * h1 - l01 * h0) / det, math.sqrt(l11 / det), math.sqrt(l00 / det))
+
+
 class RopeIdentifier:
     """The online identification of (c, omega) (module docstring). Build once; all buffers here."""
 
@@ -665,12 +674,10 @@ class RopeIdentifier:
             return self._calibration_step(est)
         # The targets from the path's window (the weight's always: what it was without the calibration)
         Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
-        det = Lw[0, 0] * Lw[1, 1] - Lw[0, 1] * Lw[1, 0]
-        if not det > 0.0:
+        sol = _solve_info(Lw[0, 0], Lw[0, 1], Lw[1, 1], gw[0], gw[1])
+        if sol is None:
             return False
-        t0 = (Lw[1, 1] * gw[0] - Lw[0, 1] * gw[1]) / det
-        t1 = (Lw[0, 0] * gw[1] - Lw[1, 0] * gw[0]) / det
-        s0, s1 = math.sqrt(Lw[1, 1] / det), math.sqrt(Lw[0, 0] / det)
+        t0, t1, s0, s1 = sol
         if self.weight_frozen:
             t1, s1 = self.target[1], self.sigma[1]
         elif s1 <= pp.freeze_sigma_weight and not cal:
@@ -712,15 +719,11 @@ class RopeIdentifier:
         applied scales (as on the path): each cycle's pseudo-measurement is taken nearer the truth."""
         pp = self.p
         Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
-        l00, l01, l11 = Lw[0, 0] + Lc[0, 0], Lw[0, 1] + Lc[0, 1], Lw[1, 1] + Lc[1, 1]
-        h0, h1 = gw[0] + gc[0], gw[1] + gc[1]
-        det = l00 * l11 - l01 * l01
-        if not det > 0.0:
+        sol = _solve_info(Lw[0, 0] + Lc[0, 0], Lw[0, 1] + Lc[0, 1], Lw[1, 1] + Lc[1, 1], gw[0] + gc[0], gw[1] + gc[1])
+        if sol is None:
             return False
-        t0 = (l11 * h0 - l01 * h1) / det
-        t1 = (l00 * h1 - l01 * h0) / det
+        t0, t1, self.sigma[0], self.sigma[1] = sol
         self.target[0], self.target[1] = t0, t1
-        self.sigma[0], self.sigma[1] = math.sqrt(l11 / det), math.sqrt(l00 / det)
         if self.sigma[1] > pp.apply_sigma_weight:
             t1 = self.omega
         if self.sigma[0] > pp.apply_sigma_ea:
