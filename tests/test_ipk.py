@@ -206,11 +206,15 @@ def test_consistent_is_the_optimum_of_the_team_objective():
     def obj(H):
         return np.sum(H**2 + VL(H)[:, 0] ** 2)
 
+    # ftol 1e-12 on the scaled objective (~3.8): SLSQP converges there in ~85 iterations. 1e-16 is
+    # below the objective's rounding: on some machines (SciPy 1.16 and 1.17 alike) it ran into the
+    # iteration limit at the same point, 0.13 N from ours, and failed the test for nothing.
     ref = minimize(lambda H: obj(H) / 1e8, r.H_N * 0.95, constraints=cons,
-                   method="SLSQP", options={"ftol": 1e-16, "maxiter": 500})
-    assert ref.success
-    # SLSQP stops loosely along the flat redundant direction (a few N): ours must be at least as
-    # good. The tight cross-check is test_agrees_with_the_plants_independent_solver.
+                   method="SLSQP", options={"ftol": 1e-12, "maxiter": 500})
+    assert ref.success, ref.message
+    # SLSQP stops loosely along the flat redundant direction (0.13 N here, a few N elsewhere):
+    # ours must be at least as good. The tight cross-check is
+    # test_agrees_with_the_plants_independent_solver.
     assert np.abs(ref.x - r.H_N).max() < 10.0
     assert obj(r.H_N) <= obj(ref.x) * (1 + 1e-12)
 
