@@ -718,8 +718,7 @@ class RopeIdentifier:
         once its standard deviation is below its ``apply_sigma_*``. The rows are linearised at the
         applied scales (as on the path): each cycle's pseudo-measurement is taken nearer the truth."""
         pp = self.p
-        Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
-        sol = _solve_info(Lw[0, 0] + Lc[0, 0], Lw[0, 1] + Lc[0, 1], Lw[1, 1] + Lc[1, 1], gw[0] + gc[0], gw[1] + gc[1])
+        sol = self._solve_with_calibration()
         if sol is None:
             return False
         t0, t1, self.sigma[0], self.sigma[1] = sol
@@ -752,11 +751,18 @@ class RopeIdentifier:
             gc[:] = 0.0
             return
         v = V[:, 1]
-        theta = np.linalg.solve(self.Lam + Lc, self.g + gc)
-        d = float(v @ theta)
+        # (the path window's prior keeps Lam + Lam_cal positive definite: the solve always has a value)
+        t0, t1, _, _ = self._solve_with_calibration()
+        d = float(v[0] * t0 + v[1] * t1)
         self._cal_info = True
         Lc[:] = lam_max * np.outer(v, v)
         gc[:] = lam_max * d * v
+
+    def _solve_with_calibration(self) -> tuple[float, float, float, float] | None:
+        """The scales from the path's window and the calibration's information together (Lam + Lam_cal)
+        and their standard deviations: :func:`_solve_info` of their sums."""
+        Lw, gw, Lc, gc = self.Lam, self.g, self.Lam_cal, self.g_cal
+        return _solve_info(Lw[0, 0] + Lc[0, 0], Lw[0, 1] + Lc[0, 1], Lw[1, 1] + Lc[1, 1], gw[0] + gc[0], gw[1] + gc[1])
 
     def _move(self, t0: float, t1: float) -> bool:
         lim = self.rate
