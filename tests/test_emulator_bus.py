@@ -369,6 +369,35 @@ def test_free_running_sync_loss_gives_8700(rig_factory):
     assert 0x0000 in master.emcys(f, 1) and 0x0000 not in master.emcys(f, 2)  # a fault needs its reset
 
 
+def test_free_running_timeouts_measure_from_the_arrival_not_from_the_last_tick(rig_factory):
+    """A frame that arrives while the emulator's tick is late is stamped with the emulated time of its
+    arrival: the master's heartbeat consumer (0x1016, 250 ms) expires no earlier than 250 ms after
+    the heartbeat on the clock that ticks the drives, however late the tick before it ran."""
+    from winch_emulator.rig import FreeRunningClock
+
+    master, adapter, rig = rig_factory(mode=FREE_RUNNING)
+    now_ns = [0]
+    clock = FreeRunningClock(0.01, adapter._clock_tick, clock=lambda: now_ns[0])
+    adapter._clock = clock  # ticked by hand below, as FreeRunningClock._run does: deadline_ns, then tick
+
+    def tick_at(deadline_ms: int) -> list[int]:
+        now_ns[0] = clock.deadline_ns = deadline_ms * 1_000_000
+        adapter._clock_tick(clock.period_ns / 1e9)
+        master.barrier()
+        return master.emcys(master.frames(), 1)
+
+    master.send(obj.COB_NMT, pdo.encode_nmt(obj.NMT_START, 0))
+    master.barrier()
+    tick_at(10)
+    # The tick due at 20 ms has not run yet when the master's heartbeat arrives at 25 ms.
+    now_ns[0] = 25_000_000
+    master.send(pdo.heartbeat_cob_id(127), bytes([obj.NMT_STATE_OPERATIONAL]))
+    master.barrier()
+    lost_at = next(t for t in range(20, 400, 10) if obj.EMCY_HEARTBEAT in tick_at(t))
+    # Stamped with the last tick's time (10 ms), the loss came at 270 ms: 245 ms after the heartbeat.
+    assert lost_at - 25 >= 250 and lost_at == 280
+
+
 def test_rig_with_the_plant_reports_rest_lengths_and_tower_tensions():
     robot = load_robot()
     rig = Rig(robot, seed=7, period_s=0.01)  # the real plant of winch_emulator/plant.py

@@ -134,6 +134,7 @@ class CanAdapter:
         self._rebuild_dispatch()
         self._notifier: can.Notifier | None = None
         self._clock: FreeRunningClock | None = None
+        self._tick_deadline_ns: int | None = None  # the clock's deadline_ns as of the last tick, under the lock
         self.sent_frames = 0
 
     # --- lifecycle -------------------------------------------------------------------------------
@@ -288,7 +289,7 @@ class CanAdapter:
                 d.pdo_length_error()
                 return
             d.receive_rpdo(r.controlword, r.target_position)
-            n.rpdo_seen_us = self.now_us
+            n.rpdo_seen_us = self._received_us()
             if n.rpdo_lost:
                 n.rpdo_lost = False
                 d.clear_error(obj.EMCY_RPDO_TIMEOUT)
@@ -302,7 +303,7 @@ class CanAdapter:
         for n in self.nodes:
             if n.comm.consumer_node != master or not n.comm.consumer_ms:
                 continue
-            n.master_seen_us = self.now_us
+            n.master_seen_us = self._received_us()
             if n.master_lost:
                 n.master_lost = False
                 self.rig.drives[n.i].clear_error(obj.EMCY_HEARTBEAT)
@@ -322,7 +323,7 @@ class CanAdapter:
             self._advance(self.period_us)
         for d in self.rig.drives:
             d.clear_error(obj.EMCY_SYNC_LENGTH)
-        self.last_sync_us = self.now_us
+        self.last_sync_us = self._received_us()
         if self.sync_lost:
             self.sync_lost = False
             for d in self.rig.drives:
@@ -347,8 +348,27 @@ class CanAdapter:
                 self._advance(self.period_us)
 
     # --- time ----------------------------------------------------------------------------------------
+    def _received_us(self) -> int:
+        """Emulated time (us) at which a frame handled now arrived: what the drives' timeouts measure from.
+
+        In lockstep, time moves only with SYNC: the current emulated time. Free-running, the clock
+        ticks once per period, and a frame handled between two ticks (or while a late tick is still
+        pending) arrived after the last tick's scheduled time: it is stamped with that time plus the
+        wall time since, capped at the clock's catch-up horizon (beyond it the clock skips periods).
+        Stamped with the last tick's time alone, a consumer timeout (0x1016) or an RPDO event timer
+        expired early on the bus's clock by as much as the tick was late (a starved emulator process
+        runs its ticks late now and then, e.g. in the vcan guest).
+        """
+        clock, deadline = self._clock, self._tick_deadline_ns
+        if clock is None or deadline is None:
+            return self.now_us
+        since = min(max(clock.clock() - deadline, 0), (clock.max_catch_up + 1) * clock.period_ns)
+        return self.now_us + since // 1000
+
     def _clock_tick(self, dt: float) -> None:
         with self.lock:
+            if self._clock is not None:
+                self._tick_deadline_ns = self._clock.deadline_ns
             try:
                 self._advance(self.period_us)
                 self._flush_emcy()

@@ -354,12 +354,17 @@ class FreeRunningClock:
     ``skipped``) instead of bursting, like ros2_control's controller manager.
     """
 
-    def __init__(self, period_s: float, tick: Callable[[float], None], max_catch_up: int = 5) -> None:
+    def __init__(self, period_s: float, tick: Callable[[float], None], max_catch_up: int = 5,
+                 clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.period_ns = int(round(period_s * 1e9))
         self.tick = tick
         self.max_catch_up = max_catch_up
+        self.clock = clock
         self.skipped = 0
         self.ticks = 0
+        #: Scheduled time (``clock``, ns) of the tick being executed or last executed: the wall time that
+        #: the emulated time after that tick stands for (None before the first tick).
+        self.deadline_ns: int | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="winch-emulator-clock", daemon=True)
 
@@ -374,9 +379,9 @@ class FreeRunningClock:
     def _run(self) -> None:
         period = self.period_ns
         dt = period / 1e9
-        deadline = time.monotonic_ns() + period
+        deadline = self.clock() + period
         while not self._stop.is_set():
-            now = time.monotonic_ns()
+            now = self.clock()
             if now < deadline:
                 self._stop.wait((deadline - now) / 1e9)
                 continue
@@ -384,6 +389,7 @@ class FreeRunningClock:
             if behind > self.max_catch_up:
                 self.skipped += int(behind)
                 deadline += int(behind) * period
+            self.deadline_ns = deadline
             self.tick(dt)
             self.ticks += 1
             deadline += period
