@@ -484,6 +484,8 @@ def test_c_controller_killed_drives_quick_stop(vcan0, tmp_path):
     master_ids = {obj.COB_SYNC, pdo.heartbeat_cob_id(MASTER)} | {0x200 + n for n in NODES}
     t_master_last = max(f.t for f in frames if f.can_id in master_ids)
     assert t_master_last <= t_kill + 0.5
+    # A kill between a cycle's SYNC and its heartbeat leaves a SYNC (and RPDOs) after the last heartbeat.
+    t_heartbeat_last = max(f.t for f in frames if f.can_id == pdo.heartbeat_cob_id(MASTER))
     report = {}
     for nid in NODES:
         emcy = [(f.t, pdo.decode_emcy(f.data).code) for f in frames
@@ -494,7 +496,7 @@ def test_c_controller_killed_drives_quick_stop(vcan0, tmp_path):
         # The heartbeat consumer measures from the master's last heartbeat: never before its timeout.
         hb = [t for t, c in loss if c == obj.EMCY_HEARTBEAT]
         if hb:
-            assert hb[0] - t_master_last >= consumer_s - 0.01, (nid, hb[0] - t_master_last)
+            assert hb[0] - t_heartbeat_last >= consumer_s - 0.01, (nid, hb[0] - t_heartbeat_last)
         state = decode_statusword(after[nid]["statusword"])
         option = after[nid]["abort_option"]
         assert option in ABORT_REACTION_STATE, f"node {nid}: 0x6007 = {option} (no reaction configured)"
@@ -502,7 +504,8 @@ def test_c_controller_killed_drives_quick_stop(vcan0, tmp_path):
         assert after[nid]["error_code"] in (obj.EMCY_HEARTBEAT, obj.EMCY_RPDO_TIMEOUT, obj.EMCY_SYNC_LOSS), \
             f"node {nid}: 0x603F = 0x{after[nid]['error_code']:04X}"
         report[nid] = {"emcy": [hex(c) for c in codes], "state": state.name, "0x6007": option,
-                       "first_loss_emcy_after_ms": round(1000 * (loss[0][0] - t_master_last))}
+                       "first_loss_emcy_after_ms": round(1000 * (loss[0][0] - t_master_last)),
+                       "heartbeat_loss_after_last_heartbeat_ms": round(1000 * (hb[0] - t_heartbeat_last)) if hb else None}
     print("controller killed:", json.dumps(report))
 
 
