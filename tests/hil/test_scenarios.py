@@ -13,7 +13,8 @@ Scenarios (issue 6):
 
 * (a) :func:`test_a_full_thesis_run_tracks_and_stops_in_control`: the whole thesis trajectory;
   NMT reset/start, the CiA 402 enable sequence on the bus, tracking within the embedded rig's
-  bound (2 mm), a controlled stop.
+  bound (2 mm) on the cycles on time and within the motion of the periods missed after an overrun,
+  a controlled stop.
 * (d) :func:`test_d_candump_capture_agrees_with_the_controllers_can_log`: same run.
 * (e) :func:`test_e_bus_load_from_the_capture_is_below_the_limit`: same run.
 * (b) :func:`test_b_emulator_killed_controller_detects_and_stops`.
@@ -68,6 +69,9 @@ BITRATE = float(ROBOT.section("bus")["bitrate_bit_s"])
 MAX_LOAD = float(ROBOT.section("bus")["max_load"])
 #: The embedded rig's tracking bound (tests/test_integration_rig.py): the same bound holds here.
 TRACKING_BOUND_MM = 2.0
+#: Running cycles of (a) that must be on time (no skipped period in the 4 cycles up to them) for its
+#: tracking bound to be checked on them; the others are checked against the lag of the periods missed.
+MIN_ON_TIME_CYCLES = 10
 #: Generous limits for one process under software emulation (behaviour, not speed).
 PROC_TIMEOUT_S = 600.0 if SLOW > 1 else 180.0
 RUNNING = "1"  # cycles.csv phase code of RUNNING (controller/loop/records.py)
@@ -261,10 +265,10 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
     mpc = scaling_from_robot(ROBOT).metres_per_count
     syncs = _cyclic_syncs(frames, len(rows))
     bounds = syncs[1:] + [len(frames)]
-    errors, late_errors, warm, missing = [], [], None, 0
+    errors, late_errors, late_bounds, warm, missing = [], [], [], None, 0
     # The embedded rig's bound is for cycles on time. A skipped period makes the next target jump
-    # by two periods of motion that the lockstep drives follow in one: the cycles just after one
-    # are counted apart (reported, bounded by the following-error window instead).
+    # by two periods of motion or more, which the lockstep drives catch up under their acceleration
+    # limit over the next cycles: those are counted apart, each bounded by the motion it missed.
     skipped_at = {k for k, r in enumerate(rows) if float(r["skipped"] or 0) > 0}
     first_running = next(k for k, r in enumerate(rows) if r["phase"] == RUNNING)
     for k, row in enumerate(rows):
@@ -286,14 +290,24 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
         # The first two RUNNING cycles are the CSP pipeline (a target takes effect about one cycle
         # later, can-protocol.md 1.7): their error is the motion of those cycles, 12 mm at 4 Hz.
         first = k < first_running + 2
-        (late_errors if first or skipped_at & set(range(k - 3, k + 1)) else errors).append(err)
+        window = range(k - 3, k + 1)
+        if first or skipped_at & set(window):
+            late_errors.append(err)
+            # The drives lag by at most the motion of the periods they did not get (a row's `skipped`
+            # counts the periods skipped just before its cycle) plus the pipeline's one period.
+            skipped_in_window = sum(float(rows[j]["skipped"] or 0) for j in window if j >= 0)
+            late_bounds.append(1000.0 * PATH_SPEED_M_S * PERIOD_S * (1.0 + skipped_in_window) + TRACKING_BOUND_MM)
+        else:
+            errors.append(err)
     n_running = sum(r["phase"] == RUNNING for r in rows)
     assert missing == 0, f"{missing} of {n_running} running cycles lack a TPDO of some drive"
     errors = np.asarray(errors)
     report = {"rate_hz": RATE_HZ, "path_speed_m_s": PATH_SPEED_M_S, "cycles": len(rows), "running_cycles": n_running,
               "overruns": summary["overruns"], "cycles_at_start_or_after_an_overrun": len(late_errors),
-              "tracking_error_mm": {"rms": float(np.sqrt(np.mean(errors ** 2))), "max": float(errors.max())},
-              "tracking_error_at_start_or_after_overrun_max_mm": max(late_errors, default=None)}
+              "tracking_error_mm": {"rms": float(np.sqrt(np.mean(errors ** 2))), "max": float(errors.max())}
+              if len(errors) else None,
+              "tracking_error_at_start_or_after_overrun_max_mm": max(late_errors, default=None),
+              "skipped_periods": summary.get("skipped_periods")}
     print("full run:", json.dumps(report))
     (full_run["out"] / "tracking.json").write_text(json.dumps(report, indent=2))
     # The whole trajectory ran: the motion lasted its full duration and ended at its last waypoint.
@@ -303,13 +317,15 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
 
     assert np.allclose(end, THESIS_POSES_M[-1], atol=1e-6), end
     assert n_running >= 0.9 * full_run["duration_s"] * RATE_HZ - summary.get("skipped_periods", 0)
-    assert len(errors) >= 0.5 * n_running, report  # most of the run was on time
+    # How many cycles run on time is the guest's speed, not the controller's behaviour (on a contended
+    # CI host: 62 overruns in 217 running cycles, 82 cycles on time): every running cycle is checked,
+    # against the bound or against its lag's; a handful on time is enough to check the bound with.
+    assert len(errors) >= MIN_ON_TIME_CYCLES, \
+        f"only {len(errors)} running cycles on time, too few to check the tracking bound with " \
+        f"(a slower CABLEBOT_HIL_RATE would leave more): {report}"
     assert errors.max() < TRACKING_BOUND_MM, report
-    # Those cycles lag by the motion of the periods the drives did not get: path speed x (1 + the
-    # skipped periods) x period, plus the bound.
-    most_skipped = max((float(rows[k]["skipped"] or 0) for k in skipped_at), default=0.0)
-    late_bound_mm = 1000.0 * PATH_SPEED_M_S * PERIOD_S * (1.0 + most_skipped) + TRACKING_BOUND_MM
-    assert max(late_errors, default=0.0) < late_bound_mm, report
+    over = [(round(e, 1), round(b, 1)) for e, b in zip(late_errors, late_bounds) if e >= b]
+    assert not over, f"cycles after an overrun lag more than the periods they missed: {over[:10]} {report}"
 
 
 def test_d_candump_capture_agrees_with_the_controllers_can_log(full_run):
