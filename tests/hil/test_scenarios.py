@@ -69,8 +69,8 @@ BITRATE = float(ROBOT.section("bus")["bitrate_bit_s"])
 MAX_LOAD = float(ROBOT.section("bus")["max_load"])
 #: The embedded rig's tracking bound (tests/test_integration_rig.py): the same bound holds here.
 TRACKING_BOUND_MM = 2.0
-#: Running cycles of (a) that must be on time (no skipped period in the 4 cycles up to them) for its
-#: tracking bound to be checked on them; the others are checked against the lag of the periods missed.
+#: Running cycles of (a) that must be on time (no period skipped just before them or the cycle before)
+#: for its tracking bound to be checked on them; the others are checked against the motion skipped.
 MIN_ON_TIME_CYCLES = 10
 #: Generous limits for one process under software emulation (behaviour, not speed).
 PROC_TIMEOUT_S = 600.0 if SLOW > 1 else 180.0
@@ -83,6 +83,13 @@ MASTER_HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["master_heartbeat_timeout_
 #: emulation a free-running emulator process is starved for a few hundred ms now and then (seen: a
 #: 376 ms gap against the packaged 300 ms, which ended a healthy run), so it spans several periods too.
 DRIVE_HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["drive_heartbeat_timeout_ms"]), 4000.0 * PERIOD_S)
+#: The frozen-encoder debounce for the free-running scenario (c). The free-running emulator ticks its
+#: drives every period on its own clock, not locked to the controller's SYNC: a tick that slips past a
+#: SYNC (a starved process, or jitter where the two clocks' phases meet) leaves two TPDOs in a row with
+#: the same count while the targets moved, and the packaged 100 ms (one sample at 4 Hz) calls that a
+#: frozen encoder (seen in the guest: (c)'s controller stopped itself at cycle 20, before the kill).
+#: It spans several periods, like the heartbeat timeouts above.
+FREE_RUNNING_ENCODER_DEBOUNCE_MS = max(float(ROBOT.section("safety")["encoder_debounce_ms"]), 4000.0 * PERIOD_S)
 
 
 #: Path speed of the scenarios: the thesis path's own waypoints, slower. A late cycle makes the
@@ -266,10 +273,13 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
     syncs = _cyclic_syncs(frames, len(rows))
     bounds = syncs[1:] + [len(frames)]
     errors, late_errors, late_bounds, warm, missing = [], [], [], None, 0
-    # The embedded rig's bound is for cycles on time. A skipped period makes the next target jump
-    # by two periods of motion or more, which the lockstep drives catch up under their acceleration
-    # limit over the next cycles: those are counted apart, each bounded by the motion it missed.
-    skipped_at = {k for k, r in enumerate(rows) if float(r["skipped"] or 0) > 0}
+    # The embedded rig's bound is for cycles on time. The position at SYNC k answers the target of
+    # cycle k-2 (sent after SYNC k-2, latched at SYNC k-1, reached at SYNC k; can-protocol.md 1.7),
+    # which the controller computes two periods ahead; a period skipped before cycle k-1 or k (a row's
+    # `skipped` counts those just before its cycle) stretches those two periods, and the drives lag
+    # by the path's motion over the periods skipped: measured in the guest, 50.0 mm per skipped period
+    # at 0.2 m/s and 4 Hz, for exactly the two cycles after it. Those cycles are checked against it.
+    skipped = [float(r["skipped"] or 0) for r in rows]
     first_running = next(k for k, r in enumerate(rows) if r["phase"] == RUNNING)
     for k, row in enumerate(rows):
         if row["phase"] != RUNNING:
@@ -287,26 +297,21 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
         truth = np.asarray(state.pose_m, dtype=float)
         desired = np.array([float(row["desired_x"]), float(row["desired_y"]), float(row["desired_z"])])
         err = 1000.0 * float(np.linalg.norm(truth - desired))
-        # The first two RUNNING cycles are the CSP pipeline (a target takes effect about one cycle
-        # later, can-protocol.md 1.7): their error is the motion of those cycles, 12 mm at 4 Hz.
-        first = k < first_running + 2
-        window = range(k - 3, k + 1)
-        if first or skipped_at & set(window):
+        # The first two RUNNING cycles fill that pipeline: at most its two periods of motion.
+        lag_periods = 2.0 if k < first_running + 2 else skipped[k - 1] + skipped[k]
+        if lag_periods:
             late_errors.append(err)
-            # The drives lag by at most the motion of the periods they did not get (a row's `skipped`
-            # counts the periods skipped just before its cycle) plus the pipeline's one period.
-            skipped_in_window = sum(float(rows[j]["skipped"] or 0) for j in window if j >= 0)
-            late_bounds.append(1000.0 * PATH_SPEED_M_S * PERIOD_S * (1.0 + skipped_in_window) + TRACKING_BOUND_MM)
+            late_bounds.append(1000.0 * PATH_SPEED_M_S * PERIOD_S * lag_periods + TRACKING_BOUND_MM)
         else:
             errors.append(err)
     n_running = sum(r["phase"] == RUNNING for r in rows)
     assert missing == 0, f"{missing} of {n_running} running cycles lack a TPDO of some drive"
     errors = np.asarray(errors)
     report = {"rate_hz": RATE_HZ, "path_speed_m_s": PATH_SPEED_M_S, "cycles": len(rows), "running_cycles": n_running,
-              "overruns": summary["overruns"], "cycles_at_start_or_after_an_overrun": len(late_errors),
+              "overruns": summary["overruns"], "cycles_at_start_or_after_a_skipped_period": len(late_errors),
               "tracking_error_mm": {"rms": float(np.sqrt(np.mean(errors ** 2))), "max": float(errors.max())}
               if len(errors) else None,
-              "tracking_error_at_start_or_after_overrun_max_mm": max(late_errors, default=None),
+              "tracking_error_at_start_or_after_a_skipped_period_max_mm": max(late_errors, default=None),
               "skipped_periods": summary.get("skipped_periods")}
     print("full run:", json.dumps(report))
     (full_run["out"] / "tracking.json").write_text(json.dumps(report, indent=2))
@@ -317,15 +322,15 @@ def test_a_full_thesis_run_tracks_and_stops_in_control(full_run):
 
     assert np.allclose(end, THESIS_POSES_M[-1], atol=1e-6), end
     assert n_running >= 0.9 * full_run["duration_s"] * RATE_HZ - summary.get("skipped_periods", 0)
-    # How many cycles run on time is the guest's speed, not the controller's behaviour (on a contended
-    # CI host: 62 overruns in 217 running cycles, 82 cycles on time): every running cycle is checked,
-    # against the bound or against its lag's; a handful on time is enough to check the bound with.
+    # How many cycles run on time is the guest's speed, not the controller's behaviour (a contended CI
+    # host: 62 overruns in 217 running cycles; this development VM: 54 in 226): every running cycle is
+    # checked, against the bound or against its lag; a handful on time is enough to check the bound with.
     assert len(errors) >= MIN_ON_TIME_CYCLES, \
         f"only {len(errors)} running cycles on time, too few to check the tracking bound with " \
         f"(a slower CABLEBOT_HIL_RATE would leave more): {report}"
     assert errors.max() < TRACKING_BOUND_MM, report
     over = [(round(e, 1), round(b, 1)) for e, b in zip(late_errors, late_bounds) if e >= b]
-    assert not over, f"cycles after an overrun lag more than the periods they missed: {over[:10]} {report}"
+    assert not over, f"cycles after a skipped period lag more than the motion skipped: {over[:10]} {report}"
 
 
 def test_d_candump_capture_agrees_with_the_controllers_can_log(full_run):
@@ -476,7 +481,8 @@ def test_c_controller_killed_drives_quick_stop(vcan0, tmp_path):
     # only moves with SYNC, so no consumer timeout could ever expire).
     emulator = _emulator(tmp_path / "emulator", "--free-running")
     dump = Candump(tmp_path)
-    ctl = _controller(tmp_path, "ctl_killed", 120.0, "--skip-preflight")
+    ctl = _controller(tmp_path, "ctl_killed", 120.0, "--skip-preflight",
+                      "--set", f"safety.encoder_debounce_ms={FREE_RUNNING_ENCODER_DEBOUNCE_MS:.0f}")
     try:
         _wait_running_rows(tmp_path / "logs" / "ctl_killed" / "cycles.csv", ctl, 20)
         ctl.stop(signal.SIGKILL)
