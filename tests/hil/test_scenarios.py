@@ -52,6 +52,7 @@ import pytest
 
 from hil_support import (CHANNEL, SLOW, Candump, Frame, Proc, read_candump_log, read_cycles, read_events,
                          receivers, run_dir_from_json, start_controller, start_emulator)
+from controller.loop.estimator import PayloadParams
 from protocol import busload, pdo
 from protocol import objects as obj
 from protocol.cia402 import State, decode_statusword
@@ -132,6 +133,15 @@ def _wait_bound(proc: Proc, before: int, what: str) -> None:
         assert time.monotonic() < deadline, f"{what} never bound to {CHANNEL}:\n{proc.describe()}"
         time.sleep(0.1)
 
+
+#: The payload estimator's load-cell hold for (b) (its disagreement must last this long to latch the
+#: load cells out and stop the run). A skipped period gives the lockstep plant one period of twice
+#: the path's motion, and the platform swings against the quasi-static model; on a host where the
+#: guest skipped every other period, (b)'s controller latched its load cells out at cycle 22 after the
+#: packaged 1 s (4 cycles at 4 Hz) and stopped itself before the kill. It spans 16 periods here, as
+#: the heartbeat timeouts span 4: (b) is about the emulator's loss, not the load cells.
+DYNAMIC_HIL_LOAD_CELL_HOLD_S = max(float(ROBOT.raw.get("payload", {}).get("load_cell_hold_s", PayloadParams.load_cell_hold_s)),
+                                   16.0 * PERIOD_S)
 
 #: The one scenario on the dynamic plant, (b): MoorDyn with 5 segments per cable and 10 ms sub-steps
 #: costs 1.5 ms per 4 Hz SYNC on the (loaded) development VM (p99 63 ms; `python -m winch_emulator
@@ -404,7 +414,8 @@ def test_b_emulator_killed_controller_detects_and_stops(vcan0, tmp_path):
     emulator = _emulator(tmp_path / "emulator", plant="dynamic")  # the HIL scenario on the dynamic plant
     dump = Candump(tmp_path)
     # The preflight (cablebot check) runs in the full run; here it would only cost a process start.
-    ctl = _controller(tmp_path, "emu_killed", 120.0, "--skip-preflight")
+    ctl = _controller(tmp_path, "emu_killed", 120.0, "--skip-preflight",
+                      "--set", f"payload.load_cell_hold_s={DYNAMIC_HIL_LOAD_CELL_HOLD_S:g}")
     try:
         _wait_running_rows(tmp_path / "logs" / "emu_killed" / "cycles.csv", ctl, 20)
         emulator.stop(signal.SIGKILL)
