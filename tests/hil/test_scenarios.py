@@ -140,8 +140,7 @@ def _wait_bound(proc: Proc, before: int, what: str) -> None:
 #: guest skipped every other period, (b)'s controller latched its load cells out at cycle 22 after the
 #: packaged 1 s (4 cycles at 4 Hz) and stopped itself before the kill. It spans 16 periods here, as
 #: the heartbeat timeouts span 4: (b) is about the emulator's loss, not the load cells.
-DYNAMIC_HIL_LOAD_CELL_HOLD_S = max(float(ROBOT.raw.get("payload", {}).get("load_cell_hold_s", PayloadParams.load_cell_hold_s)),
-                                   16.0 * PERIOD_S)
+DYNAMIC_HIL_LOAD_CELL_HOLD_S = max(PayloadParams.from_robot(ROBOT).load_cell_hold_s, 16.0 * PERIOD_S)
 
 #: The one scenario on the dynamic plant, (b): MoorDyn with 5 segments per cable and 10 ms sub-steps
 #: costs 1.5 ms per 4 Hz SYNC on the (loaded) development VM (p99 63 ms; `python -m winch_emulator
