@@ -1,10 +1,19 @@
 """The loop's arithmetic (controller/mechanics/kernels.py) under its two executions: compiled by numba
-and as plain Python. One code, so the two can only differ by what numba does with it (fastmath is off,
-so they agree to rounding; libm's hypot and asinh may differ from Python's by an ulp): x, H, V, L within
-1e-12 relative, iterations, statuses and allocator iterations identical, along the thesis trajectory as
-the loop runs it (one allocate + finish per cycle, warm) and in cold solves. Compared in one process
-(ConsistentIPK(jit=False) against jit=True) and against a child process with the JIT switched off
-(CABLEBOT_NO_JIT=1, NUMBA_DISABLE_JIT=1), where numba is not even imported.
+and as plain Python. One code, and what each kernel promises (kernels.py's docstring):
+
+- every kernel gives the same bits in both executions, on any x86-64 that numba compiles for
+  (fastmath off: no FMA contraction, no reassociation; no libm call whose two executions differ):
+  the consistent IPK's steps along the thesis trajectory as the loop runs them, cold solves, the
+  scalar catenary functions, the FPK residual, the load-cell consistency test and the Kalman steps.
+  Compared in one process (ConsistentIPK(jit=False) against jit=True) and against a child process
+  with the JIT switched off (CABLEBOT_NO_JIT=1, NUMBA_DISABLE_JIT=1), where numba is not even imported.
+- the consistent FPK's warm step with tensions is a different algorithm in the two executions
+  (compiled: kernels.fpk_track_step's own Cholesky; Python: numpy's J'J and LAPACK's dposv, whose
+  kernels OpenBLAS picks for the CPU): equal within FPK_RTOL.
+- against other libraries (filterpy's Kalman filter, numpy's inverse): to their rounding.
+
+CI runs this file with NUMBA_CPU_NAME=generic (code for no particular CPU's extensions) as well, so
+that a promise that holds only on one CPU shows on any machine.
 """
 
 import json
@@ -30,7 +39,10 @@ from controller.mechanics.model import RobotModel  # noqa: E402
 from controller.loop.trajectories_data import THESIS_POSES_M  # noqa: E402
 from protocol.robot import load_robot  # noqa: E402
 
-RTOL = 1e-12
+SAME = 0.0  # the two executions of one kernel: the same bits
+# ConsistentFPK.track's compiled warm step against its Python one (LAPACK): the rounding of an 11 x 11
+# normal-equation solve whose tensions are ~1e4 N and positions ~10 m (a relative 1e-12 is 1e-11 m).
+FPK_RTOL = 1e-12
 
 
 @pytest.fixture(autouse=True)
@@ -61,16 +73,17 @@ def _rel(a, b) -> float:
 
 def assert_same(ra, rb, where):
     for f in ("lengths_m", "H_N", "V_N", "tensions_N", "tensions_effector_N", "tensions_tower_N"):
-        assert _rel(getattr(ra, f), getattr(rb, f)) <= RTOL, (where, f)
-    assert _rel(ra.allocation.x, rb.allocation.x) <= RTOL, (where, "x")
+        assert _rel(getattr(ra, f), getattr(rb, f)) <= SAME, (where, f)
+    assert _rel(ra.allocation.x, rb.allocation.x) <= SAME, (where, "x")
     assert np.array_equal(ra.iterations, rb.iterations), where
     assert (ra.status, ra.converged, ra.outer_iterations) == (rb.status, rb.converged, rb.outer_iterations), where
     assert (ra.allocation.code, ra.allocation.iterations) == (rb.allocation.code, rb.allocation.iterations), where
+    # (the residuals are rounding near zero, computed by numpy's dot products outside the kernels: 1 nN)
     assert abs(ra.equilibrium_residual_N - rb.equilibrium_residual_N) <= 1e-9, where
     sa, sb = ra.allocation, rb.allocation
-    assert _rel([sa.objective], [sb.objective]) <= RTOL, (where, "objective")
+    assert _rel([sa.objective], [sb.objective]) <= SAME, (where, "objective")
     assert abs(sa.bound_violation - sb.bound_violation) <= 1e-9 and abs(sa.eq_residual - sb.eq_residual) <= 1e-9, where
-    assert _rel(ra.extra["hessian_diag"], rb.extra["hessian_diag"]) <= RTOL, where
+    assert _rel(ra.extra["hessian_diag"], rb.extra["hessian_diag"]) <= SAME, where
 
 
 def test_one_code_two_executions():
@@ -159,21 +172,21 @@ def test_catenary_kernels_match_python():
         w, ie = float(rng.uniform(0.05, 3.0)), float(rng.choice([0.0, 1e-6, 1e-5]))
         V0, L0 = catenary.inextensible_given_H(H, s, h, w)
         L0 *= 1.0 + float(rng.uniform(-1e-3, 1e-3))
-        assert _rel(catenary.span_jac(H, V0, L0, w, ie), c_span_jac(H, V0, L0, w, ie)) <= RTOL
+        assert _rel(catenary.span_jac(H, V0, L0, w, ie), c_span_jac(H, V0, L0, w, ie)) <= SAME
         for max_iter in (8, 1, 0):
             a = catenary.solve_given_H(H, s, h, w, ie, V0, L0, catenary.SPAN_RTOL, max_iter)
             b = c_solve(H, s, h, w, ie, V0, L0, catenary.SPAN_RTOL, max_iter)
             assert a[8] == b[8]
-            assert _rel(a[:8], b[:8]) <= RTOL and abs(a[9] - b[9]) <= 1e-12
+            assert _rel(a[:8], b[:8]) <= SAME and a[9] == b[9]
         st = catenary.solve_given_H(H, s, h, w, ie)
         args = (H, st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7], w, ie)
-        assert _rel(catenary.curvature_given_H(*args), c_curv(*args)) <= RTOL
+        assert _rel(catenary.curvature_given_H(*args), c_curv(*args)) <= SAME
         m = rng.normal(size=(3, 3))
         m = m @ m.T
         r = rng.normal(size=3)
         args = tuple(float(v) for v in (m[0, 0], m[0, 1], m[0, 2], m[1, 1], m[1, 2], m[2, 2], r[0], r[1], r[2]))
         ok, *lam = c_sym3(*args)
-        assert ok and _rel(lam, solve_sym3(*args)) <= RTOL
+        assert ok and _rel(lam, solve_sym3(*args)) <= SAME
     assert not c_sym3(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.0)[0]
     assert solve_sym3(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 2.0, 3.0) is None
 
@@ -241,8 +254,8 @@ def test_a_process_with_the_jit_off_computes_what_the_compiled_loop_computes(mod
     assert len(ours) == len(theirs)
     for j, (a, b) in enumerate(zip(ours, theirs)):
         for f, key in (("lengths_m", "L"), ("tensions_N", "T"), ("H_N", "H"), ("V_N", "V")):
-            assert _rel(getattr(a, f), b[key]) <= RTOL, (j, f)
-        assert _rel(a.allocation.x, b["x"]) <= RTOL, (j, "x")
+            assert _rel(getattr(a, f), b[key]) <= SAME, (j, f)
+        assert _rel(a.allocation.x, b["x"]) <= SAME, (j, "x")
         assert a.iterations.tolist() == b["it"] and a.status == b["status"], j
         assert abs(a.equilibrium_residual_N - b["res"]) <= 1e-9, j
 
@@ -277,9 +290,9 @@ def test_fpk_residual_kernel_matches_python(models, path):
                     b = k.fpk_eval(z, L, T, *args[:2], AX, AY, AZ, *args[2:], rc, Jc)
                     # (the residuals are differences of ~10 m spans: compared at the rounding of their terms)
                     scale_r = 100.0 * max(wl, wf * float(model.weight))
-                    assert _rel([a], [b]) <= 1e-9, (kind, j)
-                    assert float(np.max(np.abs(np.subtract(rp, rc)))) <= RTOL * scale_r, (kind, j)
-                    assert float(np.max(np.abs(np.subtract(Jp, Jc)))) <= RTOL * float(np.max(np.abs(Jc))), (kind, j)
+                    assert a == b, (kind, j)
+                    assert float(np.max(np.abs(np.subtract(rp, rc)))) <= SAME * scale_r, (kind, j)
+                    assert float(np.max(np.abs(np.subtract(Jp, Jc)))) <= SAME * float(np.max(np.abs(Jc))), (kind, j)
                     assert abs(a - math.hypot(*rp)) <= 1e-13 * a
                     assert (np.array(Jp) != 0.0).any() == jac
     assert kernels.norm2([3.0, math.nan, math.inf]) == math.inf and math.isnan(kernels.norm2([1.0, math.nan]))
@@ -288,7 +301,8 @@ def test_fpk_residual_kernel_matches_python(models, path):
 
 def test_fpk_track_compiled_matches_python(models, path):
     """The loop's FPK step (ConsistentFPK.track, warm, with and without tensions) compiled and as
-    plain Python along the trajectory: the same statuses and iterations, z within 1e-12."""
+    plain Python (numpy + LAPACK, not the kernel) along the trajectory: the same statuses and
+    iterations, z within FPK_RTOL."""
     from controller.mechanics.fpk import ConsistentFPK
 
     model = models["elastic"]
@@ -305,7 +319,7 @@ def test_fpk_track_compiled_matches_python(models, path):
             jt.track(r.lengths_m, T, sj)
             assert (sp.status, sp.iterations, sp.converged) == (sj.status, sj.iterations, sj.converged), j
             # (the weighted residual: spans weigh 1/sigma_L = 1e4/m, so 1e-9 is 1e-13 m of rounding)
-            assert _rel(sp.z, sj.z) <= RTOL and abs(sp.residual - sj.residual) <= 1e-9, j
+            assert _rel(sp.z, sj.z) <= FPK_RTOL and abs(sp.residual - sj.residual) <= 1e-9, j
 
 
 def test_estimator_kernels_match_python_and_numpy(models, path):
@@ -323,7 +337,7 @@ def test_estimator_kernels_match_python_and_numpy(models, path):
             a = kernels.tension_consistency(H.tolist(), V.tolist(), L.tolist(), Tm.tolist(), AX.tolist(), AY.tolist(),
                                             float(path[j][0]), float(path[j][1]), model.w, ie)
             b = k.tension_consistency(H, V, L, Tm, AX, AY, float(path[j][0]), float(path[j][1]), model.w, ie)
-            assert a[0] and b[0] and abs(a[1] - b[1]) <= 1e-9 * (1.0 + abs(a[1])), j
+            assert a[0] and b[0] and a[1] == b[1], j
             if Tm is T:
                 assert abs(a[1]) < 1e-6, j
         assert abs(b[1]) > 1.0 and abs(a[1]) > 1.0  # one cell 30 N off shows
@@ -416,9 +430,9 @@ def test_fpk_track_step_kernel_matches_python(models, path):
             (cb, b0, b1), zb, gb = out[1]
             assert ca == cb, j
             seen.add(ca)
-            assert abs(a0 - b0) <= 1e-9 and np.allclose(ga, gb, rtol=1e-9, atol=1e-12), j
+            assert a0 == b0 and np.array_equal(ga, gb), j
             if ca == 0:
-                assert np.allclose(za, zb, rtol=RTOL, atol=1e-12) and abs(a1 - b1) <= 1e-9, j
+                assert np.array_equal(za, zb) and a1 == b1, j
     assert seen == {0, 3}
 
 
@@ -448,3 +462,42 @@ def test_kalman_predict_kernel_is_filterpys_predict(nx):
             x, P = x0.copy(), P0.copy()
             f(F, B, np.ones((1, 1)), Q, x, P, np.zeros((nx, nx)), np.zeros(nx))
             assert np.allclose(x, kf.x, rtol=1e-12, atol=1e-13) and np.allclose(P, kf.P, rtol=1e-12, atol=1e-12)
+
+
+def _bits(a) -> bytes:
+    """The exact bytes of a kernel's output (arrays, floats, ints, bools, tuples of them)."""
+    if isinstance(a, tuple):
+        return b"|".join(_bits(v) for v in a)
+    return np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes()
+
+
+@pytest.mark.parametrize("nx", [6, 7])
+def test_kalman_and_inverse_kernels_give_the_same_bits_in_both_executions(nx):
+    """kf_predict, kf_update_position, position_nis and inv3 are bit-identical compiled and as plain
+    Python (the promise of kernels.py, which holds on any x86-64 numba targets: CI runs it with
+    NUMBA_CPU_NAME=generic too): every output array and the NIS, over random well- and ill-scaled
+    priors (the estimator's covariances span 1e-10 m^2 to 1e4 N^2)."""
+    k = kernels.compiled()
+    rng = np.random.default_rng(100 + nx)
+    for trial in range(40):
+        scale = np.diag(10.0 ** rng.uniform(-5, 2, size=nx))
+        m = rng.normal(size=(nx, nx))
+        P0 = scale @ (m @ m.T + 0.1 * np.eye(nx)) @ scale
+        x0 = rng.normal(size=(nx, 1))
+        z = rng.normal(size=(3, 1)) * 1e-3
+        R = np.diag(10.0 ** rng.uniform(-8, -4, size=3))
+        F = np.eye(nx) + 0.01 * rng.normal(size=(nx, nx))
+        q = rng.normal(size=(nx, nx)) * 1e-3
+        Q, B = q @ q.T, rng.normal(size=(nx, 1))
+        outs = []
+        for f in (kernels, k):
+            x, P = x0.copy(), P0.copy()
+            f.kf_predict(F, B, np.ones((1, 1)), Q, x, P, np.zeros((nx, nx)), np.zeros(nx))
+            xp, Pp = x.copy(), P.copy()
+            nis_gate = f.position_nis(x, P, z, R, np.zeros((3, 3)), np.zeros((3, 3)))
+            buf = [np.zeros((3, 1)), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((nx, 3)), np.zeros((nx, nx))]
+            nis = f.kf_update_position(x, P, z, R, *buf)
+            inv = np.empty((3, 3))
+            ok = f.inv3(P[:3, :3].copy(), inv)
+            outs.append(_bits((xp, Pp, nis_gate, x, P, nis, *buf[:4], float(ok), inv)))
+        assert outs[0] == outs[1], trial

@@ -138,7 +138,11 @@ def test_dynamic_plant_one_load_cell_20_percent_high_is_rejected_and_the_mass_he
     assert f["kind"] == "estimator" and f["node"] is None and "load cells disagree" in f["reason"], f
     assert on["load_cell_rejects"] > 0
     m = _col(rows, "mass_est_kg")
-    assert np.nanmax(np.abs(m - ROBOT.mass)) < 1e-6  # held at the model's: no wild mass
+    # Held at the model's: no wild mass. The cell 20 % high would weigh the platform tens of kg heavy
+    # if it were believed; before the latch the estimate may move by what the first cycles' mean of the
+    # consistency test lets through (0.9 g on one CPU, none on another: the FPK's convergence at its
+    # cap on these inconsistent tensions is a threshold decision), far below the weighing's 0.5 kg.
+    assert np.nanmax(np.abs(m - ROBOT.mass)) < 0.5
     assert np.nanmax(_col(rows, "tracking_error_mm")) <= 5.0
 
 

@@ -307,7 +307,13 @@ class ConsistentFPK:
         """One warm Gauss-Newton step from ``state`` (see the module docstring); fills ``state``.
 
         A cold state (``valid`` False) or a step that is not accepted continues with the robust
-        iteration under ``max_iter`` (counted together with the first step)."""
+        iteration under ``max_iter`` (counted together with the first step).
+
+        With tensions the two executions take different routes to the same step: compiled, one call
+        of kernels.fpk_track_step (its own Cholesky); in Python, numpy's J'J and LAPACK's dposv (whose
+        kernels OpenBLAS picks for the CPU). They agree within 1e-12 relative in z, not in the last
+        bit, so a decision taken at a threshold (a step accepted or not, convergence at the cap on an
+        inconsistent load cell) may go either way between them; tests/test_kernels.py states it."""
         max_iter = self.max_iter if max_iter is None else int(max_iter)
         L, Tm = self._check(lengths, tensions)
         if not state.valid:

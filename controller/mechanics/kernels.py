@@ -13,10 +13,21 @@ function objects run in two executions:
   into their callers and leaves the Python functions as they are for Python callers.
 
 The JIT is off, and numba is not even imported, with CABLEBOT_NO_JIT=1, with numba's own switch
-NUMBA_DISABLE_JIT=1, or where numba cannot be imported. ``fastmath=False`` (no reassociation, no
-FMA contraction): the two executions agree to rounding (libm's hypot and asinh may differ from
-Python's by an ulp); tests/test_kernels.py compares them. Everything that is compiled lives in this
+NUMBA_DISABLE_JIT=1, or where numba cannot be imported. Everything that is compiled lives in this
 one file, so that numba's cache (keyed on this file's time stamp) is invalidated by any change to it.
+
+What is promised: every function here gives the same bits in its two executions, on any x86-64
+that numba compiles for (its host CPU or ``NUMBA_CPU_NAME=generic``). That holds because
+``fastmath=False`` (no reassociation, no FMA contraction: every product and sum is rounded where the
+text puts it, in the text's order), because the loops are written out (no numpy reduction, no BLAS,
+whose kernels depend on the CPU), and because the only library calls are ``sqrt`` (correctly rounded
+by IEEE 754) and ``asinh`` (the C library's, called by CPython and by numba alike). ``math.hypot`` is
+not used: CPython's own algorithm and the C library's differ by an ulp in about 1 case in 200
+(:func:`_hypot` writes it out). tests/test_kernels.py compares the two executions bit for bit, and
+CI runs it with NUMBA_CPU_NAME=generic as well. What is *not* bit-identical is a caller that takes
+another route in Python: ConsistentFPK.track's warm step with tensions calls :func:`fpk_track_step`
+when compiled and numpy's J'J with LAPACK's dposv otherwise (equal within 1e-12 relative, see
+fpk.py); and the allocation's residuals, which numpy computes outside the kernels (to 1e-9 N).
 
 The workspace ``W``: one row per per-cable quantity (row indices ``R_*`` below), one column per cable.
 The compiled execution gets a float64 ndarray (NROWS, n); the Python execution a list of NROWS
@@ -42,9 +53,19 @@ import numpy as np
 
 _asinh = math.asinh
 _sqrt = math.sqrt
-_hypot = math.hypot
 
 SPAN_RTOL = 1e-7  # solve_given_H's default relative Newton step tolerance
+
+
+def _hypot(a: float, b: float) -> float:
+    """sqrt(a^2 + b^2), written out: the same bits in both executions on every x86-64.
+
+    Not ``math.hypot``: CPython computes it with its own correctly rounded algorithm and numba with the
+    C library's, and the two differ by an ulp in about 1 case in 200. Two products, a sum and a
+    correctly rounded square root are IEEE 754 operations that both executions perform in this order
+    (no FMA contraction: fastmath is off). The arguments here are metres and newtons (|a|, |b| far
+    below 1e150), where the squares can neither overflow nor underflow to a loss."""
+    return _sqrt(a * a + b * b)
 
 # Rows of the workspace W.
 R_S, R_HH, R_UX, R_UY, R_LE = 0, 1, 2, 3, 4  # span s, height h (m), horizontal unit vector, chord (m)
@@ -1017,7 +1038,7 @@ def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
 
 ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
                 kf_update_position, position_nis, fpk_track_step, kf_predict, loop_allocate, loop_finish, chords)
-HELPERS = (_asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
+HELPERS = (_hypot, _asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
            tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual,
            # (entry points that the fused step calls: compiled into it as well)
            geometry, warm_state, linearise, unscale, finish, q_views)
