@@ -1,0 +1,67 @@
+# The documentation site: `pip install -e '.[docs]' && mkdocs serve` (http://127.0.0.1:8000),
+# `mkdocs build --strict` in .ci/run. Every page under docs/ must be in the nav below
+# (tests/test_docs.py checks it, and --strict fails on an omitted page or a broken link).
+site_name: cablebot
+site_description: Winch controller for large sagging-cable robots, and the emulated drives and plant to test it against
+docs_dir: docs
+site_dir: site
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - navigation.footer
+    - toc.follow
+    - search.highlight
+    - content.code.copy
+  palette:
+    - scheme: default
+      toggle:
+        icon: material/brightness-7
+        name: dark mode
+    - scheme: slate
+      toggle:
+        icon: material/brightness-4
+        name: light mode
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+  - pymdownx.inlinehilite
+
+plugins:
+  - search
+
+# mkdocs 1.6: with --strict every warning fails the build, so each of these fails it too.
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+    absolute_links: warn
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: warn
+    unrecognized_links: warn
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - How the controller works:
+      - The cycle and the models: how-it-works.md
+      - Estimator, payload and damping: estimator.md
+      - Safety supervision: safety.md
+  - The command line: cli.md
+  - The plant and scenarios: plant.md
+  - Reading a report: reading-reports.md
+  - The vcan HIL suite: hil.md
+  - Deployment on the winch controller PC: deployment.md
+  - Measured figures: figures.md
+  - Development: development.md
