@@ -86,6 +86,16 @@ def test_the_readme_has_the_two_quick_start_commands():
     assert ".venv/bin/python -m pytest" in text
 
 
+def test_the_readme_links_into_the_site_and_every_link_resolves():
+    text = README.read_text()
+    assert "pip install -e '.[docs]' && mkdocs serve" in text
+    links = re.findall(r"\]\(([^)\s]+)\)", text)
+    local = [link.split("#")[0] for link in links if not re.match(r"^[a-z]+://", link)]
+    assert any(link.startswith("docs/") for link in local), "the README links into no page of docs/"
+    broken = [link for link in local if link and not (ROOT / link).is_file()]
+    assert not broken, f"README.md links to files that do not exist: {broken}"
+
+
 def test_every_headline_figure_of_the_readme_is_on_the_figures_page_with_its_command():
     rows = section_table_rows(README.read_text(), HEADLINE_HEADING)
     assert len(rows) >= 3, f"README.md: no headline table under {HEADLINE_HEADING!r}"
