@@ -48,6 +48,11 @@ def section_table_rows(text: str, heading: str) -> list[str]:
     return rows[2:]  # without the header and its |---| line
 
 
+def has_number(text: str, number: str) -> bool:
+    """``number`` occurs in ``text`` as a whole number (94 is not in 0.94 or 194)."""
+    return re.search(rf"(?<![\d.,]){re.escape(number)}(?![\d]|[.,]\d)", text) is not None
+
+
 def cells(row: str) -> list[str]:
     return [c.strip() for c in re.split(r"(?<!\\)\|", row.strip().strip("|"))]
 
@@ -110,7 +115,7 @@ def test_every_headline_figure_of_the_readme_is_on_the_figures_page_with_its_com
         assert command.startswith("`") and command.endswith("`"), f"no command for {what!r}: {command!r}"
         assert re.search(r"\b20\d\d-\d\d-\d\d\b", machine), f"no date for {what!r}: {machine!r}"
         for number in NUMBER.findall(figure):
-            assert number in body, f"{what!r}: {number} of {figure!r} is in no section of docs/figures.md"
+            assert has_number(body, number), f"{what!r}: {number} of {figure!r} is in no section of docs/figures.md"
 
 
 def test_the_headline_check_catches_a_figure_that_is_not_on_the_figures_page(tmp_path):
@@ -120,7 +125,8 @@ def test_the_headline_check_catches_a_figure_that_is_not_on_the_figures_page(tmp
     rows = section_table_rows(page, HEADLINE_HEADING)
     assert rows == [row]
     body = " ".join(line for line in page.splitlines() if line not in rows)
-    assert not all(n in body for n in NUMBER.findall(cells(row)[1]))
+    assert not all(has_number(body, n) for n in NUMBER.findall(cells(row)[1]))
+    assert has_number("rms 0.94 / 2.74 mm", "2.74") and not has_number("rms 0.94 / 2.74 mm", "94")
 
 
 def test_every_page_under_docs_is_in_the_nav_and_every_nav_entry_exists():
