@@ -68,7 +68,7 @@ def _run(prefix: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess
     """`cablebot run --duration 2` (paced) under ``prefix``; its completed process and run.json.
 
     A paced run on a shared VM can end in a supervision fault when the whole process is stalled for
-    longer than the drives' time-outs (README: the paced runs' overruns). Such a run (exit 1 or 3 with a
+    longer than the drives' time-outs (docs/figures.md: the paced runs' overruns). Such a run (exit 1 or 3 with a
     run folder) is tried once more; anything else, or a second fault, fails with both outputs.
     """
     tries = []

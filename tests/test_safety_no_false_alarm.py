@@ -5,7 +5,7 @@ The plant is the command line's default (``default_plant_kind()``: the dynamic M
 build has it, else the static twin; the run records which). The thesis path runs whole (27 s); the
 sweep (928 s, about 7 minutes of lockstep per run) runs whole with the gust and the payload, and is cut
 at 30 s (``finished`` at --duration) with every scenario; ``python tests/test_safety_no_false_alarm.py``
-gives the README's table.
+gives the table of docs/figures.md (safety supervision).
 With TPDOs lost the lockstep loop waits 50 ms for the missing one instead of 0.5 s (the in-process
 emulator answers within a millisecond; a TPDO not there by then is lost).
 """
@@ -71,7 +71,7 @@ def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
 
 
 if __name__ == "__main__":
-    # python tests/test_safety_no_false_alarm.py OUT_DIR [SWEEP_S_WITH_TPDO_LOSS]: the README's table
+    # python tests/test_safety_no_false_alarm.py OUT_DIR [SWEEP_S_WITH_TPDO_LOSS]: the table of docs/figures.md
     # (the whole sweep; with TPDO loss, whose lockstep waits make it long, cut at that many s, 0: whole)
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "logs/safety-nfa")
     cut = float(sys.argv[2]) if len(sys.argv) > 2 else 300.0  # (0: the whole sweep)

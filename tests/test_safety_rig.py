@@ -2,7 +2,7 @@
 (tests/safety_scenarios/), on the embedded rig (the static twin, and the dynamic plant where
 parametrised), measured from the run folder.
 
-``python tests/test_safety_rig.py OUT_DIR`` runs every detection once and prints the README's latency
+``python tests/test_safety_rig.py OUT_DIR`` runs every detection once and prints the latency
 table (event -> quick stop, cycles and ms) measured from the run folders it writes.
 """
 

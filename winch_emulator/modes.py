@@ -13,7 +13,7 @@ P_i = I_xy - u_i u_i^T the horizontal projector normal to the cable's vertical p
 tension H_i turns with the cable: a geometric stiffness H_i / s_i). Gravity and a constant external
 force add nothing to K. The natural frequencies are those of the effector's mass m on K:
 omega^2 = eig(K / m); the ropes' own inertia is neglected here (the dynamic plant has it: with the
-thesis' ropes, 2.5 kg/m, it lowers the vertical frequency, see the README).
+thesis' ropes, 2.5 kg/m, it lowers the vertical frequency: docs/figures.md, the plant).
 
 Independent of the static plant's solver on purpose (its own catenary Newton): the test compares
 both with mechanics.md's figures.

@@ -13,7 +13,7 @@ after the TPDOs instead of at the next SYNC (``CanAdapter(defer_advance=False)``
 before the rig deferred it), so that the two arrangements are measured side by side on the same
 machine: the plant's sub-steps then run while the loop computes.
 
-Measures the machine it runs on (quote its load: an idle machine for the README's figure). Exit codes:
+Measures the machine it runs on (quote its load: an idle machine for the figure on docs/figures.md). Exit codes:
 0 every run finished without an overrun; 1 some run did not (a fault, or an overrun); 2 bad input.
 """
 

@@ -294,7 +294,7 @@ def main(args: argparse.Namespace) -> int:
     warnings = reachability_problems(executable, args.user)
     if installing and warnings:
         raise InputError(f"{warnings[0]}: install cablebot into a virtual environment of a system Python "
-                         "under /opt (README: Deploying on the winch controller PC)")
+                         "under /opt (docs/deployment.md: the service user and its privileges)")
     if installing and os.geteuid() != 0:
         raise InputError("service install writes /etc/systemd/system and creates a system user: run it as root "
                          "(or stage the files with --root DIR, or look with --dry-run)")
