@@ -1,11 +1,11 @@
 # The documentation site: `pip install -e '.[docs]' && mkdocs serve` (http://127.0.0.1:8000),
 # `mkdocs build --strict` in .ci/run. Every page under docs/ must be in the nav below
-# (tests/test_docs.py checks it, and --strict fails on an omitted page or a broken link).
+# (tests/test_docs.py checks it, and --strict fails on an omitted page or a broken link; plain
+# `mkdocs serve` only warns, so that a page being written can be looked at).
 site_name: cablebot
 site_description: Winch controller for large sagging-cable robots, and the emulated drives and plant to test it against
 docs_dir: docs
 site_dir: site
-strict: true
 
 theme:
   name: material
