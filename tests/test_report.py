@@ -246,7 +246,8 @@ def test_report_of_a_run_stopped_by_a_lost_drive(tmp_path):
     ev = _section(md, "Events")
     assert _table_rows(ev)["fault"] == ["1"] and _table_rows(ev)["quick_stop"] == ["1"]
     assert faults[0]["detail"]["reason"] in ev
-    assert "| stop_reason | fault |" in _section(md, "Run")
+    assert "| stop reason | fault | - |" in _section(md, "Run")
+    assert "| stop_reason | fault |" in _section(md, "Appendix: the summary as recorded")
     cycles = _read_csv_independently(run / "cycles.csv")
     rows = _table_rows(_section(md, "CAN"))
     # drive 3's TPDOs end at the fault, the others' go on through the controlled stop

@@ -5,6 +5,11 @@
 and lists what it could not read; the report has a section saying so. Only a path that is not a run
 folder at all raises :class:`protocol.errors.InputError`.
 
+The report opens with its verdict (:mod:`controller.report.verdict`: the outcome, tracking, cycle
+time against the period, overruns, faults ..., each marked pass / warn / fail against a bound the
+run records); run.json's summary follows grouped by topic (:mod:`controller.report.summary`), and an
+appendix holds it as the recorder wrote it. docs/reports.md says how to read a report.
+
 Figures for people are rounded in one place, :mod:`controller.report.numbers` (``human``, ``fmt``),
 which the run's terminal summary uses too; run.json and the CSVs keep full precision.
 
@@ -19,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from . import budget, canbus
+from . import budget, canbus, verdict
 from .cyclictest import finish_cyclictest, load_cyclictest, start_cyclictest
 from .figures import draw_all
 from .html import render_html
@@ -66,7 +71,8 @@ def write_report(run_dir: str | Path, figures: bool = True) -> ReportResult:
     md.write_text(render_markdown(doc, path), encoding="utf-8")
     html = path / REPORT_HTML
     html.write_text(render_html(doc), encoding="utf-8")
-    summary = {"budget": budget.summary_dict(data), "can": canbus.summary_dict(data),
+    summary = {"verdict": verdict.to_dict(verdict.verdict(data)),
+               "budget": budget.summary_dict(data), "can": canbus.summary_dict(data),
                "cyclictest": machine.to_dict() if machine else None}
     return ReportResult(path, md, html, figs, data.problems + fig_problems, summary)
 

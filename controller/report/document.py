@@ -39,7 +39,30 @@ class Figure:
     caption: str
 
 
-Block = Heading | Para | Bullets | Table | Code | Figure
+#: The marks of a verdict row: judged against a bound ("pass", "warn", "fail"), or "" (no bound).
+MARKS = ("pass", "warn", "fail", "")
+
+
+@dataclass
+class VerdictRow:
+    """One line of the verdict: what it is about, this run's figures, the bound it is judged against."""
+
+    mark: str       # one of MARKS
+    item: str
+    value: str
+    bound: str = ""
+
+
+@dataclass
+class Verdict:
+    """The report's opening: the overall mark (the worst row's), a one-line headline, the rows."""
+
+    overall: str
+    headline: str
+    rows: list[VerdictRow]
+
+
+Block = Heading | Para | Bullets | Table | Code | Figure | Verdict
 
 
 @dataclass

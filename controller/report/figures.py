@@ -249,6 +249,70 @@ def errors(data: RunData, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def verdict_figure(data: RunData, path: Path) -> Path | None:
+    """The verdict's two questions side by side: the tracking (and estimate) error against the pose
+    bounds the verdict judges them by, and the cycle's compute time against the period and budget."""
+    from . import verdict
+
+    t = _time(data)
+    track = pose_error_mm(data, "true", "desired")
+    est = pose_error_mm(data, "est", "true")
+    cyc = data.col("t_cycle_us")
+    has_err = bool(np.isfinite(track).any() or np.isfinite(est).any())
+    has_cyc = bool(np.isfinite(cyc).any())
+    if not (has_err or has_cyc):
+        return None
+    fig, ax = _new(1, 2, w=12.0, h=3.0)
+    a, b = ax[0, 0], ax[0, 1]
+    if has_err:
+        bounds = verdict.pose_bounds(data)
+        a.plot(t, track, lw=0.8, label="tracking (true - desired)")
+        if np.isfinite(est).any():
+            a.plot(t, est, lw=0.8, label="estimate (estimated - true)", alpha=0.8)
+        top = float(np.nanmax(np.concatenate([track[np.isfinite(track)], est[np.isfinite(est)]])))
+        off = []
+        for v, style, name in ((bounds.pass_mm, "--", "pass"), (bounds.fail_mm, "-", "fail")):
+            if not math.isfinite(v):
+                continue
+            # a bound far above the errors would flatten them: named in the title instead
+            if top > 0.3 * v:
+                a.axhline(v, color="tab:red" if name == "fail" else "tab:green", lw=0.9, ls=style,
+                          label=f"{name} bound {v:g} mm")
+            else:
+                off.append(f"{name} {v:g} mm")
+        a.set_ylim(bottom=0)
+        a.legend(fontsize="small", loc="best")
+    else:
+        a.text(0.5, 0.5, "no plant truth: tracking unknown", ha="center", va="center", transform=a.transAxes)
+    a.set_xlabel("t, s")
+    a.set_ylabel("error, mm")
+    a.set_title("tracking and estimate error" + (f" (bounds off the scale: {', '.join(off)})"
+                                                  if has_err and off else ""))
+    if has_cyc:
+        b.plot(t, cyc, lw=0.6, label="cycle compute")
+        period = budget.period_us(data)
+        if math.isfinite(period):
+            b.axhline(period, color="k", lw=0.9, ls="--", label=f"period {period:g} us")
+        cap = budget.stage_budgets(data).get("cycle", math.nan)
+        if math.isfinite(cap) and cap != period:
+            b.axhline(cap, color="tab:red", lw=0.9, label=f"cycle budget {cap:g} us")
+        b.set_yscale("log")
+        b.legend(fontsize="small", loc="lower right")
+    b.set_xlabel("t, s")
+    b.set_ylabel("compute, us")
+    b.set_title("cycle compute time against the period")
+    # the first fault, where the run was stopped (events.jsonl t_s: the loop's time, as cycles.csv's)
+    t_fault = next((e.get("t_s") for e in data.events if e.get("kind") == "fault"
+                    and isinstance(e.get("t_s"), (int, float))), None)
+    if t_fault is not None:
+        for axis in (a, b):
+            axis.axvline(float(t_fault), color="tab:red", lw=1.2, ls=":", label="fault")
+        b.legend(fontsize="small", loc="lower right")
+        if has_err:
+            a.legend(fontsize="small", loc="best")
+    return _save(fig, path)
+
+
 def tension_bounds(data: RunData) -> tuple[float, float]:
     robot = data.run.get("robot")
     lo, hi = math.nan, math.nan
@@ -410,6 +474,8 @@ TRUTH_FIGURES = frozenset({"fig_mass.png", "fig_payload.png"})
 
 #: (file name, caption, drawing function) of every figure, in report order.
 FIGURES: tuple[tuple[str, str, Callable[..., Path | None]], ...] = (
+    ("fig_verdict.png", "The verdict: tracking and estimate error against the pose bounds; cycle compute "
+                        "against the period", verdict_figure),
     ("fig_lateness.png", "Cycle-start lateness histogram", lateness_histogram),
     ("fig_stages.png", "Stage and cycle compute times against their budgets", stage_times),
     ("fig_iterations.png", "Solver iterations against their caps; QP fallbacks", iterations),

@@ -17,14 +17,17 @@ from typing import Any
 import numpy as np
 
 from . import budget, canbus, figures
+from . import summary as summary_groups
+from . import verdict as verdict_rows
 from .cyclictest import CyclictestResult
 from .document import Bullets, Code, Document, Figure, Heading, Para, Table
 from .load import RunData
 from .numbers import fmt, human, human_json
 
+APPENDIX_TITLE = "Appendix: the summary as recorded"
 SECTION_TITLES = (
-    "Run", "Missing or damaged files", "Budget", "Lateness", "Iteration budgets", "CAN", "Motion", "Events",
-    "Machine and software",
+    "Verdict", "Run", "Missing or damaged files", "Budget", "Lateness", "Iteration budgets", "CAN", "Motion", "Events",
+    "Machine and software", APPENDIX_TITLE,
 )
 HISTOGRAM_TEXT_FILE = "lateness_histogram.txt"
 MAX_EVENT_ROWS = 200
@@ -64,17 +67,56 @@ def _flatten(obj: Any, prefix: str = "") -> list[tuple[str, str]]:
     return [(prefix.rstrip("."), _value_text(obj))]
 
 
+def verdict_section(doc: Document, data: RunData, figs: dict[str, Path], extra_problems: list[str]) -> None:
+    """The verdict (controller/report/verdict.py) and the figures that answer it, first in the report."""
+    doc.add(Heading(1, "Verdict"), verdict_rows.verdict(data))
+    problems = data.problems + extra_problems
+    if problems:
+        doc.add(Para(f"**{len(problems)} part(s) of the run folder are missing or damaged** (listed under "
+                     "\"Missing or damaged files\"): the rows above are built from what could be read."))
+    _fig(doc, figs, "fig_verdict.png")
+
+
 def run_section(doc: Document, data: RunData) -> None:
-    r = data.run
+    """run.json's configuration and summary grouped by topic, each key with a label and its unit."""
     doc.add(Heading(1, "Run"))
-    rows = [[k, human(r.get(k), 4) if isinstance(r.get(k), float) else ("-" if r.get(k) is None else str(r.get(k)))]
-            for k in ("run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory",
-                      "method", "interface", "channel", "bitrate_bit_s")]
-    rows.append(["cycles recorded", str(data.n_cycles)])
-    doc.add(Table(["item", "value"], rows))
-    summary = r.get("summary")
+    summary = verdict_rows.summary_of(data)
+    groups = summary_groups.grouped(summary, data.run)
+    for group, rows in groups.items():
+        if group == summary_groups.SAFETY:
+            continue
+        doc.add(Heading(2, group))
+        if group == summary_groups.STARTUP:
+            doc.add(Para("Seconds from the start of the command (run.json `wall_s`): where a run's start-up "
+                         "time goes."))
+        doc.add(Table(["", "value", "unit"], rows))
+    doc.add(Heading(2, summary_groups.SAFETY))
+    table = summary_groups.safety_table(summary)
+    if table is not None:
+        doc.add(Para("Per drive (controller/loop/safety.py and can_io.py count them; the faults are listed under "
+                     "\"Events\"):"), Table(*table))
+    rows = groups.get(summary_groups.SAFETY, [])
+    if rows:
+        doc.add(Table(["whole run", "value", "unit"], rows))
+    if table is None and not rows:
+        doc.add(Para("Not recorded: the run folder predates the safety supervision's counters."))
+    if summary:
+        doc.add(Para(f"Every key of run.json's summary, as the recorder wrote it, is in \"{APPENDIX_TITLE}\"."))
+    else:
+        doc.add(Para("run.json holds no summary (the run was cut short before it wrote one, or run.json is "
+                     "damaged): the figures above come from cycles.csv and events.jsonl."))
+
+
+def appendix_section(doc: Document, data: RunData) -> None:
+    """run.json's summary as the recorder wrote it: raw dotted keys, in its order (numbers rounded)."""
+    doc.add(Heading(1, APPENDIX_TITLE))
+    summary = data.run.get("summary")
     if isinstance(summary, dict) and summary:
-        doc.add(Para("Summary the run recorded:"), Table(["key", "value"], [[k, v] for k, v in _flatten(summary)]))
+        doc.add(Para("run.json's `summary`, every key (dotted: nested objects; lists of objects numbered from 1), "
+                     "in the recorder's order; run.json itself keeps the full precision:"),
+                Table(["key", "value"], [[k, v] for k, v in _flatten(summary)]))
+    else:
+        doc.add(Para("run.json holds no summary."))
 
 
 def problems_section(doc: Document, data: RunData, extra: list[str]) -> None:
@@ -423,17 +465,6 @@ def events_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
                 Table(["cycle", "node", "kind", "reason"],
                       [[fmt(f.get("cycle")), fmt(f.get("node")) if f.get("node") is not None else "-",
                         str(f.get("kind", "")), str(f.get("reason", ""))] for f in faults if isinstance(f, dict)]))
-    safety = summary.get("safety") if isinstance(summary.get("safety"), dict) else None
-    if safety:
-        rows = []
-        for key in ("tpdo_rejected", "tpdo_bad_length"):
-            v = safety.get(key)
-            if isinstance(v, dict):
-                rows.append([key.replace("_", " ") + " (per node)", ", ".join(f"{k}: {n}" for k, n in v.items())])
-        for key in ("bad_frames", "targets_clamped_cycles", "estimator_bound", "mass_from_load_cells_kg"):
-            if key in safety:
-                rows.append([key.replace("_", " "), fmt(safety[key])])
-        doc.add(Para("Safety supervision (controller/loop/safety.py):"), Table(["count", "value"], rows))
     counts = Counter(str(e.get("kind")) for e in data.events)
     if counts:
         doc.add(Table(["kind", "count"], [[k, str(v)] for k, v in sorted(counts.items())]))
@@ -518,6 +549,7 @@ def build_document(data: RunData, figs: dict[str, Path], machine: CyclictestResu
                    extra_problems: list[str]) -> Document:
     run_id = data.run.get("run_id") or data.run_dir.name
     doc = Document(f"cablebot run report: {run_id}")
+    verdict_section(doc, data, figs, extra_problems)
     run_section(doc, data)
     problems_section(doc, data, extra_problems)
     budget_section(doc, data, figs)
@@ -527,4 +559,5 @@ def build_document(data: RunData, figs: dict[str, Path], machine: CyclictestResu
     motion_section(doc, data, figs)
     events_section(doc, data, figs)
     machine_section(doc, data)
+    appendix_section(doc, data)
     return doc
