@@ -320,3 +320,15 @@ def test_a_run_recorded_now_opens_with_its_verdict(tmp_path):
     assert rows["Outcome"][0] == "PASS" and rows["Faults and safety"][0] in ("PASS", "WARN")
     summary = _meta(tmp_path / "r")["summary"]
     assert f"max {human(summary['tracking_error_mm']['max'])} mm" in rows["Tracking error"][1]
+
+
+def test_a_verdict_on_part_of_the_records_is_no_pass(tmp_path):
+    """cycles.csv lost: the rows run.json can answer are still judged, the headline warns and says why."""
+    run = _copy(tmp_path, "run_dynamic")
+    (run / "cycles.csv").unlink()
+    md = write_report(run, figures=False).markdown.read_text()
+    _head, rows, before = first_table(md)
+    summary = _meta(run)["summary"]
+    assert rows["Outcome"][0] == "PASS" and f"{summary['cycles']} cycles" in rows["Outcome"][1]
+    assert rows["Cycle compute"][0] == "-" and "no cycle times recorded" in rows["Cycle compute"][1]
+    assert re.search(r"^\*\*WARN\*\*: .*records incomplete: cycles.csv is missing", before, flags=re.M)

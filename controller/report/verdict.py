@@ -5,7 +5,8 @@ The rows (:func:`verdict`), in order: outcome, tracking error, estimate error, c
 period, overruns and skipped periods, the worst stage against its budget, faults and safety counters,
 CAN, payload, plant, machine, real-time grant: twelve at most. Each row's mark is ``pass``, ``warn`` or
 ``fail`` when there is a bound, ``""`` (information) when there is none or the run cannot show it (a
-lockstep run has no lateness; a deployment has no plant truth). The overall mark is the worst row's.
+lockstep run has no lateness; a deployment has no plant truth). The overall mark is the worst row's,
+and at least ``warn`` when a part of the run folder is missing or damaged (the headline names it).
 
 The bounds come from the run folder: the period and the stage budgets of run.json, the robot
 description recorded in it (``safety.encoder_tolerance_m``, ``drive.following_error_window_m``,
@@ -190,7 +191,11 @@ def outcome(data: RunData) -> tuple[str, str, str]:
     faults = _faults(data)
     run_s = _motion_s(data)
     asked = data.number("duration_s")
-    span = _n(data.n_cycles, "cycle") + (f", {human(run_s)} s of motion" if math.isfinite(run_s) else "")
+    n = data.n_cycles
+    recorded = _num(summary_of(data).get("cycles"))
+    if n == 0 and math.isfinite(recorded):
+        n = int(recorded)  # cycles.csv missing or damaged: the count the recorder wrote
+    span = _n(n, "cycle") + (f", {human(run_s)} s of motion" if math.isfinite(run_s) else "")
     if math.isfinite(asked):
         span += f"; {human(asked)} s asked"
     if faults:
@@ -474,6 +479,10 @@ def verdict(data: RunData) -> Verdict:
                                      f"warn: {', '.join(warns)}" if warns else "") if x)
     else:
         tail = "every bound met" if overall == PASS else "nothing to judge"
+    if data.problems:
+        # a verdict on part of the records is no pass: at least a warning, and it says why
+        overall = worst([overall, WARN])
+        tail += f"; records incomplete: {'; '.join(data.problems)}"
     return Verdict(overall, f"{short} - {tail}.", rows)
 
 
