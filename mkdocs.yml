@@ -60,7 +60,9 @@ nav:
       - Safety supervision: safety.md
   - The command line: cli.md
   - The plant and scenarios: plant.md
-  - Reading a report: reading-reports.md
+  - Reports:
+      - The verdict and the sections: reports.md
+      - Reading a run's figures: reading-reports.md
   - The vcan HIL suite: hil.md
   - Deployment on the winch controller PC: deployment.md
   - Measured figures: figures.md
