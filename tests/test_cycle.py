@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from controller.loop.cycle import ControlCycle, CycleConfig
 from controller.loop.trajectory import load_trajectory
@@ -42,6 +43,7 @@ def test_one_ipk_round_per_cycle_at_the_loops_tolerance_commands_the_converged_l
     assert np.abs(L1 - L2).max() < 5e-6  # m: what the second round would have changed
 
 
+@pytest.mark.slow
 def test_thesis_run_json_on_stdout_parses(tmp_path):
     out = subprocess.run([sys.executable, "-m", "controller", "run", "--method", "thesis", "--lockstep",
                           "--duration", "3", "--json", "--no-realtime", "--log-dir", str(tmp_path)],

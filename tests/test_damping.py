@@ -179,6 +179,7 @@ def _ringing_mm(c, t0, t1):
     return 0.5 * float(np.nanmax(ez) - np.nanmin(ez))
 
 
+@pytest.mark.slow
 def test_lockstep_damping_shortens_the_ringing_after_a_100_kg_payload(tmp_path):
     on, c_on = _ramp_run(tmp_path, "damp_on", True)
     off, c_off = _ramp_run(tmp_path, "damp_off", False)
@@ -206,6 +207,7 @@ def test_lockstep_damping_shortens_the_ringing_after_a_100_kg_payload(tmp_path):
     assert np.nanmean(c_on["damping_active"]) > 0.9
 
 
+@pytest.mark.slow
 def test_cli_damping_flag(tmp_path):
     import json
     import subprocess

@@ -179,6 +179,7 @@ def test_settles_within_a_millimetre_of_the_pose_at_the_snapshot_poses():
 # --- dynamics against modes ----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_light_ropes_vertical_frequency_matches_modes_within_2_percent():
     robot, p, t, z, _ = released(LIGHT + UNDAMPED, 6.0)
     f_modes = modes(robot, (0.0, 0.0, 0.0)).frequencies_hz[0]
@@ -189,6 +190,7 @@ def test_light_ropes_vertical_frequency_matches_modes_within_2_percent():
     assert np.abs(z[half:]).max() > 0.98 * np.abs(z[:half]).max()
 
 
+@pytest.mark.slow
 def test_default_damping_decays_at_the_configured_ratio_within_20_percent():
     robot, p, t, z, _ = released(LIGHT + ["plant.drag_coefficient=0"], 8.0)
     assert p.damping_ratio == 0.02
@@ -207,6 +209,7 @@ def test_real_ropes_lower_the_vertical_frequency():
     assert 0.6 * f_modes < f < 0.9 * f_modes, (f, f_modes)
 
 
+@pytest.mark.slow
 def test_energy_is_conserved_over_60_s_of_free_motion():
     robot = load_robot(None, UNDAMPED)
     eq, L = started(robot)

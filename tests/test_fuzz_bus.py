@@ -136,20 +136,24 @@ def test_garbage_on_the_drives_tpdo_ids_is_rejected_counted_and_faults_the_drive
     assert_targets_within_limits(summary["run_dir"])
 
 
-def test_random_traffic_on_unused_ids_changes_nothing(tmp_path, no_thread_errors):
+# The fast tier sends a tenth of the frames over a quarter of the run; the slow tier all of them.
+@pytest.mark.parametrize("total, duration_s", [(5_065, 3.0), pytest.param(50_650, 12.0, marks=pytest.mark.slow)])
+def test_random_traffic_on_unused_ids_changes_nothing(tmp_path, no_thread_errors, total, duration_s):
     unused = [c for c in range(0x800) if c not in USED]
-    hooks, st = third_node(unused, per_sync=45, total=50_650, seed=12)
-    summary, _ = run_embedded(ROBOT, _opts(tmp_path, "unused", duration_s=12.0), rig_hooks=hooks)
+    hooks, st = third_node(unused, per_sync=45, total=total, seed=12)
+    summary, _ = run_embedded(ROBOT, _opts(tmp_path, "unused", duration_s=duration_s), rig_hooks=hooks)
     st["bus"].shutdown()
     assert not no_thread_errors
-    assert st["sent"] == 50_650
+    assert st["sent"] == total
     assert summary["stop_reason"] == "finished" and summary["faults"] == []
     assert summary["tracking_error_mm"]["max"] < 2.0
     sa = summary["safety"]
     assert sum(sa["tpdo_rejected"].values()) == 0 and sa["targets_clamped_cycles"] == 0
 
 
-def test_fuzz_100k_frames_every_cob_id_every_length(tmp_path, no_thread_errors, caplog):
+# The fast tier fuzzes with 10,000 frames at that SYNC, the slow tier with the 100,000.
+@pytest.mark.parametrize("total", [10_000, pytest.param(100_000, marks=pytest.mark.slow)])
+def test_fuzz_100k_frames_every_cob_id_every_length(tmp_path, no_thread_errors, caplog, total):
     caplog.set_level(logging.ERROR)
     # All 100,000 at one SYNC of the cyclic phase: such traffic (random RPDOs, NMT, EMCY and heartbeat
     # frames among it) ends any run within a few cycles (the drives' EMCY 0x8210 on a short RPDO, an
@@ -157,11 +161,11 @@ def test_fuzz_100k_frames_every_cob_id_every_length(tmp_path, no_thread_errors, 
     # while the controller runs.
     # They go out before that SYNC's TPDOs (the hook runs first), and the lockstep loop waits for
     # those TPDOs up to 10 s: the controller is mid-cycle, reading the frames, all the while.
-    hooks, st = third_node(range(0x800), per_sync=100_000, total=100_000, seed=2026, start_sync=16)
+    hooks, st = third_node(range(0x800), per_sync=total, total=total, seed=2026, start_sync=16)
     summary, ctl = run_embedded(ROBOT, _opts(tmp_path, "fuzz", duration_s=3.0, tpdo_wait_lockstep_s=10.0),
                                 rig_hooks=hooks)
     st["bus"].shutdown()
-    assert st["sent"] == 100_000
+    assert st["sent"] == total
     assert not no_thread_errors
     # No exception in the controller: its listener never raises and python-can's notifier never died
     # (it would log through "can"). canopen's own handlers (the controller's RemoteNodes' EMCY /

@@ -131,7 +131,9 @@ def test_an_infeasible_trajectory_is_refused_before_any_frame_moves_a_winch(tmp_
     assert seen == []  # nothing was sent: the check comes before the configuration phase
 
 
-@pytest.mark.parametrize("rate", [100.0, 250.0, 1000.0])
+# (100 Hz in the fast tier; the faster rates, whose runs have 2.5 and 10 times the cycles, in the slow one)
+@pytest.mark.parametrize("rate", [100.0, pytest.param(250.0, marks=pytest.mark.slow),
+                                  pytest.param(1000.0, marks=pytest.mark.slow)])
 def test_warm_started_ipk_needs_at_most_3_iterations_per_cable_per_cycle(tmp_path, rate):
     summary, _ = run_embedded(ROBOT, _opts(tmp_path, rate_hz=rate, duration_s=1.5), plant="static")  # the static twin's bound
     assert summary["stop_reason"] == "finished"

@@ -34,6 +34,7 @@ def _col(rows, name):
     return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows])
 
 
+@pytest.mark.slow
 def test_a_platform_100_kg_heavier_than_the_model_static_plant(tmp_path):
     off, rows_off = _run(tmp_path, "off", mass_estimation=False)
     on, rows_on = _run(tmp_path, "on", mass_estimation=True)
@@ -73,6 +74,7 @@ def _rms(a):
     return float(np.sqrt(np.mean(a * a)))
 
 
+@pytest.mark.slow
 def test_dynamic_plant_feedforward_and_mass_estimation_track_within_1_mm_rms(tmp_path):
     on, rows_on = _dyn(tmp_path, "on")
     off, rows_off = _dyn(tmp_path, "off", feedforward=False, mass_estimation=False, damping=False)
@@ -85,6 +87,7 @@ def test_dynamic_plant_feedforward_and_mass_estimation_track_within_1_mm_rms(tmp
     assert np.nanmax(np.abs(m - ROBOT.mass)) < 8.0  # the estimate stays near the true (= model) mass
 
 
+@pytest.mark.slow
 def test_the_estimator_can_take_the_ropes_vertical_inertia_off_the_load_cells(tmp_path):
     # payload.tension_inertia_N_s2_m (off by default): the thesis path's vertical legs accelerate the
     # 560 kg of rope too, which the tower tensions carry and the quasi-static catenaries do not explain.
@@ -102,6 +105,7 @@ def test_the_estimator_can_take_the_ropes_vertical_inertia_off_the_load_cells(tm
     assert _rms(tr) <= 1.0 and np.nanmax(tr) <= 3.0
 
 
+@pytest.mark.slow
 def test_dynamic_plant_a_100_kg_payload_ramped_in_during_the_motion(tmp_path):
     from winch_emulator.scenario import load_scenario
 
@@ -146,6 +150,7 @@ def test_dynamic_plant_one_load_cell_20_percent_high_is_rejected_and_the_mass_he
     assert np.nanmax(_col(rows, "tracking_error_mm")) <= 5.0
 
 
+@pytest.mark.slow
 def test_dynamic_plant_100_kg_heavier_than_the_model_from_the_start(tmp_path):
     """The robot is 100 kg heavier than its description: the estimator weighs it at rest, the encoder
     reference is set again for that mass (a heavier platform hangs on longer cables at the start
@@ -163,6 +168,7 @@ def test_dynamic_plant_100_kg_heavier_than_the_model_from_the_start(tmp_path):
     assert len(weighed) >= 2  # weighed, reference set again, weighed again
 
 
+@pytest.mark.slow
 def test_the_payload_floor_an_oracle_mass_still_rings_on_the_heavy_ropes_and_not_on_light_ones(tmp_path):
     """The +100 kg ramp's floor (controller/commands/payload_floor.py): told the plant's true mass every
     cycle (no estimator lag, no low-pass), the wrench's quasi-static lengths still leave the platform

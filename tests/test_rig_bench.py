@@ -3,6 +3,8 @@ bad input is one line and exit 2."""
 
 import json
 
+import pytest
+
 from controller.commands import rig_bench
 
 
@@ -12,6 +14,8 @@ def test_bad_input_is_one_line_and_exit_2(capsys):
     assert len(err) == 1 and "--runs" in err[0]
 
 
+@pytest.mark.slow
+@pytest.mark.paced
 def test_a_short_run_reports_the_cycle_and_its_stages_from_the_run_folder(tmp_path, capsys):
     rc = rig_bench.main(["--runs", "1", "--seconds", "1", "--plant", "static", "--log-dir", str(tmp_path), "--json"])
     out = json.loads(capsys.readouterr().out)

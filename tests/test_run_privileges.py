@@ -89,6 +89,8 @@ def _run(prefix: list[str], tmp_path: Path) -> tuple[subprocess.CompletedProcess
     pytest.fail("\n---\n".join(tries))
 
 
+@pytest.mark.slow
+@pytest.mark.paced
 def test_run_with_only_cap_sys_nice_and_cap_ipc_lock_gets_sched_fifo_and_mlockall(tmp_path):
     proc, run = _run(_drop(["sys_nice", "ipc_lock"]), tmp_path)
     assert "stop: finished" in proc.stdout and run["summary"]["stop_reason"] == "finished"
@@ -102,6 +104,8 @@ def test_run_with_only_cap_sys_nice_and_cap_ipc_lock_gets_sched_fifo_and_mlockal
     assert "not granted" not in proc.stderr
 
 
+@pytest.mark.slow
+@pytest.mark.paced
 def test_run_with_no_capability_finishes_and_says_what_was_refused(tmp_path):
     proc, run = _run(_drop([]), tmp_path)
     assert "stop: finished" in proc.stdout and run["summary"]["stop_reason"] == "finished"
@@ -129,6 +133,8 @@ def _can_raise(limit: int, value: int) -> bool:
                     and not (_cap_eff() >> CAP_SYS_RESOURCE & 1),
                     reason="the hard RLIMIT_RTPRIO/RLIMIT_MEMLOCK are low here and CAP_SYS_RESOURCE is missing "
                            "(a container): the unit's LimitRTPRIO=/LimitMEMLOCK= cannot be reproduced")
+@pytest.mark.slow
+@pytest.mark.paced
 def test_run_as_the_unit_starts_it_no_capability_and_the_two_rlimits(tmp_path):
     """As systemd starts the service: SCHED_FIFO 40 with reset-on-fork, LimitRTPRIO=50,
     LimitMEMLOCK=infinity, no capability. The loop raises itself to 50 and locks its memory."""

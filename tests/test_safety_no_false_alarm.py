@@ -40,6 +40,7 @@ def no_false_alarm(tmp, name, trajectory, duration_s=None, plant=PLANT):
     return s
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_thesis_path_runs_to_the_end_without_a_fault(tmp_path, name):
     s = no_false_alarm(tmp_path, name, "thesis")
@@ -47,6 +48,7 @@ def test_thesis_path_runs_to_the_end_without_a_fault(tmp_path, name):
     assert s["safety"]["targets_clamped_cycles"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_sweep_runs_without_a_fault(tmp_path, name):
     s = no_false_alarm(tmp_path, name, "sweep", duration_s=30.0)
@@ -54,6 +56,7 @@ def test_sweep_runs_without_a_fault(tmp_path, name):
     assert s["safety"]["targets_clamped_cycles"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ("gust", "payload_50kg"))
 def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
     """The whole sweep (928 s of emulated time through the four far corners, ~7 minutes each): before
