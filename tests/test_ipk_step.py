@@ -69,8 +69,10 @@ def test_the_fused_step_is_allocate_plus_finish_along_the_thesis_path():
     assert fused.loop_qp.last_iterations == general.loop_qp.last_iterations
 
 
-def test_at_active_bounds_the_fused_step_hands_over_to_the_general_path_with_the_same_numbers():
-    path = sample_path(CORNERS, 0.5, 1e-2)
+# Through the four far corners: 5 cm steps in the fast tier (4,900 poses), 5 mm in the slow one (49,000).
+@pytest.mark.parametrize("dt_s", [0.1, pytest.param(1e-2, marks=pytest.mark.slow)])
+def test_at_active_bounds_the_fused_step_hands_over_to_the_general_path_with_the_same_numbers(dt_s):
+    path = sample_path(CORNERS, 0.5, dt_s)
     fused, general, n_fused, n_general = _walk(path, model=BOUNDED)
     assert n_general > 0 and n_fused > 0.5 * len(path)
 

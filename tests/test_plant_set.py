@@ -146,6 +146,7 @@ def test_one_drives_load_cell_gain_on_the_plant_reaches_that_drives_readings_onl
         assert ratio[i] == pytest.approx(1.0, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_the_report_shows_the_plants_truth_beside_the_estimate(tmp_path, capsys):
     from controller.report import write_report
 
@@ -165,6 +166,7 @@ def test_the_report_shows_the_plants_truth_beside_the_estimate(tmp_path, capsys)
     assert result.problems == []
 
 
+@pytest.mark.slow
 def test_a_twin_plant_is_called_one_in_the_report(tmp_path, capsys):
     from controller.report import write_report
 
