@@ -56,11 +56,19 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "quick_stop_option": ("int", None),
         "quick_stop_decel_m_s2": ("float", "pos"),
         "fault_reaction_cycles": ("int", "nonneg"),
+        "eds": ("str", None),   # the drives' EDS (packaged name or path; default winch_drive.eds)
     },
     # gain and offset_N: the real load cell's calibration error (reading = gain * tension + offset_N
     # + noise); the controller's model keeps 1 and 0, a --plant-set makes the plant's differ.
     "load_cell": {"noise_N": ("float", "nonneg"), "resolution_N": ("float", "pos"), "gain": ("float", "pos"),
-                  "offset_N": ("float", "finite")},
+                  "offset_N": ("float", "finite"),
+                  # where the controller reads the tension (protocol/pdo_layout.py; defaults: today's 0x2100)
+                  "source": ("str", None), "object": ("str", None), "bits": ("int", "pos"), "signed": ("bool", None),
+                  "raw_scale_N": ("float", "finite"), "raw_offset_N": ("float", "finite"),
+                  "node_heartbeat_ms": ("int", "pos")},
+    # The PDO layout the master writes (protocol/pdo_layout.py; optional, default today's layout).
+    "pdo": {**{f"{k}pdo{n}": ("list", None) for k in "rt" for n in (1, 2, 3, 4)},
+            "tpdo_inhibit_100us": ("int", "nonneg"), "tpdo_event_timer_ms": ("int", "nonneg")},
     # The emulated robot's plant (winch_emulator): optional table, every key has a default (_DEFAULTS).
     "plant": {
         "model": ("str", None),
@@ -78,6 +86,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "master_heartbeat_ms": ("int", "pos"),
         "master_heartbeat_timeout_ms": ("int", "pos"),
         "drive_heartbeat_timeout_ms": ("int", "pos"),
+        "line": ("list", None),  # [[bus.line]]: name, interface, channel, bitrate_bit_s (protocol/pdo_layout.py)
     },
     # Optional tables (every key optional; controller/loop/estimator.py PayloadParams has the defaults).
     "payload": {
@@ -164,15 +173,21 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "tpdo_reject_window_ms": ("float", "pos"),
     },
 }
-_OPTIONAL_TABLES = {"payload", "motion", "damping", "rope_identification"}
+_OPTIONAL_TABLES = {"payload", "motion", "damping", "rope_identification", "pdo"}
 _WINCH_SCHEMA: dict[str, tuple[str, str | None]] = {
     "node_id": ("int", "pos"), "anchor_m": ("vec3", "finite"),
     # Optional: this winch's load cell's calibration error, instead of the [load_cell] table's gain and
     # offset_N (the emulated plant's; `--plant-set winch.2.load_cell_gain=1.2`: one cell 20 % high).
     "load_cell_gain": ("float", "pos"), "load_cell_offset_N": ("float", "finite"),
+    # Optional (protocol/pdo_layout.py): the CiA 404 load-cell node of this cable (load_cell.source =
+    # "node"), the drive's EDS (instead of drive.eds; the emulator emulates the model of that EDS), its bus line.
+    "load_cell_node_id": ("int", "pos"), "eds": ("str", None), "bus": ("str", None),
 }
-_WINCH_OPTIONAL = {"load_cell_gain", "load_cell_offset_N"}
-_OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N")}
+_WINCH_OPTIONAL = {"load_cell_gain", "load_cell_offset_N", "load_cell_node_id", "eds", "bus"}
+_OPTIONAL = {("", "name"), ("effector", "external_force_N"), ("load_cell", "gain"), ("load_cell", "offset_N"),
+             ("load_cell", "source"), ("load_cell", "object"), ("load_cell", "bits"), ("load_cell", "signed"),
+             ("load_cell", "raw_scale_N"), ("load_cell", "raw_offset_N"), ("load_cell", "node_heartbeat_ms"),
+             ("drive", "eds"), ("bus", "line")}
 
 #: Values of keys a description may leave out (descriptions written before the safety supervision
 #: keep working). The packaged descriptions set every one explicitly, with the reasons for its value;
@@ -372,7 +387,13 @@ def _check_value(key: str, value: Any, kind: str, constraint: str | None) -> Non
         if constraint in ("nonneg", "nonneg_or_inf") and not x >= 0:
             raise InputError(f"{what}: must be >= 0, got {x}")
 
-    if kind == "str":
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise InputError(f"{key}: expected true or false, got {value!r}")
+    elif kind == "list":
+        if not isinstance(value, list):
+            raise InputError(f"{key}: expected a list, got {value!r}")
+    elif kind == "str":
         if not isinstance(value, str):
             raise InputError(f"{key}: expected a string, got {value!r}")
     elif kind == "int":
@@ -479,6 +500,9 @@ def validate(raw: dict[str, Any]) -> None:
         raise InputError("bus.drive_heartbeat_timeout_ms: must exceed drive.heartbeat_ms")
     if raw["drive"]["quick_stop_option"] not in (-1, 0, 1, 2, 3, 4, 5, 6, 7, 8):
         raise InputError("drive.quick_stop_option: 0x605A must be one of -1, 0..8")
+    from .pdo_layout import validate_layouts
+
+    validate_layouts(raw)
 
 
 def _check_plant(raw: dict[str, Any]) -> None:

@@ -2,7 +2,7 @@
 
 The interface rows are tested on `ip -details -statistics -json link show` output in iproute2's
 format (keys of iplink_can.c); the drive rows against the emulated drives on python-can's in-process
-virtual bus, all present, one missing, one with a wrong TPDO mapping.
+virtual bus, all present, one missing, one whose TPDO mapping differs (reported: the master re-maps it).
 """
 
 from __future__ import annotations
@@ -242,7 +242,8 @@ def test_check_passes_against_the_emulated_drives(emulated, capsys):
         assert answer["status"] == "PASS" and "boot-up after NMT reset communication" in answer["detail"]
         assert "product 0x" in answer["detail"]
         assert rows[f"drive {cable} (node {nid}) objects"]["status"] == "PASS"
-        assert rows[f"drive {cable} (node {nid}) PDO mapping"]["status"] == "PASS"
+        assert rows[f"drive {cable} (node {nid}) PDO mapping"]["status"] == "INFO"
+        assert rows[f"drive {cable} (node {nid}) PDO mapping"]["detail"].endswith("the drive has it already")
     assert rows["bus load"]["status"] == "PASS" and "26.8 %" in rows["bus load"]["detail"]
     assert "no bitrate" in rows["interface"]["detail"]
 
@@ -271,7 +272,7 @@ def test_check_fails_naming_a_missing_drive(emulated, capsys):
     assert "FAIL  drive 3 (node 3)" in table and "preflight: FAIL" in table
 
 
-def test_check_fails_naming_a_wrong_pdo_mapping(emulated, capsys):
+def test_check_reports_a_differing_pdo_mapping_that_the_master_will_write(emulated, capsys):
     channel, adapter = emulated(mode=FREE_RUNNING)   # heard by heartbeat: no reset restores the mapping
     # Unmap TPDO1 of node 2 over SDO as a configuration tool would (CiA 301 remap procedure).
     net = canopen.Network()
@@ -286,9 +287,14 @@ def test_check_fails_naming_a_wrong_pdo_mapping(emulated, capsys):
     finally:
         net.disconnect()
     code, out, rows = _check(capsys, channel)
-    assert code == EXIT_PREFLIGHT_FAILED
-    assert out["failures"] == ["drive 2 (node 2) PDO mapping"]
-    assert "0x1A00:00 is 0, expected 3 entries" in rows["drive 2 (node 2) PDO mapping"]["detail"]
+    # not refused: the master writes the layout in its configuration phase; the row says what and what is there
+    assert code == 0 and out["failures"] == [], out["failures"]
+    row = rows["drive 2 (node 2) PDO mapping"]
+    assert row["status"] == "INFO"
+    assert ("will write RPDO1 0x202 type 1: 0x6040:00/16 + 0x607A:00/32; "
+            "TPDO1 0x182 type 1: 0x6041:00/16 + 0x6064:00/32 + 0x2100:00/16") in row["detail"]
+    assert "the drive has now: TPDO1 0x182 type 1: nothing mapped" in row["detail"]
+    assert rows["drive 1 (node 1) PDO mapping"]["detail"].endswith("the drive has it already")
 
 
 def test_check_fails_a_rate_whose_bus_load_exceeds_the_limit(emulated, capsys):

@@ -14,7 +14,10 @@ What is checked (../shared/spec/can-protocol.md, realtime.md):
 * every drive of the robot description answers: boot-up or heartbeat within a timeout (by
   listening, then after an NMT reset communication addressed to the silent nodes only), SDO read
   of the identity 0x1018 and of the objects the controller needs, CSP in 0x6502;
-* the PDO mapping (0x1600/0x1A00 sub0..n, 0x1400/0x1800 sub1..2) against :mod:`protocol.pdo`;
+* the PDOs: what the master will write in its configuration phase (the description's layout,
+  :mod:`protocol.pdo_layout`) and what the drive has now (every RPDO/TPDO its EDS declares, read
+  with canopen's PDO API); a drive whose mapping differs is no longer refused, the master re-maps it;
+  a CiA 404 load-cell node of a cable answers (identity, the process value object);
 * the worst-case bus load of the configured rate against ``bus.max_load`` of the bitrate;
 * the real-time settings that can be granted (probed in a child process so that the caller's
   scheduling and memory locks are untouched), PREEMPT_RT, CPU frequency governor, isolated CPUs,
@@ -43,6 +46,7 @@ from typing import Any, Callable, Iterable, Sequence
 from protocol import busload, pdo
 from protocol import objects as obj
 from protocol.errors import InputError
+from protocol.pdo_layout import drive_layout, load_cell_source
 from protocol.robot import RobotDescription
 
 SEVERITIES = ("fail", "warn", "info")
@@ -61,7 +65,6 @@ NEEDED_OBJECTS: tuple[tuple[int, int, int, str], ...] = (
     (obj.INTERPOLATION_TIME_PERIOD, 1, 1, "interpolation time period value"),
     (obj.INTERPOLATION_TIME_PERIOD, 2, 1, "interpolation time period exponent"),
     (obj.FOLLOWING_ERROR_WINDOW, 0, 4, "following error window"),
-    (obj.LOAD_CELL_TENSION, 0, 2, "load-cell tension"),
 )
 CSP_BIT = 1 << 7   # 0x6502 bit 7: cyclic synchronous position
 
@@ -390,25 +393,6 @@ def kernel_rows(root: str | os.PathLike = "/", uname_version: str | None = None)
 
 # --------------------------------------------------------------------------- drives over CANopen
 
-def expected_pdo_objects(node_id: int) -> dict[tuple[int, int], tuple[int, str]]:
-    """(index, sub) -> (value, description) the drive must hold for the contract's RPDO1 and TPDO1."""
-    out: dict[tuple[int, int], tuple[int, str]] = {}
-    for mapping_entries, comm, mapping, cob_id in (
-            (pdo.RPDO1_MAPPING, obj.RPDO1_COMMUNICATION, obj.RPDO1_MAPPING, pdo.rpdo1_cob_id(node_id)),
-            (pdo.TPDO1_MAPPING, obj.TPDO1_COMMUNICATION, obj.TPDO1_MAPPING, pdo.tpdo1_cob_id(node_id))):
-        out[(mapping, 0)] = (len(mapping_entries), f"{len(mapping_entries)} entries")
-        for i, (index, sub, bits) in enumerate(mapping_entries, start=1):
-            out[(mapping, i)] = (pdo.mapping_entry(index, sub, bits), f"0x{index:04X}:{sub:02X} {bits} bit")
-        out[(comm, obj.PDO_COB_ID)] = (cob_id, f"COB-ID 0x{cob_id:03X}, valid")
-        out[(comm, obj.PDO_TRANSMISSION_TYPE)] = (pdo.TRANSMISSION_TYPE_SYNC,
-                                                  f"transmission type {pdo.TRANSMISSION_TYPE_SYNC} (every SYNC)")
-    return out
-
-
-def _describe_mapping(value: int) -> str:
-    return f"0x{value >> 16:04X}:{(value >> 8) & 0xFF:02X} {value & 0xFF} bit"
-
-
 @dataclass
 class _BusWatch:
     """What the listener saw: first heartbeat/boot-up per node, EMCYs, SYNC frames."""
@@ -465,7 +449,7 @@ def _uint(data: bytes, size: int) -> int:
 
 
 def _drive_rows(network: Any, watch: _BusWatch, cable: int, node_id: int, how_heard: str | None,
-                silence: str | None) -> list[CheckRow]:
+                silence: str | None, layout: Any = None) -> list[CheckRow]:
     """Answer, objects and PDO mapping rows of one drive (cable numbers from 1).
 
     ``how_heard``: how its NMT state was seen; ``silence``: why it was not (None when heard).
@@ -485,7 +469,11 @@ def _drive_rows(network: Any, watch: _BusWatch, cable: int, node_id: int, how_he
                      f"product 0x{ident[1]:08X} revision 0x{ident[2]:08X} serial {ident[3]}")]
 
     problems, values = [], {}
-    for index, sub, size, name in NEEDED_OBJECTS:
+    needed = list(NEEDED_OBJECTS)
+    if layout.load_cell.source == "drive":
+        lc = layout.load_cell
+        needed.append((lc.index, lc.subindex, lc.bits // 8, "load-cell tension"))
+    for index, sub, size, name in needed:
         try:
             values[(index, sub)] = _uint(_upload(node, index, sub), size)
         except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
@@ -496,35 +484,68 @@ def _drive_rows(network: Any, watch: _BusWatch, cable: int, node_id: int, how_he
     sw = values.get((obj.STATUSWORD, 0))
     rows.append(CheckRow(f"{label} objects", not problems, "fail",
                          "; ".join(problems) if problems else
-                         ", ".join(f"0x{i:04X}:{s:02X} {values[(i, s)]:#x}" for i, s, _, _ in NEEDED_OBJECTS)
+                         ", ".join(f"0x{i:04X}:{s:02X} {values[(i, s)]:#x}" for i, s, _, _ in needed)
                          + " (CSP supported)"))
     if sw is not None and sw & 0x4F == 0x08:
         rows.append(CheckRow(f"{label} state", False, "warn",
                              f"statusword 0x{sw:04X}: FAULT (last EMCY 0x{watch.emcy.get(node_id, 0):04X}); "
                              "the controller will try a fault reset"))
 
-    mismatches = []
-    for (index, sub), (want, what) in expected_pdo_objects(node_id).items():
-        comm = index in (obj.RPDO1_COMMUNICATION, obj.TPDO1_COMMUNICATION)
-        size = 1 if sub == 0 or (comm and sub == obj.PDO_TRANSMISSION_TYPE) else 4
-        try:
-            got = _uint(_upload(node, index, sub), size)
-        except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
-            mismatches.append(f"0x{index:04X}:{sub:02X}: {exc}")
+    rows.append(_pdo_row(network, label, node_id, layout))
+    return rows
+
+
+def _pdo_row(network: Any, label: str, node_id: int, layout: Any) -> CheckRow:
+    """What the master will write to the node's PDOs and what the node has now (read over SDO with
+    canopen's PDO API on the node's EDS): an info row, or a failure when the EDS cannot be used or the
+    node cannot be read."""
+    import canopen
+
+    from controller.loop.pdo_config import compare_rows, read_pdos, wanted_states
+
+    try:
+        node = canopen.RemoteNode(node_id, layout.eds)
+    except (OSError, ValueError, KeyError) as exc:
+        return CheckRow(f"{label} PDO mapping", False, "fail", f"cannot load its EDS {layout.eds}: {exc}")
+    network.add_node(node)
+    try:
+        have = read_pdos(node)
+    except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
+        return CheckRow(f"{label} PDO mapping", False, "fail", f"reading its PDOs failed: {exc}")
+    wants, diffs = compare_rows(wanted_states(layout), have)
+    missing = [d for d in diffs if "not in the node's EDS" in d]
+    if missing:
+        return CheckRow(f"{label} PDO mapping", False, "fail", "; ".join(missing))
+    detail = "will write " + "; ".join(wants)
+    detail += ("; the drive has it already" if not diffs else "; the drive has now: " + "; ".join(diffs))
+    return CheckRow(f"{label} PDO mapping", True, "info", detail)
+
+
+def _load_cell_rows(network: Any, robot: RobotDescription) -> list[CheckRow]:
+    """Rows of the CiA 404 load-cell nodes (load_cell.source = "node"): identity and process value."""
+    import canopen
+
+    from controller.loop.supervision import _LoadCellLayout, load_cell_eds_path
+    from protocol.pdo_layout import load_cell_source
+
+    rows = []
+    for i in range(robot.n_cables):
+        lc = load_cell_source(robot, i)
+        if lc.source != "node":
             continue
-        if comm and sub == obj.PDO_COB_ID:
-            if got & obj.COB_ID_INVALID:
-                mismatches.append(f"0x{index:04X}:01 COB-ID 0x{got:08X} has bit 31 set (PDO not valid)")
-            elif got & obj.COB_ID_MASK != want:
-                mismatches.append(f"0x{index:04X}:01 COB-ID 0x{got & 0x7FF:03X}, expected 0x{want:03X}")
-        elif got != want:
-            if not comm and sub > 0:
-                mismatches.append(f"0x{index:04X}:{sub:02X} maps {_describe_mapping(got)}, expected {what}")
-            else:
-                mismatches.append(f"0x{index:04X}:{sub:02X} is {got}, expected {what}")
-    rows.append(CheckRow(f"{label} PDO mapping", not mismatches, "fail",
-                         "; ".join(mismatches) if mismatches else
-                         "RPDO1 and TPDO1 match protocol/pdo.py (mapping, COB-IDs, transmission types)"))
+        label = f"load cell {i + 1} (node {lc.node_id})"
+        node = canopen.RemoteNode(lc.node_id, canopen.ObjectDictionary())
+        network.add_node(node)
+        try:
+            ident = [_uint(_upload(node, obj.IDENTITY, s), 4) for s in (1, 2)]
+            pv = int.from_bytes(_upload(node, lc.index, lc.subindex)[: lc.bits // 8], "little", signed=lc.signed)
+        except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
+            rows.append(CheckRow(label, False, "fail", f"node {lc.node_id} does not answer: {exc}"))
+            continue
+        rows.append(CheckRow(label, True, "fail",
+                             f"identity vendor 0x{ident[0]:08X} product 0x{ident[1]:08X}; process value "
+                             f"0x{lc.index:04X}:{lc.subindex:02X} = {pv} ({pv * lc.scale_N + lc.offset_N:.1f} N)"))
+        rows.append(_pdo_row(network, label, lc.node_id, _LoadCellLayout(lc, load_cell_eds_path())))
     return rows
 
 
@@ -563,8 +584,10 @@ def check_drives(network: Any, robot: RobotDescription, timeout_s: float = 1.0,
         if nid not in heard:
             silence = (f"no boot-up within {timeout_s:g} s after NMT reset communication"
                        if reset and not watch.sync_frames else f"no heartbeat within {timeout_s:g} s")
-        rows.extend(_drive_rows(network, watch, cable, nid, heard.get(nid), silence))
-    others = sorted(set(network.scanner.nodes) - set(ids) - {robot.section("bus")["master_node_id"]})
+        rows.extend(_drive_rows(network, watch, cable, nid, heard.get(nid), silence, drive_layout(robot, cable - 1)))
+    rows.extend(_load_cell_rows(network, robot))
+    lc_ids = {load_cell_source(robot, i).node_id for i in range(robot.n_cables)}
+    others = sorted(set(network.scanner.nodes) - set(ids) - lc_ids - {robot.section("bus")["master_node_id"]})
     if others:
         rows.append(CheckRow("other nodes", True, "info", f"nodes not in the robot description answer too: {others}"))
     return rows

@@ -211,13 +211,21 @@ class Controller:
         try:
             import canopen
 
-            io = CanIO(self.bus, self.robot.node_ids, int(bus_cfg["master_node_id"]), recorder=rec)
+            from protocol.pdo_layout import drive_layout
+
+            # Each drive's PDO layout, EDS, load cell and bus line (protocol/pdo_layout.py).
+            self.layouts = [drive_layout(self.robot, i) for i in range(self.robot.n_cables)]
+            io = CanIO(self.bus, self.robot.node_ids, int(bus_cfg["master_node_id"]), recorder=rec,
+                       layouts=self.layouts, res_N=self.cycle.res_N)
             self.io = io
-            network = canopen.Network(self.bus)
-            # The notifier thread's recv time-out bounds how long disconnect() waits for it (1 s default).
-            network.NOTIFIER_CYCLE = 0.1
-            network.listeners.append(io.listener)
-            network.connect()
+            network = []
+            for k, b in enumerate(io.buses):   # one canopen Network (and Notifier) per bus line
+                net = canopen.Network(b)
+                # The notifier thread's recv time-out bounds how long disconnect() waits for it (1 s default).
+                net.NOTIFIER_CYCLE = 0.1
+                net.listeners.append(io.listeners[k])
+                network.append(net)
+                net.connect()
             reason = self._run(network, io, rec)
         except InputError:
             reason = "refused"
@@ -230,11 +238,11 @@ class Controller:
             if self.grant is not None:
                 realtime.release_realtime(self.grant)
                 self._helpers_other()
-            try:
-                if network is not None:
-                    network.disconnect()
-            except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
-                pass
+            for net in network or ():
+                try:
+                    net.disconnect()
+                except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
+                    pass
             rec.close()
             self.wall["run_end"] = self._lap()
             self.summary = self._summary(rec, reason)
@@ -258,7 +266,9 @@ class Controller:
         if g is None or not g.sched_fifo:
             return
         lowest = os.sched_get_priority_min(os.SCHED_FIFO)
-        waits_on = list(getattr(getattr(network, "notifier", None), "_readers", []) or []) + list(self.helper_threads)
+        nets = network if isinstance(network, (list, tuple)) else [network]
+        waits_on = [t for net in nets for t in (getattr(getattr(net, "notifier", None), "_readers", []) or [])]
+        waits_on += list(self.helper_threads)
         # The recorder's drainer gets the lowest real-time priority: it must never preempt the loop,
         # but a Python thread that an ordinary process preempts while it holds the GIL stalls every
         # other thread of this process until it runs again (the GIL passes no priority on).
@@ -304,7 +314,7 @@ class Controller:
             io.begin_cycle(pre_k[0])
             io.send_sync()
 
-        configure_drives(network, io, cfg, log, pump=pump)
+        configure_drives(network, io, cfg, log, pump=pump, layouts=self.layouts)
         self.wall["configured"] = self._lap()
         # Drives are OPERATIONAL (NMT) and disabled: read their feedback, set the reference, estimate.
         wait = opts.tpdo_wait_lockstep_s if not opts.paced else max(0.05, 2 * period)
@@ -461,7 +471,7 @@ class Controller:
                 run_started = True
                 cyc.start_motion(t_s, traj)
                 rec.event(t_rec, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
-            us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n)
+            us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n_slots)
             # Safety supervision on this cycle's readings and estimate: a detection quick-stops every
             # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
             det = safety.step(k, phase == RUNNING, io, cyc, t_s - cyc.t_run0 if run_started else 0.0)

@@ -137,6 +137,12 @@ class DriveGroup:
         self._hb_wall = [0.0] * self.n
         self.now_s = 0.0
         self.lost = [False] * self.n  # declared lost (TPDO or heartbeat time-out): nothing to wait for
+        # the load cells that send frames of their own (a CiA 404 node, a TPDO without the position):
+        # wall-clock arrival of their last tension / heartbeat, as for the drives
+        self._lc_mark = [None] * self.n
+        self._lc_wall = [0.0] * self.n
+        self._lchb_mark = [None] * self.n
+        self._lchb_wall = [0.0] * self.n
 
     # ---- phase control ---------------------------------------------------------------------------
     def _enter(self, phase: str, cycle: int) -> None:
@@ -208,6 +214,8 @@ class DriveGroup:
                     name = obj.NMT_STATE_NAMES.get(io.hb_state[i], str(io.hb_state[i]))
                     self.quick_stop_all(cycle, f"drive {nid}: NMT state {name}", nid, "heartbeat")
                     continue
+            if self._check_load_cell(cycle, io, i, now):
+                continue
             st = self.state[i]
             if st in (State.FAULT, State.FAULT_REACTION_ACTIVE) and (self.phase != ENABLING or self._resets[i] >= lim.fault_resets):
                 self.quick_stop_all(cycle, f"drive {nid}: {cia402.STATE_NAMES[st]} (statusword 0x{io.statusword[i]:04X})", nid)
@@ -215,6 +223,39 @@ class DriveGroup:
                 self.quick_stop_all(cycle, f"drive {nid}: following error (statusword bit 13)", nid, "drive-fault")
             elif self.phase == RUNNING and st != State.OPERATION_ENABLED:
                 self.quick_stop_all(cycle, f"drive {nid}: left OPERATION ENABLED ({cia402.STATE_NAMES[st]})", nid)
+
+    def _check_load_cell(self, cycle: int, io: Any, i: int, now: float) -> bool:
+        """A load cell whose tension comes in frames of its own (a CiA 404 node with its heartbeat, or a
+        drive TPDO without the position) is supervised like a drive: a silent one is a fault of its cable
+        (kind ``tpdo`` or ``heartbeat``, the node that fell silent named). True when it faulted."""
+        separate = getattr(io, "tension_separate", None)
+        if not separate or not separate[i]:
+            return False
+        lim = self.limits
+        lc = io.lc_node[i]
+        who = f"cable {i + 1}: load cell " + (f"node {lc}" if lc is not None else f"TPDO of drive {self.node_ids[i]}")
+        node = lc if lc is not None else self.node_ids[i]
+        wall = lim.wall_clock
+        age_c = io.cycle - io.tension_cycle[i]
+        if age_c > lim.tpdo_timeout_cycles:
+            wall_ms = (now - self._lc_wall[i]) * 1000.0
+            if not wall or wall_ms > lim.tpdo_timeout_s * 1000.0:
+                why = f" ({wall_ms:.0f} ms)" if wall else ""
+                self.quick_stop_all(cycle, f"{who}: no TPDO for {age_c} cycles{why}", node, "tpdo")
+                return True
+        if lc is not None and io.lc_hb_count[i] > 0:
+            age = (io.cycle - io.lc_hb_cycle[i]) * self.period_s * 1000.0
+            if wall:
+                age = min(age, (now - self._lchb_wall[i]) * 1000.0)
+            if age > lim.heartbeat_timeout_ms:
+                self.events.append((cycle, "heartbeat", lc, {"lost": True, "age_ms": round(age, 1), "cable": i + 1}))
+                self.quick_stop_all(cycle, f"{who}: heartbeat lost ({age:.0f} ms)", lc, "heartbeat")
+                return True
+            if io.lc_hb_state[i] != obj.NMT_STATE_OPERATIONAL:
+                name = obj.NMT_STATE_NAMES.get(io.lc_hb_state[i], str(io.lc_hb_state[i]))
+                self.quick_stop_all(cycle, f"{who}: NMT state {name}", lc, "heartbeat")
+                return True
+        return False
 
     # ---- one cycle -----------------------------------------------------------------------------------
     def _mark_arrivals(self, io: Any, now: float) -> None:
@@ -228,6 +269,19 @@ class DriveGroup:
             if h != self._hb_mark[i]:
                 self._hb_mark[i] = h
                 self._hb_wall[i] = now
+        separate = getattr(io, "tension_separate", None)
+        if separate:
+            for i in range(self.n):
+                if not separate[i]:
+                    continue
+                t = io.tension_cycle[i]
+                if t != self._lc_mark[i]:
+                    self._lc_mark[i] = t
+                    self._lc_wall[i] = now
+                h = io.lc_hb_cycle[i]
+                if h != self._lchb_mark[i]:
+                    self._lchb_mark[i] = h
+                    self._lchb_wall[i] = now
 
     def step(self, cycle: int, io: Any, now_s: float | None = None) -> None:
         """Decode, check, and compute this cycle's controlwords (no blocking, no allocation of note).
@@ -362,36 +416,100 @@ class ConfigurationError(RuntimeError):
     """The configuration phase failed (a drive did not boot, an SDO was refused...)."""
 
 
+class _LoadCellLayout:
+    """The PDO layout the master writes to a CiA 404 load-cell node: its TPDO1 = the process value."""
+
+    def __init__(self, lc: Any, eds: str) -> None:
+        from protocol.pdo_layout import PdoSpec
+
+        self.node_id = int(lc.node_id)
+        self.rpdos = ()
+        self.tpdos = (PdoSpec(1, (lc.entry,)),)
+        self.load_cell = lc
+        self.eds = eds
+
+
+def load_cell_eds_path() -> str:
+    """The packaged EDS of the CiA 404 load-cell amplifier."""
+    from protocol.pdo_layout import LOAD_CELL_404_EDS
+
+    return str(resources.files("protocol").joinpath(LOAD_CELL_404_EDS))
+
+
 def configure_drives(network: Any, io: Any, cfg: DriveConfig, log: Callable[[str, int | None, Any], None],
                      bootup_timeout_s: float = 3.0, sdo_timeout_s: float = 1.0,
-                     pump: Callable[[], None] | None = None) -> list[Any]:
-    """NMT reset communication, boot-ups, SDO configuration, mode 8, NMT start. Returns the RemoteNodes.
+                     pump: Callable[[], None] | None = None, layouts: Sequence[Any] | None = None) -> list[Any]:
+    """NMT reset communication, boot-ups, PDO configuration, SDO configuration, mode 8, NMT start.
+    Returns the RemoteNodes of the drives.
 
     ``io`` is the :class:`~controller.loop.can_io.CanIO` whose listener counts boot-ups. ``log(kind, node,
     detail)`` records each step. ``pump`` is called while waiting for the mode echo (the embedded rig
-    in lockstep advances its drives on SYNC, so the caller sends one). Raises ConfigurationError.
+    in lockstep advances its drives on SYNC, so the caller sends one). ``network``: a canopen Network,
+    or one per bus line. ``layouts`` (:func:`protocol.pdo_layout.drive_layout` per cable): the PDOs
+    written to each drive (controller/loop/pdo_config.py) and the EDS its RemoteNode is built on;
+    without them the drives keep the PDOs they have (today's, protocol/pdo.py). A CiA 404 load-cell
+    node of a cable gets its heartbeat and its TPDO1. Raises ConfigurationError.
     """
     import canopen
     from canopen.sdo.exceptions import SdoError
 
     from protocol.units import period_to_interpolation
 
+    from .pdo_config import PdoConfigError, configure_pdos
+
+    networks = list(network) if isinstance(network, (list, tuple)) else [network]
+    line_of = getattr(io, "line_of", [0] * io.n)
     nodes = []
-    for nid in io.node_ids:
-        node = canopen.RemoteNode(nid, eds_path())
+    for i, nid in enumerate(io.node_ids):
+        node = canopen.RemoteNode(nid, layouts[i].eds if layouts else eds_path())
         node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
-        network.add_node(node)
+        networks[line_of[i]].add_node(node)
         nodes.append(node)
+    lc_nodes = []   # (cable index, RemoteNode, layout)
+    lc_ids = getattr(io, "lc_node", [None] * io.n)
+    for i, lc in enumerate(lc_ids):
+        if lc is None or not layouts:
+            continue
+        lay = _LoadCellLayout(layouts[i].load_cell, load_cell_eds_path())
+        node = canopen.RemoteNode(lc, lay.eds)
+        node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        networks[line_of[i]].add_node(node)
+        lc_nodes.append((i, node, lay))
     before = list(io.bootups)
+    lc_before = list(getattr(io, "lc_bootups", [0] * io.n))
     io.send_nmt(obj.NMT_RESET_COMMUNICATION, 0)
     log("config", None, {"step": "NMT reset communication"})
     t_end = time.monotonic() + bootup_timeout_s
-    while any(io.bootups[i] <= before[i] for i in range(io.n)):
+
+    def silent() -> list[int]:
+        out = [io.node_ids[i] for i in range(io.n) if io.bootups[i] <= before[i]]
+        return out + [n.id for i, n, _ in lc_nodes if io.lc_bootups[i] <= lc_before[i]]
+
+    while silent():
         if time.monotonic() > t_end:
-            missing = [io.node_ids[i] for i in range(io.n) if io.bootups[i] <= before[i]]
-            raise ConfigurationError(f"no boot-up from drive(s) {missing} within {bootup_timeout_s} s")
+            raise ConfigurationError(f"no boot-up from node(s) {silent()} within {bootup_timeout_s} s")
         time.sleep(0.002)
-    log("config", None, {"step": "boot-up", "nodes": list(io.node_ids)})
+    log("config", None, {"step": "boot-up", "nodes": list(io.node_ids) + [n.id for _, n, _ in lc_nodes]})
+    # PDOs first (PRE-OPERATIONAL, CiA 301's remap procedure), read back and compared.
+    for i, node in enumerate(nodes):
+        if not layouts:
+            break
+        try:
+            got = configure_pdos(node, layouts[i], f"drive {node.id}")
+        except PdoConfigError as exc:
+            raise ConfigurationError(str(exc)) from None
+        log("config", node.id, {"step": "PDO configuration", "pdos": [s.describe() for s in got if s.enabled]})
+    for i, node, lay in lc_nodes:
+        try:
+            node.sdo.download(obj.PRODUCER_HEARTBEAT_TIME, 0, _pack("U16", lay.load_cell.heartbeat_ms))
+            got = configure_pdos(node, lay, f"cable {i + 1}: load cell node {node.id}")
+        except PdoConfigError as exc:
+            raise ConfigurationError(str(exc)) from None
+        except (SdoError, canopen.SdoAbortedError) as exc:  # type: ignore[attr-defined]
+            raise ConfigurationError(f"cable {i + 1}: load cell node {node.id}: SDO write 0x1017 failed: {exc}") from None
+        log("config", node.id, {"step": "load cell configuration", "cable": i + 1,
+                                "heartbeat_ms": lay.load_cell.heartbeat_ms,
+                                "pdos": [s.describe() for s in got if s.enabled]})
     value, exponent = period_to_interpolation(cfg.period_s)
     for node in nodes:
         nid = node.id
