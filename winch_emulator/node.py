@@ -18,6 +18,7 @@ Time: integer microseconds of emulated time; in lockstep it advances by the peri
 
 from __future__ import annotations
 
+import functools
 import logging
 import struct
 import threading
@@ -32,13 +33,42 @@ from canopen.sdo import SdoAbortedError
 from protocol import objects as obj
 from protocol import pdo
 from protocol.cia402 import State
+from protocol.pdo_layout import drive_layout, load_cell_source
 from protocol.units import interpolation_period_s
 
+from .load_cell_node import LoadCellNode
+from .models import PdoDefault, model_of
 from .rig import FREE_RUNNING, LOCKSTEP, FreeRunningClock, Rig
 
 log = logging.getLogger(__name__)
 
 EDS_PATH = str(resources.files("protocol").joinpath("winch_drive.eds"))
+
+
+@dataclass
+class PdoComm:
+    """One RPDO or TPDO of a node: communication (0x1400+k / 0x1800+k) and mapping (0x1600+k / 0x1A00+k)."""
+
+    cob: int                 # sub1, with bit 31 (not valid)
+    type: int                # sub2, transmission type
+    entries: list[int]       # mapping subs 1..8 (0 = unused)
+    mapped: int              # mapping sub0
+    event_timer_ms: int = 0  # sub5 (RPDO: the deadline monitor)
+    inhibit_100us: int = 0   # sub3
+    next_us: int = 0         # an event-driven TPDO's next transmission (emulated time)
+
+    def copy(self) -> "PdoComm":
+        return PdoComm(self.cob, self.type, list(self.entries), self.mapped, self.event_timer_ms, self.inhibit_100us)
+
+    @property
+    def valid(self) -> bool:
+        return not self.cob & obj.COB_ID_INVALID and self.mapped > 0
+
+    def mapping(self) -> tuple[int, ...]:
+        return tuple(self.entries[: self.mapped])
+
+
+MAX_MAPPED = 8
 
 
 @dataclass
@@ -51,16 +81,35 @@ class CommConfig:
     cycle_period_us: int = 0  # 0x1006
     error_behaviour: int = 1  # 0x1029:1
     sync_cob: int = obj.COB_SYNC  # 0x1005
-    rpdo_cob: int = 0  # 0x1400:1 (with bit 31)
-    rpdo_type: int = 1
-    rpdo_event_timer_ms: int = 0
-    rpdo_mapped: int = 2  # 0x1600:0
-    tpdo_cob: int = 0  # 0x1800:1 (with bit 31)
-    tpdo_type: int = 1
-    tpdo_mapped: int = 3  # 0x1A00:0
+    rpdos: list[PdoComm] = field(default_factory=list)
+    tpdos: list[PdoComm] = field(default_factory=list)
 
     def copy(self) -> "CommConfig":
-        return CommConfig(**self.__dict__)
+        c = CommConfig(**{k: v for k, v in self.__dict__.items() if k not in ("rpdos", "tpdos")})
+        c.rpdos = [p.copy() for p in self.rpdos]
+        c.tpdos = [p.copy() for p in self.tpdos]
+        return c
+
+    # RPDO1 / TPDO1 (the drive's first PDOs), as the fault-injection and older tests name them
+    @property
+    def rpdo_cob(self) -> int:
+        return self.rpdos[0].cob
+
+    @property
+    def tpdo_cob(self) -> int:
+        return self.tpdos[0].cob
+
+    @property
+    def rpdo_mapped(self) -> int:
+        return self.rpdos[0].mapped
+
+    @property
+    def tpdo_mapped(self) -> int:
+        return self.tpdos[0].mapped
+
+    @property
+    def rpdo_event_timer_ms(self) -> int:
+        return self.rpdos[0].event_timer_ms
 
 
 @dataclass
@@ -70,6 +119,8 @@ class _Node:
     local: canopen.LocalNode
     defaults: CommConfig
     comm: CommConfig
+    model: Any = None
+    line: int = 0
     nmt: int = obj.NMT_STATE_BOOTUP
     hb_next_us: int = 0
     master_seen_us: int | None = None
@@ -83,9 +134,15 @@ class _Node:
 
 
 class CanAdapter:
-    """All drives of ``rig`` on ``bus``. ``start()`` attaches the notifier and sends the boot-ups."""
+    """All drives of ``rig`` on ``bus``. ``start()`` attaches the notifier and sends the boot-ups.
 
-    def __init__(self, bus: can.BusABC, rig: Rig, master_node_id: int | None = None,
+    ``bus`` may be a list of buses, one per bus line of the description (``[[bus.line]]``): each drive
+    (and load-cell node) answers on its winch's line. Each drive is the model of its EDS
+    (:mod:`winch_emulator.models`); a cable with ``load_cell.source = "node"`` gets a CiA 404
+    load-cell node (:mod:`winch_emulator.load_cell_node`).
+    """
+
+    def __init__(self, bus: Any, rig: Rig, master_node_id: int | None = None,
                  master_heartbeat_timeout_ms: int | None = None, heartbeat_ms: int | None = None,
                  defer_advance: bool = False) -> None:
         """``defer_advance`` (lockstep): compute each period's motion at the next SYNC, before the
@@ -96,7 +153,8 @@ class CanAdapter:
         sub-steps run while the loop computes and stretch its compute; computed before them, they run
         while the loop waits for the TPDOs, and the loop computes alone. (A separate emulator process
         keeps the default: there the plant runs on its own core while the loop computes.)"""
-        self.bus = bus
+        self.buses = list(bus) if isinstance(bus, (list, tuple)) else [bus]
+        self.bus = self.buses[0]
         self.rig = rig
         self.defer_advance = bool(defer_advance)
         self._advance_pending = False
@@ -109,7 +167,7 @@ class CanAdapter:
         self.internal_errors = 0
         self.last_sync_us: int | None = None
         self.sync_lost = False
-        self.network = canopen.Network(bus)  # never connected: the notifier below is the only one
+        self.network = canopen.Network(self.bus)  # never connected: the notifiers below are the only ones
         bus_cfg = rig.robot.section("bus")
         master = int(bus_cfg["master_node_id"]) if master_node_id is None else master_node_id
         consumer_ms = int(bus_cfg["master_heartbeat_timeout_ms"]) if master_heartbeat_timeout_ms is None \
@@ -117,20 +175,33 @@ class CanAdapter:
         hb_ms = int(rig.robot.section("drive")["heartbeat_ms"]) if heartbeat_ms is None else heartbeat_ms
         self.nodes: list[_Node] = []
         od_cache: dict[int, Any] = {}
+        lines = [drive_layout(rig.robot, i).line for i in range(rig.n)]
+        if max(lines, default=0) >= len(self.buses):
+            raise ValueError(f"the robot's drives are on {max(lines) + 1} bus lines, {len(self.buses)} bus(es) given")
         for i, nid in enumerate(rig.node_ids):
-            od = od_cache.get(nid) or canopen.import_od(EDS_PATH, nid)
+            model = model_of(rig.robot, i)
+            od = od_cache.get(nid) or canopen.import_od(model.eds_path, nid)
             local = canopen.LocalNode(nid, od)
             self.network.add_node(local)
             # canopen's NmtSlave would start a send_periodic heartbeat on a 0x1017 write; this adapter
             # produces the heartbeat itself on emulated time, so its hook is removed (canopen 2.4.1).
             local._write_callbacks.clear()
             defaults = CommConfig(heartbeat_ms=hb_ms, consumer_node=master, consumer_ms=consumer_ms,
-                                  rpdo_cob=pdo.rpdo1_cob_id(nid), tpdo_cob=pdo.tpdo1_cob_id(nid))
-            node = _Node(i, nid, local, defaults, defaults.copy())
+                                  rpdos=[_pdo_default(p, nid) for p in model.rpdos],
+                                  tpdos=[_pdo_default(p, nid) for p in model.tpdos])
+            node = _Node(i, nid, local, defaults, defaults.copy(), model=model, line=lines[i])
             local.add_read_callback(self._make_read(node))
             local.add_write_callback(self._make_write(node))
             self.nodes.append(node)
-        self._by_cob: dict[int, Callable[[can.Message], None]] = {}
+        self.load_cell_nodes: list[LoadCellNode] = []
+        for i in range(rig.n):
+            lc = load_cell_source(rig.robot, i)
+            if lc.source == "node":
+                self.load_cell_nodes.append(LoadCellNode(i, lc.node_id, lines[i], rig, self._send, self.network,
+                                                         lambda: self.now_us))
+        self._line_syncs = [0] * len(self.buses)   # SYNCs seen per line (more than one line)
+        self._round = 0
+        self._by_cob: list[dict[int, Callable[[can.Message], None]]] = [{} for _ in self.buses]
         self._rebuild_dispatch()
         self._notifier: can.Notifier | None = None
         self._clock: FreeRunningClock | None = None
@@ -143,7 +214,10 @@ class CanAdapter:
         with self.lock:
             for n in self.nodes:
                 self._boot(n)
-        self._notifier = can.Notifier(self.bus, [_Listener(self)], timeout=0.1)
+            for c in self.load_cell_nodes:
+                c.boot(self.now_us)
+        self._notifiers = [can.Notifier(b, [_Listener(self, k)], timeout=0.1) for k, b in enumerate(self.buses)]
+        self._notifier = self._notifiers[0]
         if self.rig.mode == FREE_RUNNING:
             self._clock = FreeRunningClock(self.rig.period_s, self._clock_tick)
             self._clock.start()
@@ -153,9 +227,13 @@ class CanAdapter:
         if self._clock is not None:
             self._clock.stop()
             self._clock = None
-        if self._notifier is not None:
-            self._notifier.stop(timeout=2.0)
-            self._notifier = None
+        notifiers = list(getattr(self, "_notifiers", []))
+        if self._notifier is not None and self._notifier not in notifiers:
+            notifiers.append(self._notifier)   # (a test may attach its own)
+        for nt in notifiers:
+            nt.stop(timeout=2.0)
+        self._notifiers = []
+        self._notifier = None
 
     def __enter__(self) -> "CanAdapter":
         self.start()
@@ -165,9 +243,9 @@ class CanAdapter:
         self.stop()
 
     # --- sending -----------------------------------------------------------------------------------
-    def _send(self, cob_id: int, data: bytes) -> None:
+    def _send(self, cob_id: int, data: bytes, line: int = 0) -> None:
         try:
-            self.bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+            self.buses[line].send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
             self.sent_frames += 1
         except (can.CanError, OSError, ValueError):
             self.tx_errors += 1  # a full TX queue drops this frame, it does not stop the drive
@@ -181,13 +259,13 @@ class CanAdapter:
             if n.nmt == obj.NMT_STATE_STOPPED:
                 continue  # only NMT and heartbeat in STOPPED
             for code, reg in out:
-                self._send(pdo.emcy_cob_id(n.node_id), pdo.encode_emcy(code, reg))
+                self._send(pdo.emcy_cob_id(n.node_id), pdo.encode_emcy(code, reg), n.line)
 
     # --- NMT ---------------------------------------------------------------------------------------
     def _boot(self, n: _Node) -> None:
         n.nmt = obj.NMT_STATE_BOOTUP
         n.boots += 1
-        self._send(pdo.heartbeat_cob_id(n.node_id), bytes([obj.NMT_STATE_BOOTUP]))
+        self._send(pdo.heartbeat_cob_id(n.node_id), bytes([obj.NMT_STATE_BOOTUP]), n.line)
         n.nmt = obj.NMT_STATE_PRE_OPERATIONAL
         n.hb_next_us = self.now_us + n.comm.heartbeat_ms * 1000
         n.master_seen_us = None
@@ -202,20 +280,25 @@ class CanAdapter:
             del n.local.data_store[index]
         self._rebuild_dispatch()
 
-    def _on_nmt(self, msg: can.Message) -> None:
+    def _on_nmt(self, msg: can.Message, line: int = 0) -> None:
         cmd = pdo.decode_nmt(msg.data)
         if cmd is None:
             self.frames_ignored += 1
             return
         code, target = cmd
+        for c in self.load_cell_nodes:
+            if c.line == line and target in (0, c.node_id):
+                c.on_nmt(code, self.now_us)
         for n in self.nodes:
-            if target not in (0, n.node_id):
+            if target not in (0, n.node_id) or n.line != line:
                 continue
             if code == obj.NMT_START:
                 if n.nmt != obj.NMT_STATE_OPERATIONAL:
                     n.nmt = obj.NMT_STATE_OPERATIONAL
                     n.rpdo_seen_us = None
                     n.rpdo_lost = False
+                    for t in n.comm.tpdos:
+                        t.next_us = self.now_us + t.event_timer_ms * 1000
             elif code == obj.NMT_STOP:
                 n.nmt = obj.NMT_STATE_STOPPED
             elif code == obj.NMT_PRE_OPERATIONAL:
@@ -232,27 +315,47 @@ class CanAdapter:
 
     # --- dispatch ----------------------------------------------------------------------------------
     def _rebuild_dispatch(self) -> None:
-        table: dict[int, Callable[[can.Message], None]] = {obj.COB_NMT: self._on_nmt}
+        tables = []
+        for line in range(len(self.buses)):
+            table: dict[int, Callable[[can.Message], None]] = {obj.COB_NMT: functools.partial(self._on_nmt, line=line)}
+            nodes = [n for n in self.nodes if n.line == line]
+            for n in nodes:
+                table[pdo.sdo_rx_cob_id(n.node_id)] = self._make_sdo(n)
+                for p in n.comm.rpdos:
+                    if p.valid:
+                        table[p.cob & obj.COB_ID_MASK] = self._make_rpdo(n, p)
+            for c in self.load_cell_nodes:
+                if c.line == line:
+                    table[pdo.sdo_rx_cob_id(c.node_id)] = self._make_lc_sdo(c)
+            sync_cobs = {n.comm.sync_cob & obj.COB_ID_MASK for n in nodes} or {obj.COB_SYNC}
+            for cob in sync_cobs:
+                table[cob] = functools.partial(self._on_sync, line=line)
+            masters = {n.comm.consumer_node for n in nodes if n.comm.consumer_ms and n.comm.consumer_node}
+            for m in masters:
+                table.setdefault(pdo.heartbeat_cob_id(m), functools.partial(self._on_master_heartbeat, line=line))
+            tables.append(table)
+        self._by_cob = tables
+        # the TPDOs each node sends at SYNC (and their packers): rebuilt with the mapping
         for n in self.nodes:
-            table[pdo.sdo_rx_cob_id(n.node_id)] = self._make_sdo(n)
-            if not n.comm.rpdo_cob & obj.COB_ID_INVALID and n.comm.rpdo_mapped:
-                table[n.comm.rpdo_cob & obj.COB_ID_MASK] = self._make_rpdo(n)
-        sync_cobs = {n.comm.sync_cob & obj.COB_ID_MASK for n in self.nodes}
-        for cob in sync_cobs:
-            table[cob] = self._on_sync
-        masters = {n.comm.consumer_node for n in self.nodes if n.comm.consumer_ms and n.comm.consumer_node}
-        for m in masters:
-            table.setdefault(pdo.heartbeat_cob_id(m), self._on_master_heartbeat)
-        self._by_cob = table
+            n.extra["tpdo_packers"] = [self._tpdo_packer(n, k, t) for k, t in enumerate(n.comm.tpdos)]
 
-    def handle(self, msg: can.Message) -> None:
-        """One received frame. Never raises."""
+    def _make_lc_sdo(self, c: LoadCellNode) -> Callable[[can.Message], None]:
+        def on_sdo(msg: can.Message) -> None:
+            try:
+                if not c.on_sdo(msg):
+                    self.frames_ignored += 1
+            except struct.error:
+                self.frames_ignored += 1
+        return on_sdo
+
+    def handle(self, msg: can.Message, line: int = 0) -> None:
+        """One received frame (on bus line ``line``). Never raises."""
         with self.lock:
             try:
                 if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd:
                     self.frames_ignored += 1
                     return
-                handler = self._by_cob.get(msg.arbitration_id)
+                handler = self._by_cob[line].get(msg.arbitration_id)
                 if handler is None:
                     self.frames_ignored += 1
                     return
@@ -274,78 +377,161 @@ class CanAdapter:
                 # request arrives with no transfer open: answer the abort here instead.
                 self.frames_ignored += 1
                 index, sub = struct.unpack_from("<HB", bytes(msg.data), 1)
-                self._send(pdo.sdo_tx_cob_id(n.node_id), struct.pack("<BHBL", 0x80, index, sub, 0x05040001))
+                self._send(pdo.sdo_tx_cob_id(n.node_id), struct.pack("<BHBL", 0x80, index, sub, 0x05040001), n.line)
         return on_sdo
 
-    def _make_rpdo(self, n: _Node) -> Callable[[can.Message], None]:
+    def _make_rpdo(self, n: _Node, p: PdoComm) -> Callable[[can.Message], None]:
         d = self.rig.drives[n.i]
+        mapping = p.mapping()
+        if mapping == pdo.RPDO1_MAPPING_ENTRIES:
+            decode = pdo.decode_rpdo1
+        else:
+            # another mapping of controlword / target (the master writes the layout, a drive of another
+            # model powers up with its own): unpacked by the entries' sizes
+            fmt = "<" + "".join({8: "B", 16: "H", 32: "i" if e >> 16 == obj.TARGET_POSITION else "I"}[e & 0xFF]
+                                for e in mapping)
+            st = struct.Struct(fmt)
+            roles = [e >> 16 for e in mapping]
+
+            def decode(data):  # -> (controlword, target) with the drive's last for a field not mapped
+                if len(data) != st.size:
+                    return None
+                cw, tgt = d._cw_pending, d._target_pending
+                for r, v in zip(roles, st.unpack(bytes(data))):
+                    if r == obj.CONTROLWORD:
+                        cw = v
+                    elif r == obj.TARGET_POSITION:
+                        tgt = v
+                return cw, tgt
 
         def on_rpdo(msg: can.Message) -> None:
             if n.nmt != obj.NMT_STATE_OPERATIONAL:
                 self.frames_ignored += 1
                 return
-            r = pdo.decode_rpdo1(msg.data)
+            r = decode(msg.data)
             if r is None:
                 d.pdo_length_error()
                 return
-            d.receive_rpdo(r.controlword, r.target_position)
+            d.receive_rpdo(r[0], r[1])
             n.rpdo_seen_us = self._received_us()
             if n.rpdo_lost:
                 n.rpdo_lost = False
                 d.clear_error(obj.EMCY_RPDO_TIMEOUT)
         return on_rpdo
 
-    def _on_master_heartbeat(self, msg: can.Message) -> None:
+    def _on_master_heartbeat(self, msg: can.Message, line: int = 0) -> None:
         if pdo.decode_heartbeat(msg.data) is None:
             self.frames_ignored += 1
             return
         master = msg.arbitration_id - obj.COB_HEARTBEAT
         for n in self.nodes:
-            if n.comm.consumer_node != master or not n.comm.consumer_ms:
+            if n.comm.consumer_node != master or not n.comm.consumer_ms or n.line != line:
                 continue
             n.master_seen_us = self._received_us()
             if n.master_lost:
                 n.master_lost = False
                 self.rig.drives[n.i].clear_error(obj.EMCY_HEARTBEAT)
 
-    def _on_sync(self, msg: can.Message) -> None:
+    def _on_sync(self, msg: can.Message, line: int = 0) -> None:
         counter = pdo.decode_sync(msg.data)
+        multi = len(self.buses) > 1
+        drives = self.rig.drives if not multi else [self.rig.drives[n.i] for n in self.nodes if n.line == line]
         if counter is None:
             self.frames_ignored += 1
-            for d in self.rig.drives:
+            for d in drives:
                 d.add_error(obj.EMCY_SYNC_LENGTH)
             return
         self.sync_received += 1
         lockstep = self.rig.mode == LOCKSTEP
-        if lockstep and self._advance_pending:
+        if multi:
+            # One SYNC per line and cycle (the master sends them from the same cycle): the first of a
+            # round starts the period, the drives of each line latch at their own line's SYNC.
+            self._line_syncs[line] += 1
+            first = self._line_syncs[line] > self._round
+            if first:
+                self._round = self._line_syncs[line]
+        else:
+            first = True
+        if lockstep and self._advance_pending and first:
             # (defer_advance: the last period's motion, computed now; see __init__)
             self._advance_pending = False
             self._advance(self.period_us)
-        for d in self.rig.drives:
+        for d in drives:
             d.clear_error(obj.EMCY_SYNC_LENGTH)
         self.last_sync_us = self._received_us()
         if self.sync_lost:
             self.sync_lost = False
             for d in self.rig.drives:
                 d.clear_error(obj.EMCY_SYNC_LOSS)
-        self.rig.sync()
+        if multi:
+            self.rig.sync([n.i for n in self.nodes if n.line == line])
+        else:
+            self.rig.sync()
         for n in self.nodes:
+            if n.line != line:
+                continue
             n.sync_count += 1
-            if n.nmt != obj.NMT_STATE_OPERATIONAL or n.comm.tpdo_cob & obj.COB_ID_INVALID or not n.comm.tpdo_mapped:
+            if n.nmt != obj.NMT_STATE_OPERATIONAL:
                 continue
-            every = n.comm.tpdo_type if 1 <= n.comm.tpdo_type <= 240 else 1
-            if n.sync_count % every:
-                continue
-            payload = self.rig.tpdo_payload(n.i)
-            if payload is not None:
-                self._send(n.comm.tpdo_cob & obj.COB_ID_MASK, payload)
-                n.tpdo_sent += 1
+            for t, packer in zip(n.comm.tpdos, n.extra["tpdo_packers"]):
+                if not t.valid or not 0 <= t.type <= 240:
+                    continue
+                every = t.type if t.type >= 1 else 1
+                if n.sync_count % every:
+                    continue
+                payload = packer()
+                if payload is not None:
+                    self._send(t.cob & obj.COB_ID_MASK, payload, n.line)
+                    n.tpdo_sent += 1
+        for c in self.load_cell_nodes:
+            if c.line == line:
+                c.on_sync()
         self._flush_emcy()
-        if lockstep:
+        if lockstep and (not multi or all(k == self._round for k in self._line_syncs)):
             if self.defer_advance:
                 self._advance_pending = True
             else:
                 self._advance(self.period_us)
+
+    def _tpdo_packer(self, n: _Node, k: int, t: PdoComm) -> Callable[[], bytes | None]:
+        """What TPDO ``k`` of node ``n`` sends at a SYNC: today's TPDO1 through :meth:`Rig.tpdo_payload`,
+        any other mapping packed object by object (the load cell's reading with its noise, the
+        encoder's position, every other object from the object dictionary). The TPDO hooks (drop,
+        delay) act on the TPDO that carries the position."""
+        rig = self.rig
+        i = n.i
+        mapping = t.mapping()
+        if mapping == pdo.TPDO1_MAPPING_ENTRIES and n.model.tension_object == (obj.LOAD_CELL_TENSION, 0):
+            return lambda: rig.tpdo_payload(i)
+        model = n.model
+        parts = []
+        for e in mapping:
+            index, sub, bits = e >> 16, (e >> 8) & 0xFF, e & 0xFF
+            if (index, sub) == model.tension_object:
+                var = _od_var(n.local, index, sub)
+                parts.append(("tension", bits // 8, var is not None and var.data_type in _SIGNED))
+            elif (index, sub) == (obj.POSITION_ACTUAL_VALUE, 0):
+                parts.append(("position", 4, True))
+            else:
+                parts.append(((index, sub), bits // 8, False))
+        hooked = any(p[0] == "position" for p in parts)
+        local = n.local
+        d = rig.drives[i]
+
+        def pack() -> bytes | None:
+            out = bytearray()
+            for what, size, signed in parts:
+                if what == "tension":
+                    tension = 0.0 if rig.hooks[i].cable_broken else rig.load_cell_N(i)
+                    v = model.tension_raw(tension, rig.scaling)
+                    out += int(v).to_bytes(size, "little", signed=signed)
+                elif what == "position":
+                    out += int(rig.encoders[i].read(d.x)).to_bytes(4, "little", signed=True)
+                else:
+                    out += bytes(local.get_data(what[0], what[1], check_readable=True))[:size].ljust(size, b"\0")
+            payload = bytes(out)
+            return rig.hooks[i].pass_tpdo(payload) if hooked else payload
+        return pack
 
     # --- time ----------------------------------------------------------------------------------------
     def _received_us(self) -> int:
@@ -393,7 +579,7 @@ class CanAdapter:
                 step = c.heartbeat_ms * 1000
                 while now >= n.hb_next_us:
                     if not self.rig.hooks[n.i].heartbeat_stopped:
-                        self._send(pdo.heartbeat_cob_id(n.node_id), bytes([n.nmt]))
+                        self._send(pdo.heartbeat_cob_id(n.node_id), bytes([n.nmt]), n.line)
                     n.hb_next_us += step
             else:
                 n.hb_next_us = now
@@ -405,10 +591,21 @@ class CanAdapter:
                     n.nmt = obj.NMT_STATE_PRE_OPERATIONAL
                 elif c.error_behaviour == 2:
                     n.nmt = obj.NMT_STATE_STOPPED
+            if n.nmt == obj.NMT_STATE_OPERATIONAL:
+                # event-driven TPDOs (types 254/255) with an event timer: a drive's factory mapping
+                for t, packer in zip(c.tpdos, n.extra.get("tpdo_packers", ())):
+                    if t.valid and t.type >= 254 and t.event_timer_ms > 0:
+                        while now >= t.next_us:
+                            payload = packer()
+                            if payload is not None:
+                                self._send(t.cob & obj.COB_ID_MASK, payload, n.line)
+                            t.next_us += t.event_timer_ms * 1000
             if (n.nmt == obj.NMT_STATE_OPERATIONAL and c.rpdo_event_timer_ms and n.rpdo_seen_us is not None
                     and not n.rpdo_lost and now - n.rpdo_seen_us > c.rpdo_event_timer_ms * 1000):
                 n.rpdo_lost = True
                 d.abort_connection(obj.EMCY_RPDO_TIMEOUT)
+        for lc in self.load_cell_nodes:
+            lc.advance(now)
         if (self.rig.mode == FREE_RUNNING and self.last_sync_us is not None and not self.sync_lost):
             period = self.nodes[0].comm.cycle_period_us if self.nodes else 0
             if period and now - self.last_sync_us > 1.5 * period:
@@ -440,8 +637,9 @@ class CanAdapter:
                 return d.statusword
             if index == obj.POSITION_ACTUAL_VALUE:
                 return rig.encoders[n.i].read(d.x)
-            if index == obj.LOAD_CELL_TENSION:
-                return 0 if rig.hooks[n.i].cable_broken else rig.scaling.tension_to_units(rig.tensions_N[n.i])
+            if (index, subindex) == n.model.tension_object:
+                t = 0.0 if rig.hooks[n.i].cable_broken else float(rig.tensions_N[n.i])
+                return n.model.tension_raw(t, rig.scaling)
             if index == obj.CONTROLWORD:
                 return d.controlword
             if index == obj.TARGET_POSITION:
@@ -496,14 +694,8 @@ class CanAdapter:
                 return c.error_behaviour
             if index == obj.COB_ID_SYNC:
                 return c.sync_cob
-            if index == obj.RPDO1_COMMUNICATION:
-                return {1: c.rpdo_cob, 2: c.rpdo_type, 5: c.rpdo_event_timer_ms}.get(subindex)
-            if index == obj.TPDO1_COMMUNICATION:
-                return {1: c.tpdo_cob, 2: c.tpdo_type}.get(subindex)
-            if index == obj.RPDO1_MAPPING and subindex == 0:
-                return c.rpdo_mapped
-            if index == obj.TPDO1_MAPPING and subindex == 0:
-                return c.tpdo_mapped
+            if 0x1400 <= index < 0x1C00:
+                return self._read_pdo(n, index, subindex)
             if index == obj.TEST_HOOKS:
                 return rig.read_hook(n.i, subindex)
             if index == obj.DIAGNOSTICS:
@@ -595,9 +787,9 @@ class CanAdapter:
                 if subindex != 0 or value != 0:
                     abort(obj.ABORT_VALUE_RANGE)
                 d.clear_history()
-            elif index in (obj.RPDO1_COMMUNICATION, obj.TPDO1_COMMUNICATION):
+            elif 0x1400 <= index < 0x1600 or 0x1800 <= index < 0x1A00:
                 self._write_pdo_comm(n, index, subindex, int(value))
-            elif index in (obj.RPDO1_MAPPING, obj.TPDO1_MAPPING):
+            elif 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00:
                 self._write_pdo_mapping(n, index, subindex, int(value))
             elif index == obj.TEST_HOOKS:
                 code = rig.write_hook(n.i, subindex, int(value))
@@ -620,51 +812,88 @@ class CanAdapter:
             raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
         self.rig.drives[n.i].params.period_s = period
 
+    @staticmethod
+    def _pdo_of(n: _Node, index: int) -> tuple[bool, PdoComm | None]:
+        """(is an RPDO, the PDO) of a communication or mapping index (None: the node has no such PDO)."""
+        rx = index < 0x1800
+        k = (index - (0x1400 if rx else 0x1800)) & 0x1FF
+        pdos = n.comm.rpdos if rx else n.comm.tpdos
+        return rx, (pdos[k] if k < len(pdos) else None)
+
+    def _read_pdo(self, n: _Node, index: int, subindex: int) -> int | None:
+        rx, p = self._pdo_of(n, index)
+        if p is None:
+            return None
+        if (index & 0x0200) == 0:   # communication 0x1400 / 0x1800
+            return {1: p.cob, 2: p.type, 3: p.inhibit_100us, 5: p.event_timer_ms}.get(subindex)
+        if subindex == 0:
+            return p.mapped
+        return p.entries[subindex - 1] if subindex <= MAX_MAPPED else None
+
     def _write_pdo_comm(self, n: _Node, index: int, subindex: int, value: int) -> None:
-        c = n.comm
-        rx = index == obj.RPDO1_COMMUNICATION
+        rx, p = self._pdo_of(n, index)
+        if p is None:
+            raise SdoAbortedError(obj.ABORT_NOT_IN_OD)
         if subindex == obj.PDO_COB_ID:
             if value & 0x1FFFF800 or (not value & obj.COB_ID_INVALID and not 0x181 <= value & 0x7FF <= 0x57F):
                 raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
-            current = c.rpdo_cob if rx else c.tpdo_cob
             # CiA 301: the COB-ID of a valid PDO may only change after it was made invalid (bit 31).
-            if not current & obj.COB_ID_INVALID and not value & obj.COB_ID_INVALID and \
-                    (value & 0x7FF) != (current & 0x7FF):
+            if not p.cob & obj.COB_ID_INVALID and not value & obj.COB_ID_INVALID and \
+                    (value & 0x7FF) != (p.cob & 0x7FF):
                 raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
-            if rx:
-                c.rpdo_cob = value
-            else:
-                c.tpdo_cob = value
+            p.cob = value
             self._rebuild_dispatch()
         elif subindex == obj.PDO_TRANSMISSION_TYPE:
             if not (value <= 240 or value in (254, 255)):
                 raise SdoAbortedError(obj.ABORT_VALUE_RANGE)
+            p.type = value
+        elif subindex == obj.PDO_INHIBIT_TIME:
+            p.inhibit_100us = value
+        elif subindex == obj.PDO_EVENT_TIMER:
+            p.event_timer_ms = value
+            p.next_us = self.now_us + value * 1000
             if rx:
-                c.rpdo_type = value
-            else:
-                c.tpdo_type = value
-        elif subindex == obj.PDO_EVENT_TIMER and rx:
-            c.rpdo_event_timer_ms = value
-            n.rpdo_seen_us, n.rpdo_lost = None, False
+                n.rpdo_seen_us, n.rpdo_lost = None, False
 
     def _write_pdo_mapping(self, n: _Node, index: int, subindex: int, value: int) -> None:
-        """Only the packed layout of protocol/pdo.py can be mapped (the hot path packs it with struct)."""
-        c = n.comm
-        rx = index == obj.RPDO1_MAPPING
-        entries = pdo.RPDO1_MAPPING_ENTRIES if rx else pdo.TPDO1_MAPPING_ENTRIES
-        cob = c.rpdo_cob if rx else c.tpdo_cob
-        if not cob & obj.COB_ID_INVALID:
+        """CiA 301's remap procedure: entries only while the PDO is not valid and sub0 is 0; an object
+        the drive cannot map in that direction is refused with 0x06040041, a mapping of more than 64
+        bits with 0x06040042."""
+        rx, p = self._pdo_of(n, index)
+        if p is None:
+            raise SdoAbortedError(obj.ABORT_NOT_IN_OD)
+        if not p.cob & obj.COB_ID_INVALID:
             raise SdoAbortedError(obj.ABORT_DEVICE_STATE)  # remap only while the PDO is invalid
         if subindex == 0:
-            if value not in (0, len(entries)):
+            if value > MAX_MAPPED:
                 raise SdoAbortedError(obj.ABORT_MAP_LENGTH)
-            if rx:
-                c.rpdo_mapped = value
-            else:
-                c.tpdo_mapped = value
+            entries = p.entries[:value]
+            if any(e == 0 for e in entries):
+                raise SdoAbortedError(obj.ABORT_CANNOT_MAP)
+            if sum(e & 0xFF for e in entries) > 64:
+                raise SdoAbortedError(obj.ABORT_MAP_LENGTH)
+            p.mapped = value
             self._rebuild_dispatch()
-        elif not (1 <= subindex <= len(entries) and value == entries[subindex - 1]):
-            raise SdoAbortedError(obj.ABORT_CANNOT_MAP)
+        elif 1 <= subindex <= MAX_MAPPED:
+            if p.mapped:
+                raise SdoAbortedError(obj.ABORT_DEVICE_STATE)  # sub0 must be 0 while entries change
+            if value and not self._mappable(n, value, rx):
+                raise SdoAbortedError(obj.ABORT_CANNOT_MAP)
+            p.entries[subindex - 1] = value
+        else:
+            raise SdoAbortedError(obj.ABORT_SUBINDEX)
+
+    @staticmethod
+    def _mappable(n: _Node, entry: int, rx: bool) -> bool:
+        """Can this drive map ``entry`` into an RPDO (rx) / TPDO? Its EDS says PDOMapping=1, the size
+        matches, the direction fits its access; an RPDO takes only the controlword and the target."""
+        index, sub, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+        var = _od_var(n.local, index, sub)
+        if var is None or not var.pdo_mappable or len(var) != bits:
+            return False
+        if rx:
+            return index in (obj.CONTROLWORD, obj.TARGET_POSITION) and var.writable
+        return var.readable
 
     # --- inspection (tests, CLI) -------------------------------------------------------------------
     def nmt_state(self, node_id: int) -> int:
@@ -686,12 +915,33 @@ class CanAdapter:
         return ""
 
 
+_SIGNED = (canopen.objectdictionary.INTEGER8, canopen.objectdictionary.INTEGER16, canopen.objectdictionary.INTEGER32)
+
+
+def _od_var(local: Any, index: int, sub: int) -> Any:
+    """The ODVariable of (index, sub) in a node's dictionary, or None."""
+    try:
+        var = local.object_dictionary[index]
+        if not isinstance(var, canopen.objectdictionary.ODVariable):
+            var = var[sub]
+    except KeyError:
+        return None
+    return var
+
+
+def _pdo_default(p: PdoDefault, node_id: int) -> PdoComm:
+    entries = list(p.entries) + [0] * (MAX_MAPPED - len(p.entries))
+    return PdoComm((p.cob_base + node_id) | (0 if p.valid else obj.COB_ID_INVALID), p.transmission_type,
+                   entries, len(p.entries), p.event_timer_ms)
+
+
 class _Listener(can.Listener):
-    def __init__(self, adapter: CanAdapter) -> None:
+    def __init__(self, adapter: CanAdapter, line: int = 0) -> None:
         self.adapter = adapter
+        self.line = line
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.adapter.handle(msg)
+        self.adapter.handle(msg, self.line)
 
     def on_error(self, exc: Exception) -> None:
         self.adapter.internal_errors += 1

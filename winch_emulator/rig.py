@@ -157,10 +157,22 @@ class Rig:
     def index_of(self, node_id: int) -> int:
         return self.node_ids.index(node_id)
 
-    def sync(self) -> None:
-        """SYNC: every drive latches its RPDO and runs its state machine."""
-        for d in self.drives:
-            d.sync()
+    def sync(self, indices: Any = None) -> None:
+        """SYNC: every drive (or the drives ``indices``, those of one bus line) latches its RPDO and runs
+        its state machine."""
+        if indices is None:
+            for d in self.drives:
+                d.sync()
+        else:
+            for i in indices:
+                self.drives[i].sync()
+
+    def load_cell_N(self, i: int) -> float:
+        """Cable i's load cell read now, N (its calibration and noise; 0 with the cable broken): what a
+        drive's analog input or a CiA 404 amplifier converts."""
+        if self.hooks[i].cable_broken:
+            return 0.0
+        return self.load_cells[i].read_N(self.tensions_N[i])
 
     def tpdo_payload(self, i: int) -> bytes | None:
         """TPDO1 of drive i sampled now, after the delay/drop hooks (None: nothing goes out this SYNC)."""

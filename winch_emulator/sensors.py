@@ -62,6 +62,11 @@ class LoadCell:
             offset = float(w.get("load_cell_offset_N", offset))
         return cls(float(cell["noise_N"]), scaling, rng, gain, offset)
 
-    def read(self, tension_N: float) -> int:
+    def read_N(self, tension_N: float) -> float:
+        """The reading in N before the drive's quantisation: gain * tension + offset_N + noise."""
         noise = self.rng.normal(0.0, self.noise_N) if self.noise_N > 0 else 0.0
-        return self.scaling.tension_to_units(self.gain * float(tension_N) + self.offset_N + noise)
+        return self.gain * float(tension_N) + self.offset_N + noise
+
+    def read(self, tension_N: float) -> int:
+        """The reading in the U16 units of 0x2100 (``load_cell.resolution_N``)."""
+        return self.scaling.tension_to_units(self.read_N(tension_N))
