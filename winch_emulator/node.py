@@ -167,7 +167,9 @@ class CanAdapter:
         self.internal_errors = 0
         self.last_sync_us: int | None = None
         self.sync_lost = False
-        self.network = canopen.Network(self.bus)  # never connected: the notifiers below are the only ones
+        # never connected: the notifiers below are the only ones; one per line (SDO answers go out on it)
+        self.networks = [canopen.Network(b) for b in self.buses]
+        self.network = self.networks[0]
         bus_cfg = rig.robot.section("bus")
         master = int(bus_cfg["master_node_id"]) if master_node_id is None else master_node_id
         consumer_ms = int(bus_cfg["master_heartbeat_timeout_ms"]) if master_heartbeat_timeout_ms is None \
@@ -182,7 +184,7 @@ class CanAdapter:
             model = model_of(rig.robot, i)
             od = od_cache.get(nid) or canopen.import_od(model.eds_path, nid)
             local = canopen.LocalNode(nid, od)
-            self.network.add_node(local)
+            self.networks[lines[i]].add_node(local)
             # canopen's NmtSlave would start a send_periodic heartbeat on a 0x1017 write; this adapter
             # produces the heartbeat itself on emulated time, so its hook is removed (canopen 2.4.1).
             local._write_callbacks.clear()
@@ -197,7 +199,7 @@ class CanAdapter:
         for i in range(rig.n):
             lc = load_cell_source(rig.robot, i)
             if lc.source == "node":
-                self.load_cell_nodes.append(LoadCellNode(i, lc.node_id, lines[i], rig, self._send, self.network,
+                self.load_cell_nodes.append(LoadCellNode(i, lc.node_id, lines[i], rig, self._send, self.networks[lines[i]],
                                                          lambda: self.now_us))
         self._line_syncs = [0] * len(self.buses)   # SYNCs seen per line (more than one line)
         self._round = 0

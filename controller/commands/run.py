@@ -138,7 +138,10 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
         truth_now = None
         syncs = 0
 
-        def sync(self) -> None:
+        def sync(self, indices=None) -> None:
+            if indices is not None and 0 not in indices:  # another bus line's SYNC of this cycle
+                super().sync(indices)
+                return
             truth_of = getattr(self.plant, "truth", None)
             if truth_of is not None:
                 self.truth_now = truth_of()
@@ -146,7 +149,10 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
                 st = self.plant_state
                 self.truth_now = None if st is None else [float(v) for v in st.pose_m]
             self.syncs += 1
-            super().sync()
+            if indices is None:
+                super().sync()
+            else:
+                super().sync(indices)
 
     def truth(syncs_sent: int):
         # Only the truth of this very SYNC counts (a late rig would give the previous one).
@@ -159,9 +165,16 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     # the emulator's answer to a SYNC, or the loop's wake-up, would be late by up to 5 ms.
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(min(switch_interval, EMBEDDED_SWITCH_INTERVAL_S))
-    channel = f"cablebot-{uuid.uuid4().hex[:8]}"
-    emu_bus = can.Bus(interface="virtual", channel=channel)
-    ctl_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=True)
+    # One virtual channel per bus line of the description ([[bus.line]]; one without): the emulator's
+    # and the controller's end of each.
+    from protocol.pdo_layout import bus_lines
+
+    tag = uuid.uuid4().hex[:8]
+    channels = [f"cablebot-{tag}-{k}" for k in range(len(bus_lines(robot)))]
+    emu_buses = [can.Bus(interface="virtual", channel=ch) for ch in channels]
+    ctl_buses = [can.Bus(interface="virtual", channel=ch, receive_own_messages=True) for ch in channels]
+    emu_bus = emu_buses if len(emu_buses) > 1 else emu_buses[0]
+    ctl_bus = ctl_buses if len(ctl_buses) > 1 else ctl_buses[0]
     t0 = time.monotonic() if t0_monotonic is None else t0_monotonic
     plant_robot = robot if plant_robot is None else plant_robot
     opts.plant = plant
@@ -186,15 +199,15 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
         ctl = Controller(robot, opts, ctl_bus, truth=truth, versions=_versions(), t0_monotonic=t0)
         ctl.wall["rig_built"] = rig_built
         # The emulator's notifier thread answers every SYNC: the loop waits on it (real-time with it).
-        notifier = getattr(adapter, "_notifier", None)
-        ctl.helper_threads = [t for t in getattr(notifier, "_readers", []) if isinstance(t, threading.Thread)]
+        ctl.helper_threads = [t for nt in getattr(adapter, "_notifiers", []) for t in getattr(nt, "_readers", [])
+                              if isinstance(t, threading.Thread)]
         if rig_hooks is not None:
             rig_hooks(rig, adapter, ctl)
         summary = ctl.run()
     finally:
         adapter.stop()
-        ctl_bus.shutdown()
-        emu_bus.shutdown()
+        for b in ctl_buses + emu_buses:
+            b.shutdown()
         sys.setswitchinterval(switch_interval)
     player = rig.scenario
     if player is not None and ctl is not None and ctl.recorder is not None:

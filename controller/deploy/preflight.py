@@ -273,28 +273,69 @@ def check_interface(interface: str, channel: str, expected_bitrate: int,
 
 # --------------------------------------------------------------------------- bus load
 
-def pdo_frame_bytes() -> tuple[int, int]:
-    """(RPDO bytes, TPDO bytes) per drive per cycle, from the protocol contract."""
-    return pdo.RPDO1_LENGTH, pdo.TPDO1_LENGTH
+def line_cycle_bits(robot: RobotDescription, line: int | None = None) -> tuple[int, int, list[str]]:
+    """(worst-case bits of one CSP cycle, frames per second of heartbeats, what it counts) on bus line
+    ``line`` (None: all drives, one bus): SYNC, each drive's RPDO and TPDOs of its layout
+    (protocol/pdo_layout.py), each CiA 404 load-cell node's TPDO."""
+    from protocol.pdo_layout import drive_layout
+
+    bits = busload.frame_bits(0)
+    hb_per_s = 1000.0 / robot.section("bus")["master_heartbeat_ms"]
+    what = ["SYNC"]
+    n = 0
+    for i in range(robot.n_cables):
+        lay = drive_layout(robot, i)
+        if line is not None and lay.line != line:
+            continue
+        n += 1
+        for p in lay.rpdos:
+            bits += busload.frame_bits((p.bits + 7) // 8)
+        for p in lay.tpdos:
+            bits += busload.frame_bits((p.bits + 7) // 8)
+        hb_per_s += 1000.0 / robot.section("drive")["heartbeat_ms"]
+        lc = lay.load_cell
+        if lc.source == "node":
+            bits += busload.frame_bits((lc.bits + 7) // 8)
+            hb_per_s += 1000.0 / lc.heartbeat_ms
+    lay0 = drive_layout(robot, 0)
+    what.append(f"{n} x RPDO {sum((p.bits + 7) // 8 for p in lay0.rpdos)} B")
+    what.append(f"{n} x TPDO " + " + ".join(f"{(p.bits + 7) // 8} B" for p in lay0.tpdos))
+    if lay0.load_cell.source == "node":
+        what.append(f"{n} x load-cell TPDO {(lay0.load_cell.bits + 7) // 8} B")
+    return bits, int(round(hb_per_s)), what
 
 
-def check_bus_load(robot: RobotDescription, rate_hz: float, bitrate_bit_s: int) -> CheckRow:
-    """Worst-case (stuffed) bits of one CSP cycle at ``rate_hz``, plus heartbeats, against bus.max_load."""
-    rpdo_bytes, tpdo_bytes = pdo_frame_bytes()
-    n = robot.n_cables
-    bits = busload.bits_per_cycle(n, rpdo_bytes=rpdo_bytes, tpdo_bytes=tpdo_bytes, worst_case=True)
+def check_bus_load(robot: RobotDescription, rate_hz: float, bitrate_bit_s: int, line: int | None = None,
+                   name: str = "bus load") -> CheckRow:
+    """Worst-case (stuffed) bits of one CSP cycle at ``rate_hz``, plus heartbeats, against bus.max_load
+    (on bus line ``line``; None: one bus with every drive)."""
+    bits, hb_frames_s, what = line_cycle_bits(robot, line)
+    hb_bit_s = busload.frame_bits(1) * hb_frames_s
     bus = robot.section("bus")
-    hb_bit_s = busload.frame_bits(1) * (n * 1000.0 / robot.section("drive")["heartbeat_ms"]
-                                        + 1000.0 / bus["master_heartbeat_ms"])
     load = busload.bus_load(bits, rate_hz, bitrate_bit_s) + hb_bit_s / bitrate_bit_s
     limit = float(bus["max_load"])
     detail = (f"{load * 100:.1f} % of {bitrate_bit_s} bit/s at {rate_hz:g} Hz (worst case {bits} bits/cycle: "
-              f"SYNC + {n} x RPDO {rpdo_bytes} B + {n} x TPDO {tpdo_bytes} B, plus heartbeats); "
-              f"limit bus.max_load {limit * 100:.0f} %")
+              f"{' + '.join(what)}, plus heartbeats); limit bus.max_load {limit * 100:.0f} %")
     if load > limit:
         fit = (limit * bitrate_bit_s - hb_bit_s) / bits
         detail += f"; the highest rate that fits is {math.floor(fit)} Hz"
-    return CheckRow("bus load", load <= limit, "fail", detail)
+    return CheckRow(name, load <= limit, "fail", detail)
+
+
+def check_bus_loads(robot: RobotDescription, rate_hz: float, bitrates: Sequence[int | None] | None = None) -> list[CheckRow]:
+    """One bus-load row per bus line of the description (``bus load`` for a description with one bus,
+    ``bus load (line NAME)`` for each of its ``[[bus.line]]``)."""
+    from protocol.pdo_layout import bus_lines
+
+    lines = bus_lines(robot)
+    if not robot.section("bus").get("line"):
+        rate = (bitrates or [None])[0] or lines[0]["bitrate_bit_s"]
+        return [check_bus_load(robot, rate_hz, rate)]
+    rows = []
+    for k, l in enumerate(lines):
+        rate = (bitrates[k] if bitrates and k < len(bitrates) else None) or l["bitrate_bit_s"]
+        rows.append(check_bus_load(robot, rate_hz, rate, k, f"bus load (line {l['name']})"))
+    return rows
 
 
 # --------------------------------------------------------------------------- real time, kernel, clock
@@ -615,7 +656,7 @@ def run_preflight(robot: RobotDescription, interface: str, channel: str, rate_hz
     expected_bitrate = int(robot.section("bus")["bitrate_bit_s"])
     rows, bitrate = check_interface(interface, channel, expected_bitrate, ip_reader)
     interface_usable = not any(r.blocks for r in rows)
-    rows.append(check_bus_load(robot, rate_hz, bitrate or expected_bitrate))
+    rows.extend(check_bus_loads(robot, rate_hz, [bitrate or expected_bitrate]))
     if interface_usable:
         rows.extend(_drives_on_bus(robot, interface, channel, expected_bitrate, bus, timeout_s, reset))
     else:

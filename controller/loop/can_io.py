@@ -315,6 +315,11 @@ class CanIO:
         self.tx_bits = [0] * self.n_lines
         self.tx_drops = 0
         self.syncs_sent = 0
+        # per line over the cycles since reset_line_stats(): the sum and the largest of a cycle's bits
+        self.line_bits_sum = [0] * self.n_lines
+        self.line_bits_max = [0] * self.n_lines
+        self.line_cycles = 0
+        self._line_stats = False
         # preallocated cyclic frames (per line: SYNC, heartbeat; per drive: its RPDO1)
         self._sync = [can.Message(arbitration_id=obj.COB_SYNC, data=b"", is_extended_id=False) for _ in self.buses]
         self._rpdo = [can.Message(arbitration_id=obj.COB_RPDO1 + nid, data=bytearray(_RPDO.size),
@@ -367,11 +372,37 @@ class CanIO:
     # ---- cycle ---------------------------------------------------------------------------------
     def begin_cycle(self, cycle: int) -> None:
         """Stamp the cycle for the listeners and reset this cycle's counters (before SYNC)."""
+        if self._line_stats:
+            # the cycle that ends now: its bits on each line (the frames of a cycle arrive before the next SYNC)
+            for k in range(self.n_lines):
+                b = self.rx_bits[k] + self.tx_bits[k]
+                self.line_bits_sum[k] += b
+                if b > self.line_bits_max[k]:
+                    self.line_bits_max[k] = b
+            self.line_cycles += 1
         for k in range(self.n_lines):
             self.rx_frames[k] = self.rx_bits[k] = self.tx_frames[k] = self.tx_bits[k] = 0
             self.fresh_by_line[k] = 0
         self.all_fresh.clear()
         self.cycle = cycle
+
+    def reset_line_stats(self) -> None:
+        """Start counting each line's bits per cycle from the next cycle on (the cyclic phase)."""
+        self.line_bits_sum = [0] * self.n_lines
+        self.line_bits_max = [0] * self.n_lines
+        self.line_cycles = 0
+        self._line_stats = True
+
+    def line_loads(self, rate_hz: float, bitrates: Sequence[int]) -> list[dict[str, float]]:
+        """Each line's measured load (worst-case stuffed bits of the frames seen, as a share of its
+        bitrate): mean over the cycles counted and the cycle with the most bits."""
+        out = []
+        for k in range(self.n_lines):
+            c = max(1, self.line_cycles - 1)   # the first counted cycle holds the frames of the one before
+            out.append({"load_mean": self.line_bits_sum[k] / c * rate_hz / bitrates[k],
+                        "load_max": self.line_bits_max[k] * rate_hz / bitrates[k],
+                        "bits_per_cycle_max": self.line_bits_max[k]})
+        return out
 
     def _send(self, msg: can.Message, bits: int, line: int = 0) -> bool:
         try:

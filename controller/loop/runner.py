@@ -443,6 +443,7 @@ class Controller:
         perf = time.perf_counter_ns
         mono = time.monotonic
         realtime.freeze_gc(self.grant)
+        io.reset_line_stats()
         self.wall["first_cycle"] = self._lap()
         loop.start()
         rec.event(0.0, 0, "start", None, {"rate_hz": opts.rate_hz, "paced": opts.paced})
@@ -622,4 +623,19 @@ class Controller:
             "rope_identification": self._rope_summary(),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
+            "bus_lines": self._bus_lines(),
         }
+
+    def _bus_lines(self) -> list[dict[str, Any]] | None:
+        """Each bus line's measured load over the cyclic phase (worst-case stuffing of the frames seen)."""
+        io = getattr(self, "io", None)
+        if io is None or not io.line_cycles:
+            return None
+        from protocol.pdo_layout import bus_lines
+
+        lines = bus_lines(self.robot)
+        loads = io.line_loads(self.opts.rate_hz, [l["bitrate_bit_s"] for l in lines])
+        return [{"name": l["name"], "bitrate_bit_s": l["bitrate_bit_s"], "max_load": float(self.robot.section("bus")["max_load"]),
+                 **{k: round(v, 4) if isinstance(v, float) else v for k, v in ld.items()},
+                 "drives": [self.robot.node_ids[i] for i in range(io.n) if io.line_of[i] == k]}
+                for k, (l, ld) in enumerate(zip(lines, loads))]
