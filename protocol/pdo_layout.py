@@ -304,3 +304,18 @@ def validate_layouts(raw: dict) -> None:
     for i, nid in enumerate(lc_ids, start=1):
         if nid in drive_ids or lc_ids.index(nid) != i - 1 or nid == bus.get("master_node_id"):
             raise InputError(f"winch.{i}.load_cell_node_id: node id {nid} is used twice")
+
+
+def line_endpoints(robot: Any, interface: str | None, channel: str | None) -> list[tuple[str, str, int]]:
+    """(interface, channel, bitrate) of every bus line to open. A line's own ``interface`` / ``channel``
+    win; a line without them takes the command line's ``--interface`` and (the first line only)
+    ``--channel``. Raises InputError naming the line that has no channel."""
+    out = []
+    for k, l in enumerate(bus_lines(robot)):
+        itf = l["interface"] or interface
+        ch = l["channel"] or (channel if k == 0 else None)
+        if itf is None or ch is None:
+            raise InputError(f"bus.line.{k + 1} ({l['name']}): no {'interface' if itf is None else 'channel'}: "
+                             f"give it in the description's [[bus.line]] table")
+        out.append((itf, ch, l["bitrate_bit_s"]))
+    return out

@@ -297,3 +297,29 @@ def test_canopens_own_basenode402_maps_and_drives_servo_drive_b():
         net.disconnect()
         adapter.stop()
         emu.shutdown()
+
+
+def test_the_preflight_checks_each_bus_line_its_drives_and_its_load(tmp_path):
+    tag = next(_channels)
+    chans = [f"real-drives-line-a-{tag}", f"real-drives-line-b-{tag}"]
+    lines = ", ".join(f'{{name = "{n}", interface = "virtual", channel = "{c}"}}' for n, c in zip("ab", chans))
+    robot = load_robot(EIGHT, [f"bus.line=[{lines}]"])
+    emu = [can.Bus(interface="virtual", channel=c) for c in chans]
+    rig = Rig(robot, plant=None, seed=1, period_s=0.002)
+    adapter = CanAdapter(emu, rig)
+    adapter.start()
+    try:
+        from controller.deploy.preflight import run_preflight
+
+        report = run_preflight(robot, "virtual", "unused", 500.0, timeout_s=0.3,
+                               realtime_probe=lambda p, c: {}, sysfs_root=str(tmp_path))
+    finally:
+        adapter.stop()
+        for b in emu:
+            b.shutdown()
+    rows = {r.name: r for r in report.rows}
+    for k, line in ((1, "a"), (5, "b")):
+        assert rows[f"drive {k} (node {k})"].ok and rows[f"drive {k} (node {k}) PDO mapping"].ok
+        assert rows[f"bus load (line {line})"].ok and "4 x RPDO 6 B" in rows[f"bus load (line {line})"].detail
+        assert f"virtual bus {chans['ab'.index(line)]!r}" in rows[f"interface (line {line})"].detail
+    assert not [r.name for r in report.failures if r.name.startswith(("drive", "bus load", "interface"))]

@@ -107,14 +107,26 @@ def main(argv: list[str] | None = None) -> int:
 
     from .node import CanAdapter
 
-    bitrate = args.bitrate or int(robot.section("bus")["bitrate_bit_s"])
+    from protocol.pdo_layout import line_endpoints
+
     try:
-        bus = can.Bus(interface=args.interface, channel=args.channel, bitrate=bitrate)
-    except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"winch_emulator: error: --interface {args.interface} --channel {args.channel}: cannot open: {msg}",
-              file=sys.stderr)
+        # one bus per line of the description ([[bus.line]]); --interface/--channel for a line without its own
+        ends = line_endpoints(robot, args.interface, args.channel)
+    except InputError as exc:
+        print(f"winch_emulator: error: {exc}", file=sys.stderr)
         return 2
+    buses = []
+    for k, (itf, ch, rate) in enumerate(ends):
+        bitrate = args.bitrate or rate
+        try:
+            buses.append(can.Bus(interface=itf, channel=ch, bitrate=bitrate))
+        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as exc:
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            print(f"winch_emulator: error: --interface {itf} --channel {ch}: cannot open: {msg}", file=sys.stderr)
+            for b in buses:
+                b.shutdown()
+            return 2
+    bus = buses if len(buses) > 1 else buses[0]
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     adapter = CanAdapter(bus, rig)
@@ -123,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
         stop.wait(args.duration)
     finally:
         adapter.stop()
-        bus.shutdown()
+        for b in buses:
+            b.shutdown()
         for s, h in previous.items():
             signal.signal(s, h)
     return 0

@@ -225,20 +225,29 @@ def run_on_bus(robot: Any, opts: Any, t0_monotonic: float | None = None,
 
     from controller.loop.runner import Controller
 
-    kwargs: dict[str, Any] = {"receive_own_messages": True}
-    if opts.interface not in ("virtual", "socketcan", "vcan"):
-        kwargs["bitrate"] = int(robot.section("bus")["bitrate_bit_s"])
-    try:
-        bus = can.Bus(interface=opts.interface, channel=opts.channel, **kwargs)
-    except (can.CanError, OSError, ValueError, ImportError) as exc:
-        raise InputError(f"--interface {opts.interface} --channel {opts.channel}: cannot open the bus: {exc}") from None
+    from protocol.pdo_layout import line_endpoints
+
+    # one bus per line of the description ([[bus.line]]); --interface/--channel for a line without its own
+    buses = []
+    for itf, ch, rate in line_endpoints(robot, opts.interface, opts.channel):
+        kwargs: dict[str, Any] = {"receive_own_messages": True}
+        if itf not in ("virtual", "socketcan", "vcan"):
+            kwargs["bitrate"] = rate
+        try:
+            buses.append(can.Bus(interface=itf, channel=ch, **kwargs))
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            for b in buses:
+                b.shutdown()
+            raise InputError(f"--interface {itf} --channel {ch}: cannot open the bus: {exc}") from None
+    bus = buses if len(buses) > 1 else buses[0]
     try:
         ctl = Controller(robot, opts, bus, truth=None, versions=_versions(), t0_monotonic=t0_monotonic)
         if on_controller is not None:
             on_controller(ctl)
         summary = ctl.run()
     finally:
-        bus.shutdown()
+        for b in buses:
+            b.shutdown()
     return summary, ctl
 
 

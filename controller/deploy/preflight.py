@@ -562,7 +562,7 @@ def _pdo_row(network: Any, label: str, node_id: int, layout: Any) -> CheckRow:
     return CheckRow(f"{label} PDO mapping", True, "info", detail)
 
 
-def _load_cell_rows(network: Any, robot: RobotDescription) -> list[CheckRow]:
+def _load_cell_rows(network: Any, robot: RobotDescription, cables: Sequence[int]) -> list[CheckRow]:
     """Rows of the CiA 404 load-cell nodes (load_cell.source = "node"): identity and process value."""
     import canopen
 
@@ -570,7 +570,7 @@ def _load_cell_rows(network: Any, robot: RobotDescription) -> list[CheckRow]:
     from protocol.pdo_layout import load_cell_source
 
     rows = []
-    for i in range(robot.n_cables):
+    for i in cables:
         lc = load_cell_source(robot, i)
         if lc.source != "node":
             continue
@@ -591,8 +591,8 @@ def _load_cell_rows(network: Any, robot: RobotDescription) -> list[CheckRow]:
 
 
 def check_drives(network: Any, robot: RobotDescription, timeout_s: float = 1.0,
-                 reset: bool = True) -> list[CheckRow]:
-    """Rows for every drive of ``robot`` on a connected canopen ``network``.
+                 reset: bool = True, line: int | None = None) -> list[CheckRow]:
+    """Rows for every drive of ``robot`` (of bus line ``line``; None: all) on a connected canopen ``network``.
 
     Listens for heartbeats for ``timeout_s``; the nodes that stay silent get an NMT reset
     communication addressed to them alone (unless ``reset`` is False or another master is
@@ -600,7 +600,8 @@ def check_drives(network: Any, robot: RobotDescription, timeout_s: float = 1.0,
     Then each drive is read over SDO whether it was heard or not (heartbeats may be off).
     """
     watch = _BusWatch()
-    ids = robot.node_ids
+    cables = [i for i in range(robot.n_cables) if line is None or drive_layout(robot, i).line == line]
+    ids = [robot.node_ids[i] for i in cables]
     for nid in ids:
         network.subscribe(0x700 + nid, watch.on_heartbeat)
         network.subscribe(0x080 + nid, watch.on_emcy)
@@ -620,13 +621,13 @@ def check_drives(network: Any, robot: RobotDescription, timeout_s: float = 1.0,
         for nid in silent:
             if nid in watch.bootup:
                 heard[nid] = "boot-up after NMT reset communication"
-    for cable, nid in enumerate(ids, start=1):
+    for cable, nid in ((i + 1, robot.node_ids[i]) for i in cables):
         silence = None
         if nid not in heard:
             silence = (f"no boot-up within {timeout_s:g} s after NMT reset communication"
                        if reset and not watch.sync_frames else f"no heartbeat within {timeout_s:g} s")
         rows.extend(_drive_rows(network, watch, cable, nid, heard.get(nid), silence, drive_layout(robot, cable - 1)))
-    rows.extend(_load_cell_rows(network, robot))
+    rows.extend(_load_cell_rows(network, robot, cables))
     lc_ids = {load_cell_source(robot, i).node_id for i in range(robot.n_cables)}
     others = sorted(set(network.scanner.nodes) - set(ids) - lc_ids - {robot.section("bus")["master_node_id"]})
     if others:
@@ -654,13 +655,16 @@ def run_preflight(robot: RobotDescription, interface: str, channel: str, rate_hz
     if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz) and rate_hz > 0):
         raise InputError(f"--rate {rate_hz}: must be a positive number of Hz")
     expected_bitrate = int(robot.section("bus")["bitrate_bit_s"])
-    rows, bitrate = check_interface(interface, channel, expected_bitrate, ip_reader)
-    interface_usable = not any(r.blocks for r in rows)
-    rows.extend(check_bus_loads(robot, rate_hz, [bitrate or expected_bitrate]))
-    if interface_usable:
-        rows.extend(_drives_on_bus(robot, interface, channel, expected_bitrate, bus, timeout_s, reset))
+    if robot.section("bus").get("line"):
+        rows = _lines_rows(robot, interface, channel, rate_hz, timeout_s, reset, ip_reader)
     else:
-        rows.append(CheckRow("drives", False, "fail", "not checked: the interface is not usable"))
+        rows, bitrate = check_interface(interface, channel, expected_bitrate, ip_reader)
+        interface_usable = not any(r.blocks for r in rows)
+        rows.extend(check_bus_loads(robot, rate_hz, [bitrate or expected_bitrate]))
+        if interface_usable:
+            rows.extend(_drives_on_bus(robot, interface, channel, expected_bitrate, bus, timeout_s, reset))
+        else:
+            rows.append(CheckRow("drives", False, "fail", "not checked: the interface is not usable"))
     try:
         rows.extend(realtime_rows(realtime_probe(priority, cpus), cpus))
     except (RuntimeError, subprocess.TimeoutExpired, json.JSONDecodeError) as exc:
@@ -669,8 +673,29 @@ def run_preflight(robot: RobotDescription, interface: str, channel: str, rate_hz
     return PreflightReport.from_rows(rows)
 
 
+def _lines_rows(robot: RobotDescription, interface: str, channel: str, rate_hz: float, timeout_s: float,
+                reset: bool, ip_reader: Callable[[str], str | None]) -> list[CheckRow]:
+    """A description with ``[[bus.line]]``: per line its interface, its bus load and its drives (the
+    rows of a line other than the only one name it: ``interface (line b)``)."""
+    from protocol.pdo_layout import bus_lines, line_endpoints
+
+    rows: list[CheckRow] = []
+    names = [l["name"] for l in bus_lines(robot)]
+    for k, (itf, ch, rate) in enumerate(line_endpoints(robot, interface, channel)):
+        line_rows, bitrate = check_interface(itf, ch, rate, ip_reader)
+        usable = not any(r.blocks for r in line_rows)
+        line_rows.append(check_bus_load(robot, rate_hz, bitrate or rate, k, "bus load"))
+        if usable:
+            line_rows.extend(_drives_on_bus(robot, itf, ch, rate, None, timeout_s, reset, k))
+        else:
+            line_rows.append(CheckRow("drives", False, "fail", "not checked: the interface is not usable"))
+        rows.extend(CheckRow(f"{r.name} (line {names[k]})" if not r.name.startswith(("drive ", "load cell "))
+                             else r.name, r.ok, r.severity, r.detail) for r in line_rows)
+    return rows
+
+
 def _drives_on_bus(robot: RobotDescription, interface: str, channel: str, bitrate: int, bus: Any,
-                   timeout_s: float, reset: bool) -> list[CheckRow]:
+                   timeout_s: float, reset: bool, line: int | None = None) -> list[CheckRow]:
     import can
     import canopen
 
@@ -687,7 +712,7 @@ def _drives_on_bus(robot: RobotDescription, interface: str, channel: str, bitrat
     network.NOTIFIER_CYCLE = 0.1   # the notifier's recv timeout: how long stopping it may take
     try:
         network.connect()
-        return check_drives(network, robot, timeout_s=timeout_s, reset=reset)
+        return check_drives(network, robot, timeout_s=timeout_s, reset=reset, line=line)
     finally:
         if network.notifier is not None:
             network.notifier.stop(1.0)
