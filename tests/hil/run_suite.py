@@ -211,9 +211,11 @@ R={results}
 echo "guest: $(uname -r), $(nproc) cpus" > $R/guest.log
 t0=$(date +%s.%N)
 modprobe vcan >>$R/guest.log 2>&1
-ip link add dev vcan0 type vcan >>$R/guest.log 2>&1
-ip link set up vcan0 >>$R/guest.log 2>&1 || {{ echo "vcan0 could not be set up" >>$R/guest.log; echo 4 > $R/rc; exit 4; }}
-ip -details link show vcan0 >>$R/guest.log 2>&1
+for ch in vcan0 vcan1; do
+  ip link add dev $ch type vcan >>$R/guest.log 2>&1
+  ip link set up $ch >>$R/guest.log 2>&1 || {{ echo "$ch could not be set up" >>$R/guest.log; echo 4 > $R/rc; exit 4; }}
+  ip -details link show $ch >>$R/guest.log 2>&1
+done
 # Python start-up cost under software emulation (reported in timings.json; --measure-imports).
 {measure} && {py} -c "import time; t=time.perf_counter(); import numpy; a=time.perf_counter(); import scipy.optimize, scipy.linalg; b=time.perf_counter(); import can, canopen; c=time.perf_counter(); print('{{\"numpy_s\": %.2f, \"scipy_s\": %.2f, \"can_canopen_s\": %.2f}}' % (a-t, b-a, c-b))" > $R/guest_imports.json 2>>$R/guest.log
 cd {repo}
@@ -352,7 +354,9 @@ def main(argv: list[str] | None = None) -> int:
     if mode in ("auto", "native"):
         ok, why = ensure_native_vcan()
         if ok:
-            log("vcan0 is available natively: running the suite on this kernel")
+            ok, why = ensure_native_vcan("vcan1")   # the two-line test (test_two_lines_vcan.py)
+        if ok:
+            log("vcan0 and vcan1 are available natively: running the suite on this kernel")
             return run_native(results, args.selftest_fail, args.pytest_args)
         log(f"no native vcan0: {why}")
         if mode == "native":

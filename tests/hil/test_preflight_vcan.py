@@ -43,5 +43,8 @@ def test_check_passes_on_vcan0_with_the_emulator(vcan0, tmp_path):
     assert code == 0 and out["ok"], out["failures"]
     assert rows["interface up"]["status"] == "PASS"
     assert "vcan" in rows["bitrate"]["detail"]
-    assert all(rows[f"drive {i} (node {i}) PDO mapping"]["status"] == "PASS" for i in (1, 2, 3, 4))
+    # the master writes the PDOs itself: the preflight reports what it will write and what the drive has
+    assert all(rows[f"drive {i} (node {i}) PDO mapping"]["status"] == "INFO"
+               and rows[f"drive {i} (node {i}) PDO mapping"]["detail"].endswith("the drive has it already")
+               for i in (1, 2, 3, 4))
 

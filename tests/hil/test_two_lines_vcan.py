@@ -1,0 +1,85 @@
+"""The 8-cable robot on two SocketCAN lines, vcan0 and vcan1: ``cablebot run`` and ``python -m
+winch_emulator`` as separate processes, ``candump -l`` on each line.
+
+What the in-process test (tests/test_real_drives.py, 500 Hz lockstep on two virtual buses) cannot
+show: two kernel interfaces, the preflight's per-line rows on them, SYNC and heartbeat on both from
+the one loop, each drive's frames only on its own line. The guest's software emulation sustains a
+few Hz for 8 cables (``CABLEBOT_HIL_RATE_8``, default 2 Hz); the bus load at 500 Hz is computed from
+the frames each line carried per cycle (worst-case stuffing), as test_e does for one line.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil_support import (SLOW, Candump, Proc, read_candump_log, receivers, run_dir_from_json, start_controller,
+                         vcan_up)
+from protocol import busload
+from protocol import objects as obj
+from protocol.robot import load_robot
+
+pytestmark = pytest.mark.vcan
+
+REPO = Path(__file__).resolve().parents[2]
+EIGHT = str(REPO / "protocol" / "robots" / "eight_cables.toml")
+LINES = ('bus.line=[{name = "a", interface = "socketcan", channel = "vcan0"}, '
+         '{name = "b", interface = "socketcan", channel = "vcan1"}]')
+RATE_HZ = float(os.environ.get("CABLEBOT_HIL_RATE_8", "2"))
+PERIOD_S = 1.0 / RATE_HZ
+ROBOT = load_robot(EIGHT, [LINES])
+HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["drive_heartbeat_timeout_ms"]), 4000.0 * PERIOD_S)
+PROC_TIMEOUT_S = 900.0 if SLOW > 1 else 180.0
+
+
+def test_the_8_cable_robot_runs_on_vcan0_and_vcan1(vcan0, tmp_path):
+    ok, why = vcan_up("vcan1")
+    assert ok, f"vcan1: {why} (tests/hil/run_suite.py creates vcan0 and vcan1)"
+    before = (receivers("vcan0"), receivers("vcan1"))
+    emulator = Proc("emulator", [sys.executable, "-m", "winch_emulator", "--interface", "socketcan", "--channel", "vcan0",
+                                 "--robot", EIGHT, "--set", LINES, "--plant", "static",
+                                 "--period-ms", f"{1000 * PERIOD_S:g}"], tmp_path / "emulator")
+    deadline = time.monotonic() + 60 * SLOW
+    while receivers("vcan0") <= before[0] or receivers("vcan1") <= before[1]:
+        assert emulator.popen.poll() is None and time.monotonic() < deadline, emulator.describe()
+        time.sleep(0.1)
+    dumps = [Candump(tmp_path / "a", "vcan0"), Candump(tmp_path / "b", "vcan1")]
+    duration = 4.0
+    ctl = start_controller(tmp_path, RATE_HZ, duration, tmp_path / "logs",
+                           ["--robot", EIGHT, "--set", LINES, "--no-realtime", "--no-report",
+                            "--feedforward", "off", "--mass-estimation", "off",
+                            "--set", f"bus.master_heartbeat_timeout_ms={HB_TIMEOUT_MS:.0f}",
+                            "--set", f"bus.drive_heartbeat_timeout_ms={HB_TIMEOUT_MS:.0f}"])
+    try:
+        rc = ctl.wait(PROC_TIMEOUT_S)
+    finally:
+        if ctl.popen.poll() is None:
+            ctl.stop(signal.SIGKILL)
+        time.sleep(1.0 + 0.1 * SLOW)
+        logs = [d.stop() for d in dumps]
+        emulator.stop(signal.SIGINT)
+    assert rc == 0, ctl.describe()
+    summary, run_dir = run_dir_from_json(ctl.stdout())
+    assert summary["stop_reason"] == "finished" and summary["faults"] == [], summary["faults"]
+    assert [l["drives"] for l in summary["bus_lines"]] == [[1, 2, 3, 4], [5, 6, 7, 8]]
+    n_cycles = summary["cycles"]
+    for line, (log, nodes) in enumerate(zip(logs, ([1, 2, 3, 4], [5, 6, 7, 8]))):
+        frames = read_candump_log(log)
+        ids = {f.can_id for f in frames}
+        others = [5, 6, 7, 8] if line == 0 else [1, 2, 3, 4]
+        # each line carries its own drives' TPDOs and the master's SYNC and heartbeat, none of the other's
+        assert {obj.COB_TPDO1 + n for n in nodes} <= ids and obj.COB_SYNC in ids
+        assert obj.COB_HEARTBEAT + int(ROBOT.section("bus")["master_node_id"]) in ids
+        assert not ids & {obj.COB_TPDO1 + n for n in others} and not ids & {obj.COB_RPDO1 + n for n in others}
+        syncs = [k for k, f in enumerate(frames) if f.can_id == obj.COB_SYNC]
+        assert len(syncs) >= n_cycles
+        cyclic = frames[syncs[len(syncs) - n_cycles]:]
+        worst = busload.bits_of_frames(((f.can_id, f.data, f.extended) for f in cyclic), exact=False)
+        load_500 = busload.bus_load(worst / n_cycles, 500.0, float(ROBOT.section("bus")["bitrate_bit_s"]))
+        assert load_500 < float(ROBOT.section("bus")["max_load"]), (line, load_500)
