@@ -65,8 +65,10 @@ class PdoState:
             return f"{self.kind}{self.number} not valid"
         ent = " + ".join(str(e) for e in self.entries) or "nothing mapped"
         extra = ""
-        if self.kind == "TPDO" and (self.inhibit_100us or self.event_timer_ms):
-            extra = f", inhibit {self.inhibit_100us} x 100 us, event timer {self.event_timer_ms} ms"
+        if self.kind == "TPDO" and self.inhibit_100us:
+            extra += f", inhibit {self.inhibit_100us} x 100 us"
+        if self.kind == "TPDO" and self.event_timer_ms:
+            extra += f", event timer {self.event_timer_ms} ms"
         return f"{self.kind}{self.number} 0x{self.cob_id:03X} type {self.transmission_type}{extra}: {ent}"
 
 
