@@ -101,3 +101,57 @@ def test_fuzz_frames_keep_the_emulator_consistent():
         adapter.stop()
         master.shutdown()
         emu_bus.shutdown()
+
+
+def _pdo_sdo(rng: random.Random, node: int) -> can.Message:
+    """An expedited SDO download to a PDO communication / mapping object: the remap path."""
+    index = rng.choice([0x1400, 0x1401, 0x1600, 0x1601, 0x1800, 0x1801, 0x1A00, 0x1A01])
+    sub = rng.randrange(0, 9)
+    value = rng.choice([0, 1, 2, 3, 255, 0x80000000 | (0x180 + node), 0x180 + node, 0x60410010, 0x60640020,
+                        0x24010110, 0x21000010, 0x607A0020, 0x60400010, rng.randrange(2**32)])
+    return can.Message(arbitration_id=0x600 + node, data=bytes([0x23, index & 0xFF, index >> 8, sub])
+                       + value.to_bytes(4, "little"), is_extended_id=False)
+
+
+def test_fuzz_frames_keep_servo_drive_b_and_the_cia404_nodes_consistent():
+    """The other model (two RPDOs/TPDOs, any mapping its EDS allows) and a CiA 404 node per cable."""
+    channel = "fuzz-emulator-b"
+    robot = load_robot(None, ["drive.eds=servo_drive_b.eds", "load_cell.object=0x2401:01", "load_cell.signed=true",
+                              "load_cell.source=node"] + [f"winch.{k}.load_cell_node_id={32 + k}" for k in range(1, 5)])
+    emu_bus = can.Bus(interface="virtual", channel=channel)
+    master = can.Bus(interface="virtual", channel=channel)
+    rig = Rig(robot, plant=None, seed=3, period_s=0.01)
+    adapter = CanAdapter(emu_bus, rig)
+    interesting = INTERESTING + [0x301, 0x302, 0x621, 0x622, 0x624, 0x7A1]
+    try:
+        adapter.start()
+        rng = random.Random(20261223)
+        for k in range(3000):
+            r = rng.random()
+            if r < 0.25:
+                msg = _pdo_sdo(rng, rng.choice([1, 2, 33, 34]))
+            elif r < 0.35:
+                msg = can.Message(arbitration_id=rng.choice(interesting), data=bytes(rng.randrange(256) for _ in range(8)),
+                                  is_extended_id=False)
+            else:
+                msg = random_frame(rng)
+            master.send(msg)
+            while master.recv(0.0) is not None:
+                pass
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not emu_bus.queue.empty():
+            time.sleep(0.05)
+        time.sleep(0.2)
+        with adapter.lock:
+            assert adapter.consistent() == ""
+            assert adapter.internal_errors == 0
+            for n in adapter.nodes:
+                for p in n.comm.rpdos + n.comm.tpdos:
+                    assert 0 <= p.mapped <= 8 and sum(e & 0xFF for e in p.entries[:p.mapped]) <= 64
+            for c in adapter.load_cell_nodes:
+                assert c.nmt in (obj.NMT_STATE_STOPPED, obj.NMT_STATE_OPERATIONAL, obj.NMT_STATE_PRE_OPERATIONAL)
+                assert 0 <= c.mapped <= 4
+    finally:
+        adapter.stop()
+        master.shutdown()
+        emu_bus.shutdown()
