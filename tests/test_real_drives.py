@@ -41,10 +41,11 @@ B_EDS = resolve_eds("servo_drive_b.eds")
 _channels = itertools.count()
 
 
-def _run(tmp_path, name, overrides=(), plant_overrides=None, duration=1.5, rate=100.0, robot=None, hooks=None):
+def _run(tmp_path, name, overrides=(), plant_overrides=None, duration=1.5, rate=100.0, robot=None, hooks=None, **kw):
     robot = robot or load_robot(None, list(overrides))
     plant_robot = robot if plant_overrides is None else robot.with_overrides(plant_overrides, flag="--plant-set")
-    opts = RunOptions(rate_hz=rate, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path), run_id=name)
+    opts = RunOptions(rate_hz=rate, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path), run_id=name,
+                      **kw)
     summary, ctl = run_embedded(robot, opts, rig_hooks=hooks, plant_robot=plant_robot, plant="static")
     with open(Path(summary["run_dir"]) / "cycles.csv") as f:
         rows = list(csv.DictReader(f))
@@ -212,6 +213,13 @@ def test_a_silent_cia404_load_cell_is_a_named_fault_of_its_cable(tmp_path):
     assert (f["kind"], f["node"]) == ("tpdo", 34), s["faults"]
     assert f["reason"].startswith("cable 2: load cell node 34: no TPDO for")
     assert s["stop_reason"] == "fault"
+
+
+def test_load_cell_heartbeats_heard_before_the_cyclic_phase_are_not_stale_in_it(tmp_path):
+    # With the mass weighed at rest the configuration phase lasts seconds of SYNCs, and the CiA 404
+    # nodes' heartbeats arrive in it: their stamps move with the cycle numbering like the drives'.
+    s, _ = _run(tmp_path, "weighed", CIA404, duration=0.3, mass_estimation=True)
+    assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
 
 
 def test_the_8_cable_robot_runs_at_500_hz_on_two_bus_lines_each_under_max_load(tmp_path):

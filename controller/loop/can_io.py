@@ -451,6 +451,15 @@ class CanIO:
             ok = self._send(msg, frame_bits(2), k) and ok
         return ok
 
+    def rebase_cycles(self, shift: int) -> None:
+        """Move every cycle stamp by ``shift`` cycles (the pre-cyclic phase's SYNCs renumbered so that
+        the cyclic phase starts at 0): the drives' TPDO and heartbeat stamps, the load cells' tension
+        and heartbeat stamps, the TPDO slots'."""
+        for stamps in (self.tpdo_cycle, self.hb_cycle, self.tension_cycle, self.lc_hb_cycle, self.slot_cycle):
+            for i in range(len(stamps)):
+                stamps[i] += shift
+        self.cycle += shift
+
     # ---- supervision helpers ---------------------------------------------------------------------
     def tpdo_age(self, i: int) -> int:
         """Cycles since drive i's last TPDO (0 = it arrived in this cycle)."""

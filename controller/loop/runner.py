@@ -371,10 +371,7 @@ class Controller:
         cyc.prev = None
         io.emcy.clear()
         # Rebase the pre-cyclic stamps so that the last pre-cyclic SYNC was cycle -1.
-        shift = -1 - pre_k[0]
-        for i in range(io.n):
-            io.tpdo_cycle[i] += shift
-            io.hb_cycle[i] += shift
+        io.rebase_cycles(-1 - pre_k[0])
         if opts.realtime:
             self.grant = realtime.apply_realtime(cpus=opts.cpus)
             self._helpers_realtime(network)
