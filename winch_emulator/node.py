@@ -943,7 +943,10 @@ class _Listener(can.Listener):
         self.line = line
 
     def on_message_received(self, msg: can.Message) -> None:
-        self.adapter.handle(msg, self.line)
+        if self.line:
+            self.adapter.handle(msg, self.line)
+        else:
+            self.adapter.handle(msg)   # (one line: the call tests wrap)
 
     def on_error(self, exc: Exception) -> None:
         self.adapter.internal_errors += 1
