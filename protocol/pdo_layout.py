@@ -319,3 +319,13 @@ def line_endpoints(robot: Any, interface: str | None, channel: str | None) -> li
                              f"give it in the description's [[bus.line]] table")
         out.append((itf, ch, l["bitrate_bit_s"]))
     return out
+
+
+def check_eds_files(robot: Any) -> None:
+    """Every drive's EDS exists (InputError naming the key otherwise): checked before any frame."""
+    raw = robot.raw if hasattr(robot, "raw") else robot
+    for i, w in enumerate(raw["winch"]):
+        path = drive_layout(robot, i).eds
+        if not Path(path).is_file():
+            key = f"winch.{i + 1}.eds" if "eds" in w else "drive.eds"
+            raise InputError(f"{key}: no EDS file {path}")

@@ -192,7 +192,12 @@ def run_embedded(robot: Any, opts: Any, rig_hooks: Any = None,
     rig_built = time.monotonic() - t0
     # The plant's period computed at the next SYNC, while the loop waits for the TPDOs, not while it
     # computes (the two share this process's GIL; winch_emulator.node.CanAdapter, defer_advance).
-    adapter = CanAdapter(emu_bus, rig, defer_advance=True)
+    try:
+        adapter = CanAdapter(emu_bus, rig, defer_advance=True)
+    except ValueError as exc:  # a drive model the emulator does not have (winch.N.eds)
+        for b in ctl_buses + emu_buses:
+            b.shutdown()
+        raise InputError(f"the embedded rig: {exc}") from None
     ctl = None
     try:
         adapter.start()

@@ -189,6 +189,9 @@ class Controller:
     def run(self) -> dict[str, Any]:
         opts = self.opts
         self.check_trajectory(self.trajectory)   # InputError before any frame
+        from protocol.pdo_layout import check_eds_files
+
+        check_eds_files(self.robot)
         self.wall["checked"] = self._lap()
         run_id = opts.run_id or new_run_id()
         run_dir = Path(opts.log_dir) / run_id
