@@ -120,3 +120,21 @@ def test_a_split_tpdo_and_a_cia404_value_are_decoded_in_newtons():
     assert io.tension[1] == 12345.6 and io.lc_count[1] == 1
     io.listener.on_message_received(can.Message(arbitration_id=0x722, data=b"\x05", is_extended_id=False))
     assert io.lc_hb_state[1] == 5 and io.lc_hb_count[1] == 1
+
+
+def test_a_tension_in_a_tpdo_of_its_own_is_checked_against_its_own_last_reading():
+    # Plausibility on a split layout: the first tension is accepted whatever it is (nothing to compare
+    # with), a rise faster than a rope can give is rejected, a fall never is.
+    io = CanIO(NullBus(), [1, 2, 3, 4], 127, layouts=_layouts(SERVO_B), res_N=1.0)
+    io.set_plausibility(max_step_counts=1000.0, max_rise_units=100.0, rise_floor_units=10.0)
+    io.begin_cycle(0)
+    io.listener.on_message_received(can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=False))
+    tpdo2 = lambda counts: can.Message(arbitration_id=0x281, data=counts.to_bytes(2, "little", signed=True) + b"\x08",
+                                       is_extended_id=False)
+    io.listener.on_message_received(tpdo2(5000))          # 9500 N: the first reading
+    assert io.tension[0] == 9500.0 and io.tpdo_rejected[0] == 0
+    io.begin_cycle(1)
+    io.listener.on_message_received(tpdo2(5100))          # +200 N in one cycle > 100 + 10: rejected
+    assert io.tension[0] == 9500.0 and io.tpdo_rejected[0] == 1
+    io.listener.on_message_received(tpdo2(0))              # a fall (a broken rope): accepted
+    assert io.tension[0] == -500.0 and io.tpdo_rejected[0] == 1

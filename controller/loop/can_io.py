@@ -99,12 +99,20 @@ class FrameListener(can.Listener):
             # Plausibility (CanIO.set_plausibility): a position or tension that the drive and its rope
             # cannot reach from the last accepted TPDO in the periods since is rejected whole, and
             # counted; the caches keep the last accepted values.
-            if io.check_tpdo and io.tpdo_accepted[i]:
-                age = io.cycle - (io.tpdo_cycle[i] if has_pos else io.tension_cycle[i])
-                if age < 1:
-                    age = 1  # a second TPDO within one cycle: at most one period's motion
-                if ((has_pos and abs(pos - io.position[i]) > io.max_step_counts * age + 2)
-                        or (has_ten and ten - io.tension[i] > io.max_rise_units * age + io.rise_floor_units)):
+            if io.check_tpdo:
+                bad = False
+                if has_pos and io.tpdo_accepted[i]:
+                    age = io.cycle - io.tpdo_cycle[i]
+                    if age < 1:
+                        age = 1  # a second TPDO within one cycle: at most one period's motion
+                    bad = abs(pos - io.position[i]) > io.max_step_counts * age + 2
+                if not bad and has_ten and io.tension_seen[i]:
+                    # (the tension's own age: in a TPDO of its own it may arrive in other cycles)
+                    age = io.cycle - io.tension_cycle[i]
+                    if age < 1:
+                        age = 1
+                    bad = ten - io.tension[i] > io.max_rise_units * age + io.rise_floor_units
+                if bad:
                     io.tpdo_rejected[i] += 1
                     io.rejected_cycle[i] = io.cycle
                     return
@@ -121,6 +129,7 @@ class FrameListener(can.Listener):
             if has_ten:
                 io.tension[i] = ten
                 io.tension_cycle[i] = io.cycle
+                io.tension_seen[i] = True
             slot = entry[3]
             if io.slot_cycle[slot] != io.cycle:
                 io.slot_cycle[slot] = io.cycle
@@ -149,6 +158,7 @@ class FrameListener(can.Listener):
                     io.rejected_cycle[i] = io.cycle
                     return
             io.tension[i] = ten
+            io.tension_seen[i] = True
             io.lc_count[i] += 1
             if io.tension_cycle[i] != io.cycle:
                 io.tension_cycle[i] = io.cycle
@@ -281,6 +291,7 @@ class CanIO:
         self.tension = [0] * n
         self.tpdo_cycle = [-(10**9)] * n
         self.tension_cycle = [-(10**9)] * n
+        self.tension_seen = [False] * n
         self.slot_cycle = [-(10**9)] * self.n_slots
         self.tpdo_count = [0] * n
         self.hb_state = [-1] * n
