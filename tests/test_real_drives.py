@@ -65,12 +65,14 @@ def _capture(store):
 
 
 def _same_run(a_rows, b_rows, a, b, noise_N, whole=False):
-    """Two runs of the same path: the same tracking, the same readings within the load cells' noise.
+    """Two runs of the same path: the same tracking, each load cell reading its rope's tension with the
+    cell's noise (and nothing else: no bias, no scale, no lost resolution).
 
-    A short stretch is compared cycle by cycle (the same cycles). Over the whole path the runs may
-    differ by a few cycles in length (the mass weighed at rest settles a few cycles sooner or later
-    on readings that differ by their quantisation): there the tracking is compared, and the readings
-    of the cycles both have, within the noise for 99 % of them."""
+    A short stretch is also compared cycle by cycle (the same cycles, the same noise draws). Over the
+    whole path the runs may differ by a few cycles in length (the mass weighed at rest settles a few
+    cycles sooner or later on readings that differ by their quantisation), and the commands of the two
+    runs drift apart by micrometres, which a 56 m steel rope turns into newtons (~360 N per mm): there
+    each run's readings are compared with its own plant's tensions."""
     assert a["stop_reason"] == b["stop_reason"] == "finished" and a["faults"] == b["faults"] == []
     if whole:
         assert abs(a["cycles"] - b["cycles"]) <= 10
@@ -82,17 +84,21 @@ def _same_run(a_rows, b_rows, a, b, noise_N, whole=False):
     assert abs(b["tracking_error_mm"]["rms"] - a["tracking_error_mm"]["rms"]) < (0.1 if whole else 0.05)
     assert abs(b["tracking_error_mm"]["max"] - a["tracking_error_mm"]["max"]) < (0.2 if whole else 0.05)
     for i in range(1, 5):
+        for rows in (a_rows, b_rows):
+            e = _col(rows, f"tension_meas_{i}") - _col(rows, f"tension_true_{i}")
+            e = e[np.isfinite(e)]
+            assert e.size > 100
+            # reading - truth: the cell's noise, sigma noise_N (a sample of n has a sd of ~1/sqrt(2n))
+            assert abs(e.mean()) < 4.0 * noise_N / np.sqrt(e.size) + 0.1, (i, e.mean())
+            assert abs(e.std() / noise_N - 1.0) < 5.0 / np.sqrt(2 * e.size) + 0.02, (i, e.std())
+        if whole:
+            continue
         ta, tb = _col(a_rows, f"tension_meas_{i}"), _col(b_rows, f"tension_meas_{i}")
-        m = min(len(ta), len(tb))
-        ta, tb = ta[:m], tb[:m]
         ok = np.isfinite(ta) & np.isfinite(tb)
-        assert ok.sum() > 100
         # the same cell read the same way (the same noise draws): the readings differ by the two
-        # quantisations and by the tensions of commands that differ by a few um (a 56 m steel rope
-        # takes ~360 N per mm), inside the cell's noise (3 sigma at worst)
+        # quantisations and by the tensions of commands that differ by a few um, inside the cell's noise
         d = np.abs(ta[ok] - tb[ok])
-        assert np.median(d) < noise_N
-        assert (np.percentile(d, 99) if whole else np.max(d)) < 3.0 * noise_N
+        assert np.median(d) < noise_N and np.max(d) < 3.0 * noise_N
 
 
 def test_the_master_maps_servo_drive_b_from_its_factory_layout_and_it_tracks_like_todays_drive(tmp_path):
