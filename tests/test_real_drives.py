@@ -101,9 +101,15 @@ def _same_run(a_rows, b_rows, a, b, noise_N, whole=False):
         assert np.median(d) < noise_N and np.max(d) < 3.0 * noise_N
 
 
-def test_the_master_maps_servo_drive_b_from_its_factory_layout_and_it_tracks_like_todays_drive(tmp_path):
+@pytest.fixture(scope="module")
+def today(tmp_path_factory):
+    """Today's drives on the first 1.5 s of the thesis path: what the other runs are compared with."""
+    return _run(tmp_path_factory.mktemp("today"), "today")
+
+
+def test_the_master_maps_servo_drive_b_from_its_factory_layout_and_it_tracks_like_todays_drive(tmp_path, today):
     noise = float(load_robot().section("load_cell")["noise_N"])
-    a, a_rows = _run(tmp_path, "today")
+    a, a_rows = today
     seen = {}
     b, b_rows = _run(tmp_path, "servo-b", SERVO_B, hooks=_capture(seen))
     # the drives came up with their own mapping: RPDO1 = controlword, TPDO1 = statusword, TPDO2 = sw + position
@@ -122,9 +128,9 @@ def test_the_master_maps_servo_drive_b_from_its_factory_layout_and_it_tracks_lik
     assert '"step": "PDO configuration"' in ev and "0x2401:01/16" in ev
 
 
-def test_a_load_cell_on_a_cia404_node_gives_todays_run(tmp_path):
+def test_a_load_cell_on_a_cia404_node_gives_todays_run(tmp_path, today):
     noise = float(load_robot().section("load_cell")["noise_N"])
-    a, a_rows = _run(tmp_path, "today")
+    a, a_rows = today
     seen = {}
     c, c_rows = _run(tmp_path, "cia404", CIA404, hooks=_capture(seen))
     lcs = seen["adapter"].load_cell_nodes
