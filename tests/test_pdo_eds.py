@@ -125,3 +125,42 @@ def test_units():
     assert s.tension_to_units(float("nan")) == 0 and s.tension_to_units(2536.6) == 2537
     assert units.interpolation_period_s(*units.period_to_interpolation(0.004)) == pytest.approx(0.004)
     assert units.interpolation_period_s(10, -3) == pytest.approx(0.010)
+
+
+def test_every_emulated_model_has_its_eds_and_its_power_up_pdos_are_the_eds_defaults():
+    """protocol/servo_drive_b.eds and protocol/winch_drive.eds load in canopen, and what the emulator
+    powers up with (winch_emulator/models.py) is what each EDS declares: COB-IDs, transmission types,
+    event timers, mappings; the identities differ; the analog input is there and 0x2100 is not."""
+    import canopen
+
+    from winch_emulator.models import MODELS
+
+    ids = set()
+    for model in MODELS.values():
+        od = canopen.import_od(model.eds_path, 5)
+        ids.add((od[0x1018][1].default, od[0x1018][2].default))
+        for base_comm, base_map, pdos in ((0x1400, 0x1600, model.rpdos), (0x1800, 0x1A00, model.tpdos)):
+            for k, p in enumerate(pdos):
+                comm, mapping = od[base_comm + k], od[base_map + k]
+                assert comm[1].default == p.cob_base + 5 and comm[2].default == p.transmission_type
+                assert comm[5].default == p.event_timer_ms
+                n = mapping[0].default
+                assert tuple(mapping[s].default for s in range(1, n + 1)) == p.entries
+            assert base_comm + len(pdos) not in od   # no PDO the model does not emulate
+        index, sub = model.tension_object
+        assert od[index][sub].pdo_mappable if sub else od[index].pdo_mappable
+    assert len(ids) == len(MODELS)
+    b = canopen.import_od(MODELS["servo_drive_b.eds"].eds_path, 5)
+    assert obj.LOAD_CELL_TENSION not in b and b[0x2401][1].data_type == canopen.objectdictionary.INTEGER16
+
+
+def test_the_cia404_eds_declares_the_process_value_its_tpdo_and_heartbeat():
+    import canopen
+
+    from protocol.pdo_layout import AI_INPUT_PV_I32, LOAD_CELL_404_EDS, resolve_eds
+
+    od = canopen.import_od(resolve_eds(LOAD_CELL_404_EDS), 33)
+    assert od[0x1000].default & 0xFFFF == 404 and od[obj.PRODUCER_HEARTBEAT_TIME].writable
+    pv = od[AI_INPUT_PV_I32][1]
+    assert pv.pdo_mappable and pv.data_type == canopen.objectdictionary.INTEGER32 and od[0x6132][1].default == 1
+    assert od[0x1800][1].default == 0x180 + 33 and od[0x1A00][1].default == 0x91300120
