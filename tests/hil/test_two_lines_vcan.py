@@ -32,6 +32,7 @@ EIGHT = str(REPO / "protocol" / "robots" / "eight_cables.toml")
 LINES = ('bus.line=[{name = "a", interface = "socketcan", channel = "vcan0"}, '
          '{name = "b", interface = "socketcan", channel = "vcan1"}]')
 RATE_HZ = float(os.environ.get("CABLEBOT_HIL_RATE_8", "2"))
+PATH_SPEED_M_S = float(os.environ.get("CABLEBOT_HIL_PATH_SPEED", "0.2"))
 PERIOD_S = 1.0 / RATE_HZ
 ROBOT = load_robot(EIGHT, [LINES])
 HB_TIMEOUT_MS = max(float(ROBOT.section("bus")["drive_heartbeat_timeout_ms"]), 4000.0 * PERIOD_S)
@@ -51,8 +52,16 @@ def test_the_8_cable_robot_runs_on_vcan0_and_vcan1(vcan0, tmp_path):
         time.sleep(0.1)
     dumps = [Candump(tmp_path / "a", "vcan0"), Candump(tmp_path / "b", "vcan1")]
     duration = 4.0
+    # the thesis path at the scenarios' slow path speed (test_scenarios.py): a skipped period in the
+    # guest must not turn into a following error
+    from controller.loop.trajectories_data import THESIS_POSES_M
+
+    path = tmp_path / "thesis_slow.toml"
+    path.write_text("\n".join(['name = "thesis"', f"max_speed_m_s = {PATH_SPEED_M_S}"]
+                              + [f"[[waypoint]]\npose_m = [{float(p[0])!r}, {float(p[1])!r}, {float(p[2])!r}]"
+                                 for p in THESIS_POSES_M]) + "\n")
     ctl = start_controller(tmp_path, RATE_HZ, duration, tmp_path / "logs",
-                           ["--robot", EIGHT, "--set", LINES, "--no-realtime", "--no-report",
+                           ["--robot", EIGHT, "--set", LINES, "--no-realtime", "--no-report", "--trajectory", str(path),
                             "--feedforward", "off", "--mass-estimation", "off",
                             "--set", f"bus.master_heartbeat_timeout_ms={HB_TIMEOUT_MS:.0f}",
                             "--set", f"bus.drive_heartbeat_timeout_ms={HB_TIMEOUT_MS:.0f}"])
