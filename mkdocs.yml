@@ -64,6 +64,8 @@ nav:
       - The verdict and the sections: reports.md
       - Reading a run's figures: reading-reports.md
   - The vcan HIL suite: hil.md
-  - Deployment on the winch controller PC: deployment.md
+  - Deployment on the winch controller PC:
+      - The winch controller PC: deployment.md
+      - The robot description for real drives: real-drives.md
   - Measured figures: figures.md
   - Development: development.md
