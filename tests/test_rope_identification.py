@@ -129,6 +129,7 @@ def _col(rows, name):
     return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows])
 
 
+@pytest.mark.slow
 def test_a_softer_heavier_rope_than_the_model_is_identified_and_tracked_closer(tmp_path):
     plant = ROBOT.with_overrides(MISMATCH)
     off, rows_off = _dyn(tmp_path, "off", plant_robot=plant)
@@ -154,6 +155,7 @@ def test_a_softer_heavier_rope_than_the_model_is_identified_and_tracked_closer(t
     assert abs(np.nanmean(m_on[late]) - ROBOT.mass) < 0.5 * abs(np.nanmean(m_off[late]) - ROBOT.mass)
 
 
+@pytest.mark.slow
 def test_the_calibration_with_the_known_mass_identifies_both_scales_at_rest_and_tracks_within_5_mm(tmp_path):
     from controller.loop.rope_identification import RopeIdParams
 
@@ -181,6 +183,7 @@ def test_the_calibration_with_the_known_mass_identifies_both_scales_at_rest_and_
     assert abs(np.nanmean(m[t > cal_s + 5.0]) - ROBOT.mass) < 5.0
 
 
+@pytest.mark.slow
 def test_the_pretension_calibration_with_the_mass_unknown_takes_the_weight_from_the_path(tmp_path):
     from controller.loop.rope_identification import RopeIdParams
 
@@ -202,6 +205,7 @@ def test_the_pretension_calibration_with_the_mass_unknown_takes_the_weight_from_
     assert np.nanmean(tr[late]) < 8.0
 
 
+@pytest.mark.slow
 def test_with_no_mismatch_the_scales_stay_near_1_and_the_path_is_tracked_as_without(tmp_path):
     on, rows = _dyn(tmp_path, "same", rope_identification=True)
     assert on["stop_reason"] == "finished"
@@ -213,6 +217,7 @@ def test_with_no_mismatch_the_scales_stay_near_1_and_the_path_is_tracked_as_with
     assert math.sqrt(np.nanmean(tr * tr)) <= 1.0 and np.nanmax(tr) <= 3.0
 
 
+@pytest.mark.slow
 def test_with_no_mismatch_the_calibration_with_the_known_mass_keeps_the_rope_and_the_tracking(tmp_path):
     from controller.loop.rope_identification import RopeIdParams
 
@@ -279,6 +284,7 @@ def test_the_flag_reaches_the_cycle_and_the_summary(tmp_path, capsys):
     assert "ea_scale" in header and "rope_weight_scale" in header
 
 
+@pytest.mark.slow
 def test_a_load_cell_going_20_percent_high_mid_path_holds_what_was_identified(tmp_path):
     plant = ROBOT.with_overrides(MISMATCH)
 
