@@ -16,7 +16,7 @@ def test_the_same_rate_runs_with_a_longer_timeout(capsys, tmp_path):
     # --plant static: this is about the options; at 4 Hz a lockstep SYNC of the dynamic plant is 250
     # sub-steps (13 ms idle, far more on a loaded machine), which this test does not need to wait for.
     code = main(["run", "--rate", "4", "--lockstep", "--duration", "1", "--log-dir", str(tmp_path),
-                 "--set", "bus.master_heartbeat_timeout_ms=1000", "--json", "--plant", "static"])
+                 "--set", "bus.master_heartbeat_timeout_ms=1000", "--json", "--plant", "static", "--no-report"])
     assert code == 0
 
 
