@@ -18,7 +18,7 @@ from typing import Any, Sequence
 from protocol.errors import InputError
 
 # Sub-command modules, in the order `cablebot --help` lists them.
-COMMANDS = ("ipk", "fpk", "run", "report", "bench", "study", "check", "service")
+COMMANDS = ("ipk", "fpk", "run", "report", "bench", "study", "check", "service", "serve", "ctl")
 
 
 class OneLineParser(argparse.ArgumentParser):

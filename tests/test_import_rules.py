@@ -9,6 +9,8 @@ and fails naming the module, the line and the forbidden import. The rules are th
   ``controller.commands`` (the command-line compositions of the embedded rig and the studies' plant);
 - ``controller.mechanics`` imports nothing else of ``controller``;
 - ``controller.loop`` imports ``controller.mechanics`` (and itself) only;
+- ``controller.service`` (the service above the loop) imports mechanics and loop, and its codec
+  imports nothing of the controller (a client needs only it);
 - ``controller.offline``, ``controller.deploy`` import mechanics and loop; ``controller.report``
   imports loop (the record layouts) and mechanics; none of them imports ``commands``;
 - at the top of ``controller/`` only ``__init__.py``, ``__main__.py`` and ``cli.py``.
@@ -30,8 +32,9 @@ ALLOWED = {
     "controller.offline": {"controller.mechanics", "controller.loop"},
     "controller.deploy": {"controller.mechanics", "controller.loop"},
     "controller.report": {"controller.mechanics", "controller.loop"},
+    "controller.service": {"controller.mechanics", "controller.loop"},
     "controller.commands": {"controller.mechanics", "controller.loop", "controller.offline", "controller.deploy",
-                            "controller.report", "controller.cli"},
+                            "controller.report", "controller.service", "controller.cli"},
     "controller.cli": {"controller.commands"},
     "controller.__main__": {"controller.cli"},
     "controller": set(),
@@ -141,3 +144,23 @@ def test_the_rule_catches_a_wrong_import(tmp_path):
                                            ("controller.cli", "controller.cli")])
 def test_room_of(name, expected):
     assert room_of(name) == expected
+
+
+def test_the_service_codec_imports_nothing_of_the_controller():
+    """A client (cablebot ctl, a viewer gateway) needs only the codec: it must stay free of the loop."""
+    codec = ROOT / "controller" / "service" / "codec.py"
+    assert [t for _line, t in imports_of(codec) if t.split(".")[0] in ("controller", "winch_emulator", "numpy")] == []
+
+
+def test_the_loop_may_not_import_the_service(tmp_path):
+    """The arrows point down: a loop module importing the service room is caught."""
+    (tmp_path / "controller" / "loop").mkdir(parents=True)
+    bad_mod = tmp_path / "controller" / "loop" / "wrong.py"
+    bad_mod.write_text("from controller.service.jobs import ServiceLoop\n")
+    global ROOT
+    saved, ROOT = ROOT, tmp_path
+    try:
+        bad = violations([bad_mod])
+    finally:
+        ROOT = saved
+    assert bad and "controller.loop may import only" in bad[0]

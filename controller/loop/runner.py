@@ -173,6 +173,13 @@ class Controller:
         self.helper_threads: list[threading.Thread] = []
         self._rt_helpers: list[int] = []
         self.stop = StopRequest()
+        # The service's per-cycle hooks (controller/service/jobs.py ServiceLoop; None for `cablebot run`):
+        # ``start_reference(ctl, io, network, rest_step)`` sets the encoder reference before the cyclic
+        # phase; each cycle ``before_compute(k, t_s, t_rec)`` (commands, motion, state machine) and
+        # ``after_cycle(k, t_rec)`` (the state snapshot); ``supervising`` / ``holding`` gate the
+        # motion checks and hold the targets (no reference yet); the run ends on ``group.done`` or a
+        # stop request only when ``keep_running()`` / ``ready_to_stop()`` say so.
+        self.hooks: Any = None
         # Wall-clock marks (s since ``t0_monotonic``, the command's start; default: construction) of
         # the phases: constructed, checked, configured, start_checked, first_cycle, run_end.
         self._t0 = time.monotonic() if t0_monotonic is None else t0_monotonic
@@ -313,7 +320,14 @@ class Controller:
             if not io.wait_tpdos(wait):
                 missing = [io.node_ids[i] for i in range(io.n) if io.tpdo_age(i) > 0]
                 raise RuntimeError(f"no TPDO from drive(s) {missing} after NMT start")
-        cyc.set_reference(io.position)
+        if self.hooks is not None:
+            def rest_step() -> None:
+                pump()
+                io.wait_tpdos(wait)
+
+            self.hooks.start_reference(self, io, network, rest_step)
+        else:
+            cyc.set_reference(io.position)
         for _ in range(5):
             pump()
             io.wait_tpdos(wait)
@@ -387,7 +401,8 @@ class Controller:
         res_N = cyc.res_N
         io.set_plausibility(slim.max_step_counts, slim.max_rise_N / res_N,
                             10.0 * float(robot.section("load_cell")["noise_N"]) / res_N + 1.0)
-        capacity = CapacityTable(cyc.model, opts.method, traj)
+        # (the service's online motion has no path to sample: it gives the pose its capacity is taken at)
+        capacity = CapacityTable(cyc.model, opts.method, getattr(traj, "capacity_path", traj))
         safety = SafetyMonitor(robot.node_ids, slim, cyc.model, capacity)
         self.safety = safety
         rec.event(0.0, -1, "config", None, {"step": "safety supervision", "estimator_bound": slim.estimator_bound,
@@ -437,6 +452,7 @@ class Controller:
         loop.start()
         rec.event(0.0, 0, "start", None, {"rate_hz": opts.rate_hz, "paced": opts.paced})
         k = 0
+        hooks = self.hooks
         while True:
             loop.wait()
             # Ages and supervision count executed cycles (SYNCs sent): a skipped period sends no SYNC,
@@ -457,6 +473,9 @@ class Controller:
             group.step(k, io)
             phase = group.phase
             lost_any = any(group.lost)
+            if hooks is not None:
+                hooks.before_compute(k, t_s, t_rec)  # (may quick-stop or re-enable the group)
+                phase = group.phase
             if phase == RUNNING and not run_started:
                 run_started = True
                 cyc.start_motion(t_s, traj)
@@ -464,7 +483,8 @@ class Controller:
             us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n)
             # Safety supervision on this cycle's readings and estimate: a detection quick-stops every
             # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
-            det = safety.step(k, phase == RUNNING, io, cyc, t_s - cyc.t_run0 if run_started else 0.0)
+            det = safety.step(k, phase == RUNNING and (hooks is None or hooks.supervising), io, cyc,
+                              t_s - cyc.t_run0 if run_started else 0.0)
             if det is not None and phase in (ENABLING, RUNNING):
                 group.quick_stop_all(k, det[2], det[1], det[0])
                 group.refresh_controlwords(k)
@@ -473,7 +493,7 @@ class Controller:
                 cyc.hold_actual(io.position)
                 req = cyc.target_counts
             elif phase == RUNNING:
-                req = cyc.target_counts
+                req = hold if hooks is not None and hooks.holding else cyc.target_counts
             else:
                 req = hold  # quick stop / shutdown: the drives ramp down themselves; hold the last target
             # The last line: no step beyond the drives' speed / acceleration, whatever was read.
@@ -526,9 +546,11 @@ class Controller:
                 rec.event(t_rec, c, kind, node, detail)
             if cyc.qp_fallback:
                 rec.event(t_rec, k, "fallback", None, {"status": getattr(cyc.last_sol, "detail", "")})
-            if group.done:
+            if hooks is not None:
+                hooks.after_cycle(k, t_rec)
+            if group.done and (hooks is None or not hooks.keep_running()):
                 return group.stop_reason or "finished"
-            if self.stop.reason and group.phase in (ENABLING, RUNNING):
+            if self.stop.reason and group.phase in (ENABLING, RUNNING) and (hooks is None or hooks.ready_to_stop()):
                 group.request_shutdown(k, self.stop.reason)
             elif run_started and t_s - cyc.t_run0 >= stop_t and group.phase == RUNNING:
                 group.request_shutdown(k, "finished")

@@ -312,6 +312,10 @@ class SafetyMonitor:
         self.k = -1
 
     # ---- the last line: commanded targets within the drives' limits ---------------------------------
+    def rearm(self) -> None:
+        """Every window and debounce counter back to its start (the service's ``reset`` after a fault)."""
+        self.__init__(self.node_ids, self.lim, self.model, self.capacity)  # type: ignore[misc]
+
     def clamp(self, targets: Sequence[int], active: bool) -> list[int]:
         """``targets`` with each step limited to the drive's speed and acceleration (counts per cycle);
         returns the preallocated list that must be sent. ``active`` False (stop phases, whose drives

@@ -166,6 +166,20 @@ class DriveGroup:
         self.events.append((cycle, "quick_stop", None, {"reason": reason, "kind": kind}))
         self._enter(QUICK_STOP, cycle)
 
+    def rearm(self, cycle: int) -> None:
+        """After a stop for a fault (phase DONE), enable every drive again (the service's ``reset``, once
+        its cause is gone): the faults are cleared (the caller keeps them), the drives' own FAULT is
+        reset on the way (``_towards``), and enabling starts from the actual positions."""
+        if self.phase != DONE:
+            return
+        self.faults.clear()
+        self.lost = [False] * self.n
+        self._resets = [0] * self.n
+        self.stop_reason = ""
+        self.quick_stop_cycle = -1
+        self.events.append((cycle, "rearm", None, {}))
+        self._enter(ENABLING, cycle)
+
     @property
     def running(self) -> bool:
         return self.phase == RUNNING

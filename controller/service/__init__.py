@@ -9,6 +9,6 @@
 - :mod:`.notify`: systemd's notify protocol (READY=1, WATCHDOG=1);
 - :mod:`.host`: the composition of them with the loop's runner.
 
-Imports: :mod:`controller.loop` and :mod:`controller.mechanics` (never :mod:`controller.commands`);
+May import :mod:`controller.loop` and :mod:`controller.mechanics` (never :mod:`controller.commands`);
 :mod:`.codec` imports nothing of the controller, so a client needs only it.
 """

@@ -1,0 +1,182 @@
+"""The control thread's side of the commands: validate against the state, check feasibility, queue.
+
+:class:`Control` answers each parsed request (controller/service/codec.py) with one reply. It reads
+the loop's snapshot (:attr:`ServiceLoop.snapshot`, a tuple replaced whole each cycle) and appends
+accepted commands to the loop's bounded inbox; it never waits on the loop. The feasibility of a
+motion (every 0.25 m of the path: the workspace box, the anchors' hull, the IPK's convergence, the
+tension bounds at the mass the load cells weigh) is checked here, in this thread, with its own IPK,
+before the command is queued: a refused motion never reaches the loop.
+
+The loop re-checks what depends on the moment (the state may have changed in the cycles between):
+what it cannot do then ends as a ``job`` event with outcome ``refused``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+
+from controller.service import codec, states as S
+from controller.service.codec import BUSY, REFUSED, Error, Request
+from controller.service.jobs import INBOX_SIZE, SNAP_INDEX, ServiceLoop, state_object
+from controller.service.motion import JOG_HOLD_S, check_path, plan_legs
+
+
+class Control:
+    """One per service; used by the socket thread only."""
+
+    def __init__(self, svc: ServiceLoop, model: Any, method: str = "consistent", mass_step_kg: float = 10.0) -> None:
+        self.svc = svc
+        self.model = model
+        self.method = method
+        self._ids = itertools.count(1)
+        self._checkers: dict[float, Any] = {}
+        self.mass_step_kg = mass_step_kg
+        self.last_end: list[float] | None = None   # where the last accepted job ends
+
+    # ---- helpers ------------------------------------------------------------------------------------------
+    def _snap(self, name: str) -> Any:
+        return self.svc.snapshot[SNAP_INDEX[name]]
+
+    def _checker(self) -> Any:
+        """The pose check at the heavier of the model's mass and the weighed one (rounded up to a step)."""
+        from controller.loop.trajectory import ipk_pose_check
+        from controller.mechanics.ipk import make_ipk
+
+        m = self._snap("mass")
+        m = max(float(self.model.mass), m if m == m else 0.0)
+        key = math.ceil(m / self.mass_step_kg) * self.mass_step_kg
+        chk = self._checkers.get(key)
+        if chk is None:
+            model = self.model.replace(mass=key) if key != self.model.mass else self.model
+            chk = self._checkers[key] = ipk_pose_check(make_ipk(model, self.method), model)
+        return chk
+
+    def _start_pose(self) -> list[float]:
+        """Where a new job would start: the end of the last queued one, or the pose held now."""
+        busy = self._snap("job_id") is not None or self._snap("queue") > 0 or len(self.svc.inbox) > 0
+        if busy and self.last_end is not None:
+            return list(self.last_end)
+        target = self._snap("target")
+        if target is not None:
+            return list(target)
+        return [self._snap("x"), self._snap("y"), self._snap("z")]
+
+    def _queue(self, req: Request, job: bool) -> dict[str, Any]:
+        if len(self.svc.inbox) >= INBOX_SIZE:
+            return codec.error_reply(req.id, BUSY, f"{len(self.svc.inbox)} commands wait for the loop; try again")
+        jid = next(self._ids) if job else None
+        self.svc.inbox.append((req.cmd, req.args, jid))
+        result: dict[str, Any] = {} if jid is None else {"job": jid, "queue": self._snap("queue")}
+        return codec.ok_reply(req.id, result)
+
+    @staticmethod
+    def _refuse(req: Request, why: str) -> dict[str, Any]:
+        return codec.error_reply(req.id, REFUSED, why)
+
+    # ---- the commands -------------------------------------------------------------------------------------
+    def handle(self, req: Request) -> dict[str, Any]:
+        try:
+            return self._handle(req)
+        except Exception as exc:  # noqa: BLE001 - one bad command must not stop the control thread
+            return codec.error_reply(req.id, codec.INTERNAL, f"{type(exc).__name__}: {exc}")
+
+    def status(self) -> dict[str, Any]:
+        return state_object(self.svc.snapshot, self.svc.ctimes)
+
+    def _handle(self, req: Request) -> dict[str, Any]:
+        cmd, a = req.cmd, req.args
+        st = self._snap("state")
+        if cmd == "status":
+            return codec.ok_reply(req.id, self.status())
+        if cmd == "estop":
+            return self._queue(req, False)
+        if cmd == "reset":
+            if st != S.FAULTED:
+                return self._refuse(req, f"reset: the service is {st}, not faulted")
+            causes = self._snap("causes")
+            if causes:
+                return self._refuse(req, "reset: a cause remains: " + "; ".join(causes))
+            return self._queue(req, False)
+        if st in (S.STARTING, S.FAULTED):
+            return self._refuse(req, f"{cmd}: the service is {st}" + ("" if st == S.STARTING else " (reset first)"))
+        if cmd in ("goto", "path", "park"):
+            if st == S.NEEDS_REFERENCE:
+                return self._refuse(req, f"{cmd}: the reference is not known (needs-reference): "
+                                         "set it with `reference X Y Z` at a surveyed pose")
+            if st == S.STOPPING:
+                return self._refuse(req, f"{cmd}: the service is stopping")
+            if self._snap("job_kind") in ("jog", "calibrate"):
+                return self._refuse(req, f"{cmd}: a {self._snap('job_kind')} runs")
+            start = self._start_pose()
+            if cmd == "goto":
+                wps = [a["pose_m"]]
+            elif cmd == "park":
+                wps = [list(self.svc.robot.start_pose)]
+            elif "name" in a:
+                from controller.loop.trajectory import NAMED
+
+                wps = [list(map(float, p)) for p in NAMED[a["name"]]]
+            else:
+                wps = a["waypoints_m"]
+            m = self.svc.motion
+            why = check_path(plan_legs(start, wps, m.v_max, m.a_max), self._checker())
+            if why:
+                return self._refuse(req, f"{cmd}: {why}")
+            if cmd == "path":
+                req = Request(req.id, cmd, {"waypoints_m": wps})
+            reply = self._queue(req, True)
+            if reply["ok"]:
+                self.last_end = list(wps[-1])
+            return reply
+        if cmd == "jog":
+            kind = self._snap("job_kind")
+            if st not in (S.IDLE, S.MOVING) or (kind is not None and kind != "jog") or self._snap("queue"):
+                return self._refuse(req, f"jog: refused while a job runs (state {st}"
+                                         + (f", job {kind}" if kind else "") + ")")
+            v = np.asarray(a["velocity_m_s"], dtype=float)
+            p = np.asarray(self._start_pose(), dtype=float)
+            m = self.svc.motion
+            # where the jog would be after its hold and a stop at the limits: feasible?
+            speed = float(np.linalg.norm(v))
+            if speed > 0:
+                vv = v * min(1.0, m.v_max / speed)
+                s = float(np.linalg.norm(vv))
+                reach = s * JOG_HOLD_S + s * s / (2 * m.a_max) + s * m.a_max / m.j_max
+                why = self._checker()(p + vv / s * reach)
+                if why:
+                    return self._refuse(req, f"jog: towards an infeasible pose: {why}")
+            if kind == "jog":
+                req = Request(req.id, cmd, a)
+                reply = self._queue(req, False)
+                if reply["ok"]:
+                    reply["result"] = {"job": self._snap("job_id"), "queue": 0}
+                return reply
+            return self._queue(req, True)
+        if cmd == "pause":
+            if st != S.MOVING or self._snap("job_kind") in ("jog", "calibrate"):
+                return self._refuse(req, f"pause: nothing on a path to pause (state {st})")
+            return self._queue(req, False)
+        if cmd == "resume":
+            if st != S.PAUSED:
+                return self._refuse(req, f"resume: the service is {st}, not paused")
+            return self._queue(req, False)
+        if cmd == "stop":
+            return self._queue(req, False)
+        if cmd == "reference":
+            if st not in (S.IDLE, S.NEEDS_REFERENCE) or self._snap("job_id") is not None:
+                return self._refuse(req, f"reference: only at rest (state {st})")
+            why = self._checker()(np.asarray(a["pose_m"], dtype=float))
+            if why:
+                return self._refuse(req, f"reference: the pose is infeasible: {why}")
+            return self._queue(req, False)
+        if cmd == "calibrate":
+            if st != S.IDLE or self._snap("job_id") is not None:
+                return self._refuse(req, f"calibrate: only at rest in idle (state {st})")
+            if self.svc.ctl is None or self.svc.ctl.cycle.rope_id is None:
+                return self._refuse(req, "calibrate: the rope identification is off (serve --rope-identification on)")
+            return self._queue(req, True)
+        return codec.error_reply(req.id, codec.UNKNOWN_COMMAND, f"unknown command {cmd!r}")  # (subscribe: the server's)
