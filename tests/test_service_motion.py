@@ -130,3 +130,4 @@ def test_goto_needs_rest_and_a_jog_is_refused_on_a_path():
         m.jog(0.5, [0.1, 0, 0])
     with pytest.raises(MotionError):
         m.goto_path(0.5, plan_legs([0, 0, 1], [[1, 0, 1]], V, A).legs)
+

@@ -35,9 +35,12 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--skip-preflight", action="store_true", help="with --interface: start even if the preflight fails")
     p.add_argument("--rope-identification", default="off", choices=("on", "off"),
                    help="identify the ropes' EA and weight per metre online; `calibrate` needs it (default off)")
-    p.add_argument("--start-pose-reference", default="on", choices=("on", "off"),
-                   help="without a usable persisted reference, take the configured start pose (the dock) when the "
-                        "load cells agree with it (default on); off: always wait in needs-reference")
+    p.add_argument("--start-pose-reference", default="off", choices=("on", "off"),
+                   help="on: without a usable persisted reference, assume the robot rests at the configured start "
+                        "pose (effector.start_pose_m, as `cablebot run` does) when the load cells do not contradict "
+                        "it; off (default): wait in needs-reference for `reference X Y Z`. The load cells alone "
+                        "cannot tell a pose half a metre off (measured: 0.5 m passed), so only for a robot known "
+                        "to be at the dock")
     g = p.add_argument_group("the embedded rig's robot (without --interface)")
     g.add_argument("--plant", choices=("static", "dynamic"), default=None)
     g.add_argument("--plant-set", action="append", default=[], metavar="KEY=VALUE")

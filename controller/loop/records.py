@@ -109,6 +109,9 @@ EVENT_KINDS = (
     "fallback",     # the QP was replaced by the exact solution (detail: status)
     "quick_stop",   # all drives quick-stopped (detail: reason)
     "stop",         # the run ended (detail: reason: finished, interrupted, fault, error)
+    "service",      # cablebot serve: a transition of its state machine (detail: from, to, event)
+    "job",          # cablebot serve: a job's outcome (detail: job, outcome, ...)
+    "rearm",        # cablebot serve: the drives enabled again after a reset
 )
 
 RUN_JSON_KEYS = (

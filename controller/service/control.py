@@ -36,6 +36,12 @@ class Control:
         self._checkers: dict[float, Any] = {}
         self.mass_step_kg = mass_step_kg
         self.last_end: list[float] | None = None   # where the last accepted job ends
+        self.active_jog: int | None = None          # the jog job a new jog request renews
+
+    def job_ended(self, jid: int) -> None:
+        """A job's outcome went out (the socket thread, draining the loop's outbox)."""
+        if jid == self.active_jog:
+            self.active_jog = None
 
     # ---- helpers ------------------------------------------------------------------------------------------
     def _snap(self, name: str) -> Any:
@@ -149,13 +155,16 @@ class Control:
                 why = self._checker()(p + vv / s * reach)
                 if why:
                     return self._refuse(req, f"jog: towards an infeasible pose: {why}")
-            if kind == "jog":
-                req = Request(req.id, cmd, a)
-                reply = self._queue(req, False)
-                if reply["ok"]:
-                    reply["result"] = {"job": self._snap("job_id"), "queue": 0}
-                return reply
-            return self._queue(req, True)
+            if self.active_jog is not None:
+                # a renewal: the same job (the loop renews it, or starts it if it had not yet)
+                if len(self.svc.inbox) >= INBOX_SIZE:
+                    return codec.error_reply(req.id, BUSY, "the loop's queue is full; try again")
+                self.svc.inbox.append((cmd, a, self.active_jog))
+                return codec.ok_reply(req.id, {"job": self.active_jog, "queue": 0})
+            reply = self._queue(req, True)
+            if reply["ok"]:
+                self.active_jog = reply["result"]["job"]
+            return reply
         if cmd == "pause":
             if st != S.MOVING or self._snap("job_kind") in ("jog", "calibrate"):
                 return self._refuse(req, f"pause: nothing on a path to pause (state {st})")

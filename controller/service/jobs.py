@@ -92,6 +92,8 @@ class ServiceLoop:
         self.holding = False                  # the runner holds the targets (no reference)
         self.supervising = True               # the runner's motion checks on
         self._stop_seen = False
+        self._truth: tuple | None = None
+        self._resetting = False               # reset accepted: the drives are being enabled again
         self._pending_log: list[tuple[str, str, str, Any]] = []
         self.k = -1
         self._t_rec = 0.0
@@ -209,7 +211,15 @@ class ServiceLoop:
             else:
                 sm.fire(S.READY, {"reference": self.ref_source})
                 self._persist("rest")
-        if group.phase in (QUICK_STOP, DONE) and sm.state != S.FAULTED and not ctl.stop.reason:
+        if self._resetting:
+            # (faulted until every drive is enabled again; a drive that faults on the way stays faulted)
+            if group.phase == RUNNING:
+                self._resetting = False
+                sm.fire(S.RESET if self.ref_source is not None else S.RESET_UNREFERENCED, None)
+            elif group.phase in (QUICK_STOP, DONE):
+                self._resetting = False
+                self._to_faulted(group)
+        elif group.phase in (QUICK_STOP, DONE) and sm.state != S.FAULTED and not ctl.stop.reason:
             self._to_faulted(group)
         if sm.state == S.FAULTED:
             self.causes = self._causes(group)
@@ -245,10 +255,11 @@ class ServiceLoop:
         job = self.job
         t = self.motion.t_last
         tx = row[col["true_x"]]
-        truth = None
-        if tx == tx:  # (the embedded rig's plant: finite)
-            truth = (float(tx), float(row[col["true_y"]]), float(row[col["true_z"]]), float(row[col["true_vx"]]),
-                     float(row[col["true_vy"]]), float(row[col["true_vz"]]), float(row[col["mass_true_kg"]]))
+        truth = self._truth
+        if tx == tx:  # (the embedded rig's plant: finite; a cycle whose truth came late keeps the last one)
+            truth = self._truth = (
+                float(tx), float(row[col["true_y"]]), float(row[col["true_z"]]), float(row[col["true_vx"]]),
+                float(row[col["true_vy"]]), float(row[col["true_vz"]]), float(row[col["mass_true_kg"]]))
         st = self.sm.state
         dn = cyc.desired_now
         target = None if st in (S.FAULTED, S.NEEDS_REFERENCE, S.STARTING) else (dn[0], dn[1], dn[2])
@@ -288,7 +299,7 @@ class ServiceLoop:
                 self._job_event(jid, "refused", reason=f"the service is {st}")
         elif cmd == "jog":
             job = self.job
-            if job is not None and job.kind == "jog" and st == S.MOVING and m.mode in (JOG, JOG_STOPPING):
+            if job is not None and job.kind == "jog" and job.id == jid and st == S.MOVING and m.mode in (JOG, JOG_STOPPING):
                 m.jog(t, args["velocity_m_s"])   # renewed (the same job)
             elif st == S.IDLE and job is None and enabled:
                 job = Job(jid, "jog", args)
@@ -389,6 +400,8 @@ class ServiceLoop:
 
     # ---- faults and reset -------------------------------------------------------------------------------
     def _to_faulted(self, group: Any) -> None:
+        if self.sm.state == S.FAULTED and not group.faults:
+            return
         self.faults = [f.to_dict() for f in group.faults]
         self.fault_kinds = [f.kind for f in group.faults]
         self.fault_nodes = [f.node for f in group.faults]
@@ -407,9 +420,13 @@ class ServiceLoop:
         """What still stands in the way of a reset (empty: ``reset`` may enable the drives again)."""
         from controller.loop.supervision import DONE
 
+        from controller.loop.supervision import ENABLING
+
         out = []
         ctl = self.ctl
         io = ctl.io
+        if self._resetting or group.phase == ENABLING:
+            return ("the drives are being enabled again",)
         if group.phase != DONE:
             out.append("the drives are still stopping")
         lim = group.limits
@@ -450,11 +467,9 @@ class ServiceLoop:
         cyc.damper.reset()
         self.ctl.safety.rearm()
         group.rearm(k)
-        self.faults, self.fault_kinds, self.fault_nodes, self.causes = [], [], [], ()
-        if self.ref_source is None:
-            self.sm.fire(S.RESET_UNREFERENCED, None)
-        else:
-            self.sm.fire(S.RESET, None)
+        self.faults, self.fault_kinds, self.fault_nodes = [], [], []
+        self._resetting = True   # (the transition out of faulted once every drive is enabled)
+        self.causes = self._causes(group)
 
     # ---- the reference ----------------------------------------------------------------------------------
     def _set_reference(self, pose: Any, source: str) -> None:

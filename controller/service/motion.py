@@ -203,12 +203,21 @@ class OnlineMotion:
         self.s1.plan(t, 0.0, 0.0, 0.0, self.speed, self.a_max, self.j_max, self.legs_xyz[0][2])
         self.mode = PATH
 
+    def _to_rest(self, t: float) -> None:
+        """s to rest from its state now: velocity control to 0; should that end past the leg's end
+        (the corner: beyond it the line leaves the path; the time-optimal stop of a state on the
+        position profile does not, so this only guards the rounding), position control to the end."""
+        s, ds, dds = self.s1.at(t)
+        self.s1.plan(t, s, ds, dds, self.speed, self.a_max, self.j_max, None)
+        L = self.legs_xyz[self.leg][2]
+        if self.s1.at(t + self.s1.traj.duration)[0] > L:
+            self.s1.plan(t, s, ds, dds, self.speed, self.a_max, self.j_max, L)
+
     def pause(self, t: float) -> bool:
         """Come to rest on the path (velocity control of s to 0); False when not on a path."""
         if self.mode != PATH:
             return False
-        s, ds, dds = self.s1.at(t)
-        self.s1.plan(t, s, ds, dds, self.speed, self.a_max, self.j_max, None)
+        self._to_rest(t)
         self.mode = PAUSING
         return True
 
@@ -224,8 +233,7 @@ class OnlineMotion:
     def stop(self, t: float) -> None:
         """Come to rest (on the path, or from a jog), then :meth:`update` reports the rest."""
         if self.mode in (PATH, PAUSING, PAUSED):
-            s, ds, dds = self.s1.at(t)
-            self.s1.plan(t, s, ds, dds, self.speed, self.a_max, self.j_max, None)
+            self._to_rest(t)
             self.mode = STOPPING
         elif self.mode in (JOG, JOG_STOPPING):
             self._jog_plan(t, (0.0, 0.0, 0.0))

@@ -259,6 +259,7 @@ class ControlServer:
         while box:
             kind, payload = box.popleft()
             if kind == "job":
+                self.control.job_ended(payload["job"])
                 self._broadcast(codec.job_event(payload.pop("job"), payload.pop("outcome"), **payload))
             elif kind == "fault":
                 self._broadcast(codec.fault_event(payload))

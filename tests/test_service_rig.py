@@ -1,0 +1,121 @@
+"""`cablebot serve` on the embedded rig (static plant, paced at 100 Hz), driven through its socket by
+the tests' own client (tests/service_harness.py): the Done-when list of issue 24.
+
+Times are the rig's: the embedded rig's plant advances one period per SYNC, so its time is the state's
+``cycle`` (SYNCs sent) times the period, whatever the test's wall clock or the periods a loaded
+machine skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import pytest
+
+from service_harness import Client, Serve, dist_mm, events, rpdo_targets
+
+START = [-3.0, -4.0, 1.0]   # the description's start pose (the dock)
+PERIOD = 0.01               # 100 Hz
+
+pytestmark = pytest.mark.slow
+
+
+def _speed(s) -> float:
+    return math.sqrt(sum(v * v for v in s["truth"]["velocity_m_s"]))
+
+
+def _settled(c: Client, timeout: float = 10.0):
+    return c.wait(lambda s: _speed(s) < 0.002, timeout, what="the plant at rest")
+
+
+def test_serve_goto_pause_resume_path_stop_jog_estop_reset(tmp_path):
+    srv = Serve(tmp_path, tmp_path / "state")
+    try:
+        c, s = srv.up()
+        # the first day: an empty state directory, nothing moves until the surveyed pose is given
+        assert s["state"] == "needs-reference" and s["reference"] is None
+        r = c.call("goto", {"pose_m": [-3.0, -3.6, 1.0]})
+        assert not r["ok"] and r["error"]["code"] == "refused" and "needs-reference" in r["error"]["message"]
+        c.ok("reference", {"pose_m": START})
+        s = c.wait(lambda s: s["state"] == "idle", 5, what="idle after the reference")
+        assert s["reference"]["source"] == "set"
+        c.ok("subscribe", {"rate_hz": 20})
+
+        # goto, pause mid-way: at rest within 2 s, holds within 2 mm; resume: arrives within 3 mm
+        target = [-3.0, -3.6, 1.0]
+        job = c.ok("goto", {"pose_m": target, "speed_m_s": 0.05})["job"]
+        c.wait(lambda s: s["job"] is not None and s["job"]["progress"] >= 0.4, 40, what="40 % of the goto")
+        c.ok("pause")
+        k_pause = c.status()["cycle"]  # (the pause was queued before this status: it acts by this cycle)
+        s = c.wait(lambda s: s["state"] == "paused" and _speed(s) < 0.002, 10, what="paused at rest")
+        assert (s["cycle"] - k_pause) * PERIOD <= 2.0, (s["cycle"] - k_pause) * PERIOD
+        held = [c.status()["truth"]["pose_m"] for _ in range(3)]
+        k_end = s["cycle"] + 2.0 / PERIOD
+        while c.status()["cycle"] < k_end:
+            held.append(c.status()["truth"]["pose_m"])
+            time.sleep(0.05)
+        spread = max(dist_mm(a, b) for a in held for b in held)
+        assert spread <= 2.0, spread
+        assert 50.0 < dist_mm(held[0], START) < 350.0  # on the way, not at either end
+        c.ok("resume")
+        ev = c.wait_job(job, 60)
+        assert ev["outcome"] == "done"
+        s = _settled(c)
+        assert dist_mm(s["truth"]["pose_m"], target) <= 3.0, s["truth"]["pose_m"]
+
+        # a path with a stop: the job ends where it comes to rest, the queue is cleared
+        wps = [[-3.0, -3.6, 2.0], [-2.7, -3.6, 2.0]]
+        job = c.ok("path", {"waypoints_m": wps})["job"]
+        queued = c.ok("goto", {"pose_m": START})["job"]
+        c.wait(lambda s: s["state"] == "moving" and dist_mm(s["truth"]["pose_m"], target) > 30.0, 30,
+               what="the path under way")
+        c.ok("stop")
+        assert c.wait_job(job, 20)["outcome"] == "stopped"
+        assert c.wait_job(queued, 5)["outcome"] == "stopped"
+        s = c.wait(lambda s: s["state"] == "idle", 10, what="idle after the stop")
+        assert s["queue"] == 0 and s["job"] is None
+        s = _settled(c)
+        stop_pose = s["truth"]["pose_m"]
+        assert dist_mm(stop_pose, wps[0]) > 20.0  # it did not finish the leg
+
+        # a jog that is not renewed comes to rest by itself; a renewed one goes further
+        job = c.ok("jog", {"velocity_m_s": [0.05, 0.0, 0.0]})["job"]
+        assert c.wait_job(job, 15)["outcome"] == "done"
+        s = _settled(c)
+        short = dist_mm(s["truth"]["pose_m"], stop_pose)
+        assert short < 20.0
+        p0 = s["truth"]["pose_m"]
+        job = c.ok("jog", {"velocity_m_s": [0.05, 0.0, 0.0]})["job"]
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            r = c.ok("jog", {"velocity_m_s": [0.05, 0.0, 0.0]})
+            assert r["job"] == job   # a renewal is the same job
+            time.sleep(0.1)
+        assert c.wait_job(job, 20)["outcome"] == "done"
+        s = _settled(c)
+        assert dist_mm(s["truth"]["pose_m"], p0) > 3.0 * max(short, 5.0)
+
+        # estop: faulted, every command but status and reset refused; reset once the drives stopped
+        c.ok("estop")
+        s = c.wait(lambda s: s["state"] == "faulted", 5, what="faulted")
+        assert s["faults"][0]["kind"] == "estop"
+        r = c.call("goto", {"pose_m": START})
+        assert not r["ok"] and r["error"]["code"] == "refused"
+        c.wait(lambda s: not s["causes"], 10, what="the drives stopped")
+        c.ok("reset")
+        s = c.wait(lambda s: s["state"] == "idle", 10, what="idle after the reset")
+        job = c.ok("goto", {"pose_m": START, "speed_m_s": 0.1})["job"]
+        assert c.wait_job(job, 60)["outcome"] == "done"
+        s = _settled(c)
+        assert dist_mm(s["truth"]["pose_m"], START) <= 3.0
+        c.close()
+    finally:
+        rc = srv.terminate()
+    assert rc == 0, srv.err()
+    trans = [(e["detail"]["from"], e["detail"]["to"]) for e in events(srv.run_dir()) if e["kind"] == "service"]
+    for t in [("starting", "needs-reference"), ("needs-reference", "idle"), ("idle", "moving"), ("moving", "paused"),
+              ("paused", "moving"), ("moving", "stopping"), ("stopping", "idle"), ("idle", "faulted"),
+              ("faulted", "idle")]:
+        assert t in trans, (t, trans)
