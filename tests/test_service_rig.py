@@ -119,3 +119,74 @@ def test_serve_goto_pause_resume_path_stop_jog_estop_reset(tmp_path):
               ("paused", "moving"), ("moving", "stopping"), ("stopping", "idle"), ("idle", "faulted"),
               ("faulted", "idle")]:
         assert t in trans, (t, trans)
+
+
+def _last_truth(run_dir):
+    """The plant's pose in the last cycle with truth (cycles.csv)."""
+    import csv
+
+    with open(run_dir / "cycles.csv") as f:
+        rows = list(csv.DictReader(f))
+    for r in reversed(rows):
+        if r["true_x"] not in ("", "nan"):
+            return [float(r["true_x"]), float(r["true_y"]), float(r["true_z"])]
+    raise AssertionError("no truth in cycles.csv")
+
+
+def test_restart_after_sigterm_mid_goto_starts_where_the_robot_is(tmp_path):
+    state = tmp_path / "state"
+    a = Serve(tmp_path, state, name="a")
+    try:
+        c, s = a.up()
+        c.ok("reference", {"pose_m": START})
+        c.wait(lambda s: s["state"] == "idle", 5, what="idle")
+        goal = [-3.0, -2.5, 1.5]
+        c.ok("goto", {"pose_m": goal, "speed_m_s": 0.2})
+        c.wait(lambda s: s["job"] is not None and s["job"]["progress"] >= 0.3, 60, what="30 % of the goto")
+        c.close()
+    finally:
+        rc = a.terminate()
+    assert rc == 0, a.err()
+    ref = json.loads((state / "reference.json").read_text())
+    assert ref["reason"] == "controlled stop" and ref["source"] == "set"
+    stopped = _last_truth(a.run_dir())
+    assert 300.0 < dist_mm(stopped, START) and dist_mm(stopped, goal) > 300.0  # mid-way
+
+    plant_at = "effector.start_pose_m=[{:.6f},{:.6f},{:.6f}]".format(*stopped)
+    b = Serve(tmp_path, state, "--plant-set", plant_at, name="b")
+    try:
+        c, s = b.up()
+        assert s["state"] == "idle", s
+        assert s["reference"]["source"] == "persisted"
+        assert dist_mm(s["pose_m"], s["truth"]["pose_m"]) <= 10.0
+        assert dist_mm(s["truth"]["pose_m"], stopped) <= 10.0
+        c.ok("subscribe", {"rate_hz": 5})
+        job = c.ok("goto", {"pose_m": goal, "speed_m_s": 0.2})["job"]
+        assert c.wait_job(job, 90)["outcome"] == "done"
+        s = _settled(c)
+        assert dist_mm(s["truth"]["pose_m"], goal) <= 3.0
+        c.close()
+    finally:
+        rc = b.terminate()
+    assert rc == 0, b.err()
+
+    # the same robot with an empty state directory: nothing moves until the surveyed pose is given
+    e = Serve(tmp_path, tmp_path / "empty", "--plant-set", plant_at, name="e")
+    try:
+        c, s = e.up()
+        assert s["state"] == "needs-reference" and s["reference"] is None
+        k0 = s["cycle"]
+        c.wait(lambda s: s["cycle"] >= k0 + 200, 30, what="2 s in needs-reference")
+        targets = rpdo_targets(e.run_dir())  # (what the drainer has written so far)
+        assert len(targets) == 4 and all(len(v) > 100 for v in targets.values())
+        assert all(len(set(v)) == 1 for v in targets.values()), {n: sorted(set(v))[:5] for n, v in targets.items()}
+        r = c.call("path", {"name": "thesis"})
+        assert not r["ok"] and r["error"]["code"] == "refused"
+        c.ok("reference", {"pose_m": stopped})
+        s = c.wait(lambda s: s["state"] == "idle", 10, what="idle after the reference")
+        assert s["reference"]["source"] == "set" and dist_mm(s["pose_m"], s["truth"]["pose_m"]) <= 10.0
+        c.close()
+    finally:
+        rc = e.terminate()
+    assert rc == 0, e.err()
+    assert json.loads((tmp_path / "empty" / "reference.json").read_text())["source"] == "set"

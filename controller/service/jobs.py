@@ -478,12 +478,25 @@ class ServiceLoop:
         ctl = self.ctl
         cyc, io = ctl.cycle, ctl.io
         est = cyc.estimator
+        from controller.loop.safety import static_mass_kg
+
         pose = [float(v) for v in pose]
-        mass = float(est.mass_estimate) if getattr(cyc, "mass_estimation", False) else None
-        cyc.set_reference(io.position, pose=pose, mass_kg=mass)
+        # The mass the load cells hold at this pose in static balance (the estimator's, weighed
+        # through the old reference, is not to be trusted: in needs-reference it was a wrong pose's).
+        cyc.set_reference(io.position, pose=pose)
+        mass = None
+        if getattr(cyc, "mass_estimation", False):
+            m = static_mass_kg(cyc.prev, cyc.tensions, cyc.model)
+            if math.isfinite(m) and 0.5 * cyc.model.mass < m < 5.0 * cyc.model.mass:
+                mass = m
+                cyc.set_reference(io.position, pose=pose, mass_kg=m)
         cyc.start_pose[:] = pose
         _clear_latch(est)
-        est.reset(pose)
+        if mass is not None:
+            est.reset(pose, mass_kg=mass)
+            cyc.mass_used = mass
+        else:
+            est.reset(pose)
         self.motion.hold(pose)
         cyc.cable_damper.reset()
         cyc.damper.reset()
