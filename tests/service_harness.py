@@ -96,12 +96,16 @@ class Client:
 class Serve:
     """`python -m controller serve` on the embedded rig (static plant, paced) in a subprocess."""
 
-    def __init__(self, tmp: Path, state_dir: Path, *extra: str, rate: float = 100.0, name: str = "serve") -> None:
+    def __init__(self, tmp: Path, state_dir: Path, *extra: str, rate: float = 100.0, name: str = "serve",
+                 env: dict[str, str] | None = None) -> None:
         self.tmp = Path(tmp)
         self.sock = self.tmp / f"{name}.sock"
         self.log_dir = self.tmp / f"{name}-logs"
+        env_extra_in = env
         env = dict(os.environ, PYTHONPATH=str(ROOT))
-        env.pop("NOTIFY_SOCKET", None)
+        for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
+            env.pop(k, None)
+        env.update(env_extra := (env_extra_in or {}))
         self.args = [sys.executable, "-m", "controller", "serve", "--plant", "static", "--no-realtime",
                      "--rate", f"{rate:g}", "--state-dir", str(state_dir), "--socket", str(self.sock),
                      "--log-dir", str(self.log_dir), *extra]

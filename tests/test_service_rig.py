@@ -190,3 +190,100 @@ def test_restart_after_sigterm_mid_goto_starts_where_the_robot_is(tmp_path):
         rc = e.terminate()
     assert rc == 0, e.err()
     assert json.loads((tmp_path / "empty" / "reference.json").read_text())["source"] == "set"
+
+
+def test_bad_clients_move_nothing_and_systemd_sees_ready_and_the_watchdog(tmp_path):
+    """The bad-client list on the rig (needs-reference: every drive target held), with a fake
+    NOTIFY_SOCKET that must see READY=1 once the service is up and WATCHDOG=1 from the loop's health."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp_path / "notify"))
+    notify.settimeout(0.5)
+    srv = Serve(tmp_path, tmp_path / "state",
+                env={"NOTIFY_SOCKET": str(tmp_path / "notify"), "WATCHDOG_USEC": "1000000"})
+    got: list[bytes] = []
+
+    def drain():
+        while True:
+            try:
+                got.append(notify.recv(256))
+            except socket.timeout:
+                return
+
+    try:
+        c, s = srv.up()
+        assert s["state"] == "needs-reference"
+        drain()
+        assert got and got[0].startswith(b"READY=1"), got
+        c.ok("subscribe", {"rate_hz": 100})
+        k0 = c.status()["cycle"]
+        # malformed lines, unknown commands
+        for line in (b"garbage\n", b"{}\n", b'{"cmd": "goto", "args": {"pose_m": "here"}}\n', b"\x00\x01\n"):
+            c.send_raw(line)
+            r = c.line()
+            while "event" in r:
+                r = c.line()
+            assert r["error"]["code"] == "bad-request"
+        assert c.call("fly", {})["error"]["code"] == "unknown-command"
+        # a 1 MB line
+        big = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        big.connect(str(srv.sock))
+        try:
+            big.sendall(b"[" + b"1," * (1 << 19) + b"1]\n")
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        big.settimeout(5)
+        first = big.recv(65536).split(b"\n")[0]
+        assert json.loads(first)["error"]["code"] == "bad-request"
+        # 50 idle connections, a subscriber that never reads, a client killed mid-line
+        idle = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(50)]
+        for s_ in idle:
+            s_.connect(str(srv.sock))
+        lazy = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        lazy.connect(str(srv.sock))
+        lazy.sendall(b'{"id": 1, "cmd": "subscribe", "args": {"rate_hz": 100}}\n')
+        code = ("import socket,sys,time\ns=socket.socket(socket.AF_UNIX,socket.SOCK_STREAM); s.connect(sys.argv[1])\n"
+                "s.sendall(b'{\"id\": 1, \"cmd\": \"reference\", \"args\": {\"pose_m\": [-3, -4,')\n"
+                "print('sent', flush=True); time.sleep(60)\n")
+        p = subprocess.Popen([sys.executable, "-c", code, str(srv.sock)], stdout=subprocess.PIPE, text=True)
+        assert p.stdout.readline().strip() == "sent"
+        p.send_signal(signal.SIGKILL)
+        p.wait(5)
+        # 8 s of that: the lazy subscriber is dropped, the reader's stream goes on
+        k_end = c.status()["cycle"] + 800
+        states = 0
+        while True:
+            msg = c.line()
+            if msg.get("event") == "state":
+                states += 1
+                if msg["state"]["cycle"] >= k_end:
+                    break
+        assert states > 300  # (100 Hz asked; a loaded machine may send fewer, never none)
+        lazy.settimeout(10)
+        dropped = False
+        try:
+            while lazy.recv(65536):
+                pass
+            dropped = True
+        except ConnectionResetError:
+            dropped = True
+        assert dropped
+        s = c.status()
+        assert s["state"] == "needs-reference" and s["reference"] is None and not s["faults"]
+        drain()
+        assert b"WATCHDOG=1" in got and len([g for g in got if g == b"WATCHDOG=1"]) >= 8, got
+        for s_ in idle:
+            s_.close()
+        c.close()
+    finally:
+        rc = srv.terminate()
+    assert rc == 0, srv.err()
+    drain()
+    assert b"STOPPING=1" in got
+    targets = rpdo_targets(srv.run_dir())
+    assert all(len(v) > 800 for v in targets.values())
+    assert all(len(set(v)) == 1 for v in targets.values()), {n: sorted(set(v))[:5] for n, v in targets.items()}

@@ -2,7 +2,8 @@
 
 ``READY=1`` when the service is up (the socket listens, the drives hold), ``WATCHDOG=1`` every half
 of ``$WATCHDOG_USEC`` while the loop is healthy, ``STOPPING=1`` at the controlled stop, ``STATUS=``
-a line for ``systemctl status``. Without ``$NOTIFY_SOCKET`` (not under systemd) it does nothing.
+a line for ``systemctl status``. Without ``$NOTIFY_SOCKET`` (not under systemd) it does nothing. A
+datagram that cannot go out at once (the receiver's queue full) is dropped, never waited for.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class Notifier:
             return False
         try:
             s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            s.setblocking(False)  # (a receiver whose queue is full must not stall the control thread)
             try:
                 s.connect(self.addr)
                 s.send(msg.encode())
