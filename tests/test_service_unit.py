@@ -73,19 +73,23 @@ def test_install_writes_unit_and_robot_description(tmp_path, capsys):
     unit = _unit(unit_path.read_text())
     svc = unit["Service"]
     # The controller runs from its system locations with the installed robot description.
-    assert svc["ExecStart"].startswith(f"{CABLEBOT} run --robot /etc/cablebot/robot.toml --interface socketcan --channel can0")
+    assert svc["ExecStart"].startswith(f"{CABLEBOT} serve --robot /etc/cablebot/robot.toml --interface socketcan --channel can0")
     assert svc["ExecStartPre"].startswith(f"{CABLEBOT} check --robot /etc/cablebot/robot.toml --interface socketcan --channel can0")
-    # Restart only after a clean exit (a controlled stop); SIGTERM is the controlled stop.
-    assert svc["Restart"] == "on-success"
-    # 130 is `cablebot run`'s status after a handled SIGTERM/SIGINT (a controlled stop); nothing else.
-    assert svc["SuccessExitStatus"] == "130"
+    # The service notifies READY=1 and pings the watchdog from the loop's health (controller/service/notify.py).
+    assert svc["Type"] == "notify" and svc["NotifyAccess"] == "main" and 1 <= int(svc["WatchdogSec"]) <= 30
+    # Restarted after a failure (exit 1, a crash, the watchdog); a controlled stop (SIGTERM) exits 0 and stays down.
+    assert svc["Restart"] == "on-failure"
+    assert "SuccessExitStatus" not in svc
+    # The control socket under the runtime directory, for the operators of group cablebot.
+    assert svc["RuntimeDirectory"] == "cablebot" and svc["RuntimeDirectoryMode"] == "0750"
+    assert svc["Group"] == "cablebot"
     assert svc["KillSignal"] == "SIGTERM"
     assert int(svc["TimeoutStopSec"]) > 0
     assert svc["CPUSchedulingPolicy"] == "fifo" and 1 <= int(svc["CPUSchedulingPriority"]) <= 99
     # The loop raises itself to 50 without a capability: the rtprio limit must allow that.
     assert svc["LimitMEMLOCK"] == "infinity" and int(svc["LimitRTPRIO"]) >= max(50, int(svc["CPUSchedulingPriority"]))
     assert svc["CPUAffinity"] == "1" and "--cpu 1 " in svc["ExecStart"]
-    assert "--trajectory thesis --duration 3600" in svc["ExecStart"]
+    assert "--trajectory" not in svc["ExecStart"] and "--duration" not in svc["ExecStart"]
     assert unit["Unit"]["BindsTo"] == "sys-subsystem-net-devices-can0.device"
     assert "sys-subsystem-net-devices-can0.device" in unit["Unit"]["After"].split()
     assert not re.search(r"@[A-Z_]+@", unit_path.read_text())  # every template field filled in
@@ -162,7 +166,7 @@ def test_unit_passes_systemd_analyze_verify(tmp_path):
 def test_systemd_analyze_verify_catches_a_broken_unit(tmp_path):
     """The verify test above can fail: the same check on a unit with a bad value and a missing binary."""
     unit_path = _install(tmp_path)
-    text = unit_path.read_text().replace("Restart=on-success", "Restart=sometimes")
+    text = unit_path.read_text().replace("Restart=on-failure", "Restart=sometimes")
     unit_path.write_text(text)
     proc = _verify(unit_path)
     assert "restart" in (proc.stdout + proc.stderr).lower()
@@ -179,8 +183,9 @@ def test_unit_runs_as_the_service_user_with_no_capability(tmp_path):
     # No capability at all: SCHED_FIFO and mlockall come from the two rlimits instead.
     assert svc["CapabilityBoundingSet"] == "" and svc["AmbientCapabilities"] == ""
     assert svc["NoNewPrivileges"] == "yes" and svc["RestrictRealtime"] == "no"
-    # CAN sockets for the drives, netlink for the preflight's `ip link show`; no IP, no AF_UNIX.
-    assert set(svc["RestrictAddressFamilies"].split()) == {"AF_CAN", "AF_NETLINK"}
+    # CAN sockets for the drives, netlink for the preflight's `ip link show`, AF_UNIX for the control
+    # socket and sd_notify; no IP.
+    assert set(svc["RestrictAddressFamilies"].split()) == {"AF_CAN", "AF_NETLINK", "AF_UNIX"}
     assert svc["ProtectSystem"] == "strict" and svc["ProtectHome"] == "yes"
     # The only writable places: the state directory with the run folders, and the caches.
     assert svc["StateDirectory"].split() == ["cablebot", "cablebot/logs"]
@@ -193,7 +198,8 @@ def test_unit_runs_as_the_service_user_with_no_capability(tmp_path):
 
 
 # Every sandbox and privilege setting of the unit says, in the comment line above it, why.
-HARDENING = ("User", "Group", "StateDirectory", "StateDirectoryMode", "CacheDirectory", "UMask", "LimitRTPRIO",
+HARDENING = ("User", "Group", "StateDirectory", "StateDirectoryMode", "CacheDirectory", "RuntimeDirectory",
+             "RuntimeDirectoryMode", "UMask", "LimitRTPRIO",
              "LimitMEMLOCK", "CPUSchedulingResetOnFork", "RestrictRealtime", "CapabilityBoundingSet",
              "AmbientCapabilities", "NoNewPrivileges", "RestrictSUIDSGID", "RestrictNamespaces", "LockPersonality",
              "RemoveIPC", "MemoryDenyWriteExecute", "ProtectSystem", "ProtectHome", "PrivateTmp", "PrivateMounts",

@@ -1,6 +1,7 @@
 """`cablebot service install|show`: the systemd unit that runs the controller on the winch controller PC.
 
-``install`` writes the unit to PREFIX/systemd/system/cablebot.service, the robot description to
+The unit runs ``cablebot serve`` (Type=notify, a watchdog, the control socket under /run/cablebot for
+the operators of group ``cablebot``). ``install`` writes the unit to PREFIX/systemd/system/cablebot.service, the robot description to
 PREFIX/cablebot/robot.toml and the service user's sysusers.d entry to PREFIX/sysusers.d/cablebot.conf
 (PREFIX defaults to /etc); an existing robot description is kept (it holds the site's values) unless
 ``--force``. The unit runs the preflight and the controller as the system user ``cablebot`` (``--user``)
@@ -35,6 +36,7 @@ DEFAULT_DURATION_S = 3600.0   # one job of the service; it restarts after the jo
 DEFAULT_USER = "cablebot"
 STATE_DIR = "/var/lib/cablebot"      # the unit's StateDirectory=cablebot (and the user's home)
 LOG_DIR = STATE_DIR + "/logs"        # StateDirectory=cablebot/logs, the run folders' parent
+RUN_DIR = "/run/cablebot"            # RuntimeDirectory=cablebot: the control socket (cablebot serve)
 SYSUSERS_NAME = "cablebot.conf"
 # Directories the unit hides (ProtectHome=yes): neither the executable nor its interpreter may live there.
 HIDDEN_BY_PROTECT_HOME = ("/home", "/root", "/run/user")
@@ -160,7 +162,8 @@ def render_unit(executable: str, channel: str = "can0", rate_hz: float = DEFAULT
     fields = {"@CABLEBOT@": executable, "@CHANNEL@": channel, "@DEVICE_UNIT@": device_unit(channel),
               "@RATE@": f"{rate_hz:g}", "@CPUS@": cpus, "@LOOP_CPU@": cpus.split(",")[0],
               "@PRIORITY@": str(priority), "@CONFDIR@": confdir, "@TRAJECTORY@": trajectory,
-              "@DURATION@": f"{duration_s:g}", "@USER@": user, "@RTPRIO@": str(max(priority, LOOP_PRIORITY))}
+              "@DURATION@": f"{duration_s:g}", "@USER@": user, "@RTPRIO@": str(max(priority, LOOP_PRIORITY)),
+              "@RUNDIR@": RUN_DIR}
     for key, value in fields.items():
         template = template.replace(key, value)
     return template
@@ -191,9 +194,9 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--channel", default="can0", help="SocketCAN interface (default can0)")
     p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, metavar="HZ", help=f"controller rate (default {DEFAULT_RATE_HZ:g})")
     p.add_argument("--trajectory", default=DEFAULT_TRAJECTORY, metavar="NAME|FILE",
-                   help=f"trajectory of each job (default {DEFAULT_TRAJECTORY}; a file: give its absolute path)")
+                   help="(kept for old scripts, unused: the unit runs `cablebot serve`, whose jobs come over its socket)")
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, metavar="S",
-                   help=f"length of each job, s (default {DEFAULT_DURATION_S:g})")
+                   help="(kept for old scripts, unused: the service runs until `systemctl stop`)")
     p.add_argument("--cpus", type=_cpus, default="1", metavar="LIST", help="CPUAffinity= of the controller (default 1)")
     p.add_argument("--priority", type=int, default=40, help="CPUSchedulingPriority= of the process (default 40)")
     p.add_argument("--user", default=DEFAULT_USER,
