@@ -22,6 +22,7 @@ in events.jsonl.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 from typing import Any
@@ -89,6 +90,8 @@ class ServiceLoop:
         self.ctimes = np.full(max(1, int(round(self.rate_hz))), np.nan)  # the last second's t_cycle_us
         self.snapshot: tuple = self._snap0()
         self.last_cycle_mono = 0.0            # the loop's health, for the watchdog
+        self.want_tick = False                # the control thread waits for the end of a cycle
+        self.tick_fd: int | None = None       # the pipe it waits on (its write end; the server's)
         self.holding = False                  # the runner holds the targets (no reference)
         self.supervising = True               # the runner's motion checks on
         self._stop_seen = False
@@ -271,6 +274,15 @@ class ServiceLoop:
             self.ref_source is not None)
         self.ctimes[k % len(self.ctimes)] = row[col["t_cycle_us"]]
         self.last_cycle_mono = time.monotonic()
+        if self.want_tick and self.tick_fd is not None:
+            # The control thread asked to be woken once this cycle is done (its subscribers are due):
+            # it then builds and sends their lines while the loop waits for its next period, instead
+            # of holding the GIL in the middle of a compute. One non-blocking byte, no lock.
+            self.want_tick = False
+            try:
+                os.write(self.tick_fd, b"t")
+            except OSError:
+                pass
 
     def keep_running(self) -> bool:
         """After a fault's stop the service stays up (faulted) until SIGTERM / SIGINT."""

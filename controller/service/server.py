@@ -67,6 +67,13 @@ class ControlServer:
         self._next_wd = 0.0
         self._n = 0
         self.errors: list[str] = []
+        # Woken by the loop right after a cycle (ServiceLoop.want_tick / tick_fd): the periodic work
+        # (subscriptions, the outbox, the watchdog) runs in the loop's idle time, not in its compute.
+        self._tick_r, self._tick_w = os.pipe()
+        os.set_blocking(self._tick_r, False)
+        os.set_blocking(self._tick_w, False)
+        control.svc.tick_fd = self._tick_w
+        self.sel.register(self._tick_r, selectors.EVENT_READ, "tick")
 
     # ---- life ---------------------------------------------------------------------------------------------
     def listen(self) -> None:
@@ -123,30 +130,54 @@ class ControlServer:
             except OSError:
                 pass
         self.sel.close()
+        self.control.svc.tick_fd = None  # (before the close: the loop must not write to a reused fd number)
+        time.sleep(0.05)                 # (a write the loop had begun is over within a cycle)
+        for fd in (self._tick_r, self._tick_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
     # ---- the thread -----------------------------------------------------------------------------------------
     def _run(self) -> None:
+        svc = self.control.svc
         while not self._stop.is_set():
             now = time.monotonic()
             due = [c.next_s for c in self.conns.values() if c.rate_hz > 0]
-            timeout = 0.02 if not due else max(0.0, min(min(due) - now, 0.02))
+            loop_alive = now - svc.last_cycle_mono < 0.1
+            if due and min(due) <= now and loop_alive:
+                svc.want_tick = True   # wait for the end of the loop's next cycle (a byte on the pipe)
+                timeout = 0.05
+            else:
+                timeout = 0.02 if not due else max(0.0, min(min(due) - now, 0.02))
             try:
                 events = self.sel.select(timeout)
             except OSError as exc:  # (EINTR is retried by Python; anything else: note it, go on)
                 self.errors.append(str(exc))
                 events = []
+            ticked = False
             for key, mask in events:
                 if key.data is None:
                     self._accept()
+                    continue
+                if key.data == "tick":
+                    try:
+                        os.read(self._tick_r, 256)
+                    except OSError:
+                        pass
+                    ticked = True
                     continue
                 c = key.data
                 if mask & selectors.EVENT_READ:
                     self._read(c)
                 if mask & selectors.EVENT_WRITE and c.sock.fileno() >= 0:
                     self._flush(c)
-            self._drain_outbox()
-            self._subscriptions(time.monotonic())
-            self._notify(time.monotonic())
+            now = time.monotonic()
+            if ticked or not loop_alive or not svc.want_tick:
+                # (right after a cycle; or the loop is not cycling: then on the thread's own clock)
+                self._drain_outbox()
+                self._subscriptions(now)
+            self._notify(now)
 
     def _accept(self) -> None:
         try:
