@@ -8,6 +8,7 @@ attached to the runner. Exit 0 after SIGTERM / SIGINT (a controlled stop); 2 bad
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import Any
 
@@ -33,8 +34,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--no-realtime", action="store_true", help="do not try SCHED_FIFO / mlockall")
     p.add_argument("--run-id", default=None, help="name of the session's run folder")
     p.add_argument("--skip-preflight", action="store_true", help="with --interface: start even if the preflight fails")
-    p.add_argument("--rope-identification", default="off", choices=("on", "off"),
-                   help="identify the ropes' EA and weight per metre online; `calibrate` needs it (default off)")
+    p.add_argument("--rope-identification", default="on", choices=("on", "off"),
+                   help="identify the ropes' EA and weight per metre online, starting from the state directory's "
+                        "rope calibration (`cablebot ctl calibrate`) when there is one (default on; needs --method "
+                        "consistent)")
     p.add_argument("--start-pose-reference", default="off", choices=("on", "off"),
                    help="on: without a usable persisted reference, assume the robot rests at the configured start "
                         "pose (effector.start_pose_m, as `cablebot run` does) when the load cells do not contradict "
@@ -71,7 +74,7 @@ def main(args: argparse.Namespace) -> int:
             raise InputError(f"the plant's description: {exc}") from None
         scenario = load_scenario(args.scenario, plant_robot) if args.scenario is not None else None
         plant = plant or default_plant_kind(plant_robot)
-    rid = args.rope_identification == "on"
+    rid = args.rope_identification == "on" and args.method == "consistent" and math.isfinite(float(robot.axial_stiffness))
     opts = RunOptions(rate_hz=args.rate, duration_s=None, trajectory="thesis", method=args.method,
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir, paced=True,
                       realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id, feedforward=True,

@@ -537,6 +537,19 @@ class RopeIdentifier:
         self.calibrated = False
         self.offset_ref: list[float] = [0.0] * self.n
 
+    def preset(self, ea_scale: float, weight_scale: float, sigma=(math.nan, math.nan)) -> None:
+        """A calibration kept from an earlier run (cablebot serve's state directory): both scales
+        fixed there for this run, as after the calibration with the known mass (call after
+        :meth:`start`; the caller applies them, cycle.py ``_apply_rope``)."""
+        c = min(max(1.0 / float(ea_scale), self.c_min), self.c_max)
+        om = min(max(float(weight_scale), self.p.weight_scale_min), self.p.weight_scale_max)
+        self.c, self.omega = c, om
+        self.target = [c, om]
+        self.sigma = [float(sigma[0]), float(sigma[1])]
+        self._trusted = (c, om)
+        self.calibrated = True
+        self._update_D()
+
     # ---- the reference -------------------------------------------------------------------------
     def start(self, pose0, tensions0, offsets, H0) -> None:
         """Motion starts: the encoder reference (``offsets``, m, at rest at ``pose0`` with tower

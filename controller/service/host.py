@@ -78,9 +78,10 @@ class Service:
     def attach(self, ctl: Any) -> None:
         """The runner's controller, before its run: the hooks, the motion, the persisted rope."""
         self.loop.attach(ctl)
-        rid = getattr(ctl.cycle, "rope_id", None)
-        if rid is not None and self.rope is not None and hasattr(rid, "preset"):
-            rid.preset(self.rope.ea_scale, self.rope.rope_weight_scale, self.rope.sigma)
+        if getattr(ctl.cycle, "rope_id", None) is not None and self.rope is not None:
+            # applied once the identification has its reference (the first cycle of the motion phase)
+            self.loop.rope_preset = (self.rope.ea_scale, self.rope.rope_weight_scale, list(self.rope.sigma))
+            self.loop._preset_pending = True
 
     def _persist(self, kind: str, payload: Any) -> None:
         if kind == "persist":

@@ -91,6 +91,8 @@ class ServiceLoop:
         self.snapshot: tuple = self._snap0()
         self.last_cycle_mono = 0.0            # the loop's health, for the watchdog
         self.want_tick = False                # the control thread waits for the end of a cycle
+        self.rope_preset: tuple[float, float, list[float]] | None = None  # rope.json: (EA scale, weight scale, sigma)
+        self._preset_pending = False
         self.tick_fd: int | None = None       # the pipe it waits on (its write end; the server's)
         self.holding = False                  # the runner holds the targets (no reference)
         self.supervising = True               # the runner's motion checks on
@@ -131,6 +133,7 @@ class ServiceLoop:
         cyc = ctl.cycle
         rec = ctl.recorder
         why = ""
+        self.preset_rope_models(cyc)
         try:
             self.identities = read_identities(network, ctl.robot.node_ids)
         except Exception as exc:  # noqa: BLE001 - any SDO failure: the drives are not known
@@ -239,6 +242,9 @@ class ServiceLoop:
                 self._command(cmd, args, jid, t, k)
             except MotionError as exc:
                 self._job_event(jid, "refused", reason=str(exc))
+        if self._preset_pending and ctl.cycle.moving and ctl.cycle.rope_id is not None and ctl.cycle.rope_id.started:
+            self._preset_pending = False
+            self._apply_preset(keep_offsets=True)
         r = self.motion.update(t)
         if r is not None:
             self._motion_event(r, t)
@@ -493,6 +499,7 @@ class ServiceLoop:
         from controller.loop.safety import static_mass_kg
 
         pose = [float(v) for v in pose]
+        self._rope_to_model()
         # The mass the load cells hold at this pose in static balance (the estimator's, weighed
         # through the old reference, is not to be trusted: in needs-reference it was a wrong pose's).
         cyc.set_reference(io.position, pose=pose)
@@ -513,11 +520,20 @@ class ServiceLoop:
         cyc.cable_damper.reset()
         cyc.damper.reset()
         ctl.safety.rearm()
+        rid = cyc.rope_id
+        if rid is not None and cyc.moving:
+            # the identification's reference is this one (the model's rope at this pose), then the
+            # kept calibration applied on it
+            H0 = cyc.prev.H_N if cyc.prev is not None else [0.5 * float(v) for v in cyc.tensions]
+            rid.start(pose, cyc.tensions, cyc.offset_m, H0)
+            if self.rope_preset is not None:
+                self._apply_preset()
         self.ref_source, self.ref_pose = source, pose
         self._persist("rest")
 
     def reference_record(self, reason: str) -> Reference | None:
-        """The reference as it stands (None without one, or without the drives' identities)."""
+        """The reference as it stands (None without one, or without the drives' identities): the
+        offsets in use, with the rope applied now (rope.json's at the next start: :meth:`_apply_preset`)."""
         if self.ref_source is None or self.identities is None or self.ctl is None:
             return None
         cyc, io = self.ctl.cycle, self.ctl.io
@@ -544,6 +560,7 @@ class ServiceLoop:
                 self.sm.fire(S.JOB_DONE, {"outcome": "refused"})
             return
         self.sm.fire(event, {"job": job.id, "kind": "calibrate"})
+        self._rope_to_model()
         H0 = cyc.prev.H_N if cyc.prev is not None else [0.5 * float(v) for v in cyc.tensions]
         rid.start(cyc.start_pose, cyc.tensions, cyc.offset_m, H0)
         cyc.cal_s = float(rid.p.pretension_s)
@@ -551,11 +568,56 @@ class ServiceLoop:
         cyc.calibrating = True
         job.phase = "calibrating"
 
+    def _rope_to_model(self) -> None:
+        """The model's rope back in the IPK and the FPKs and its reference offsets (before a new
+        reference or a calibration, which are taken with the model's rope)."""
+        cyc = self.ctl.cycle
+        rid = cyc.rope_id
+        if rid is None or not rid.started:
+            return
+        for i in range(cyc.n):
+            cyc.offset_m[i] = rid.offset_ref[i]
+        rid.reset()
+        cyc.ipk.set_rope(rid.w_m, rid.ie_m)
+        cyc.fpk.set_rope(rid.w_m, rid.ie_m)
+        cyc.est_fpk.set_rope(rid.w_m, rid.ie_m)
+
+    def preset_rope_models(self, cyc: Any) -> None:
+        """rope.json's rope in the IPK and the FPKs (at the start, before the reference is checked:
+        the persisted offsets are that rope's)."""
+        rid = cyc.rope_id
+        if rid is None or self.rope_preset is None:
+            return
+        ea, w, _sig = self.rope_preset
+        for solver in (cyc.ipk, cyc.fpk, cyc.est_fpk):
+            solver.set_rope(rid.w_m * w, rid.ie_m / ea)
+
+    def _apply_preset(self, keep_offsets: bool = False) -> None:
+        """The kept calibration (rope.json) fixed in the identification and applied (cycle.py).
+
+        ``keep_offsets``: the offsets in use are already this rope's (the start: the persisted ones,
+        or the start pose's taken with it): the identification's model-rope reference is set back
+        from them, so that applying the rope leaves them as they are. Otherwise (a reference just
+        taken with the model's rope) the rope's shift is added to them, as in a run."""
+        cyc = self.ctl.cycle
+        rid = cyc.rope_id
+        ea, w, sig = self.rope_preset
+        rid.preset(ea, w, sig)
+        if keep_offsets:
+            for i in range(cyc.n):
+                rid.offset_ref[i] = cyc.offset_m[i] - rid.reference_shift(i)
+        cyc._apply_rope()
+        rec = self.ctl.recorder
+        if rec is not None:
+            rec.event(self._t_rec, self.k, "config", None, {"step": "rope calibration applied", "ea_scale": ea,
+                                                             "rope_weight_scale": w})
+
     def _end_calibration(self) -> None:
         rid = self.ctl.cycle.rope_id
         sig = [float(v) for v in rid.sigma]
         self.outbox.append(("rope", {"ea_scale": float(rid.ea_scale), "rope_weight_scale": float(rid.omega),
                                      "sigma": sig}))
+        self.rope_preset = (float(rid.ea_scale), float(rid.omega), sig)
         self._end_job("done")
 
 
