@@ -39,7 +39,7 @@ def test_serve_goto_pause_resume_path_stop_jog_estop_reset(tmp_path):
         r = c.call("goto", {"pose_m": [-3.0, -3.6, 1.0]})
         assert not r["ok"] and r["error"]["code"] == "refused" and "needs-reference" in r["error"]["message"]
         c.ok("reference", {"pose_m": START})
-        s = c.wait(lambda s: s["state"] == "idle", 5, what="idle after the reference")
+        s = c.wait(lambda s: s["state"] == "idle", 20, what="idle after the reference")
         assert s["reference"]["source"] == "set"
         c.ok("subscribe", {"rate_hz": 20})
 
@@ -139,7 +139,7 @@ def test_restart_after_sigterm_mid_goto_starts_where_the_robot_is(tmp_path):
     try:
         c, s = a.up()
         c.ok("reference", {"pose_m": START})
-        c.wait(lambda s: s["state"] == "idle", 5, what="idle")
+        c.wait(lambda s: s["state"] == "idle", 20, what="idle")
         goal = [-3.0, -2.5, 1.5]
         c.ok("goto", {"pose_m": goal, "speed_m_s": 0.2})
         c.wait(lambda s: s["job"] is not None and s["job"]["progress"] >= 0.3, 60, what="30 % of the goto")
@@ -183,7 +183,7 @@ def test_restart_after_sigterm_mid_goto_starts_where_the_robot_is(tmp_path):
         r = c.call("path", {"name": "thesis"})
         assert not r["ok"] and r["error"]["code"] == "refused"
         c.ok("reference", {"pose_m": stopped})
-        s = c.wait(lambda s: s["state"] == "idle", 10, what="idle after the reference")
+        s = c.wait(lambda s: s["state"] == "idle", 20, what="idle after the reference")
         assert s["reference"]["source"] == "set" and dist_mm(s["pose_m"], s["truth"]["pose_m"]) <= 10.0
         c.close()
     finally:
@@ -287,3 +287,49 @@ def test_bad_clients_move_nothing_and_systemd_sees_ready_and_the_watchdog(tmp_pa
     targets = rpdo_targets(srv.run_dir())
     assert all(len(v) > 800 for v in targets.values())
     assert all(len(set(v)) == 1 for v in targets.values()), {n: sorted(set(v))[:5] for n, v in targets.items()}
+
+
+MISMATCH = ("--plant-set", "cable.axial_stiffness_N=16000000", "--plant-set", "cable.density_kg_m3=8646")  # EA -20 %, +10 %
+
+
+def test_calibrate_keeps_the_rope_and_a_later_start_applies_it(tmp_path):
+    """On a plant whose rope differs from the model's (EA -20 %, density +10 %): `calibrate` at rest
+    identifies it and writes rope.json; a later serve with the same state directory applies it from
+    its start (and its reference from rope.json's rope), and tracks a goto within 3 mm."""
+    state = tmp_path / "state"
+    a = Serve(tmp_path, state, *MISMATCH, name="a")
+    try:
+        c, s = a.up()
+        c.ok("reference", {"pose_m": START})
+        c.wait(lambda s: s["state"] == "idle", 20, what="idle")
+        c.ok("subscribe", {"rate_hz": 5})
+        job = c.ok("calibrate")["job"]
+        assert c.wait_job(job, 120)["outcome"] == "done"
+        c.close()
+    finally:
+        rc = a.terminate()
+    assert rc == 0, a.err()
+    rope = json.loads((state / "rope.json").read_text())
+    assert abs(rope["ea_scale"] - 0.8) < 0.06 and abs(rope["rope_weight_scale"] - 1.1) < 0.02, rope
+    b = Serve(tmp_path, state, *MISMATCH, name="b")
+    try:
+        c, s = b.up()
+        assert s["state"] == "idle" and s["reference"]["source"] == "persisted"
+        c.ok("subscribe", {"rate_hz": 5})
+        goal = [-3.0, -2.5, 1.5]
+        job = c.ok("goto", {"pose_m": goal, "speed_m_s": 0.2})["job"]
+        assert c.wait_job(job, 120)["outcome"] == "done"
+        s = _settled(c)
+        assert dist_mm(s["truth"]["pose_m"], goal) <= 3.0
+        c.close()
+    finally:
+        rc = b.terminate()
+    assert rc == 0, b.err()
+    applied = [e for e in events(b.run_dir()) if e["kind"] == "config" and e["detail"].get("step") == "rope calibration applied"]
+    assert applied and abs(applied[0]["detail"]["ea_scale"] - rope["ea_scale"]) < 1e-12
+    # the tracking error of every cycle (cycles.csv: the plant's truth at that very SYNC against the desired pose)
+    import csv
+
+    with open(b.run_dir() / "cycles.csv") as f:
+        errs = [float(r["tracking_error_mm"]) for r in csv.DictReader(f) if r["tracking_error_mm"] not in ("", "nan")]
+    assert len(errs) > 1000 and max(errs) <= 5.0, max(errs)

@@ -41,8 +41,6 @@ INBOX_SIZE = 32
 #: Rest cycles of the start's consistency test, s, and the share of them the load cells must pass.
 CONSISTENCY_S = 0.5
 CONSISTENCY_SHARE = 0.9
-#: park: the weighing at rest at the dock before the reference is set there, s.
-PARK_WEIGH_S = 1.0
 
 #: The snapshot tuple's fields, in order (state_object reads them by these names).
 SNAP = ("cycle", "t_s", "state", "job_id", "job_kind", "progress", "queue", "x", "y", "z", "vx", "vy", "vz",
@@ -92,7 +90,9 @@ class ServiceLoop:
         self.last_cycle_mono = 0.0            # the loop's health, for the watchdog
         self.want_tick = False                # the control thread waits for the end of a cycle
         self.rope_preset: tuple[float, float, list[float]] | None = None  # rope.json: (EA scale, weight scale, sigma)
+        self.ref_rope: list[float] | None = None  # the rope the reference in use at the start was taken with
         self._preset_pending = False
+        self._weigh: dict[str, Any] | None = None  # a reference being weighed at rest
         self.tick_fd: int | None = None       # the pipe it waits on (its write end; the server's)
         self.holding = False                  # the runner holds the targets (no reference)
         self.supervising = True               # the runner's motion checks on
@@ -147,6 +147,9 @@ class ServiceLoop:
                 if why:
                     ref = None
         if ref is not None:
+            # the persisted offsets are the rope's they were taken with: that rope for the check
+            self.ref_rope = ref.rope
+            self.preset_rope_models(cyc, ref.rope)
             for i in range(cyc.n):
                 cyc.offset_m[i] = ref.offsets_m[i]
             ok, detail = self._consistent(cyc, io, rest_step, ref.pose_m, ref.mass_kg)
@@ -159,6 +162,8 @@ class ServiceLoop:
                 return
             why = "the load cells disagree with the pose the persisted reference gives " \
                   f"(consistent in {detail['consistent_share']:.0%} of the rest cycles)"
+        self.ref_rope = None if self.rope_preset is None else list(self.rope_preset[:2])
+        self.preset_rope_models(cyc)
         cyc.set_reference(io.position)  # the configured start pose (provisional, unless the load cells agree)
         if self.allow_start_pose:
             ok, detail = self._consistent(cyc, io, rest_step, list(cyc.start_pose), None)
@@ -248,10 +253,9 @@ class ServiceLoop:
         r = self.motion.update(t)
         if r is not None:
             self._motion_event(r, t)
+        if self._weigh is not None:
+            self._weigh_step()
         job = self.job
-        if job is not None and job.kind == "park" and job.phase == "weigh" and t - job.t_phase >= PARK_WEIGH_S:
-            self._set_reference(self.robot.start_pose, "parked")
-            self._end_job("done")
         if job is not None and job.kind == "calibrate" and job.phase == "calibrating" and not ctl.cycle.calibrating:
             self._end_calibration()
 
@@ -305,6 +309,9 @@ class ServiceLoop:
         from controller.loop.supervision import RUNNING
 
         enabled = self.ctl.group.phase == RUNNING
+        if cmd in ("goto", "path", "park", "calibrate", "jog") and self._weigh is not None:
+            self._job_event(jid, "refused", reason="the reference is being weighed at rest; try again in a few s")
+            return
         if cmd in ("goto", "path", "park", "calibrate"):
             job = Job(jid, cmd, args)
             if st == S.IDLE and self.job is None and not enabled:
@@ -342,11 +349,8 @@ class ServiceLoop:
         elif cmd == "reset":
             self._reset(k)
         elif cmd == "reference":
-            if st in (S.IDLE, S.NEEDS_REFERENCE) and self.job is None:
-                self._set_reference(args["pose_m"], "set")
-                if st == S.NEEDS_REFERENCE:
-                    self.holding, self.supervising = False, True
-                    sm.fire(S.REFERENCED, {"pose_m": args["pose_m"]})
+            if st in (S.IDLE, S.NEEDS_REFERENCE) and self.job is None and self._weigh is None:
+                self._begin_weighing(args["pose_m"], "set")
 
     def _start_job(self, job: Job, t: float, event: str = S.START_JOB) -> None:
         m = self.motion
@@ -372,6 +376,7 @@ class ServiceLoop:
         if r == "arrived":
             if job is not None and job.kind == "park":
                 job.phase, job.t_phase = "weigh", t
+                self._begin_weighing(list(self.robot.start_pose), "parked")
                 return
             self._end_job("done", t)
         elif r == "stopped":
@@ -490,7 +495,63 @@ class ServiceLoop:
         self.causes = self._causes(group)
 
     # ---- the reference ----------------------------------------------------------------------------------
-    def _set_reference(self, pose: Any, source: str) -> None:
+    def _begin_weighing(self, pose: Any, source: str) -> None:
+        """A reference at rest at ``pose``: set now with the mass the load cells hold there in static
+        balance, then, as `cablebot run` does at its start, the payload estimator weighs the
+        end-effector at rest with it and the reference is set again with the mass weighed, a few
+        rounds (each leaves a fraction of the last one's error). The targets are held meanwhile."""
+        self.holding, self.supervising = True, False
+        self._set_reference(pose, source, persist=False)
+        est = self.ctl.cycle.estimator
+        self._weigh = {"pose": [float(v) for v in pose], "source": source, "round": 0, "hist": [],
+                       "counts": [int(v) for v in self.ctl.io.position], "mass": float(est.mass_estimate)}
+
+    def _weigh_step(self) -> None:
+        w = self._weigh
+        cyc = self.ctl.cycle
+        est = cyc.estimator
+        m = float(est.mass_estimate)
+        hist = w["hist"]
+        hist.append(m)
+        window = max(2, int(round(0.25 * self.rate_hz)))
+        settled = (len(hist) > window and abs(m - hist[-1 - window]) < 0.1) or len(hist) >= 3 * self.rate_hz
+        if not settled:
+            return
+        if not getattr(cyc, "mass_estimation", False) or abs(m - w["mass"]) < 0.5 or w["round"] >= 3:
+            self._weigh = None
+            self._weighed(w)
+            return
+        cyc.set_reference(w["counts"], pose=w["pose"], mass_kg=m)
+        est.reset(w["pose"])
+        cyc.mass_used = m
+        rid = cyc.rope_id
+        if rid is not None and cyc.moving:
+            H0 = cyc.prev.H_N if cyc.prev is not None else [0.5 * float(v) for v in cyc.tensions]
+            rid.start(w["pose"], cyc.tensions, cyc.offset_m, H0)
+            if self.rope_preset is not None:
+                self._apply_preset()
+        w["mass"], w["round"], w["hist"] = m, w["round"] + 1, []
+
+    def _weighed(self, w: dict[str, Any]) -> None:
+        sm = self.sm
+        cyc = self.ctl.cycle
+        self.motion.hold(w["pose"])
+        self.ctl.safety.rearm()
+        _clear_latch(cyc.estimator)
+        self.holding, self.supervising = False, True
+        self.ref_source, self.ref_pose = w["source"], w["pose"]
+        rec = self.ctl.recorder
+        if rec is not None:
+            rec.event(self._t_rec, self.k, "config", None, {"step": "reference weighed", "pose_m": w["pose"],
+                                                             "mass_kg": w["mass"], "rounds": w["round"] + 1})
+        if sm.state == S.NEEDS_REFERENCE:
+            sm.fire(S.REFERENCED, {"pose_m": w["pose"], "source": w["source"]})
+        self._persist("rest")
+        job = self.job
+        if job is not None and job.kind == "park" and job.phase == "weigh":
+            self._end_job("done")
+
+    def _set_reference(self, pose: Any, source: str, persist: bool = True) -> None:
         """The robot is at rest at ``pose`` (m): the counts now map to the IPK's lengths there, with the
         mass the load cells weigh (one cold IPK solve: a period may be skipped; nothing moves)."""
         ctl = self.ctl
@@ -528,8 +589,9 @@ class ServiceLoop:
             rid.start(pose, cyc.tensions, cyc.offset_m, H0)
             if self.rope_preset is not None:
                 self._apply_preset()
-        self.ref_source, self.ref_pose = source, pose
-        self._persist("rest")
+        if persist:
+            self.ref_source, self.ref_pose = source, pose
+            self._persist("rest")
 
     def reference_record(self, reason: str) -> Reference | None:
         """The reference as it stands (None without one, or without the drives' identities): the
@@ -537,7 +599,9 @@ class ServiceLoop:
         if self.ref_source is None or self.identities is None or self.ctl is None:
             return None
         cyc, io = self.ctl.cycle, self.ctl.io
-        return Reference(offsets_m=[float(v) for v in cyc.offset_m], counts=[int(v) for v in io.position],
+        rid = cyc.rope_id
+        rope = [float(rid.ea_scale), float(rid.omega)] if rid is not None and rid.started else None
+        return Reference(rope=rope, offsets_m=[float(v) for v in cyc.offset_m], counts=[int(v) for v in io.position],
                          pose_m=[float(v) for v in cyc.estimator.pose], metres_per_count=float(cyc.mpc),
                          mass_kg=float(cyc.estimator.mass_estimate), drives=list(self.identities),
                          source=self.ref_source, reason=reason)
@@ -582,13 +646,15 @@ class ServiceLoop:
         cyc.fpk.set_rope(rid.w_m, rid.ie_m)
         cyc.est_fpk.set_rope(rid.w_m, rid.ie_m)
 
-    def preset_rope_models(self, cyc: Any) -> None:
-        """rope.json's rope in the IPK and the FPKs (at the start, before the reference is checked:
-        the persisted offsets are that rope's)."""
+    def preset_rope_models(self, cyc: Any, rope: list[float] | None | str = "preset") -> None:
+        """A rope in the IPK and the FPKs before the reference is checked: ``rope`` (EA scale, weight
+        scale) the persisted reference's (None: the model's), by default rope.json's."""
         rid = cyc.rope_id
-        if rid is None or self.rope_preset is None:
+        if rid is None:
             return
-        ea, w, _sig = self.rope_preset
+        if rope == "preset":
+            rope = None if self.rope_preset is None else list(self.rope_preset[:2])
+        ea, w = (1.0, 1.0) if rope is None else rope
         for solver in (cyc.ipk, cyc.fpk, cyc.est_fpk):
             solver.set_rope(rid.w_m * w, rid.ie_m / ea)
 
@@ -602,10 +668,14 @@ class ServiceLoop:
         cyc = self.ctl.cycle
         rid = cyc.rope_id
         ea, w, sig = self.rope_preset
-        rid.preset(ea, w, sig)
         if keep_offsets:
+            # the offsets in use are the reference's rope's (ref_rope): back to the model's rope's
+            # with that rope's shift, then rope.json's applied on them
+            rea, rw = (1.0, 1.0) if self.ref_rope is None else self.ref_rope
+            rid.preset(rea, rw)
             for i in range(cyc.n):
                 rid.offset_ref[i] = cyc.offset_m[i] - rid.reference_shift(i)
+        rid.preset(ea, w, sig)
         cyc._apply_rope()
         rec = self.ctl.recorder
         if rec is not None:

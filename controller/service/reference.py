@@ -61,6 +61,9 @@ class Reference:
     reason: str = "rest"            # rest | controlled stop
     written_utc: str = ""
     version: int = VERSION
+    # the rope the offsets were taken with: (EA scale, weight-per-metre scale) of the identification
+    # applied then; None: the model's
+    rope: list[float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -74,7 +77,10 @@ class Reference:
         ref = cls(offsets_m=[float(v) for v in d["offsets_m"]], counts=[int(v) for v in d["counts"]],
                   pose_m=[float(v) for v in d["pose_m"]], metres_per_count=float(d["metres_per_count"]),
                   mass_kg=float(d["mass_kg"]), drives=drives, source=str(d.get("source", "set")),
-                  reason=str(d.get("reason", "rest")), written_utc=str(d.get("written_utc", "")))
+                  reason=str(d.get("reason", "rest")), written_utc=str(d.get("written_utc", "")),
+                  rope=None if d.get("rope") is None else [float(v) for v in d["rope"]])
+        if ref.rope is not None and not (len(ref.rope) == 2 and all(math.isfinite(v) and v > 0 for v in ref.rope)):
+            raise ValueError("rope must be two positive scales")
         n = len(ref.drives)
         if not (len(ref.offsets_m) == len(ref.counts) == n and len(ref.pose_m) == 3):
             raise ValueError("offsets_m, counts and drives differ in length")
