@@ -5,7 +5,7 @@ The plant is the command line's default (``default_plant_kind()``: the dynamic M
 build has it, else the static twin; the run records which). The thesis path runs whole (27 s); the
 sweep (928 s, about 7 minutes of lockstep per run) runs whole with the gust and the payload, and is cut
 at 30 s (``finished`` at --duration) with every scenario; ``python tests/test_safety_no_false_alarm.py``
-gives the README's table.
+gives the table of docs/figures.md (safety supervision).
 With TPDOs lost the lockstep loop waits 50 ms for the missing one instead of 0.5 s (the in-process
 emulator answers within a millisecond; a TPDO not there by then is lost).
 """
@@ -40,6 +40,7 @@ def no_false_alarm(tmp, name, trajectory, duration_s=None, plant=PLANT):
     return s
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_thesis_path_runs_to_the_end_without_a_fault(tmp_path, name):
     s = no_false_alarm(tmp_path, name, "thesis")
@@ -47,6 +48,7 @@ def test_thesis_path_runs_to_the_end_without_a_fault(tmp_path, name):
     assert s["safety"]["targets_clamped_cycles"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_sweep_runs_without_a_fault(tmp_path, name):
     s = no_false_alarm(tmp_path, name, "sweep", duration_s=30.0)
@@ -54,6 +56,7 @@ def test_sweep_runs_without_a_fault(tmp_path, name):
     assert s["safety"]["targets_clamped_cycles"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ("gust", "payload_50kg"))
 def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
     """The whole sweep (928 s of emulated time through the four far corners, ~7 minutes each): before
@@ -71,7 +74,7 @@ def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
 
 
 if __name__ == "__main__":
-    # python tests/test_safety_no_false_alarm.py OUT_DIR [SWEEP_S_WITH_TPDO_LOSS]: the README's table
+    # python tests/test_safety_no_false_alarm.py OUT_DIR [SWEEP_S_WITH_TPDO_LOSS]: the table of docs/figures.md
     # (the whole sweep; with TPDO loss, whose lockstep waits make it long, cut at that many s, 0: whole)
     out = Path(sys.argv[1] if len(sys.argv) > 1 else "logs/safety-nfa")
     cut = float(sys.argv[2]) if len(sys.argv) > 2 else 300.0  # (0: the whole sweep)

@@ -196,6 +196,9 @@ class Controller:
     def run(self) -> dict[str, Any]:
         opts = self.opts
         self.check_trajectory(self.trajectory)   # InputError before any frame
+        from protocol.pdo_layout import check_eds_files
+
+        check_eds_files(self.robot)
         self.wall["checked"] = self._lap()
         run_id = opts.run_id or new_run_id()
         run_dir = Path(opts.log_dir) / run_id
@@ -218,13 +221,21 @@ class Controller:
         try:
             import canopen
 
-            io = CanIO(self.bus, self.robot.node_ids, int(bus_cfg["master_node_id"]), recorder=rec)
+            from protocol.pdo_layout import drive_layout
+
+            # Each drive's PDO layout, EDS, load cell and bus line (protocol/pdo_layout.py).
+            self.layouts = [drive_layout(self.robot, i) for i in range(self.robot.n_cables)]
+            io = CanIO(self.bus, self.robot.node_ids, int(bus_cfg["master_node_id"]), recorder=rec,
+                       layouts=self.layouts, res_N=self.cycle.res_N)
             self.io = io
-            network = canopen.Network(self.bus)
-            # The notifier thread's recv time-out bounds how long disconnect() waits for it (1 s default).
-            network.NOTIFIER_CYCLE = 0.1
-            network.listeners.append(io.listener)
-            network.connect()
+            network = []
+            for k, b in enumerate(io.buses):   # one canopen Network (and Notifier) per bus line
+                net = canopen.Network(b)
+                # The notifier thread's recv time-out bounds how long disconnect() waits for it (1 s default).
+                net.NOTIFIER_CYCLE = 0.1
+                net.listeners.append(io.listeners[k])
+                network.append(net)
+                net.connect()
             reason = self._run(network, io, rec)
         except InputError:
             reason = "refused"
@@ -237,11 +248,11 @@ class Controller:
             if self.grant is not None:
                 realtime.release_realtime(self.grant)
                 self._helpers_other()
-            try:
-                if network is not None:
-                    network.disconnect()
-            except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
-                pass
+            for net in network or ():
+                try:
+                    net.disconnect()
+                except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
+                    pass
             rec.close()
             self.wall["run_end"] = self._lap()
             self.summary = self._summary(rec, reason)
@@ -265,7 +276,9 @@ class Controller:
         if g is None or not g.sched_fifo:
             return
         lowest = os.sched_get_priority_min(os.SCHED_FIFO)
-        waits_on = list(getattr(getattr(network, "notifier", None), "_readers", []) or []) + list(self.helper_threads)
+        nets = network if isinstance(network, (list, tuple)) else [network]
+        waits_on = [t for net in nets for t in (getattr(getattr(net, "notifier", None), "_readers", []) or [])]
+        waits_on += list(self.helper_threads)
         # The recorder's drainer gets the lowest real-time priority: it must never preempt the loop,
         # but a Python thread that an ordinary process preempts while it holds the GIL stalls every
         # other thread of this process until it runs again (the GIL passes no priority on).
@@ -311,7 +324,7 @@ class Controller:
             io.begin_cycle(pre_k[0])
             io.send_sync()
 
-        configure_drives(network, io, cfg, log, pump=pump)
+        configure_drives(network, io, cfg, log, pump=pump, layouts=self.layouts)
         self.wall["configured"] = self._lap()
         # Drives are OPERATIONAL (NMT) and disabled: read their feedback, set the reference, estimate.
         wait = opts.tpdo_wait_lockstep_s if not opts.paced else max(0.05, 2 * period)
@@ -375,10 +388,7 @@ class Controller:
         cyc.prev = None
         io.emcy.clear()
         # Rebase the pre-cyclic stamps so that the last pre-cyclic SYNC was cycle -1.
-        shift = -1 - pre_k[0]
-        for i in range(io.n):
-            io.tpdo_cycle[i] += shift
-            io.hb_cycle[i] += shift
+        io.rebase_cycles(-1 - pre_k[0])
         if opts.realtime:
             self.grant = realtime.apply_realtime(cpus=opts.cpus)
             self._helpers_realtime(network)
@@ -448,6 +458,7 @@ class Controller:
         perf = time.perf_counter_ns
         mono = time.monotonic
         realtime.freeze_gc(self.grant)
+        io.reset_line_stats()
         self.wall["first_cycle"] = self._lap()
         loop.start()
         rec.event(0.0, 0, "start", None, {"rate_hz": opts.rate_hz, "paced": opts.paced})
@@ -480,7 +491,7 @@ class Controller:
                 run_started = True
                 cyc.start_motion(t_s, traj)
                 rec.event(t_rec, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
-            us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n)
+            us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n_slots)
             # Safety supervision on this cycle's readings and estimate: a detection quick-stops every
             # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
             det = safety.step(k, phase == RUNNING and (hooks is None or hooks.supervising), io, cyc,
@@ -634,4 +645,19 @@ class Controller:
             "rope_identification": self._rope_summary(),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
+            "bus_lines": self._bus_lines(),
         }
+
+    def _bus_lines(self) -> list[dict[str, Any]] | None:
+        """Each bus line's measured load over the cyclic phase (worst-case stuffing of the frames seen)."""
+        io = getattr(self, "io", None)
+        if io is None or not io.line_cycles:
+            return None
+        from protocol.pdo_layout import bus_lines
+
+        lines = bus_lines(self.robot)
+        loads = io.line_loads(self.opts.rate_hz, [l["bitrate_bit_s"] for l in lines])
+        return [{"name": l["name"], "bitrate_bit_s": l["bitrate_bit_s"], "max_load": float(self.robot.section("bus")["max_load"]),
+                 **{k: round(v, 4) if isinstance(v, float) else v for k, v in ld.items()},
+                 "drives": [self.robot.node_ids[i] for i in range(io.n) if io.line_of[i] == k]}
+                for k, (l, ld) in enumerate(zip(lines, loads))]
