@@ -183,10 +183,15 @@ def load_rope(state_dir: str | os.PathLike) -> RopeCalibration | None:
 
 
 def read_identities(network: Any, node_ids: Sequence[int], index: int = 0x1018) -> list[DriveIdentity]:
-    """Every drive's 0x1018 over SDO (the configuration phase: blocking is fine, nothing moves)."""
+    """Every drive's 0x1018 over SDO (the configuration phase: blocking is fine, nothing moves).
+    ``network``: a canopen Network, or a list of them (one per bus line) holding the drives' nodes."""
+    nets = list(network) if isinstance(network, (list, tuple)) else [network]
     out = []
     for nid in node_ids:
-        node = network[nid]
+        holding = [n for n in nets if nid in n]
+        if not holding:
+            raise KeyError(f"drive {nid} is on no bus line's network")
+        node = holding[0][nid]
         vals = [int.from_bytes(node.sdo.upload(index, s)[:4], "little") for s in (1, 2, 3, 4)]
         out.append(DriveIdentity(node=int(nid), vendor=vals[0], product=vals[1], revision=vals[2], serial=vals[3]))
     return out
