@@ -59,6 +59,7 @@ nav:
       - Estimator, payload and damping: estimator.md
       - Safety supervision: safety.md
   - The command line: cli.md
+  - "The service: serve and ctl": service.md
   - The plant and scenarios: plant.md
   - Reports:
       - The verdict and the sections: reports.md
