@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from controller.service import codec, states as S
-from controller.service.codec import BUSY, REFUSED, Error, Request
+from controller.service.codec import BUSY, REFUSED, Request
 from controller.service.jobs import INBOX_SIZE, SNAP_INDEX, ServiceLoop, state_object
 from controller.service.motion import JOG_HOLD_S, check_path, plan_legs
 
