@@ -19,7 +19,8 @@ from service_harness import Client, Serve, dist_mm, events, rpdo_targets
 START = [-3.0, -4.0, 1.0]   # the description's start pose (the dock)
 PERIOD = 0.01               # 100 Hz
 
-pytestmark = pytest.mark.slow
+# paced at 100 Hz on the real clock: the slow tier, alone (never beside another test on xdist's workers)
+pytestmark = [pytest.mark.slow, pytest.mark.paced]
 
 
 def _speed(s) -> float:
