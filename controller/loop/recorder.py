@@ -9,6 +9,8 @@ empties the ring every ``drain_period_s`` into ``logs/<run id>/`` (schema: :mod:
 - ``can.log``     every frame the controller saw (its own with ``receive_own_messages``), candump
   format through python-can's :class:`can.io.CanutilsLogWriter`,
 - ``run.json``    configuration, versions, machine, real-time grant; rewritten with the summary.
+- ``run.mcap``    (with ``mcap``) the same rows, events and frames as Foxglove channels
+  (:mod:`controller.loop.mcap_log`: the scene's catenaries are solved here, in the drainer).
 
 :meth:`Recorder.close` drains everything that was pushed, flushes and closes the files; the run
 command calls it in a ``finally`` (Ctrl-C, SIGTERM turned into an exception, or any error). Each
@@ -31,7 +33,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -89,7 +91,7 @@ class Recorder:
 
     def __init__(self, run_dir: str | Path, columns: Sequence[str] = CYCLE_COLUMNS, capacity: int = 16384,
                  drain_period_s: float = 0.05, keep: Iterable[str] = (), can_log: bool = True,
-                 block_when_full: bool = False) -> None:
+                 block_when_full: bool = False, mcap: Callable[[Path, list[str]], Any] | None = None) -> None:
         self.run_dir = Path(run_dir)
         self.columns = list(columns)
         self.index = {c: i for i, c in enumerate(self.columns)}
@@ -125,6 +127,15 @@ class Recorder:
             from can.io import CanutilsLogWriter
 
             self._can_writer = CanutilsLogWriter(str(self.run_dir / "can.log"))
+        # run.mcap: ``mcap(run_dir, columns)`` builds the writer (controller.loop.mcap_log.McapLog).
+        # Its failure never costs the CSV: it is reported in ``mcap_error`` and the file is dropped.
+        self.mcap_error: str | None = None
+        self._mcap = None
+        if mcap is not None:
+            try:
+                self._mcap = mcap(self.run_dir, self.columns)
+            except Exception as exc:  # noqa: BLE001 - the run folder's other files matter more
+                self.mcap_error = f"run.mcap not written: {exc}"
         self.closed = False
 
     # ---- producer side (the loop): no I/O, no formatting ------------------------------------
@@ -185,6 +196,9 @@ class Recorder:
             n = 0
             w = self._written
             r = self._read
+            block = None
+            evs: list[dict[str, Any]] = []
+            frames: list[Any] = []
             if w > r:
                 idx = np.arange(r, w) % self.capacity
                 block = self._ring[idx].copy()
@@ -202,6 +216,7 @@ class Recorder:
                     detail = {"unknown_kind": kind, "detail": detail}
                     kind = "fault"
                 rec = dict(zip(EVENT_KEYS, (t_s, cycle, kind, node, detail)))
+                evs.append(rec)
                 self._ev.write(json.dumps(_json_safe(rec)) + "\n")
                 self.events_on_disk += 1
             if self._can_writer is not None:
@@ -211,11 +226,32 @@ class Recorder:
                     except queue.Empty:
                         break
                     self._can_writer.on_message_received(msg)
+                    frames.append(msg)
                     self.frames_on_disk += 1
                 self._can_writer.file.flush()
             self._csv.flush()
             self._ev.flush()
+            if self._mcap is not None:
+                self._drain_mcap(block, evs, frames)
             return n
+
+    def _drain_mcap(self, block: np.ndarray | None, evs: list[dict[str, Any]], frames: list[Any]) -> None:
+        """The drained records into run.mcap: frames first (the first SYNC sets its time line)."""
+        try:
+            for msg in frames:
+                self._mcap.can_message(msg)
+            for rec in evs:
+                self._mcap.event(rec)
+            if block is not None:
+                self._mcap.rows(block)
+            self._mcap.tick()
+        except Exception as exc:  # noqa: BLE001 - never lose the CSV for the viewer's file
+            self.mcap_error = f"run.mcap stopped: {type(exc).__name__}: {exc}"
+            try:
+                self._mcap.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._mcap = None
 
     def _run(self) -> None:
         while not self._stop.wait(self.drain_period_s):
@@ -248,6 +284,12 @@ class Recorder:
         self.drain()
         self._csv.close()
         self._ev.close()
+        if self._mcap is not None:
+            try:
+                self._mcap.close()
+            except Exception as exc:  # noqa: BLE001
+                self.mcap_error = f"run.mcap not closed: {exc}"
+            self._mcap = None
         if self._can_writer is not None:
             self._can_writer.stop()
         self.closed = True

@@ -1,0 +1,278 @@
+"""run.mcap: the run for Foxglove, written by the recorder's drainer from the rows it already drains.
+
+:class:`McapLog` takes what :class:`~controller.loop.recorder.Recorder` drains (blocks of cycle rows,
+event records, CAN frames) and writes the channels of :mod:`controller.loop.foxglove` into one MCAP
+file with the ``mcap`` package. Nothing here runs in the cycle: the catenary polylines of the scene
+are solved here, in the drainer thread, from the recorded lengths and poses.
+
+Crash safety: the file is chunked (zstd), and :meth:`McapLog.tick` ends the chunk in progress and
+flushes the file every ``flush_period_s`` (1 s): a killed run leaves a file whose chunks up to the
+last flush are whole and readable (it has no summary section; MCAP readers that stream records, as
+``mcap``'s ``NonSeekingReader`` or ``mcap recover``, read it). :meth:`close` writes the summary.
+
+Time: a message's log time is ``base + t_s`` of its cycle (ns since the epoch), where ``base`` is
+the time stamp of the first SYNC frame the controller sent (cycle 0 starts with it), so that the
+rows, the events and the CAN frames (stamped by the bus) share one time line on a paced run. A
+lockstep run's cycles follow emulated time and its frames the wall clock; the two then diverge.
+The scene is written at most every ``scene_period_s`` (0.05 s) of run time and at the last row;
+the state and timing channels once per cycle.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from controller.loop import foxglove as fx
+from controller.loop.records import STAGES
+
+#: The ``phase`` column's codes (controller.loop.runner.PHASE_CODES).
+PHASE_NAMES = {0: "enabling", 1: "running", 2: "quick-stop", 3: "shutdown", 4: "done"}
+SYNC_ID = 0x080
+
+
+class McapLog:
+    """Writes run.mcap from drained records. ``columns``: the cycles.csv columns of the rows.
+
+    ``geometry``: the towers and ropes (:class:`controller.loop.foxglove.SceneGeometry`).
+    ``base_ns``: the time of cycle 0 (ns since the epoch) when known beforehand (a recorded folder);
+    otherwise the first SYNC frame seen, or, without one, the wall clock at the first rows.
+    """
+
+    def __init__(self, path: str | Path, columns: Sequence[str], geometry: fx.SceneGeometry,
+                 flush_period_s: float = 1.0, scene_period_s: float = 0.05, base_ns: int | None = None,
+                 chunk_size: int = 1 << 20, metadata: dict[str, str] | None = None) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self.columns = list(columns)
+        self.idx = {c: i for i, c in enumerate(self.columns)}
+        self.n = 0
+        while f"length_meas_{self.n + 1}" in self.idx:
+            self.n += 1
+        self.geo = geometry
+        self.flush_period_s = float(flush_period_s)
+        self.scene_period_s = float(scene_period_s)
+        self.base_ns = base_ns
+        self._file = open(self.path, "wb")
+        self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="cablebot")
+        self._ch: dict[str, int] = {}
+        schema_ids: dict[str, int] = {}
+        for topic, name in fx.CHANNELS.items():
+            if name not in schema_ids:
+                schema_ids[name] = self._w.register_schema(name=name, encoding="jsonschema",
+                                                           data=fx.schema_bytes(name))
+            self._ch[topic] = self._w.register_channel(topic=topic, message_encoding="json",
+                                                       schema_id=schema_ids[name])
+        if metadata:
+            self._w.add_metadata("cablebot", {str(k): str(v) for k, v in metadata.items()})
+        self._seq = {t: 0 for t in self._ch}
+        self._faults: list[dict[str, Any]] = []
+        self._prev: tuple[float, list[float]] | None = None   # (t_s, estimate) of the previous row
+        self._next_scene_t = -math.inf
+        self._next_truth_t = -math.inf
+        self._last_row: np.ndarray | None = None
+        self._last_row_scened = False
+        self._warm_est = [math.nan] * self.n
+        self._warm_true = [math.nan] * self.n
+        self._last_flush = time.monotonic()
+        self.messages = 0
+        self.scenes = 0
+        self.closed = False
+        self._pending_events: list[dict[str, Any]] = []
+
+    # ---- time ---------------------------------------------------------------------------------
+    def _t_ns(self, t_s: float) -> int:
+        base = self.base_ns if self.base_ns is not None else 0
+        return base + int(round((t_s if math.isfinite(t_s) else 0.0) * 1e9))
+
+    def _put(self, topic: str, t_ns: int, msg: dict[str, Any]) -> None:
+        t_ns = max(int(t_ns), 0)
+        seq = self._seq[topic]
+        self._seq[topic] = seq + 1
+        self._w.add_message(channel_id=self._ch[topic], log_time=t_ns, publish_time=t_ns, sequence=seq,
+                            data=fx.encode(msg))
+        self.messages += 1
+
+    # ---- inputs -------------------------------------------------------------------------------
+    def can_frame(self, timestamp_s: float, can_id: int, data: bytes, extended: bool = False, remote: bool = False,
+                  rx: bool | None = None, dlc: int | None = None) -> None:
+        """One CAN frame (the bus's time stamp, s since the epoch)."""
+        t_ns = int(round(timestamp_s * 1e9))
+        if self.base_ns is None and can_id == SYNC_ID and not extended and rx is not True:
+            self.base_ns = t_ns
+        self._put("/can", t_ns, fx.can_message(t_ns, can_id, data, extended, remote, rx, dlc))
+
+    def can_message(self, msg: Any) -> None:
+        """A python-can Message (what can.log gets)."""
+        self.can_frame(float(msg.timestamp), int(msg.arbitration_id), bytes(msg.data), bool(msg.is_extended_id),
+                       bool(msg.is_remote_frame), bool(getattr(msg, "is_rx", True)), int(msg.dlc))
+
+    def event(self, rec: dict[str, Any]) -> None:
+        """One events.jsonl record (keys of controller.loop.records.EVENT_KEYS)."""
+        if rec.get("kind") == "fault":
+            d = rec.get("detail")
+            self._faults.append({"cycle": rec.get("cycle"), "node": rec.get("node"),
+                                 "kind": d.get("kind") if isinstance(d, dict) else None,
+                                 "reason": (d.get("reason") if isinstance(d, dict) else d)})
+        if self.base_ns is None:
+            self._pending_events.append(rec)   # written once the time line is known
+            return
+        self._write_event(rec)
+
+    def _write_event(self, rec: dict[str, Any]) -> None:
+        t = rec.get("t_s")
+        t_ns = self._t_ns(float(t) if isinstance(t, (int, float)) else 0.0)
+        self._put("/events", t_ns, fx.log_message(t_ns, rec))
+
+    def rows(self, block: np.ndarray) -> None:
+        """Cycle rows (one per cycle, the recorder's columns)."""
+        if len(block) == 0:
+            return
+        if self.base_ns is None:
+            t_last = float(block[-1, self.idx["t_s"]])
+            self.base_ns = time.time_ns() - int(round((t_last if math.isfinite(t_last) else 0.0) * 1e9))
+        if self._pending_events:
+            for rec in self._pending_events:
+                self._write_event(rec)
+            self._pending_events.clear()
+        for row in block:
+            self._row(row)
+
+    # ---- one row ------------------------------------------------------------------------------
+    def _v(self, row: np.ndarray, name: str) -> float:
+        i = self.idx.get(name)
+        return float(row[i]) if i is not None else math.nan
+
+    def _vec(self, row: np.ndarray, names: Iterable[str]) -> list[float] | None:
+        v = [self._v(row, c) for c in names]
+        return v if all(math.isfinite(x) for x in v) else None
+
+    def _cables(self, row: np.ndarray, prefix: str) -> list[float]:
+        return [self._v(row, f"{prefix}{i}") for i in range(1, self.n + 1)]
+
+    def _row(self, row: np.ndarray) -> None:
+        cycle = int(self._v(row, "cycle"))
+        t_s = self._v(row, "t_s")
+        t_ns = self._t_ns(t_s)
+        ts = fx.stamp(t_ns)
+        est = self._vec(row, ("est_x", "est_y", "est_z"))
+        true = self._vec(row, ("true_x", "true_y", "true_z"))
+        vel = None
+        if est is not None and self._prev is not None and math.isfinite(t_s) and t_s > self._prev[0]:
+            dt = t_s - self._prev[0]
+            vel = [(a - b) / dt for a, b in zip(est, self._prev[1])]
+        if est is not None and math.isfinite(t_s):
+            self._prev = (t_s, est)
+        phase = self._v(row, "phase")
+        truth = None
+        if true is not None:
+            truth = {"pose_m": true, "velocity_m_s": self._vec(row, ("true_vx", "true_vy", "true_vz")),
+                     "mass_kg": self._v(row, "mass_true_kg"), "tensions_N": self._cables(row, "tension_true_")}
+        faults = [f for f in self._faults if isinstance(f.get("cycle"), int) and f["cycle"] <= cycle]
+        self._put("/state", t_ns, {
+            "timestamp": ts, "cycle": cycle, "t_s": t_s,
+            "phase": PHASE_NAMES.get(int(phase), str(phase)) if math.isfinite(phase) else "unknown",
+            "state": None, "pose_m": est, "velocity_m_s": vel,
+            "target_m": self._vec(row, ("desired_x", "desired_y", "desired_z")),
+            "tensions_N": self._cables(row, "tension_meas_"), "tensions_cmd_N": self._cables(row, "tension_cmd_"),
+            "lengths_m": self._cables(row, "length_meas_"), "lengths_cmd_m": self._cables(row, "length_cmd_"),
+            "mass_kg": self._v(row, "mass_est_kg"), "faults": faults,
+            "pose_error_mm": self._v(row, "pose_error_mm"), "tracking_error_mm": self._v(row, "tracking_error_mm"),
+            "truth": truth})
+        sk = self._v(row, "skipped")
+        self._put("/timing", t_ns, {
+            "timestamp": ts, "cycle": cycle, "t_s": t_s, "lateness_us": self._v(row, "lateness_us"),
+            "skipped": int(sk) if math.isfinite(sk) else None, "wait_us": self._v(row, "t_wait_us"),
+            "cycle_us": self._v(row, "t_cycle_us"),
+            "stages_us": {s: self._v(row, f"t_{s}_us") for s in STAGES},
+            "iterations": {"ipk_max": self._v(row, "ipk_iterations_max"), "ipk_sum": self._v(row, "ipk_iterations_sum"),
+                           "ipk_outer": self._v(row, "ipk_outer"), "fpk": self._v(row, "fpk_iterations"),
+                           "qp": self._v(row, "qp_iterations")}})
+        self._last_row = row.copy()
+        self._last_row_scened = False
+        t = t_s if math.isfinite(t_s) else 0.0
+        if not math.isfinite(t_s) or t_s >= self._next_scene_t:
+            self._scene(row)
+            self._next_scene_t = t + self.scene_period_s
+        # the plant's truth comes with some cycles only (the dynamic plant's samples): its own cadence
+        if true is not None and (not math.isfinite(t_s) or t_s >= self._next_truth_t):
+            self._truth_scene(row)
+            self._next_truth_t = t + self.scene_period_s
+
+    def scene_inputs(self, row: np.ndarray) -> dict[str, Any]:
+        """What a row's scene is drawn from (the tests check the polylines against these)."""
+        ea = self._v(row, "ea_scale")
+        ws = self._v(row, "rope_weight_scale")
+        return {"estimate": self._vec(row, ("est_x", "est_y", "est_z")),
+                "truth": self._vec(row, ("true_x", "true_y", "true_z")),
+                "target": self._vec(row, ("desired_x", "desired_y", "desired_z")),
+                "lengths": self._cables(row, "length_meas_"),
+                "tensions": self._cables(row, "tension_meas_"),
+                "tensions_true": self._cables(row, "tension_true_"),
+                "ea_scale": ea if math.isfinite(ea) and ea > 0 else 1.0,
+                "rope_weight_scale": ws if math.isfinite(ws) and ws > 0 else 1.0}
+
+    def _scene(self, row: np.ndarray) -> None:
+        t_ns = self._t_ns(self._v(row, "t_s"))
+        ts = fx.stamp(t_ns)
+        inp = self.scene_inputs(row)
+        # the estimate is drawn with the rope the controller believes (identified scales applied)
+        r = self.geo.rope
+        rope = fx.Rope(r.w * inp["rope_weight_scale"], r.inv_EA / inp["ea_scale"])
+        geo = fx.SceneGeometry(self.geo.anchors, rope, self.geo.plant_rope, self.geo.platform_m)
+        ents = fx.static_entities(ts, geo)
+        side, _ = fx.side_entities(ts, geo, "estimate", inp["estimate"], inp["lengths"], inp["tensions"],
+                                   self._warm_est, inp["tensions"])
+        ents += side + fx.target_entity(ts, inp["target"])
+        self._put("/scene", t_ns, fx.scene_update(ents))
+        self.scenes += 1
+        self._last_row_scened = True
+
+    def _truth_scene(self, row: np.ndarray) -> None:
+        """The plant's truth: its cables (the plant's rope) from the true pose and the paid-out lengths."""
+        t_ns = self._t_ns(self._v(row, "t_s"))
+        inp = self.scene_inputs(row)
+        side, _ = fx.side_entities(fx.stamp(t_ns), self.geo, "truth", inp["truth"], inp["lengths"],
+                                   inp["tensions_true"], self._warm_true, inp["tensions_true"])
+        self._put("/scene/truth", t_ns, fx.scene_update(side))
+
+    # ---- flushing -----------------------------------------------------------------------------
+    def tick(self, now: float | None = None) -> bool:
+        """End the chunk and flush the file when ``flush_period_s`` has passed; True when it did."""
+        now = time.monotonic() if now is None else now
+        if now - self._last_flush < self.flush_period_s:
+            return False
+        self.flush()
+        self._last_flush = now
+        return True
+
+    def flush(self) -> None:
+        """End the chunk in progress and flush the file (not fsync)."""
+        self._w.flush()
+
+    def close(self) -> None:
+        """Write the last row's scene (if not yet), the summary and close the file. Idempotent."""
+        if self.closed:
+            return
+        if self._pending_events:
+            self.base_ns = self.base_ns if self.base_ns is not None else time.time_ns()
+            for rec in self._pending_events:
+                self._write_event(rec)
+            self._pending_events.clear()
+        if self._last_row is not None and not self._last_row_scened:
+            self._scene(self._last_row)
+        self._w.finish()
+        self._file.close()
+        self.closed = True
+
+
+def mcap_log_for_run(run_dir: str | Path, columns: Sequence[str], robot_raw: dict[str, Any],
+                     plant_raw: dict[str, Any] | None = None, **kw: Any) -> McapLog:
+    """``<run_dir>/run.mcap`` for a robot description (and the plant's, on the embedded rig)."""
+    return McapLog(Path(run_dir) / "run.mcap", columns, fx.SceneGeometry.from_raw(robot_raw, plant_raw), **kw)

@@ -1,0 +1,307 @@
+"""run.mcap read back with the `mcap` reader (issue 27).
+
+- every message decodes as JSON and validates against the JSON schema its channel names;
+- the state channel has one message per recorded cycle, in order;
+- each cable polyline of the scene lies on the elastic catenary of the recorded length between the
+  recorded pose and the tower top, to 1 mm, checked with catenary equations written here (Irvine's
+  elastic catenary, solved with SciPy), not with the controller's solver; and that catenary's tower
+  tension agrees with the recorded load cell (the estimate's cables are consistent with what was read);
+- a file cut at any byte is readable, with the `mcap` package's stream reader, up to the last chunk
+  wholly before the cut, and a process killed while recording leaves such a file;
+
+The runs come from the recorded fixture folders (tests/fixtures/run_small: 250 Hz, paced, with the
+plant's truth; run_lost: a fault), fed through the recorder's own drain path.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message, Schema
+
+import can
+
+from controller.loop.mcap_log import mcap_log_for_run
+from controller.loop.recorder import Recorder
+from controller.report.load import load_run
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURE = ROOT / "tests" / "fixtures" / "run_small"
+FIXTURE_LOST = ROOT / "tests" / "fixtures" / "run_lost"
+PY = sys.executable
+
+try:
+    import jsonschema
+except ImportError:  # pragma: no cover - the test extra has it
+    jsonschema = None
+
+
+def record(tmp_path: Path, fixture: Path = FIXTURE, **kw) -> tuple[Path, object]:
+    """Feed a fixture folder's records through a Recorder with run.mcap, as the loop and the
+    notifier do; returns (run_dir, RunData)."""
+    data = load_run(fixture)
+    robot = data.run["robot"]
+    run_dir = tmp_path / "run"
+    rec = Recorder(run_dir, data.columns, mcap=lambda d, cols: mcap_log_for_run(d, cols, robot, None, **kw))
+    rec.start()
+    block = np.column_stack([data.col(c) for c in data.columns])
+    fr = data.frames
+    for t, cid, payload, ext, rx in zip(fr.t_s, fr.can_id, fr.data, fr.extended, fr.rx):
+        rec.can_frame(can.Message(timestamp=float(t), arbitration_id=int(cid), data=payload,
+                                  is_extended_id=bool(ext), is_rx=bool(rx)))
+    for e in data.events:
+        rec.event(e["t_s"], e["cycle"], e["kind"], e["node"], e["detail"])
+    for row in block:
+        rec.push(row)
+    rec.close()
+    assert rec.mcap_error is None, rec.mcap_error
+    return run_dir, data
+
+
+def read_all(path: Path) -> tuple[dict[int, tuple[str, str, bytes]], list[tuple[str, Message]]]:
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        out = []
+        chans = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            chans[channel.id] = (channel.topic, schema.name, schema.data)
+            out.append((channel.topic, message))
+    return chans, out
+
+
+def stream_messages(data: bytes) -> tuple[list[tuple[int, Message]], bool]:
+    """Messages of a (possibly cut) MCAP file, read record by record with the `mcap` stream reader
+    until the file ends; (messages, cut) where cut says a record was incomplete at the end."""
+    msgs = []
+    try:
+        for rec in StreamReader(io.BytesIO(data), skip_magic=False).records:
+            if isinstance(rec, Message):
+                msgs.append((rec.channel_id, rec))
+    except Exception:  # noqa: BLE001 - the cut record: what came before it is the point
+        return msgs, True
+    return msgs, False
+
+
+# ---- schemas and counts ----------------------------------------------------------------------------
+def test_every_message_validates_against_its_schema_and_state_is_one_per_cycle(tmp_path):
+    run_dir, data = record(tmp_path)
+    chans, msgs = read_all(run_dir / "run.mcap")
+    topics = {t for t, _, _ in chans.values()}
+    assert topics == {"/scene", "/scene/truth", "/state", "/timing", "/can", "/events"}
+    validators = {}
+    for cid, (topic, name, sdata) in chans.items():
+        schema = json.loads(sdata)
+        assert schema["title"] == name
+        if jsonschema is not None:
+            jsonschema.Draft202012Validator.check_schema(schema)
+            validators[topic] = jsonschema.Draft202012Validator(schema)
+    counts: dict[str, int] = {}
+    for topic, m in msgs:
+        body = json.loads(m.data)
+        counts[topic] = counts.get(topic, 0) + 1
+        if jsonschema is not None:
+            errs = list(validators[topic].iter_errors(body))
+            assert not errs, (topic, errs[0].message)
+        for k in validators[topic].schema.get("required", []):
+            assert k in body, (topic, k)
+        # the message's own time stamp (a scene's: each entity's) is its log time
+        for st in ([e["timestamp"] for e in body["entities"]] if "entities" in body else [body["timestamp"]]):
+            assert st["sec"] * 10**9 + st["nsec"] == m.log_time
+    states = [json.loads(m.data) for t, m in msgs if t == "/state"]
+    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+    assert counts["/timing"] == data.n_cycles
+    assert counts["/can"] == len(data.frames)
+    assert counts["/events"] == len(data.events)
+    # the scene every 50 ms of run time (and the last row): 0.88 s of rows
+    t = data.col("t_s")
+    assert counts["/scene"] >= int((t[-1] - t[0]) / 0.05)
+    # cycle 0 is at the first SYNC the controller sent
+    fr = data.frames
+    first_sync = float(fr.t_s[np.flatnonzero((fr.can_id == 0x80) & ~fr.rx)[0]])
+    assert abs(states[0]["timestamp"]["sec"] + states[0]["timestamp"]["nsec"] * 1e-9 - first_sync) < 1e-6
+    s = states[len(states) // 2]
+    i = len(states) // 2
+    assert s["pose_m"] == pytest.approx([data.col(c)[i] for c in ("est_x", "est_y", "est_z")], abs=1e-12)
+    assert s["lengths_m"] == pytest.approx([data.col(f"length_meas_{k}")[i] for k in range(1, 5)], abs=1e-12)
+    assert s["truth"]["pose_m"] == pytest.approx([data.col(c)[i] for c in ("true_x", "true_y", "true_z")], abs=1e-12)
+
+
+def test_faults_reach_the_state_and_the_log_as_errors(tmp_path):
+    run_dir, data = record(tmp_path, FIXTURE_LOST)
+    _, msgs = read_all(run_dir / "run.mcap")
+    fault_events = [e for e in data.events if e["kind"] == "fault"]
+    assert fault_events
+    first = min(e["cycle"] for e in fault_events)
+    states = [json.loads(m.data) for t, m in msgs if t == "/state"]
+    assert all(not s["faults"] for s in states if s["cycle"] < first)
+    assert all(s["faults"] for s in states if s["cycle"] >= first)
+    logs = [json.loads(m.data) for t, m in msgs if t == "/events"]
+    assert sum(1 for g in logs if g["level"] == 4 and g["message"].startswith("fault")) == len(fault_events)
+
+
+# ---- the catenary, independently ----------------------------------------------------------------------
+def _xz(H, V, sig, w, EA):
+    """Irvine's elastic catenary: the point at unstretched arc length sig from the lower end whose
+    end forces are (H, V): horizontal distance and height, m."""
+    x = H * sig / EA + (H / w) * (math.asinh((V + w * sig) / H) - math.asinh(V / H))
+    z = (V * sig + 0.5 * w * sig * sig) / EA + (math.hypot(H, V + w * sig) - math.hypot(H, V)) / w
+    return x, z
+
+
+def _solve(s, h, L, w, EA, guess):
+    from scipy.optimize import fsolve
+
+    def f(u):
+        H, V = u
+        x, z = _xz(H, V, L, w, EA)
+        return [x - s, z - h]
+
+    sol = fsolve(f, guess, xtol=1e-12)
+    assert max(abs(r) for r in f(sol)) < 1e-7, f(sol)   # the span equations hold to 0.1 um
+    return sol
+
+
+def test_scene_cables_lie_on_the_catenary_of_the_recorded_lengths(tmp_path):
+    from scipy.optimize import brentq
+
+    run_dir, data = record(tmp_path)
+    robot = data.run["robot"]
+    c = robot["cable"]
+    w = c["density_kg_m3"] * math.pi * c["diameter_m"] ** 2 / 4 * robot["gravity_m_s2"]
+    EA = c["axial_stiffness_N"]
+    anchors = [w_["anchor_m"] for w_ in robot["winch"]]
+    _, msgs = read_all(run_dir / "run.mcap")
+    t_col = data.col("t_s")
+    by_t = {}
+    for i in range(data.n_cycles):
+        by_t.setdefault(round(t_col[i], 9), i)
+    checked = 0
+    for topic, m in msgs:
+        if topic not in ("/scene", "/scene/truth"):
+            continue
+        side = "estimate" if topic == "/scene" else "truth"
+        pre = "est_" if side == "estimate" else "true_"
+        ts = json.loads(m.data)
+        # the row this scene was drawn from: its log time is that row's
+        t0 = [json.loads(mm.data) for tt, mm in msgs if tt == "/state"][0]["timestamp"]
+        t_rel = (m.log_time - (t0["sec"] * 10**9 + t0["nsec"])) * 1e-9 + t_col[0]
+        i = min(range(data.n_cycles), key=lambda k: abs(t_col[k] - t_rel))
+        assert abs(t_col[i] - t_rel) < 1e-6
+        pose = np.array([data.col(pre + a)[i] for a in "xyz"])
+        ents = {e["id"]: e for e in ts["entities"]}
+        assert np.allclose([ents[f"platform/{side}"]["cubes"][0]["pose"]["position"][a] for a in "xyz"], pose)
+        for k in range(4):
+            line = ents[f"cable/{side}/{k + 1}"]["lines"][0]
+            pts = np.array([[p["x"], p["y"], p["z"]] for p in line["points"]])
+            a = np.array(anchors[k], dtype=float)
+            L = data.col(f"length_meas_{k + 1}")[i]
+            s = math.hypot(*(a[:2] - pose[:2]))
+            h = a[2] - pose[2]
+            u = (a[:2] - pose[:2]) / s
+            T_rec = data.col(f"tension_meas_{k + 1}")[i] if side == "estimate" else math.nan
+            # a parabola's guess: sag d from the slack over the chord, H = w s^2 / (8 d)
+            chord = math.hypot(s, h)
+            d = math.sqrt(max(3.0 * chord * (L * (1 + 1e4 / EA) - chord) / 8.0, 1e-3))
+            H0 = w * s * s / (8.0 * d)
+            H, V = _solve(s, h, L, w, EA, [H0, H0 * h / s - 0.5 * w * L])
+            # both ends, 1 mm
+            assert np.linalg.norm(pts[0] - pose) < 1e-3
+            assert np.linalg.norm(pts[-1] - a) < 1e-3
+            for p in pts[1:-1]:
+                d = p[:2] - pose[:2]
+                r = float(d @ u)
+                lateral = abs(d[0] * u[1] - d[1] * u[0])
+                assert lateral < 1e-3
+                sig = brentq(lambda q: _xz(H, V, q, w, EA)[0] - r, 0.0, L)
+                assert abs(pose[2] + _xz(H, V, sig, w, EA)[1] - p[2]) < 1e-3
+            # the drawn cable sags: its midpoint is below the chord by centimetres at least
+            mid = pts[len(pts) // 2]
+            chord_z = pose[2] + h * float((mid[:2] - pose[:2]) @ u) / s
+            assert chord_z - mid[2] > 0.05
+            if math.isfinite(T_rec):
+                assert math.hypot(H, V + w * L) == pytest.approx(T_rec, rel=0.01)
+            checked += 1
+    assert checked >= 4 * 30
+
+
+# ---- a killed run, a cut file ----------------------------------------------------------------------
+def test_a_cut_file_is_readable_up_to_its_last_whole_chunk(tmp_path):
+    # the drainer's writer, one chunk per 10 rows (as a flush every drain of 10 rows would make)
+    data = load_run(FIXTURE)
+    path = tmp_path / "run.mcap"
+    log = mcap_log_for_run(tmp_path, data.columns, data.run["robot"], None)
+    fr = data.frames
+    for t, cid, payload, ext, rx in zip(fr.t_s, fr.can_id, fr.data, fr.extended, fr.rx):
+        log.can_frame(float(t), int(cid), payload, bool(ext), False, bool(rx))
+    block = np.column_stack([data.col(c) for c in data.columns])
+    for k in range(0, len(block), 10):
+        log.rows(block[k:k + 10])
+        log.flush()
+    log.close()
+    whole = path.read_bytes()
+    with open(path, "rb") as f:
+        summ = make_reader(f).get_summary()
+    chunks = sorted(summ.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 20
+    ends = [c.chunk_start_offset + c.chunk_length for c in chunks]
+    # messages up to the end of each chunk, read from the whole file (records in file order)
+    upto = [len(stream_messages(whole[:e])[0]) for e in ends]
+    assert upto == sorted(upto) and upto[-1] == summ.statistics.message_count
+    rng = np.random.default_rng(27)
+    cuts = [int(c) for c in rng.integers(8, len(whole), 16)] + ends[::4] + [e - 1 for e in ends[1::4]]
+    for cut in cuts:
+        msgs, _ = stream_messages(whole[:cut])
+        before = [k for k, e in enumerate(ends) if e <= cut]
+        assert len(msgs) == (upto[before[-1]] if before else 0), cut
+        # what was read is the file's beginning: the states are cycles 0, 1, 2 ... in order
+        cycles = [json.loads(m.data)["cycle"] for _, m in msgs if "lengths_m" in json.loads(m.data)]
+        assert cycles == list(range(len(cycles)))
+
+
+KILLED = textwrap.dedent("""
+    import os, signal, sys, time
+    import numpy as np
+    import can
+    from controller.loop.mcap_log import mcap_log_for_run
+    from controller.loop.recorder import Recorder
+    from controller.report.load import load_run
+    data = load_run(sys.argv[1])
+    robot = data.run["robot"]
+    rec = Recorder(sys.argv[2], data.columns, drain_period_s=0.01,
+                   mcap=lambda d, cols: mcap_log_for_run(d, cols, robot, None, flush_period_s=0.05))
+    rec.start()
+    rec.can_frame(can.Message(timestamp=time.time(), arbitration_id=0x80, data=b"", is_rx=False))
+    block = np.column_stack([data.col(c) for c in data.columns])
+    for row in block:
+        rec.push(row)
+        time.sleep(0.002)
+    time.sleep(0.2)
+    os.kill(os.getpid(), signal.SIGKILL)
+""")
+
+
+def test_a_killed_run_leaves_run_mcap_readable_up_to_its_last_chunk(tmp_path):
+    out = tmp_path / "killed"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([PY, "-c", KILLED, str(FIXTURE), str(out)], env=env, cwd=ROOT, timeout=120)
+    assert p.returncode == -signal.SIGKILL
+    whole = (out / "run.mcap").read_bytes()
+    with pytest.raises(Exception):   # no summary, no footer: the file was never finished
+        make_reader(io.BytesIO(whole)).get_summary().statistics  # noqa: B018
+    msgs, cut = stream_messages(whole)
+    data = load_run(FIXTURE)
+    states = [json.loads(m.data) for _, m in msgs if "lengths_m" in json.loads(m.data)]
+    # every row was pushed 0.2 s before the kill and flushed within 0.05 s: all of them are there
+    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
