@@ -8,6 +8,7 @@
   tension agrees with the recorded load cell (the estimate's cables are consistent with what was read);
 - a file cut at any byte is readable, with the `mcap` package's stream reader, up to the last chunk
   wholly before the cut, and a process killed while recording leaves such a file;
+- `cablebot report RUN_DIR --mcap` writes run.mcap for a folder recorded before it existed.
 
 The runs come from the recorded fixture folders (tests/fixtures/run_small: 250 Hz, paced, with the
 plant's truth; run_lost: a fault), fed through the recorder's own drain path.
@@ -19,6 +20,7 @@ import io
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -305,3 +307,36 @@ def test_a_killed_run_leaves_run_mcap_readable_up_to_its_last_chunk(tmp_path):
     states = [json.loads(m.data) for _, m in msgs if "lengths_m" in json.loads(m.data)]
     # every row was pushed 0.2 s before the kill and flushed within 0.05 s: all of them are there
     assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+
+
+# ---- report --mcap on a folder recorded before run.mcap ---------------------------------------------------
+def test_report_mcap_writes_run_mcap_for_an_old_folder(tmp_path):
+    run = tmp_path / "old"
+    shutil.copytree(FIXTURE, run)
+    assert not (run / "run.mcap").exists()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([PY, "-m", "controller", "report", str(run), "--mcap", "--no-figures", "--json"],
+                       env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert out["mcap"] == str(run / "run.mcap")
+    assert Path(out["report_md"]).is_file()   # the report is still written, as without the flag
+    data = load_run(FIXTURE)
+    chans, msgs = read_all(run / "run.mcap")
+    states = [json.loads(m.data) for t, m in msgs if t == "/state"]
+    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+    assert sum(1 for t, _ in msgs if t == "/can") == len(data.frames)
+    assert any(t == "/scene/truth" for t, _ in msgs)
+    # the same file as the drainer writes from the same records (same channels, same messages)
+    run_dir, _ = record(tmp_path / "live")
+    _, live = read_all(run_dir / "run.mcap")
+    assert [(t, m.log_time) for t, m in msgs if t == "/state"] == [(t, m.log_time) for t, m in live if t == "/state"]
+    assert [m.data for t, m in msgs if t == "/scene"] == [m.data for t, m in live if t == "/scene"]
+
+
+def test_report_mcap_bad_folder_is_bad_input(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([PY, "-m", "controller", "report", str(tmp_path / "nope"), "--mcap"],
+                       env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
