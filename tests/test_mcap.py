@@ -340,3 +340,32 @@ def test_report_mcap_bad_folder_is_bad_input(tmp_path):
                        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1
+
+
+# ---- the robot drawn in the report --------------------------------------------------------------------
+def test_robot_figure_moments_are_start_largest_error_fault_end():
+    from controller.report.robot_figure import moments
+
+    data = load_run(FIXTURE_LOST)
+    got = moments(data)
+    labels = [l for l, _ in got]
+    idx = [k for _, k in got]
+    assert labels[0] == "start" and labels[-1] == "end" and idx == sorted(idx)
+    fault = min(e["cycle"] for e in data.events if e["kind"] == "fault")
+    assert any(l.startswith("first fault") and int(data.col("cycle")[k]) == fault for l, k in got)
+    pe = data.col("pose_error_mm")
+    ok = np.isfinite(data.col("est_x")) & np.isfinite(data.col("true_x")) & np.isfinite(pe)
+    k_max = int(np.argmax(np.where(ok, pe, -np.inf)))
+    assert any(l.startswith("largest est. error") and k == k_max for l, k in got)
+    assert int(data.col("phase")[idx[0]]) == 1   # the start of the motion
+
+
+def test_report_draws_the_robot(tmp_path):
+    from controller.report import write_report
+
+    run = tmp_path / "r"
+    shutil.copytree(FIXTURE, run)
+    result = write_report(run)
+    assert "fig_robot.png" in result.figures
+    assert result.figures["fig_robot.png"].stat().st_size > 10_000
+    assert "fig_robot.png" in (run / "report.md").read_text()

@@ -25,6 +25,7 @@ from controller.loop.records import STAGES  # noqa: E402
 from . import budget, canbus  # noqa: E402
 from .cyclictest import CyclictestResult  # noqa: E402
 from .load import RunData  # noqa: E402
+from .robot_figure import robot_figure  # noqa: E402
 
 DPI = 80
 _POSE = (("desired", "desired", "-"), ("est", "estimated", "--"), ("true", "true (plant)", ":"))
@@ -416,6 +417,8 @@ FIGURES: tuple[tuple[str, str, Callable[..., Path | None]], ...] = (
     ("fig_busload.png", "CAN bus load per period", bus_load),
     ("fig_pose.png", "Desired, estimated and true pose against time", pose_vs_time),
     ("fig_plan.png", "Plan view", plan_view),
+    ("fig_robot.png", "The robot at chosen moments: towers, sagging cables, platform (truth and estimate)",
+     lambda data, path: robot_figure(data, path)),
     ("fig_errors.png", "Tracking and estimation errors", errors),
     ("fig_tensions.png", "Cable tensions and their bounds", tensions),
     ("fig_mass.png", "End-effector mass: model, plant's truth, estimate", mass),

@@ -314,7 +314,7 @@ def motion_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
     doc.add(Table(["cable", "commanded min, m", "commanded max, m", "max |commanded - encoder|, mm"], rows))
     doc.add(Para("Commanded - encoder is not a tracking error: in CSP a target sent after SYNC k is reached at "
                  "SYNC k+2 (can-protocol.md 1.7), so at cable speed v it leads the encoder by about 2 v T."))
-    for name in ("fig_pose.png", "fig_plan.png", "fig_errors.png", "fig_tensions.png", "fig_mass.png",
+    for name in ("fig_pose.png", "fig_plan.png", "fig_robot.png", "fig_errors.png", "fig_tensions.png", "fig_mass.png",
                  "fig_payload.png", "fig_lengths.png"):
         _fig(doc, figs, name)
 
