@@ -30,6 +30,9 @@ ALLOWED = {
     "controller.offline": {"controller.mechanics", "controller.loop"},
     "controller.deploy": {"controller.mechanics", "controller.loop"},
     "controller.report": {"controller.mechanics", "controller.loop"},
+    # the viewer gateway: the channels and message builders (controller.loop.foxglove) and the catenary;
+    # at the merge with the service, its codec too
+    "controller.viewer": {"controller.mechanics", "controller.loop"},
     "controller.commands": {"controller.mechanics", "controller.loop", "controller.offline", "controller.deploy",
                             "controller.report", "controller.cli"},
     "controller.cli": {"controller.commands"},

@@ -111,12 +111,17 @@ STATE = {"$schema": "https://json-schema.org/draft/2020-12/schema", **_obj("cabl
     "pose_error_mm": _NUM, "tracking_error_mm": _NUM,
     "truth": {"type": ["object", "null"], "properties": {
         "pose_m": _VEC, "velocity_m_s": _VEC, "mass_kg": _NUM, "tensions_N": _VEC}},
+    "job": {"type": ["object", "null"], "description": "live: the running job {id, kind, progress}"},
+    "queue": {"type": ["integer", "null"], "description": "live: jobs waiting"},
 }, ["timestamp", "cycle", "phase", "pose_m", "velocity_m_s", "tensions_N", "mass_kg", "faults"])}
 TIMING = {"$schema": "https://json-schema.org/draft/2020-12/schema", **_obj("cablebot.Timing", {
     "timestamp": _TIME, "cycle": {"type": "integer"}, "t_s": _NUM, "lateness_us": _NUM,
     "skipped": {"type": ["integer", "null"]}, "wait_us": _NUM, "cycle_us": _NUM,
     "stages_us": {"type": "object", "additionalProperties": _NUM},
     "iterations": {"type": "object", "additionalProperties": _NUM},
+    "window_us": {"type": "object", "description": "live: the service's cycle_time_us over the last second",
+                  "additionalProperties": _NUM},
+    "overruns": {"type": ["integer", "null"]},
 }, ["timestamp", "cycle", "stages_us", "cycle_us"])}
 CAN_FRAME = {"$schema": "https://json-schema.org/draft/2020-12/schema", **_obj("cablebot.CanFrame", {
     "timestamp": _TIME, "id": {"type": "integer", "minimum": 0}, "extended": {"type": "boolean"},

@@ -1,0 +1,59 @@
+"""The control socket's subscription, as this process reads it (cli.md, "Added for the service").
+
+One JSON object per line in each direction. The gateway sends ``subscribe`` and reads: first the
+reply ``{"id", "ok", "result" | "error"}``, then ``{"event": "state", "state": {...}}``, ``{"event":
+"job", ...}`` and ``{"event": "fault", ...}`` lines. :func:`parse_line` is the only place that knows
+the wire format; at the merge with ``cablebot serve`` it becomes a call of the service's codec.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+MAX_LINE = 64 * 1024  # the contract's line limit, bytes
+
+
+class ProtocolError(ValueError):
+    """A line that is not the contract's (not JSON, not an object, too long)."""
+
+
+@dataclass(frozen=True)
+class Line:
+    """One line from the control socket: a ``reply`` (to our request) or an ``event``.
+
+    ``kind`` is ``"reply"`` or the event's name (``state``, ``job``, ``fault``, or another the
+    service adds); ``body`` the whole object."""
+
+    kind: str
+    body: dict[str, Any]
+
+
+def subscribe_request(request_id: int, rate_hz: float) -> bytes:
+    """The ``subscribe`` request line."""
+    return (json.dumps({"id": request_id, "cmd": "subscribe", "args": {"rate_hz": rate_hz}}) + "\n").encode()
+
+
+def parse_line(raw: bytes) -> Line:
+    """Parse one line (without or with its ``\\n``); raises :class:`ProtocolError`."""
+    if len(raw) > MAX_LINE:
+        raise ProtocolError(f"line of {len(raw)} bytes over the {MAX_LINE}-byte limit")
+    try:
+        obj = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ProtocolError(f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ProtocolError("not a JSON object")
+    if "event" in obj:
+        ev = obj["event"]
+        if not isinstance(ev, str):
+            raise ProtocolError("'event' is not a string")
+        if ev == "state" and not isinstance(obj.get("state"), dict):
+            raise ProtocolError("a state event without a state object")
+        return Line(ev, obj)
+    if "ok" in obj:
+        if not isinstance(obj["ok"], bool):
+            raise ProtocolError("'ok' is not a boolean")
+        return Line("reply", obj)
+    raise ProtocolError("neither an event nor a reply")
