@@ -61,6 +61,7 @@ nav:
   - The command line: cli.md
   - The plant and scenarios: plant.md
   - Reading a report: reading-reports.md
+  - Looking at the robot in Foxglove: foxglove.md
   - The vcan HIL suite: hil.md
   - Deployment on the winch controller PC: deployment.md
   - Measured figures: figures.md

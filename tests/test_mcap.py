@@ -126,9 +126,9 @@ def test_every_message_validates_against_its_schema_and_state_is_one_per_cycle(t
     assert counts["/timing"] == data.n_cycles
     assert counts["/can"] == len(data.frames)
     assert counts["/events"] == len(data.events)
-    # the scene every 50 ms of run time (and the last row): 0.88 s of rows
+    # the scene every 0.1 s of run time (and the last row): 0.88 s of rows
     t = data.col("t_s")
-    assert counts["/scene"] >= int((t[-1] - t[0]) / 0.05)
+    assert int((t[-1] - t[0]) / 0.1) <= counts["/scene"] <= int((t[-1] - t[0]) / 0.1) + 2
     # cycle 0 is at the first SYNC the controller sent
     fr = data.frames
     first_sync = float(fr.t_s[np.flatnonzero((fr.can_id == 0x80) & ~fr.rx)[0]])
@@ -138,6 +138,15 @@ def test_every_message_validates_against_its_schema_and_state_is_one_per_cycle(t
     assert s["pose_m"] == pytest.approx([data.col(c)[i] for c in ("est_x", "est_y", "est_z")], abs=1e-12)
     assert s["lengths_m"] == pytest.approx([data.col(f"length_meas_{k}")[i] for k in range(1, 5)], abs=1e-12)
     assert s["truth"]["pose_m"] == pytest.approx([data.col(c)[i] for c in ("true_x", "true_y", "true_z")], abs=1e-12)
+
+
+def test_encode_gives_null_for_non_finite_values_and_keeps_free_text():
+    from controller.loop.foxglove import encode
+
+    m = {"a": [1.5, math.nan, math.inf, -math.inf], "b": {"c": math.nan}, "id": "cable/estimate/1"}
+    assert json.loads(encode(m)) == {"a": [1.5, None, None, None], "b": {"c": None}, "id": "cable/estimate/1"}
+    log = {"message": "detail: [NaN, Infinity]", "v": math.nan}
+    assert json.loads(encode(log, free_text=True)) == {"message": "detail: [NaN, Infinity]", "v": None}
 
 
 def test_faults_reach_the_state_and_the_log_as_errors(tmp_path):
@@ -235,7 +244,7 @@ def test_scene_cables_lie_on_the_catenary_of_the_recorded_lengths(tmp_path):
             if math.isfinite(T_rec):
                 assert math.hypot(H, V + w * L) == pytest.approx(T_rec, rel=0.01)
             checked += 1
-    assert checked >= 4 * 30
+    assert checked >= 4 * 16   # 9 scenes of each side
 
 
 # ---- a killed run, a cut file ----------------------------------------------------------------------

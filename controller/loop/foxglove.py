@@ -148,9 +148,19 @@ def schema_bytes(name: str) -> bytes:
     return json.dumps(SCHEMAS[name], separators=(",", ":")).encode()
 
 
-def encode(msg: dict[str, Any]) -> bytes:
-    """A message as compact UTF-8 JSON (non-finite floats become null)."""
-    return json.dumps(_finite(msg), separators=(",", ":"), allow_nan=False).encode()
+def encode(msg: dict[str, Any], free_text: bool = False) -> bytes:
+    """A message as compact UTF-8 JSON (non-finite floats become null).
+
+    Encoded by the C encoder as it is, then json's NaN and Infinity tokens replaced by null: walking the
+    message to replace them first cost the drainer more than the encoding itself. ``free_text``: the
+    message has strings of any content (a log line), which that replacement could touch: walk it."""
+    if free_text:
+        return json.dumps(_finite(msg), separators=(",", ":"), allow_nan=False).encode()
+    text = json.dumps(msg, separators=(",", ":"))
+    if "NaN" in text or "Infinity" in text:
+        # the other messages' strings are names and reprs ("nan", "inf", "None"): the tokens are values
+        text = text.replace("-Infinity", "null").replace("Infinity", "null").replace("NaN", "null")
+    return text.encode()
 
 
 def _finite(v: Any) -> Any:

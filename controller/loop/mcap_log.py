@@ -14,7 +14,10 @@ Time: a message's log time is ``base + t_s`` of its cycle (ns since the epoch), 
 the time stamp of the first SYNC frame the controller sent (cycle 0 starts with it), so that the
 rows, the events and the CAN frames (stamped by the bus) share one time line on a paced run. A
 lockstep run's cycles follow emulated time and its frames the wall clock; the two then diverge.
-The scene is written at most every ``scene_period_s`` (0.05 s) of run time and at the last row;
+
+The drainer shares the GIL with the loop: it hands it over (``time.sleep(0)``) after every row and
+every scene, so that the loop never waits behind more than one row's or one scene's formatting.
+The scene is written at most every ``scene_period_s`` (0.1 s) of run time and at the last row;
 the state and timing channels once per cycle.
 """
 
@@ -44,7 +47,7 @@ class McapLog:
     """
 
     def __init__(self, path: str | Path, columns: Sequence[str], geometry: fx.SceneGeometry,
-                 flush_period_s: float = 1.0, scene_period_s: float = 0.05, base_ns: int | None = None,
+                 flush_period_s: float = 1.0, scene_period_s: float = 0.1, base_ns: int | None = None,
                  chunk_size: int = 1 << 20, metadata: dict[str, str] | None = None) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -76,7 +79,7 @@ class McapLog:
         self._prev: tuple[float, list[float]] | None = None   # (t_s, estimate) of the previous row
         self._next_scene_t = -math.inf
         self._next_truth_t = -math.inf
-        self._last_row: np.ndarray | None = None
+        self._last_row: list[float] | None = None
         self._last_row_scened = False
         self._warm_est = [math.nan] * self.n
         self._warm_true = [math.nan] * self.n
@@ -85,6 +88,9 @@ class McapLog:
         self.scenes = 0
         self.closed = False
         self._pending_events: list[dict[str, Any]] = []
+        self._groups: dict[tuple[str, ...], tuple[int, ...]] = {}
+        self._cable_names: dict[str, tuple[str, ...]] = {}
+        self._stage_cols = tuple((s, f"t_{s}_us") for s in STAGES)
 
     # ---- time ---------------------------------------------------------------------------------
     def _t_ns(self, t_s: float) -> int:
@@ -96,7 +102,7 @@ class McapLog:
         seq = self._seq[topic]
         self._seq[topic] = seq + 1
         self._w.add_message(channel_id=self._ch[topic], log_time=t_ns, publish_time=t_ns, sequence=seq,
-                            data=fx.encode(msg))
+                            data=fx.encode(msg, free_text=topic == "/events"))
         self.messages += 1
 
     # ---- inputs -------------------------------------------------------------------------------
@@ -143,20 +149,35 @@ class McapLog:
             self._pending_events.clear()
         for row in block:
             self._row(row)
+            # hand the GIL over between rows: the loop thread, when it wakes for a cycle, takes it
+            # at once instead of waiting out the switch interval behind this thread's formatting
+            time.sleep(0)
 
     # ---- one row ------------------------------------------------------------------------------
-    def _v(self, row: np.ndarray, name: str) -> float:
+    def _v(self, row, name: str) -> float:
+        """A column's value of a row (a list of floats: ``ndarray.tolist()``, which is ~10x faster to
+        index than the array), NaN when the run has no such column."""
         i = self.idx.get(name)
-        return float(row[i]) if i is not None else math.nan
+        return row[i] if i is not None else math.nan
 
-    def _vec(self, row: np.ndarray, names: Iterable[str]) -> list[float] | None:
-        v = [self._v(row, c) for c in names]
+    def _ids(self, names: tuple[str, ...]) -> tuple[int, ...]:
+        ids = self._groups.get(names)
+        if ids is None:
+            ids = self._groups[names] = tuple(self.idx.get(c, -1) for c in names)
+        return ids
+
+    def _vec(self, row, names: tuple[str, ...]) -> list[float] | None:
+        v = [row[i] if i >= 0 else math.nan for i in self._ids(names)]
         return v if all(math.isfinite(x) for x in v) else None
 
-    def _cables(self, row: np.ndarray, prefix: str) -> list[float]:
-        return [self._v(row, f"{prefix}{i}") for i in range(1, self.n + 1)]
+    def _cables(self, row, prefix: str) -> list[float]:
+        names = self._cable_names.get(prefix)
+        if names is None:
+            names = self._cable_names[prefix] = tuple(f"{prefix}{i}" for i in range(1, self.n + 1))
+        return [row[i] if i >= 0 else math.nan for i in self._ids(names)]
 
-    def _row(self, row: np.ndarray) -> None:
+    def _row(self, arr: np.ndarray) -> None:
+        row = arr.tolist()
         cycle = int(self._v(row, "cycle"))
         t_s = self._v(row, "t_s")
         t_ns = self._t_ns(t_s)
@@ -190,11 +211,11 @@ class McapLog:
             "timestamp": ts, "cycle": cycle, "t_s": t_s, "lateness_us": self._v(row, "lateness_us"),
             "skipped": int(sk) if math.isfinite(sk) else None, "wait_us": self._v(row, "t_wait_us"),
             "cycle_us": self._v(row, "t_cycle_us"),
-            "stages_us": {s: self._v(row, f"t_{s}_us") for s in STAGES},
+            "stages_us": {s: self._v(row, c) for s, c in self._stage_cols},
             "iterations": {"ipk_max": self._v(row, "ipk_iterations_max"), "ipk_sum": self._v(row, "ipk_iterations_sum"),
                            "ipk_outer": self._v(row, "ipk_outer"), "fpk": self._v(row, "fpk_iterations"),
                            "qp": self._v(row, "qp_iterations")}})
-        self._last_row = row.copy()
+        self._last_row = row
         self._last_row_scened = False
         t = t_s if math.isfinite(t_s) else 0.0
         if not math.isfinite(t_s) or t_s >= self._next_scene_t:
@@ -205,7 +226,7 @@ class McapLog:
             self._truth_scene(row)
             self._next_truth_t = t + self.scene_period_s
 
-    def scene_inputs(self, row: np.ndarray) -> dict[str, Any]:
+    def scene_inputs(self, row) -> dict[str, Any]:
         """What a row's scene is drawn from (the tests check the polylines against these)."""
         ea = self._v(row, "ea_scale")
         ws = self._v(row, "rope_weight_scale")
@@ -218,7 +239,7 @@ class McapLog:
                 "ea_scale": ea if math.isfinite(ea) and ea > 0 else 1.0,
                 "rope_weight_scale": ws if math.isfinite(ws) and ws > 0 else 1.0}
 
-    def _scene(self, row: np.ndarray) -> None:
+    def _scene(self, row) -> None:
         t_ns = self._t_ns(self._v(row, "t_s"))
         ts = fx.stamp(t_ns)
         inp = self.scene_inputs(row)
@@ -231,10 +252,11 @@ class McapLog:
                                    self._warm_est, inp["tensions"])
         ents += side + fx.target_entity(ts, inp["target"])
         self._put("/scene", t_ns, fx.scene_update(ents))
+        time.sleep(0)   # (see rows)
         self.scenes += 1
         self._last_row_scened = True
 
-    def _truth_scene(self, row: np.ndarray) -> None:
+    def _truth_scene(self, row) -> None:
         """The plant's truth: its cables (the plant's rope) from the true pose and the paid-out lengths."""
         t_ns = self._t_ns(self._v(row, "t_s"))
         inp = self.scene_inputs(row)

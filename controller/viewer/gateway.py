@@ -79,7 +79,7 @@ class Gateway:
             for sub_id, ch in c.subs.items():
                 if ch == cid:
                     if payload is None:
-                        payload = fx.encode(msg)
+                        payload = fx.encode(msg, free_text=topic == "/events")
                     c.offer(wsproto.message_data(sub_id, t_ns, payload))
 
     def broadcast_status(self, level: int, text: str) -> None:
