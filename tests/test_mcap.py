@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +36,7 @@ from mcap.records import Channel, Message, Schema
 
 import can
 
-from controller.loop.mcap_log import mcap_log_for_run
+from controller.loop.mcap_log import mcap_log_for_run, mcap_process_for_run
 from controller.loop.recorder import Recorder
 from controller.report.load import load_run
 
@@ -51,12 +52,13 @@ except ImportError:  # pragma: no cover - the test extra has it
 
 
 def record(tmp_path: Path, fixture: Path = FIXTURE, **kw) -> tuple[Path, object]:
-    """Feed a fixture folder's records through a Recorder with run.mcap, as the loop and the
-    notifier do; returns (run_dir, RunData)."""
+    """Feed a fixture folder's records through a Recorder with run.mcap (written by the child process,
+    as the runner's), as the loop and the notifier do; returns (run_dir, RunData)."""
     data = load_run(fixture)
     robot = data.run["robot"]
     run_dir = tmp_path / "run"
-    rec = Recorder(run_dir, data.columns, mcap=lambda d, cols: mcap_log_for_run(d, cols, robot, None, **kw))
+    # the runner's writer: a child process fed by the drainer
+    rec = Recorder(run_dir, data.columns, mcap=lambda d, cols: mcap_process_for_run(d, cols, robot, None, **kw))
     rec.start()
     block = np.column_stack([data.col(c) for c in data.columns])
     fr = data.frames
@@ -282,40 +284,91 @@ def test_a_cut_file_is_readable_up_to_its_last_whole_chunk(tmp_path):
 
 
 KILLED = textwrap.dedent("""
-    import os, signal, sys, time
+    import sys, time
     import numpy as np
     import can
-    from controller.loop.mcap_log import mcap_log_for_run
+    from controller.loop.mcap_log import mcap_process_for_run
     from controller.loop.recorder import Recorder
     from controller.report.load import load_run
     data = load_run(sys.argv[1])
     robot = data.run["robot"]
     rec = Recorder(sys.argv[2], data.columns, drain_period_s=0.01,
-                   mcap=lambda d, cols: mcap_log_for_run(d, cols, robot, None, flush_period_s=0.05))
+                   mcap=lambda d, cols: mcap_process_for_run(d, cols, robot, None, flush_period_s=0.05))
     rec.start()
     rec.can_frame(can.Message(timestamp=time.time(), arbitration_id=0x80, data=b"", is_rx=False))
-    block = np.column_stack([data.col(c) for c in data.columns])
-    for row in block:
+    for row in np.column_stack([data.col(c) for c in data.columns]):
         rec.push(row)
         time.sleep(0.002)
-    time.sleep(0.2)
-    os.kill(os.getpid(), signal.SIGKILL)
+    # wait (no wall-clock promise) until the writer has flushed a chunk with the last row's state
+    import io, json
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+    last, deadline = int(data.col("cycle")[-1]), time.monotonic() + 120
+    while time.monotonic() < deadline:
+        seen = -1
+        try:
+            for r in StreamReader(io.BytesIO(open(sys.argv[2] + "/run.mcap", "rb").read())).records:
+                if isinstance(r, Message) and b'"lengths_m"' in r.data:
+                    seen = json.loads(r.data)["cycle"]
+        except Exception:
+            pass
+        if seen == last:
+            break
+        time.sleep(0.1)
+    print("pushed", flush=True)
+    time.sleep(60)           # killed here
 """)
 
 
-def test_a_killed_run_leaves_run_mcap_readable_up_to_its_last_chunk(tmp_path):
+def _killed_run(tmp_path: Path, whole_group: bool) -> bytes:
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    p = subprocess.run([PY, "-c", KILLED, str(FIXTURE), str(out)], env=env, cwd=ROOT, timeout=120)
-    assert p.returncode == -signal.SIGKILL
-    whole = (out / "run.mcap").read_bytes()
+    p = subprocess.Popen([PY, "-c", KILLED, str(FIXTURE), str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        assert p.stdout.readline().strip() == "pushed"
+    finally:
+        if whole_group:
+            os.killpg(p.pid, signal.SIGKILL)   # the controller and its writer, at once
+        else:
+            p.kill()                           # the controller alone (its writer sees the pipe end)
+        assert p.wait(30) == -signal.SIGKILL
+    path = out / "run.mcap"
+    deadline = time.monotonic() + 30
+    # killed alone, the writer finishes the file after its parent died: wait for the closing magic
+    while not whole_group and time.monotonic() < deadline and path.read_bytes()[-8:] != b"\x89MCAP0\r\n":
+        time.sleep(0.1)
+    return path.read_bytes()
+
+
+def test_a_killed_controller_leaves_a_whole_run_mcap(tmp_path):
+    """Killed alone, the controller's writer process finishes the file: indexed, every drained row."""
+    whole = _killed_run(tmp_path, whole_group=False)
+    summ = make_reader(io.BytesIO(whole)).get_summary()
+    assert summ is not None and summ.statistics.message_count > 0
+    data = load_run(FIXTURE)
+    _, msgs = read_all_bytes(whole)
+    states = [json.loads(m.data) for t, m in msgs if t == "/state"]
+    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+
+
+def test_a_killed_controller_and_writer_leave_run_mcap_readable_up_to_its_last_chunk(tmp_path):
+    whole = _killed_run(tmp_path, whole_group=True)
     with pytest.raises(Exception):   # no summary, no footer: the file was never finished
         make_reader(io.BytesIO(whole)).get_summary().statistics  # noqa: B018
     msgs, cut = stream_messages(whole)
     data = load_run(FIXTURE)
     states = [json.loads(m.data) for _, m in msgs if "lengths_m" in json.loads(m.data)]
-    # every row was pushed 0.2 s before the kill and flushed within 0.05 s: all of them are there
+    # the kill came after the writer had flushed the last row: none of what it flushed is lost
     assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+
+
+def read_all_bytes(whole: bytes):
+    reader = make_reader(io.BytesIO(whole))
+    out = []
+    for schema, channel, message in reader.iter_messages(log_time_order=False):
+        out.append((channel.topic, message))
+    return None, out
 
 
 # ---- report --mcap on a folder recorded before run.mcap ---------------------------------------------------

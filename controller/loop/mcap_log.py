@@ -1,22 +1,23 @@
-"""run.mcap: the run for Foxglove, written by the recorder's drainer from the rows it already drains.
+"""run.mcap: the run for Foxglove, from the rows, events and frames the recorder's drainer drains.
 
 :class:`McapLog` takes what :class:`~controller.loop.recorder.Recorder` drains (blocks of cycle rows,
 event records, CAN frames) and writes the channels of :mod:`controller.loop.foxglove` into one MCAP
-file with the ``mcap`` package. Nothing here runs in the cycle: the catenary polylines of the scene
-are solved here, in the drainer thread, from the recorded lengths and poses.
+file with the ``mcap`` package, solving each cable's catenary for the scene from the recorded
+lengths and poses. Nothing of it runs in the cycle. In a run it runs in a process of its own
+(:class:`McapProcess`, the runner's choice): the drainer only hands over what it drained, because
+the formatting, done in the drainer thread, shared the GIL with the loop and made it overrun
+(docs/foxglove.md, "Measured"). ``cablebot report --mcap`` runs it in-process.
 
 Crash safety: the file is chunked (zstd), and :meth:`McapLog.tick` ends the chunk in progress and
-flushes the file every ``flush_period_s`` (1 s): a killed run leaves a file whose chunks up to the
-last flush are whole and readable (it has no summary section; MCAP readers that stream records, as
-``mcap``'s ``NonSeekingReader`` or ``mcap recover``, read it). :meth:`close` writes the summary.
+flushes the file every ``flush_period_s`` (1 s): a killed writer leaves a file whose chunks up to the
+last flush are whole and readable (it has no summary section; readers that stream records, as
+``mcap``'s stream reader, Foxglove, or ``mcap recover``, read it). :meth:`close` writes the summary;
+the writer process also closes the file when its parent (the controller) dies.
 
 Time: a message's log time is ``base + t_s`` of its cycle (ns since the epoch), where ``base`` is
 the time stamp of the first SYNC frame the controller sent (cycle 0 starts with it), so that the
 rows, the events and the CAN frames (stamped by the bus) share one time line on a paced run. A
 lockstep run's cycles follow emulated time and its frames the wall clock; the two then diverge.
-
-The drainer shares the GIL with the loop: it hands it over (``time.sleep(0)``) after every row and
-every scene, so that the loop never waits behind more than one row's or one scene's formatting.
 The scene is written at most every ``scene_period_s`` (0.1 s) of run time and at the last row;
 the state and timing channels once per cycle.
 """
@@ -24,6 +25,7 @@ the state and timing channels once per cycle.
 from __future__ import annotations
 
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -149,8 +151,8 @@ class McapLog:
             self._pending_events.clear()
         for row in block:
             self._row(row)
-            # hand the GIL over between rows: the loop thread, when it wakes for a cycle, takes it
-            # at once instead of waiting out the switch interval behind this thread's formatting
+            # hand the GIL over between rows (where this runs in the controller's own process: the
+            # loop then never waits behind more than one row's formatting)
             time.sleep(0)
 
     # ---- one row ------------------------------------------------------------------------------
@@ -298,3 +300,171 @@ def mcap_log_for_run(run_dir: str | Path, columns: Sequence[str], robot_raw: dic
                      plant_raw: dict[str, Any] | None = None, **kw: Any) -> McapLog:
     """``<run_dir>/run.mcap`` for a robot description (and the plant's, on the embedded rig)."""
     return McapLog(Path(run_dir) / "run.mcap", columns, fx.SceneGeometry.from_raw(robot_raw, plant_raw), **kw)
+
+
+# ---- the writer in a process of its own ------------------------------------------------------------
+class McapProcess:
+    """:class:`McapLog` in a child process: the drainer only hands it what it drained.
+
+    Measured on the embedded rig (docs/foxglove.md, "Measured"): formatting run.mcap in the drainer
+    thread (~0.25 ms of CPU a row, ~4 ms a scene) shares the GIL with the loop and stretched its
+    cycles into overruns. Here the drainer appends each drain's block of rows, its events and its
+    frames (as tuples) to a queue; a feeder thread pickles them (microseconds for a block) onto the
+    stdin pipe of a child, ``python -m controller.loop.mcap_log`` (a fresh interpreter: no fork of a
+    threaded process, no re-import of the command's main module), which solves the catenaries,
+    encodes and writes. The child finishes the file when it reads the end of the pipe, which is
+    :meth:`close`, or the parent's death, so a killed controller still leaves a whole, indexed
+    run.mcap; a child killed with it leaves the chunks it flushed. Same methods as :class:`McapLog`.
+    """
+
+    def __init__(self, path: str | Path, columns: Sequence[str], geometry: fx.SceneGeometry,
+                 close_timeout_s: float = 60.0, **kw: Any) -> None:
+        import pickle
+        import queue as _queue
+        import subprocess
+        import sys
+        import threading
+
+        self.path = Path(path)
+        root = str(Path(__file__).resolve().parents[2])   # the tree this package was imported from
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root] + [p for p in [os.environ.get("PYTHONPATH")] if p]))
+        self._proc = subprocess.Popen([sys.executable, "-m", "controller.loop.mcap_log"], stdin=subprocess.PIPE,
+                                      env=env, close_fds=True)
+        self._pickle = pickle
+        self._q: "_queue.SimpleQueue[Any]" = _queue.SimpleQueue()
+        self._q.put((str(path), list(columns), geometry, kw))
+        self._feeder = threading.Thread(target=self._feed, name="mcap-feeder", daemon=True)
+        self._feeder.start()
+        self.close_timeout_s = close_timeout_s
+        self._frames: list[tuple] = []
+        self._events: list[dict[str, Any]] = []
+        self.error: str | None = None
+        self.closed = False
+
+    def _feed(self) -> None:
+        out = self._proc.stdin
+        try:
+            while True:
+                item = self._q.get()
+                if item is None:
+                    break
+                data = self._pickle.dumps(item, protocol=5)
+                out.write(len(data).to_bytes(8, "little") + data)
+                out.flush()
+        except (OSError, ValueError) as exc:   # the child is gone: what it wrote stays
+            self.error = f"run.mcap writer gone: {exc}"
+        finally:
+            try:
+                out.close()
+            except OSError:
+                pass
+
+    def can_message(self, msg: Any) -> None:
+        self._frames.append((float(msg.timestamp), int(msg.arbitration_id), bytes(msg.data), bool(msg.is_extended_id),
+                             bool(msg.is_remote_frame), bool(getattr(msg, "is_rx", True)), int(msg.dlc)))
+
+    def can_frame(self, timestamp_s: float, can_id: int, data: bytes, extended: bool = False, remote: bool = False,
+                  rx: bool | None = None, dlc: int | None = None) -> None:
+        self._frames.append((timestamp_s, can_id, bytes(data), extended, remote, rx, dlc))
+
+    def event(self, rec: dict[str, Any]) -> None:
+        self._events.append(rec)
+
+    def rows(self, block: np.ndarray) -> None:
+        self._send(block)
+
+    def _send(self, block: np.ndarray | None) -> None:
+        if self._frames or self._events or block is not None:
+            self._q.put(("drain", self._frames, self._events, block))
+            self._frames, self._events = [], []
+
+    def tick(self, now: float | None = None) -> bool:
+        self._send(None)   # the frames and events of a drain without rows
+        return False
+
+    def flush(self) -> None:
+        self._send(None)
+        self._q.put(("flush",))
+
+    def close(self) -> None:
+        """Hand over what is left, end the pipe, wait for the child to finish the file. Idempotent."""
+        if self.closed:
+            return
+        self.closed = True
+        self._send(None)
+        self._q.put(None)
+        self._feeder.join(self.close_timeout_s)
+        try:
+            code = self._proc.wait(self.close_timeout_s)
+        except Exception:  # noqa: BLE001 - subprocess.TimeoutExpired
+            self._proc.kill()
+            raise RuntimeError(f"the run.mcap writer did not finish within {self.close_timeout_s:g} s") from None
+        if code != 0:
+            raise RuntimeError(f"the run.mcap writer exited with {code}")
+
+
+def _child_main() -> int:
+    """The child: length-prefixed pickles on stdin (from :class:`McapProcess`, the parent only);
+    ticks the flush while it waits; finishes the file at the end of the pipe."""
+    import pickle
+    import select
+    import sys
+
+    # unbuffered: select() sees the pipe itself, and a buffered reader could hold read-ahead items
+    # that select() would not report until the next write
+    src = open(sys.stdin.fileno(), "rb", buffering=0, closefd=False)
+
+    def read_exact(n: int) -> bytes | None:
+        buf = b""
+        while len(buf) < n:
+            part = src.read(n - len(buf))
+            if not part:
+                return None
+            buf += part
+        return buf
+
+    def read_item():
+        head = read_exact(8)
+        if head is None:
+            return None
+        data = read_exact(int.from_bytes(head, "little"))
+        return None if data is None else pickle.loads(data)
+
+    first = read_item()
+    if first is None:
+        return 0
+    path, columns, geometry, kw = first
+    log = McapLog(path, columns, geometry, **kw)
+    try:
+        while True:
+            ready, _, _ = select.select([src], [], [], 0.5)
+            if not ready:
+                log.tick()
+                continue
+            item = read_item()
+            if item is None:
+                break           # the end of the pipe: close() or the parent's death
+            if item[0] == "flush":
+                log.flush()
+                continue
+            _, frames, events, block = item
+            for f in frames:
+                log.can_frame(*f)
+            for rec in events:
+                log.event(rec)
+            if block is not None:
+                log.rows(block)
+            log.tick()
+    finally:
+        log.close()
+    return 0
+
+
+def mcap_process_for_run(run_dir: str | Path, columns: Sequence[str], robot_raw: dict[str, Any],
+                         plant_raw: dict[str, Any] | None = None, **kw: Any) -> McapProcess:
+    """``<run_dir>/run.mcap`` written by a child process (what the runner uses)."""
+    return McapProcess(Path(run_dir) / "run.mcap", columns, fx.SceneGeometry.from_raw(robot_raw, plant_raw), **kw)
+
+
+if __name__ == "__main__":
+    raise SystemExit(_child_main())

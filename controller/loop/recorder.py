@@ -9,8 +9,9 @@ empties the ring every ``drain_period_s`` into ``logs/<run id>/`` (schema: :mod:
 - ``can.log``     every frame the controller saw (its own with ``receive_own_messages``), candump
   format through python-can's :class:`can.io.CanutilsLogWriter`,
 - ``run.json``    configuration, versions, machine, real-time grant; rewritten with the summary.
-- ``run.mcap``    (with ``mcap``) the same rows, events and frames as Foxglove channels
-  (:mod:`controller.loop.mcap_log`: the scene's catenaries are solved here, in the drainer).
+- ``run.mcap``    (with ``mcap``) the same rows, events and frames as Foxglove channels, handed to
+  the writer ``mcap`` builds (:mod:`controller.loop.mcap_log`; the runner's writes in a process of
+  its own, where the scene's catenaries are solved).
 
 :meth:`Recorder.close` drains everything that was pushed, flushes and closes the files; the run
 command calls it in a ``finally`` (Ctrl-C, SIGTERM turned into an exception, or any error). Each

@@ -40,7 +40,7 @@ from controller.loop import realtime
 from controller.loop.can_io import CanIO
 from controller.loop.cycle import ControlCycle, CycleConfig
 from controller.loop.clock import FixedRateLoop
-from controller.loop.mcap_log import mcap_log_for_run
+from controller.loop.mcap_log import mcap_process_for_run
 from controller.loop.recorder import Recorder, machine_description, new_run_id
 from controller.loop.records import cycle_columns
 from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
@@ -195,7 +195,7 @@ class Controller:
         run_dir = Path(opts.log_dir) / run_id
         rec = Recorder(run_dir, self.columns, keep=SUMMARY_COLUMNS,
                        capacity=max(4096, int(4 * opts.rate_hz)), block_when_full=not opts.paced,
-                       mcap=lambda d, cols: mcap_log_for_run(d, cols, self.robot.raw, opts.plant_robot))
+                       mcap=lambda d, cols: mcap_process_for_run(d, cols, self.robot.raw, opts.plant_robot))
         self.recorder = rec
         bus_cfg = self.robot.section("bus")
         rec.write_run_json(
