@@ -431,3 +431,27 @@ def test_report_draws_the_robot(tmp_path):
     assert "fig_robot.png" in result.figures
     assert result.figures["fig_robot.png"].stat().st_size > 10_000
     assert "fig_robot.png" in (run / "report.md").read_text()
+
+
+def test_a_dead_writer_costs_the_run_only_run_mcap(tmp_path):
+    """The writer process killed mid-run: the recorder keeps every row in cycles.csv, stops feeding
+    the writer (nothing piles up for it) and says why in run.json."""
+    data = load_run(FIXTURE)
+    robot = data.run["robot"]
+    rec = Recorder(tmp_path / "run", data.columns, drain_period_s=0.01,
+                   mcap=lambda d, cols: mcap_process_for_run(d, cols, robot, None))
+    rec.start()
+    block = np.column_stack([data.col(c) for c in data.columns])
+    for row in block[:50]:
+        rec.push(row)
+    time.sleep(0.2)
+    rec._mcap._proc.kill()
+    rec._mcap._proc.wait(10)
+    for row in block[50:]:
+        rec.push(row)
+        time.sleep(0.001)
+    rec.close()
+    rec.write_run_json(summary={})
+    assert rec.rows_on_disk == len(block)
+    assert rec.mcap_error is not None
+    assert "mcap_error" in json.loads((tmp_path / "run" / "run.json").read_text())

@@ -374,6 +374,10 @@ class McapProcess:
         self._send(block)
 
     def _send(self, block: np.ndarray | None) -> None:
+        if self.error is not None:
+            # the writer is gone: hold nothing for it (the queue would only grow)
+            self._frames, self._events = [], []
+            raise RuntimeError(self.error)
         if self._frames or self._events or block is not None:
             self._q.put(("drain", self._frames, self._events, block))
             self._frames, self._events = [], []
@@ -391,7 +395,8 @@ class McapProcess:
         if self.closed:
             return
         self.closed = True
-        self._send(None)
+        if self.error is None:
+            self._send(None)
         self._q.put(None)
         self._feeder.join(self.close_timeout_s)
         try:

@@ -291,6 +291,8 @@ class Recorder:
             except Exception as exc:  # noqa: BLE001
                 self.mcap_error = f"run.mcap not closed: {exc}"
             self._mcap = None
+        if self.mcap_error is not None:
+            self.run_json["mcap_error"] = self.mcap_error   # in run.json at its next rewrite (the summary)
         if self._can_writer is not None:
             self._can_writer.stop()
         self.closed = True
