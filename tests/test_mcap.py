@@ -296,14 +296,15 @@ KILLED = textwrap.dedent("""
                    mcap=lambda d, cols: mcap_process_for_run(d, cols, robot, None, flush_period_s=0.05))
     rec.start()
     rec.can_frame(can.Message(timestamp=time.time(), arbitration_id=0x80, data=b"", is_rx=False))
-    for row in np.column_stack([data.col(c) for c in data.columns]):
+    rows = np.column_stack([data.col(c) for c in data.columns])
+    for row in rows[:-20]:
         rec.push(row)
         time.sleep(0.002)
     # wait (no wall-clock promise) until the writer has flushed a chunk with the last row's state
     import io, json
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
-    last, deadline = int(data.col("cycle")[-1]), time.monotonic() + 120
+    last, deadline = int(data.col("cycle")[-21]), time.monotonic() + 120
     while time.monotonic() < deadline:
         seen = -1
         try:
@@ -315,12 +316,18 @@ KILLED = textwrap.dedent("""
         if seen == last:
             break
         time.sleep(0.1)
-    print("pushed", flush=True)
-    time.sleep(60)           # killed here
+    try:
+        print("pushed", flush=True)
+        time.sleep(60)       # killed or interrupted here
+    except KeyboardInterrupt:
+        # Ctrl-C: the run's last cycles are drained and the recorder closed, as the runner does
+        for row in rows[-20:]:
+            rec.push(row)
+        rec.close()
 """)
 
 
-def _killed_run(tmp_path: Path, whole_group: bool) -> bytes:
+def _killed_run(tmp_path: Path, whole_group: bool, sig: int = signal.SIGKILL) -> bytes:
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.Popen([PY, "-c", KILLED, str(FIXTURE), str(out)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
@@ -329,27 +336,32 @@ def _killed_run(tmp_path: Path, whole_group: bool) -> bytes:
         assert p.stdout.readline().strip() == "pushed"
     finally:
         if whole_group:
-            os.killpg(p.pid, signal.SIGKILL)   # the controller and its writer, at once
+            os.killpg(p.pid, sig)   # the controller and its writer, at once
         else:
-            p.kill()                           # the controller alone (its writer sees the pipe end)
-        assert p.wait(30) == -signal.SIGKILL
+            p.kill()                # the controller alone (its writer sees the pipe end)
+        p.wait(30)
     path = out / "run.mcap"
     deadline = time.monotonic() + 30
     # killed alone, the writer finishes the file after its parent died: wait for the closing magic
-    while not whole_group and time.monotonic() < deadline and path.read_bytes()[-8:] != b"\x89MCAP0\r\n":
+    while (not whole_group or sig != signal.SIGKILL) and time.monotonic() < deadline and path.read_bytes()[-8:] != b"\x89MCAP0\r\n":
         time.sleep(0.1)
     return path.read_bytes()
 
 
-def test_a_killed_controller_leaves_a_whole_run_mcap(tmp_path):
-    """Killed alone, the controller's writer process finishes the file: indexed, every drained row."""
-    whole = _killed_run(tmp_path, whole_group=False)
+@pytest.mark.parametrize("how", ["controller-killed", "group-interrupted"])
+def test_a_killed_controller_leaves_a_whole_run_mcap(tmp_path, how):
+    """Killed alone (SIGKILL), or Ctrl-C to the whole group, the controller's writer process finishes
+    the file: indexed, every drained row."""
+    whole = _killed_run(tmp_path, whole_group=how == "group-interrupted", sig=signal.SIGINT)
     summ = make_reader(io.BytesIO(whole)).get_summary()
     assert summ is not None and summ.statistics.message_count > 0
     data = load_run(FIXTURE)
     _, msgs = read_all_bytes(whole)
     states = [json.loads(m.data) for t, m in msgs if t == "/state"]
-    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+    cycles = [int(c) for c in data.col("cycle")]
+    # killed: the rows it had handed over; interrupted: also the last ones it drained after Ctrl-C,
+    # which the writer, ignoring the group's SIGINT, still received
+    assert [s["cycle"] for s in states] == (cycles if how == "group-interrupted" else cycles[:-20])
 
 
 def test_a_killed_controller_and_writer_leave_run_mcap_readable_up_to_its_last_chunk(tmp_path):
@@ -359,8 +371,8 @@ def test_a_killed_controller_and_writer_leave_run_mcap_readable_up_to_its_last_c
     msgs, cut = stream_messages(whole)
     data = load_run(FIXTURE)
     states = [json.loads(m.data) for _, m in msgs if "lengths_m" in json.loads(m.data)]
-    # the kill came after the writer had flushed the last row: none of what it flushed is lost
-    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")]
+    # the kill came after the writer had flushed the last row handed over: none of it is lost
+    assert [s["cycle"] for s in states] == [int(c) for c in data.col("cycle")][:-20]
 
 
 def read_all_bytes(whole: bytes):

@@ -413,8 +413,13 @@ def _child_main() -> int:
     ticks the flush while it waits; finishes the file at the end of the pipe."""
     import pickle
     import select
+    import signal
     import sys
 
+    # Ctrl-C reaches the whole foreground group, and a unit's stop may signal every process: the
+    # writer ends at the end of its pipe, after the controller has handed over its last drain
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # unbuffered: select() sees the pipe itself, and a buffered reader could hold read-ahead items
     # that select() would not report until the next write
     src = open(sys.stdin.fileno(), "rb", buffering=0, closefd=False)
