@@ -408,6 +408,27 @@ class McapProcess:
             raise RuntimeError(f"the run.mcap writer exited with {code}")
 
 
+def _leave_the_loop_alone() -> None:
+    """The writer is ordinary work: off the isolated CPUs it inherited from the service (the loop's;
+    a SCHED_FIFO loop preempts it there anyway, but it would starve when the loop is busy) and at a
+    lower priority than the machine's other ordinary work (nice 10). Both need no privilege."""
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    try:
+        text = Path("/sys/devices/system/cpu/isolated").read_text().strip()
+        isolated: set[int] = set()
+        for part in filter(None, text.split(",")):
+            lo, _, hi = part.partition("-")
+            isolated.update(range(int(lo), int(hi or lo) + 1))
+        others = set(range(os.cpu_count() or 1)) - isolated
+        if isolated and others:
+            os.sched_setaffinity(0, others)
+    except (OSError, ValueError):
+        pass
+
+
 def _child_main() -> int:
     """The child: length-prefixed pickles on stdin (from :class:`McapProcess`, the parent only);
     ticks the flush while it waits; finishes the file at the end of the pipe."""
@@ -420,6 +441,7 @@ def _child_main() -> int:
     # writer ends at the end of its pipe, after the controller has handed over its last drain
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _leave_the_loop_alone()
     # unbuffered: select() sees the pipe itself, and a buffered reader could hold read-ahead items
     # that select() would not report until the next write
     src = open(sys.stdin.fileno(), "rb", buffering=0, closefd=False)
