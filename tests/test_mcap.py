@@ -467,3 +467,45 @@ def test_a_dead_writer_costs_the_run_only_run_mcap(tmp_path):
     assert rec.rows_on_disk == len(block)
     assert rec.mcap_error is not None
     assert "mcap_error" in json.loads((tmp_path / "run" / "run.json").read_text())
+
+
+# ---- a real run: the runner's wiring ------------------------------------------------------------------
+def _states_and_rows(run_dir: Path):
+    import csv
+
+    with open(run_dir / "cycles.csv") as f:
+        rows = list(csv.DictReader(f))
+    _, msgs = read_all(run_dir / "run.mcap")
+    return [json.loads(m.data) for t, m in msgs if t == "/state"], rows, msgs
+
+
+def test_an_embedded_run_writes_run_mcap_with_one_state_per_recorded_cycle(tmp_path):
+    from controller.commands.run import run_embedded
+    from controller.loop.runner import RunOptions
+    from protocol.robot import load_robot
+
+    opts = RunOptions(rate_hz=100.0, duration_s=1.0, paced=False, realtime=False, log_dir=str(tmp_path), run_id="run")
+    summary, _ = run_embedded(load_robot(), opts)
+    states, rows, msgs = _states_and_rows(tmp_path / "run")
+    assert [s["cycle"] for s in states] == [int(r["cycle"]) for r in rows] and len(rows) == summary["cycles"]
+    assert any(t == "/scene/truth" for t, _ in msgs) and any(t == "/can" for t, _ in msgs)
+    assert "mcap_error" not in json.loads((tmp_path / "run" / "run.json").read_text())
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_a_run_s_process_group_leaves_a_whole_run_mcap(tmp_path):
+    """Ctrl-C in a terminal signals the whole foreground group, the writer process included."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.Popen([PY, "-m", "controller", "run", "--lockstep", "--duration", "60", "--log-dir",
+                             str(tmp_path), "--run-id", "sig", "--no-realtime", "--no-report", "--json"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, cwd=str(tmp_path),
+                            start_new_session=True)
+    csv_path = tmp_path / "sig" / "cycles.csv"
+    t_end = time.monotonic() + 120
+    while time.monotonic() < t_end and not (csv_path.exists() and sum(1 for _ in open(csv_path)) > 80):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err.decode()
+    states, rows, _ = _states_and_rows(tmp_path / "sig")
+    assert [s["cycle"] for s in states] == [int(r["cycle"]) for r in rows] and len(rows) > 80
