@@ -64,6 +64,7 @@ nav:
   - Reports:
       - The verdict and the sections: reports.md
       - Reading a run's figures: reading-reports.md
+  - Looking at the robot in Foxglove: foxglove.md
   - The vcan HIL suite: hil.md
   - Deployment on the winch controller PC:
       - The winch controller PC: deployment.md
