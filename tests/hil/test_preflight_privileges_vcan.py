@@ -83,7 +83,9 @@ def test_check_passes_on_vcan0_without_capabilities(vcan0, tmp_path):
     assert rows["interface up"]["status"] == "PASS"                      # netlink, unprivileged
     for i in (1, 2, 3, 4):                                               # NMT + SDO on raw CAN, unprivileged
         assert rows[f"drive {i} (node {i})"]["status"] == "PASS"
-        assert rows[f"drive {i} (node {i}) PDO mapping"]["status"] == "PASS"
+        # (the master writes the PDOs itself: the preflight reports what it will write and what the drive has)
+        row = rows[f"drive {i} (node {i}) PDO mapping"]
+        assert row["status"] == "INFO" and row["detail"].endswith("the drive has it already"), row
     # The probe (a child: SCHED_OTHER after reset-on-fork) gets real time from the rlimits alone.
     assert rows["SCHED_FIFO"]["detail"] == "granted, priority 50 (by RLIMIT_RTPRIO 50)"
     assert rows["mlockall"]["detail"] == "granted (MCL_CURRENT | MCL_FUTURE) (by RLIMIT_MEMLOCK unlimited)"
