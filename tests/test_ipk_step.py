@@ -7,7 +7,12 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("numba")
+numba = pytest.importorskip("numba")
+
+# The fused step is the compiled execution's (one kernel, piqp, one kernel): in a process started with
+# NUMBA_DISABLE_JIT=1 numba compiles nothing and the IPK takes the general path only.
+pytestmark = pytest.mark.skipif(bool(numba.config.DISABLE_JIT),
+                                reason="NUMBA_DISABLE_JIT=1: numba compiles nothing in this process")
 
 from controller.loop.cycle import CycleConfig, loop_qp  # noqa: E402
 from controller.loop.trajectories_data import THESIS_POSES_M  # noqa: E402

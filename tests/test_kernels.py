@@ -30,6 +30,12 @@ pytest.importorskip("numba")
 
 import numba  # noqa: E402
 
+# Every test here runs the compiled execution. numba reads NUMBA_DISABLE_JIT once, at its import: in a
+# process started with it, njit returns the Python function, so there is nothing to compare (the
+# tests' own child processes with the JIT off, test_a_process_with_the_jit_off_..., cover that side).
+pytestmark = pytest.mark.skipif(bool(numba.config.DISABLE_JIT),
+                                reason="NUMBA_DISABLE_JIT=1: numba compiles nothing in this process")
+
 from controller.mechanics import catenary  # noqa: E402
 from controller.mechanics import kernels  # noqa: E402
 from controller.mechanics.allocation.exact import solve_sym3  # noqa: E402
