@@ -168,11 +168,15 @@ def vm_possible() -> tuple[bool, str]:
 def pytest_argv(results: Path, extra: list[str], basetemp: Path | None = None) -> list[str]:
     """The pytest command, identical natively and in the guest (``basetemp``: where the tests'
     folders go; default the results folder)."""
-    argv = [sys.executable, "-m", "pytest", "-m", "vcan", str(HIL_DIR),
+    # Test paths among the extra arguments (``run_suite.py -- tests/hil/test_x.py``) replace the
+    # whole suite's folder; options alone (``-- -k name``) filter it.
+    paths = [a for a in extra if not a.startswith("-") and (REPO / a.split("::")[0]).exists()]
+    argv = [sys.executable, "-m", "pytest", "-m", "vcan", *([] if paths else [str(HIL_DIR)]),
             "-p", "no:cacheprovider",       # the checkout is read-only in the guest
             "-p", "no:hypothesispytest",    # unused here; its import costs seconds under emulation
             "-o", "console_output_style=classic",
             "-rA", "-v",
+            "--durations=0",                # each test's time: where the guest's half hour goes
             f"--junitxml={results / 'junit.xml'}",
             # the tests' folders (run folders, captures, process output) go straight to the shared
             # folder: visible while the guest runs, and kept even if it is stopped by the time-out

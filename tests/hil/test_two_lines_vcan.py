@@ -88,7 +88,18 @@ def test_the_8_cable_robot_runs_on_vcan0_and_vcan1(vcan0, tmp_path):
         assert not ids & {obj.COB_TPDO1 + n for n in others} and not ids & {obj.COB_RPDO1 + n for n in others}
         syncs = [k for k, f in enumerate(frames) if f.can_id == obj.COB_SYNC]
         assert len(syncs) >= n_cycles
-        cyclic = frames[syncs[len(syncs) - n_cycles]:]
-        worst = busload.bits_of_frames(((f.can_id, f.data, f.extended) for f in cyclic), exact=False)
-        load_500 = busload.bus_load(worst / n_cycles, 500.0, float(ROBOT.section("bus")["bitrate_bit_s"]))
+        window = frames[syncs[len(syncs) - n_cycles]:syncs[-1]]  # whole cycles: n_cycles - 1 of them
+        # Heartbeats are sent on a timer (0x1017, 100 ms), not per SYNC: at the guest's 2 Hz each cycle holds
+        # ~20 of them, which scaled to 500 Hz would count 10000 heartbeats a second. They are counted at their
+        # own rate over the window's wall time, the cyclic frames per cycle, as the preflight does.
+        is_hb = [obj.COB_HEARTBEAT < f.can_id <= obj.COB_HEARTBEAT + 0x7F for f in window]
+        cyclic = [(f.can_id, f.data, f.extended) for f, hb in zip(window, is_hb) if not hb]
+        timed = [(f.can_id, f.data, f.extended) for f, hb in zip(window, is_hb) if hb]
+        elapsed = window[-1].t - window[0].t
+        bitrate = float(ROBOT.section("bus")["bitrate_bit_s"])
+        worst = busload.bits_of_frames(cyclic, exact=False)
+        load_500 = (busload.bus_load(worst / (n_cycles - 1), 500.0, bitrate)
+                    + busload.bits_of_frames(timed, exact=False) / elapsed / bitrate)
+        print(f"line {line}: {len(cyclic) / (n_cycles - 1):.2f} cyclic frames per cycle, "
+              f"{len(timed) / elapsed:.1f} heartbeats/s, load at 500 Hz {load_500:.3f}")
         assert load_500 < float(ROBOT.section("bus")["max_load"]), (line, load_500)
