@@ -44,6 +44,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
                         "it; off (default): wait in needs-reference for `reference X Y Z`. The load cells alone "
                         "cannot tell a pose half a metre off (measured: 0.5 m passed), so only for a robot known "
                         "to be at the dock")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="also serve the state and the 3D scene to Foxglove (foxglove.websocket.v1) on ws://HOST:PORT "
+                        "from a child process (python -m controller.viewer) that reads the control socket; the host "
+                        "defaults to 127.0.0.1 (name one to leave loopback). Off by default")
     g = p.add_argument_group("the embedded rig's robot (without --interface)")
     g.add_argument("--plant", choices=("static", "dynamic"), default=None)
     g.add_argument("--plant-set", action="append", default=[], metavar="KEY=VALUE")
@@ -82,6 +86,11 @@ def main(args: argparse.Namespace) -> int:
                       rope_identification=rid,
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot serve")
     check_options(robot, opts)
+    listen = None
+    if args.foxglove is not None:
+        from controller.viewer.__main__ import parse_listen
+
+        listen = parse_listen(args.foxglove, flag="--foxglove")
     state_dir = args.state_dir or default_state_dir()
     sock = args.socket or default_socket(state_dir)
     try:
@@ -91,9 +100,23 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(f"--socket {sock}: {exc.strerror or exc}") from None
     t0 = process_start_monotonic()
     ctl = None
+    viewer = None
+
+    def attach(c: Any) -> None:
+        svc.attach(c)
+        if viewer is not None:
+            viewer.attach(c)
+
     try:
+        if listen is not None:
+            from controller.service.viewer_process import ViewerProcess
+
+            robot_args = (["--robot", args.robot] if args.robot else []) + [a for kv in args.overrides
+                                                                              for a in ("--set", kv)]
+            viewer = ViewerProcess(str(svc.server.path), listen, robot_args, loop_cpus=args.cpu)
+            viewer.start()
         if args.interface is None:
-            summary, ctl = run_embedded(robot, opts, rig_hooks=lambda rig, adapter, c: svc.attach(c), t0_monotonic=t0,
+            summary, ctl = run_embedded(robot, opts, rig_hooks=lambda rig, adapter, c: attach(c), t0_monotonic=t0,
                                         plant_robot=plant_robot, plant=plant, scenario=scenario)
         else:
             if not args.skip_preflight:
@@ -103,12 +126,16 @@ def main(args: argparse.Namespace) -> int:
                 if not pf.ok:
                     sys.stderr.write(pf.table() + "\ncablebot serve: preflight failed, not moving the robot\n")
                     return 3
-            summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0, on_controller=svc.attach)
+            summary, ctl = run_on_bus(robot, opts, t0_monotonic=t0, on_controller=attach)
     finally:
+        if viewer is not None:
+            viewer.stop()   # (before the socket closes: the gateway would only log the loss of it)
         svc.finish()
     summary["service"] = {"state": svc.loop.sm.state, "reference": svc.loop.ref_source,
                           "persisted": svc.persisted, "dropped_clients": svc.server.dropped,
                           "requests": svc.server.requests}
+    if viewer is not None:
+        summary["service"]["foxglove"] = {"listen": f"{listen[0]}:{listen[1]}", "returncode": viewer.returncode}
     if args.json:
         print_json(summary)
     else:

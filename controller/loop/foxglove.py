@@ -339,7 +339,7 @@ def scene_update(entities: list[dict[str, Any]]) -> dict[str, Any]:
 # ---- events and frames -------------------------------------------------------------------------
 #: foxglove.Log level of each event kind (controller.loop.records.EVENT_KINDS).
 LOG_LEVELS = {"fault": 4, "quick_stop": 4, "emcy": 4, "heartbeat": 3, "overrun": 3, "fallback": 3,
-              "stop": 2, "start": 2, "state": 2, "config": 1}
+              "stop": 2, "start": 2, "state": 2, "config": 1, "viewer": 3}
 
 
 def log_message(t_ns: int, event: dict[str, Any]) -> dict[str, Any]:

@@ -112,6 +112,7 @@ EVENT_KINDS = (
     "service",      # cablebot serve: a transition of its state machine (detail: from, to, event)
     "job",          # cablebot serve: a job's outcome (detail: job, outcome, ...)
     "rearm",        # cablebot serve: the drives enabled again after a reset
+    "viewer",       # cablebot serve --foxglove: the gateway child exited (detail: viewer, returncode, listen)
 )
 
 RUN_JSON_KEYS = (

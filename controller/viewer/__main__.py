@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import signal
 import sys
 
@@ -16,17 +17,33 @@ from protocol.errors import InputError
 DEFAULT_PORT = 8765   # Foxglove's default for a WebSocket connection
 
 
-def parse_listen(text: str) -> tuple[str, int]:
-    """``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT``; the host defaults to 127.0.0.1 (loopback only)."""
+def parse_listen(text: str, flag: str = "--listen") -> tuple[str, int]:
+    """``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT``; the host defaults to 127.0.0.1 (loopback only).
+
+    ``flag`` names the option in the error (``cablebot serve --foxglove`` checks its value here too)."""
     host, sep, port = text.rpartition(":")
     if not sep:
         host, port = "127.0.0.1", text
     host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
     if not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise InputError(f"--listen {text!r}: expected [HOST:]PORT with a port 0..65535")
+        raise InputError(f"{flag} {text!r}: expected [HOST:]PORT with a port 0..65535")
     if sep and not host:
-        raise InputError(f"--listen {text!r}: empty host")
+        raise InputError(f"{flag} {text!r}: empty host")
     return host or "127.0.0.1", int(port)
+
+
+def _end_with_parent(pid: int) -> None:
+    """SIGTERM to this process when its parent dies, even by SIGKILL (Linux's PR_SET_PDEATHSIG); the
+    parent's own stop (SIGTERM, then wait) is the normal path, this covers the paths it cannot run."""
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != pid:   # it died before the request was in place
+        sys.exit(0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default=None, metavar="FILE", help="the robot description (default: the packaged one)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a value of the description")
     p.add_argument("--rate", type=float, default=20.0, metavar="HZ", help="subscription rate, Hz (default 20, at most 100)")
+    p.add_argument("--parent", type=int, default=None, metavar="PID",
+                   help="exit when process PID ends (cablebot serve --foxglove starts the gateway so)")
     args = p.parse_args(argv)
+    if args.parent is not None:
+        _end_with_parent(args.parent)
     try:
         host, port = parse_listen(args.listen)
         if not 0.0 < args.rate <= 100.0:
