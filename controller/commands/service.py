@@ -11,7 +11,11 @@ with no capability (controller/deploy/cablebot.service says why each setting is 
 DIR instead of / (the unit still names the final paths) and creates no user: systemd-sysusers creates it
 from the staged entry at the next boot (or ``systemd-sysusers --root DIR``). ``--dry-run`` only prints
 what it would do. ``show`` prints the unit.
-Then: ``systemctl daemon-reload && systemctl enable --now cablebot.service``.
+``--foxglove [HOST:]PORT`` also writes PREFIX/systemd/system/cablebot-viewer.service, the Foxglove
+gateway as a unit of its own (controller/deploy/cablebot-viewer.service), so that the controller's
+unit keeps its sandbox without IP; a host off loopback needs ``--foxglove-allow`` (the viewers'
+networks, IPAddressAllow=).
+Then: ``systemctl daemon-reload && systemctl enable --now cablebot.service`` (and cablebot-viewer.service).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from controller.loop.realtime import LOOP_PRIORITY
 from protocol.errors import InputError
 
 UNIT_NAME = "cablebot.service"
+VIEWER_UNIT_NAME = "cablebot-viewer.service"   # the Foxglove gateway (install --foxglove)
 DEFAULT_RATE_HZ = 250.0
 DEFAULT_TRAJECTORY = "thesis"
 DEFAULT_DURATION_S = 3600.0   # one job of the service; it restarts after the job ends cleanly
@@ -169,6 +174,86 @@ def render_unit(executable: str, channel: str = "can0", rate_hz: float = DEFAULT
     return template
 
 
+def script_interpreter(executable: str) -> str:
+    """The interpreter of the ``cablebot`` script as its ``#!`` line names it, symlinks kept: a venv's
+    bin/python is what makes that venv's packages importable (its realpath is the base interpreter)."""
+    try:
+        with open(executable, "rb") as f:
+            first = f.readline(4096)
+    except OSError as exc:
+        raise InputError(f"--exec {executable}: {exc.strerror or exc}") from None
+    words = first[2:].decode(errors="replace").split() if first.startswith(b"#!") else []
+    if words and Path(words[0]).name == "env" and len(words) > 1:
+        found = shutil.which(words[1])
+        words = [found] if found else []
+    if not words or not Path(words[0]).is_absolute():
+        raise InputError(f"--exec {executable}: not a Python script with a #! line; the viewer unit runs "
+                         "`python -m controller.viewer` with its interpreter")
+    return words[0]
+
+
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def viewer_ip_allow(host: str, allow: list[str]) -> str:
+    """IPAddressAllow= of the viewer unit: ``localhost`` and the networks ``allow`` (checked).
+
+    A host off loopback without ``allow`` is refused: which viewers may connect is the installer's
+    to say, not a default (IPAddressAllow=any would open the port to every network the PC is on)."""
+    import ipaddress
+
+    keywords = ("localhost", "link-local", "multicast", "any")
+    out = ["localhost"]
+    for a in allow:
+        if a not in keywords:
+            try:
+                ipaddress.ip_network(a, strict=False)
+            except ValueError:
+                raise InputError(f"--foxglove-allow {a!r}: expected an address, ADDRESS/PREFIX or one of "
+                                 f"{', '.join(keywords)}") from None
+        if a not in out:
+            out.append(a)
+    if not _is_loopback(host) and len(out) == 1:
+        raise InputError(f"--foxglove {host}: off loopback the viewer unit needs --foxglove-allow ADDRESS[/PREFIX] "
+                         "(the viewers' network; IPAddressAllow=)")
+    return " ".join(out)
+
+
+def viewer_url(listen: str) -> str:
+    from controller.viewer.__main__ import parse_listen
+
+    host, port = parse_listen(listen, flag="--foxglove")
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+
+
+def render_viewer_unit(executable: str, listen: str, allow: list[str] | None = None,
+                       confdir: str = "/etc/cablebot", user: str = DEFAULT_USER) -> str:
+    """The viewer gateway's unit (cablebot-viewer.service) for ``--foxglove [HOST:]PORT``."""
+    from controller.viewer.__main__ import parse_listen
+
+    host, port = parse_listen(listen, flag="--foxglove")
+    if not 1 <= port <= 65535:
+        raise InputError(f"--foxglove {listen!r}: a unit needs a fixed port 1..65535")
+    if not _valid_user(user):
+        raise InputError(f"--user {user!r}: not a valid system user name (lower-case letters, digits, '-', '_')")
+    python = script_interpreter(executable)
+    where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    template = resources.files("controller.deploy").joinpath(VIEWER_UNIT_NAME).read_text()
+    fields = {"@PYTHON@": python, "@LISTEN@": where, "@PORT@": str(port), "@IPALLOW@": viewer_ip_allow(host, allow or []),
+              "@CONFDIR@": confdir, "@USER@": user, "@RUNDIR@": RUN_DIR}
+    for key, value in fields.items():
+        template = template.replace(key, value)
+    return template
+
+
 def _valid_user(name: str) -> bool:
     return (0 < len(name) <= 31 and (name[0].islower() or name[0] == "_") and name.isascii()
             and all(c.islower() or c.isdigit() or c in "-_" for c in name))
@@ -202,6 +287,12 @@ def register(subparsers: argparse._SubParsersAction, common: argparse.ArgumentPa
     p.add_argument("--user", default=DEFAULT_USER,
                    help=f"system user the preflight and the controller run as (default {DEFAULT_USER}); "
                         "created when missing, except with --root or --dry-run")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="also write cablebot-viewer.service: the Foxglove gateway on ws://HOST:PORT (127.0.0.1 "
+                        "unless a host is named) as a unit of its own beside the controller's")
+    p.add_argument("--foxglove-allow", action="append", default=[], metavar="ADDRESS[/PREFIX]",
+                   help="with --foxglove off loopback: a network whose viewers may connect (IPAddressAllow=; "
+                        "repeat for several)")
     p.set_defaults(func=main)
 
 
@@ -279,8 +370,14 @@ def main(args: argparse.Namespace) -> int:
     executable = args.executable or default_executable()
     unit = render_unit(executable, args.channel, args.rate, args.cpus, args.priority, str(confdir),
                        args.trajectory, args.duration, args.user)
+    if args.foxglove_allow and args.foxglove is None:
+        raise InputError("--foxglove-allow goes with --foxglove")
+    viewer = (render_viewer_unit(executable, args.foxglove, args.foxglove_allow, str(confdir), args.user)
+              if args.foxglove is not None else None)
     if args.action == "show":
         sys.stdout.write(unit)
+        if viewer is not None:
+            sys.stdout.write(f"\n# ---- {VIEWER_UNIT_NAME}\n" + viewer)
         return 0
 
     # The robot description to install: --robot FILE, or the packaged example for real drives.
@@ -305,6 +402,7 @@ def main(args: argparse.Namespace) -> int:
     robot_path = root / confdir.relative_to("/") / "robot.toml"
     sysusers_path = root / prefix.relative_to("/") / "sysusers.d" / SYSUSERS_NAME
     final_sysusers = prefix / "sysusers.d" / SYSUSERS_NAME
+    viewer_path = unit_path.with_name(VIEWER_UNIT_NAME)
     actions: list[dict[str, str]] = [{"action": "write", "path": str(unit_path), "what": "systemd unit"}]
     if robot_path.exists() and not args.force:
         actions.append({"action": "keep", "path": str(robot_path), "what": "existing robot description (--force replaces it)"})
@@ -327,6 +425,9 @@ def main(args: argparse.Namespace) -> int:
                             "what": "system user: " + " ".join(user_command(args.user, final_sysusers))})
         actions.append({"action": "own", "path": f"{STATE_DIR}, {LOG_DIR}",
                         "what": f"state and log directories, owned by {args.user}, mode 0750"})
+    if viewer is not None:
+        actions.append({"action": "write", "path": str(viewer_path),
+                        "what": f"systemd unit of the Foxglove gateway on {viewer_url(args.foxglove)}"})
     if not args.dry_run:
         # The user first: when it cannot be created, no unit is left behind that would run as nobody.
         sysusers_path.parent.mkdir(parents=True, exist_ok=True)
@@ -337,14 +438,20 @@ def main(args: argparse.Namespace) -> int:
             own_state_dirs(*ids)
         unit_path.parent.mkdir(parents=True, exist_ok=True)
         unit_path.write_text(unit)
+        if viewer is not None:
+            viewer_path.write_text(viewer)
         if actions[1]["action"] == "write":
             robot_path.parent.mkdir(parents=True, exist_ok=True)
             robot_path.write_text(robot_text)
     next_steps = ["systemctl daemon-reload", f"systemctl enable --now {UNIT_NAME}",
                   f"journalctl -u {UNIT_NAME} -f", f"systemd-analyze security {UNIT_NAME}"]
+    if viewer is not None:
+        next_steps[1] = f"systemctl enable --now {UNIT_NAME} {VIEWER_UNIT_NAME}"
+        next_steps.append(f"systemd-analyze security {VIEWER_UNIT_NAME}")
     if args.json:
         print_json({"dry_run": args.dry_run, "actions": actions, "unit": str(unit_path), "robot": str(robot_path),
-                    "sysusers": str(sysusers_path), "user": args.user, "warnings": warnings, "next": next_steps})
+                    "sysusers": str(sysusers_path), "viewer_unit": str(viewer_path) if viewer is not None else None,
+                    "user": args.user, "warnings": warnings, "next": next_steps})
     else:
         verb = "would " if args.dry_run else ""
         for a in actions:
