@@ -11,6 +11,7 @@ and fails naming the module, the line and the forbidden import. The rules are th
 - ``controller.loop`` imports ``controller.mechanics`` (and itself) only;
 - ``controller.service`` (the service above the loop) imports mechanics and loop, and its codec
   imports nothing of the controller (a client needs only it);
+- ``controller.viewer`` (the Foxglove gateway) imports loop, mechanics and the service's codec;
 - ``controller.offline``, ``controller.deploy`` import mechanics and loop; ``controller.report``
   imports loop (the record layouts) and mechanics; none of them imports ``commands``;
 - at the top of ``controller/`` only ``__init__.py``, ``__main__.py`` and ``cli.py``.
@@ -34,10 +35,11 @@ ALLOWED = {
     "controller.report": {"controller.mechanics", "controller.loop"},
     "controller.service": {"controller.mechanics", "controller.loop"},
     # the viewer gateway: the channels and message builders (controller.loop.foxglove) and the catenary;
-    # at the merge with the service, its codec too
-    "controller.viewer": {"controller.mechanics", "controller.loop"},
+    # of the service its codec only (the wire format; tests/test_viewer.py holds it to that)
+    "controller.viewer": {"controller.mechanics", "controller.loop", "controller.service"},
+    # (the viewer: serve --foxglove and service install --foxglove check its listen address)
     "controller.commands": {"controller.mechanics", "controller.loop", "controller.offline", "controller.deploy",
-                            "controller.report", "controller.service", "controller.cli"},
+                            "controller.report", "controller.service", "controller.viewer", "controller.cli"},
     "controller.cli": {"controller.commands"},
     "controller.__main__": {"controller.cli"},
     "controller": set(),

@@ -52,7 +52,7 @@ def fake_socket(tmp_path):
     fake.close()
 
 
-@pytest.mark.parametrize("value", ["abc", "1.2.3.4:99999", ":8765", "nohost:"])
+@pytest.mark.parametrize("value", ["abc", "1.2.3.4:99999"])   # (the parser's cases: test_viewer.py)
 def test_bad_foxglove_value_exits_2_naming_the_flag(tmp_path, value):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     p = subprocess.run([PY, "-m", "controller", "serve", "--no-realtime", "--foxglove", value,
@@ -87,6 +87,7 @@ def test_the_gateway_child_is_sched_other_off_the_loop_cpu_and_stops_on_sigterm(
     try:
         pid = vp.proc.pid
         assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+        assert os.getpriority(os.PRIO_PROCESS, pid) >= 10   # below the loop's ordinary work
         if loop_cpus:
             assert 0 not in os.sched_getaffinity(pid)
         # it is the gateway, and it subscribed to the socket it was given

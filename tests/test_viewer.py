@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from websockets.sync.client import connect
 
 from protocol.robot import load_robot
@@ -306,6 +308,37 @@ def test_subscription_lines_are_parsed_per_the_contract():
             parse_line(bad)
 
 
+def test_the_gateway_s_lines_are_the_service_codec_s():
+    """The subscribe line is a request the service accepts; what the service encodes, the gateway reads."""
+    from controller.service import codec
+    from controller.viewer.subscription import parse_line, subscribe_request
+
+    req = codec.parse_request(subscribe_request(7, 50.0))
+    assert isinstance(req, codec.Request) and (req.id, req.cmd, req.args) == (7, "subscribe", {"rate_hz": 50.0})
+    assert parse_line(codec.encode(codec.ok_reply(7))).kind == "reply"
+    assert parse_line(codec.encode(codec.error_reply(7, codec.BUSY, "full"))).body["ok"] is False
+    st = parse_line(codec.encode(codec.state_event({"cycle": 3, "pose_m": [1.0, float("nan"), 2.0]})))
+    assert st.kind == "state" and st.body["state"]["pose_m"] == [1.0, None, 2.0]   # the codec's null for NaN
+    assert parse_line(codec.encode(codec.job_event(3, "done"))).kind == "job"
+    assert parse_line(codec.encode(codec.fault_event({"kind": "slack"}))).kind == "fault"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=512) | st.builds(lambda o: __import__("json").dumps(o).encode(),
+                                           st.recursive(st.none() | st.booleans() | st.integers() | st.text(max_size=8),
+                                                        lambda c: st.lists(c, max_size=3)
+                                                        | st.dictionaries(st.sampled_from(["event", "ok", "state", "id"]),
+                                                                          c, max_size=4), max_leaves=10)))
+def test_parse_line_takes_any_bytes(raw):
+    """Fuzz: any line is a Line or a ProtocolError, never another exception."""
+    from controller.viewer.subscription import Line, ProtocolError, parse_line
+
+    try:
+        assert isinstance(parse_line(raw), Line)
+    except ProtocolError:
+        pass
+
+
 def test_the_viewer_imports_only_the_loop_s_foxglove_module():
     """The gateway's room takes the channels and builders from the loop, nothing else of it."""
     import ast
@@ -315,3 +348,7 @@ def test_the_viewer_imports_only_the_loop_s_foxglove_module():
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("controller.loop"):
                 assert node.module == "controller.loop" and [a.name for a in node.names] == ["foxglove"] \
                     or node.module == "controller.loop.foxglove", (f.name, node.module)
+            # of the service, the codec only (the wire format; it imports nothing of the controller)
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("controller.service"):
+                assert node.module == "controller.service" and [a.name for a in node.names] == ["codec"] \
+                    or node.module == "controller.service.codec", (f.name, node.module)

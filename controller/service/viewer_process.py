@@ -4,7 +4,7 @@ The gateway (``python -m controller.viewer``, controller/viewer/) reads the cont
 subscription like any client and serves it over WebSocket, so the real-time process opens no IP
 socket and spends no CPU on JSON for viewers. :class:`ViewerProcess` starts it once the control
 socket listens, moves it to SCHED_OTHER and off the loop's CPUs (it inherits both from serve, which
-may already be pinned and real-time), watches it from a thread of its own, and stops it (SIGTERM,
+may already be pinned and real-time) at nice 10, watches it from a thread of its own, and stops it (SIGTERM,
 then wait, then SIGKILL) when serve ends. A gateway that dies is reported on stderr (the journal)
 and in events.jsonl (kind ``viewer``) and the service goes on: a viewer is not needed to move the
 robot. Should serve itself be killed, the gateway's ``--parent`` ends it (PR_SET_PDEATHSIG).
@@ -21,6 +21,10 @@ from typing import Any
 
 #: How long a stop waits for the gateway after SIGTERM before SIGKILL, s.
 STOP_TIMEOUT_S = 5.0
+#: The gateway's nice value: below the machine's ordinary work, as the run.mcap writer's (and the
+#: viewer unit's Nice=). Where the loop shares a CPU with it (no isolated CPU, no SCHED_FIFO), the
+#: scheduler then gives the gateway about a tenth of the loop's share when both want it.
+NICE = 10
 
 
 def isolated_cpus() -> set[int]:
@@ -93,9 +97,13 @@ class ViewerProcess:
         self._watcher.start()
 
     def _ordinary(self, pid: int) -> None:
-        """SCHED_OTHER, off the loop's CPUs: lowering one's own child needs no privilege."""
+        """SCHED_OTHER at nice 10, off the loop's CPUs: lowering one's own child needs no privilege."""
         try:
             os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, pid, max(NICE, os.getpriority(os.PRIO_PROCESS, pid)))
         except OSError:
             pass
         cpus = helper_cpus(self.loop_cpus)

@@ -9,11 +9,14 @@ this process draws the cables' catenaries, encodes, and serves however many view
 viewer that does not read loses messages, never delays the subscription (which the controller would
 drop), and the controller's loop never waits on it.
 
-Modules: ``subscription`` (the control socket's JSON lines: the one function to swap for the
-service's codec, controller/service/, at the merge), ``messages`` (state lines to channel messages),
+Modules: ``subscription`` (the control socket's JSON lines, on the service's codec,
+controller/service/codec.py), ``messages`` (state lines to channel messages),
 ``wsproto`` (the foxglove.websocket.v1 frames), ``gateway`` (the asyncio composition), ``__main__``.
 
 May import: ``protocol``, ``controller.mechanics``, ``controller.loop.foxglove`` (the channels and
-message builders: no I/O, no clock, no threads) and, once it exists, the service's codec; never the
-loop's runner, the cycle, or ``commands``.
+message builders: no I/O, no clock, no threads) and the service's codec (which imports nothing of
+the controller); never the loop's runner, the cycle, the rest of the service, or ``commands``.
+
+``cablebot serve --foxglove`` starts it as a child (controller/service/viewer_process.py);
+``cablebot service install --foxglove`` writes its unit (controller/deploy/cablebot-viewer.service).
 """

@@ -2,17 +2,19 @@
 
 One JSON object per line in each direction. The gateway sends ``subscribe`` and reads: first the
 reply ``{"id", "ok", "result" | "error"}``, then ``{"event": "state", "state": {...}}``, ``{"event":
-"job", ...}`` and ``{"event": "fault", ...}`` lines. :func:`parse_line` is the only place that knows
-the wire format; at the merge with ``cablebot serve`` it becomes a call of the service's codec.
+"job", ...}`` and ``{"event": "fault", ...}`` lines. The wire format is the service's codec's
+(:mod:`controller.service.codec`, which imports nothing of the controller, as ``cablebot ctl`` uses
+it): its request line, its decoder and its line limit; here only what a subscriber expects of a line.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Any
 
-MAX_LINE = 64 * 1024  # the contract's line limit, bytes
+from controller.service import codec
+
+MAX_LINE = codec.MAX_LINE  # the contract's line limit, bytes (the newline included)
 
 
 class ProtocolError(ValueError):
@@ -32,7 +34,7 @@ class Line:
 
 def subscribe_request(request_id: int, rate_hz: float) -> bytes:
     """The ``subscribe`` request line."""
-    return (json.dumps({"id": request_id, "cmd": "subscribe", "args": {"rate_hz": rate_hz}}) + "\n").encode()
+    return codec.request("subscribe", {"rate_hz": rate_hz}, request_id)
 
 
 def parse_line(raw: bytes) -> Line:
@@ -40,8 +42,8 @@ def parse_line(raw: bytes) -> Line:
     if len(raw) > MAX_LINE:
         raise ProtocolError(f"line of {len(raw)} bytes over the {MAX_LINE}-byte limit")
     try:
-        obj = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        obj = codec.decode(raw)
+    except ValueError as exc:   # (UnicodeDecodeError and JSONDecodeError are ValueErrors)
         raise ProtocolError(f"not JSON: {exc}") from None
     if not isinstance(obj, dict):
         raise ProtocolError("not a JSON object")
