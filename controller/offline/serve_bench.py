@@ -15,7 +15,7 @@ channel it advertises and reading every message (the gateway's CPU share is repo
 (once it has subscribed and the client receives) and stopped after it, so the quiet windows have
 no gateway at all.
 
-    python -m controller.offline.serve_bench [--windows 3] [--window 10] [--viewer] [--json]
+    python -m controller.offline.serve_bench [--windows 3] [--window 10] [--viewer] [--realtime] [--json]
 
 A raw JSON-lines client (the codec's format): this room imports nothing of the service.
 """
@@ -146,14 +146,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=100.0, metavar="HZ")
     ap.add_argument("--viewer", action="store_true",
                     help="second condition: the Foxglove gateway and one client on all channels (issue 27)")
+    ap.add_argument("--realtime", action="store_true",
+                    help="let serve take SCHED_FIFO and mlockall as on the robot (default: --no-realtime)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="cablebot-serve-bench-"))
     sock_path = tmp / "c.sock"
     env = dict(os.environ)
-    cmd = [sys.executable, "-m", "controller", "serve", "--plant", "static", "--no-realtime", "--rate", f"{args.rate:g}",
+    cmd = [sys.executable, "-m", "controller", "serve", "--plant", "static", "--rate", f"{args.rate:g}",
            "--start-pose-reference", "on", "--state-dir", str(tmp / "state"), "--socket", str(sock_path),
-           "--log-dir", str(tmp / "logs")]
+           "--log-dir", str(tmp / "logs"), *([] if args.realtime else ["--no-realtime"])]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     windows: list[tuple[str, int, int]] = []
     other = "viewer" if args.viewer else "loaded"
@@ -224,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     out["ratio_t_cycle_p99"] = out[other]["p99_t_cycle_us_median"] / out["quiet"]["p99_t_cycle_us_median"]
     out["ratio_lateness_p99"] = out[other]["p99_lateness_us_median"] / out["quiet"]["p99_lateness_us_median"]
     out["windows"] = windows
+    out["realtime"] = json.loads((run_dir / "run.json").read_text()).get("realtime")
     if args.viewer:
         out["viewer_frames_per_window"] = frames
         out["gateway_cpu_share"] = cpu
