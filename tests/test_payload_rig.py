@@ -60,7 +60,8 @@ def test_a_platform_100_kg_heavier_than_the_model_static_plant(tmp_path):
 
 def _dyn(tmp_path, run_id, robot=ROBOT, plant_robot=None, hooks=None, scenario=None, duration=16.0, **kw):
     base = dict(rate_hz=100.0, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path),
-                run_id=run_id, feedforward=True, mass_estimation=True, damping=True)
+                run_id=run_id, feedforward=True, mass_estimation=True, damping=True,
+                post_fault_limit_s=1.0)  # (what the platform does after a fault: tests/test_post_fault.py)
     base.update(kw)
     summary, ctl = run_embedded(robot, RunOptions(**base), rig_hooks=hooks, plant="dynamic",
                                 plant_robot=plant_robot, scenario=scenario)

@@ -117,7 +117,8 @@ def test_the_reference_length_is_the_ipk_length_for_its_tower_tension():
 
 def _dyn(tmp_path, run_id, plant_robot=None, hooks=None, duration=22.0, robot=ROBOT, **kw):
     base = dict(rate_hz=100.0, duration_s=duration, paced=False, realtime=False, log_dir=str(tmp_path),
-                run_id=run_id, feedforward=True, mass_estimation=True)
+                run_id=run_id, feedforward=True, mass_estimation=True,
+                post_fault_limit_s=1.0)  # (what the platform does after a fault: tests/test_post_fault.py)
     base.update(kw)
     summary, _ = run_embedded(robot, RunOptions(**base), rig_hooks=hooks, plant="dynamic", plant_robot=plant_robot)
     with open(Path(summary["run_dir"]) / "cycles.csv") as f:

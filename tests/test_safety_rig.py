@@ -35,6 +35,9 @@ def run_scenario(tmp, name, run_id=None, sets=(), plant_sets=(), plant="static",
     robot = load_robot(overrides=list(sets))
     plant_robot = robot.with_overrides(list(plant_sets), flag="--plant-set")
     scenario = load_scenario(HERE / f"{name}.toml", plant_robot) if name else None
+    # The detections are measured up to the stop; the platform's outcome after it (recorded until at
+    # rest, up to 60 s) is tests/test_post_fault.py's: 1 s of it here.
+    kw.setdefault("post_fault_limit_s", 1.0)
     opts = RunOptions(rate_hz=RATE, duration_s=duration_s, paced=False, realtime=False, log_dir=str(tmp),
                       run_id=run_id or name or "run", **kw)
     summary, ctl = run_embedded(robot, opts, rig_hooks=hooks, plant_robot=plant_robot, plant=plant, scenario=scenario)

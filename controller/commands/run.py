@@ -280,7 +280,14 @@ def summary_text(summary: dict[str, Any]) -> str:
             f"pose error rms {human(pe['rms'])} mm, max {human(pe['max'])} mm\n"
             f"  IPK iterations mean {human(it['mean'])}, max {human(it['max'])}; "
             f"QP fallbacks {summary['qp_fallbacks']}; faults {len(summary['faults'])}\n"
+            + (f"  after the fault: {post_fault_message(summary['post_fault'])}\n" if summary.get("post_fault") else "")
             + (f"  report {summary['report']}\n" if summary.get("report") else ""))
+
+
+def post_fault_message(fig: dict[str, Any]) -> str:
+    from controller.loop.post_fault import outcome_message
+
+    return outcome_message(fig)
 
 
 def main(args: argparse.Namespace) -> int:

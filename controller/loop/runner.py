@@ -16,7 +16,8 @@ Order of a run:
    checked too;
 4. warm-up computes, then the real-time settings and a frozen GC;
 5. the cyclic phase: enabling (targets := actual), running, then a controlled stop (shutdown at the
-   end, quick stop of all drives on any fault, shutdown on SIGINT / SIGTERM).
+   end, quick stop of all drives on any fault, shutdown on SIGINT / SIGTERM); after a fault stop, with
+   the plant's truth, the cycles go on until the platform is at rest (controller/loop/post_fault.py).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from controller.loop.can_io import CanIO
 from controller.loop.cycle import ControlCycle, CycleConfig
 from controller.loop.clock import FixedRateLoop
 from controller.loop.mcap_log import mcap_process_for_run
+from controller.loop.post_fault import LIMIT_S as POST_FAULT_LIMIT_S, PostFaultRecording
 from controller.loop.recorder import Recorder, machine_description, new_run_id
 from controller.loop.records import cycle_columns
 from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
@@ -72,6 +74,9 @@ class RunOptions:
     v_max: float = DEFAULT_V_MAX    # path speed limit, m/s
     a_max: float = DEFAULT_A_MAX    # path acceleration limit, m/s^2
     sync_time: bool = False         # motion time = SYNC count x period (the embedded lockstep rig)
+    # After a fault stop, with the plant's truth: the cycles go on until the platform is at rest, at
+    # most this long (s of plant time; 0 = end when the drives have stopped; post_fault.py).
+    post_fault_limit_s: float = POST_FAULT_LIMIT_S
     # Inertial feed-forward and online payload mass (cli.md: `cablebot run` defaults both on; the
     # library default keeps the static controller, which the static plant's tests measure).
     feedforward: bool = False
@@ -119,6 +124,8 @@ def check_options(robot: Any, opts: RunOptions) -> None:
         raise InputError(f"--rate {opts.rate_hz}: must be in (0, 1000] Hz")
     if opts.duration_s is not None and not (opts.duration_s > 0 and math.isfinite(opts.duration_s)):
         raise InputError(f"--duration {opts.duration_s}: must be a positive number of seconds")
+    if not (opts.post_fault_limit_s >= 0.0 and math.isfinite(opts.post_fault_limit_s)):
+        raise InputError(f"post_fault_limit_s {opts.post_fault_limit_s}: must be a finite number of seconds >= 0")
     if opts.rope_identification and not (opts.mass_estimation and opts.method == "consistent"):
         # (the identification eliminates the mass per cycle and reads the payload estimator's FPK)
         raise InputError("--rope-identification on: needs --mass-estimation on and --method consistent")
@@ -255,6 +262,11 @@ class Controller:
                     net.disconnect()
                 except Exception:  # noqa: BLE001 - the run folder matters more than a clean disconnect
                     pass
+            post = getattr(self, "post_fault", None)
+            ev = post.finish() if post is not None else None
+            if ev is not None:
+                lp = getattr(self, "loop", None)
+                rec.event(getattr(lp, "t_s", 0.0), getattr(lp, "cycles", -1), ev[0], None, ev[1])
             rec.close()
             self.wall["run_end"] = self._lap()
             self.summary = self._summary(rec, reason)
@@ -457,6 +469,9 @@ class Controller:
             stop_t = min(stop_t, opts.duration_s)
         self.trajectory_s, self.stop_after_s = traj.duration_s, stop_t
         run_started = False
+        # After a fault stop the cycles go on while the plant's truth shows the platform moving.
+        post = self.post_fault = (PostFaultRecording(n, limit_s=opts.post_fault_limit_s)
+                                  if truth is not None else None)
         perf = time.perf_counter_ns
         mono = time.monotonic
         realtime.freeze_gc(self.grant)
@@ -559,9 +574,14 @@ class Controller:
                 rec.event(t_rec, c, kind, node, detail)
             if cyc.qp_fallback:
                 rec.event(t_rec, k, "fallback", None, {"status": getattr(cyc.last_sol, "detail", "")})
+            if post is not None:
+                ev = post.step(t_s, t_rec, k, group.stop_reason == "fault" and group.phase in (QUICK_STOP, DONE),
+                               tr, self.stop.reason)
+                if ev is not None:
+                    rec.event(t_rec, k, ev[0], None, ev[1])
             if hooks is not None:
                 hooks.after_cycle(k, t_rec)
-            if group.done and (hooks is None or not hooks.keep_running()):
+            if group.done and (hooks is None or not hooks.keep_running()) and not (post is not None and post.active):
                 return group.stop_reason or "finished"
             if self.stop.reason and group.phase in (ENABLING, RUNNING) and (hooks is None or hooks.ready_to_stop()):
                 group.request_shutdown(k, self.stop.reason)
@@ -648,6 +668,8 @@ class Controller:
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
             "bus_lines": self._bus_lines(),
+            # after a fault stop on the embedded rig: what the platform did until at rest (post_fault.py)
+            "post_fault": self.post_fault.summary() if getattr(self, "post_fault", None) is not None else None,
         }
 
     def _bus_lines(self) -> list[dict[str, Any]] | None:
