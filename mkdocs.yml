@@ -58,6 +58,7 @@ nav:
       - The cycle and the models: how-it-works.md
       - Estimator, payload and damping: estimator.md
       - Safety supervision: safety.md
+      - "After a cable break: the post-fault recording": cable-break.md
   - The command line: cli.md
   - "The service: serve and ctl": service.md
   - The plant and scenarios: plant.md

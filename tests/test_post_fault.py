@@ -27,7 +27,7 @@ from controller.commands.run import exit_code, run_embedded
 from controller.loop.post_fault import LIMIT_S, REST_HOLD_S, REST_SPEED_M_S, PostFaultRecording, RestCriterion
 from controller.loop.runner import RunOptions
 from protocol.robot import load_robot
-from winch_emulator.scenario import parse_scenario
+from winch_emulator.scenario import load_scenario, parse_scenario
 
 ROBOT = load_robot()
 DT = 0.01  # 100 Hz
@@ -318,7 +318,7 @@ def test_dynamic_plant_cable_1_breaks_at_rest_at_the_centre_recorded_until_at_re
     robot = ROBOT.with_overrides(["effector.start_pose_m=[0,0,1]"])
     traj = tmp_path / "hold.csv"
     traj.write_text("0,0,1\n")
-    sc = parse_scenario(_event("break-cable", 0.2, node=1), robot)
+    sc = load_scenario(Path(__file__).parent / "safety_scenarios" / "cable_1_break_at_rest.toml", robot)
     opts = RunOptions(rate_hz=100.0, paced=False, realtime=False, log_dir=str(tmp_path), run_id="centre",
                       trajectory=str(traj), feedforward=True, mass_estimation=True, damping=True)
     s, _ = run_embedded(robot, opts, plant="dynamic", scenario=sc)
@@ -334,5 +334,9 @@ def test_dynamic_plant_cable_1_breaks_at_rest_at_the_centre_recorded_until_at_re
     after = cyc >= fig["fault_cycle"]
     assert np.all(np.isfinite(_col(rows, "true_z")[after]))
     assert fig["lowest_z_m"] == pytest.approx(float(_col(rows, "true_z")[after].min()), abs=1e-12)
-    # above the pond all along (the issue's table: z 0.86 m after 20 s)
+    # above the pond all along, swinging out towards the remaining towers' triangle (docs/cable-break.md:
+    # lowest z 0.54 m 0.7 s after the break, z 0.86 m 20 s after it, still moving at 60 s)
     assert 0.0 < fig["lowest_z_m"] < 1.0
+    i20 = int(np.nonzero(cyc == fig["fault_cycle"] + 2000)[0][0])
+    assert 0.5 < _col(rows, "true_z")[i20] < 1.0
+    assert fig["displacement_m"] > 0.5
