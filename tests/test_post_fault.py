@@ -25,7 +25,8 @@ from hypothesis import strategies as st
 
 from controller.commands.run import exit_code, run_embedded
 from controller.loop.post_fault import LIMIT_S, REST_HOLD_S, REST_SPEED_M_S, PostFaultRecording, RestCriterion
-from controller.loop.runner import RunOptions
+from controller.loop.runner import RunOptions, check_options
+from protocol.errors import InputError
 from protocol.robot import load_robot
 from winch_emulator.scenario import load_scenario, parse_scenario
 
@@ -76,6 +77,10 @@ def test_bad_criteria_are_refused():
             RestCriterion(*args)
     with pytest.raises(ValueError):
         PostFaultRecording(4, limit_s=-1.0)
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(InputError, match="post_fault_limit_s"):
+            check_options(ROBOT, RunOptions(post_fault_limit_s=bad))
+    check_options(ROBOT, RunOptions(post_fault_limit_s=0.0))  # 0: end when the drives have stopped
 
 
 # ---- the recording, on made-up truths ------------------------------------------------------------------
