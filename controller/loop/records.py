@@ -112,9 +112,10 @@ EVENT_KINDS = (
     "service",      # cablebot serve: a transition of its state machine (detail: from, to, event)
     "job",          # cablebot serve: a job's outcome (detail: job, outcome, ...)
     "rearm",        # cablebot serve: the drives enabled again after a reset
-    "post_fault",   # after a fault stop, the recording until the platform is at rest (detail: step start | end,
-                    # and at the end outcome, message and the figures of controller/loop/post_fault.py)
 )
+# after a fault stop, the recording until the platform is at rest (detail: step start | end, and at the
+# end outcome, message and the figures of controller/loop/post_fault.py)
+EVENT_KINDS += ("post_fault",)
 
 RUN_JSON_KEYS = (
     "run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory", "method",
