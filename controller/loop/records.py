@@ -114,6 +114,9 @@ EVENT_KINDS = (
     "rearm",        # cablebot serve: the drives enabled again after a reset
     "viewer",       # cablebot serve --foxglove: the gateway child exited (detail: viewer, returncode, listen)
 )
+# after a fault stop, the recording until the platform is at rest (detail: step start | end, and at the
+# end outcome, message and the figures of controller/loop/post_fault.py)
+EVENT_KINDS += ("post_fault",)
 
 RUN_JSON_KEYS = (
     "run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory", "method",
