@@ -75,6 +75,33 @@ def _option(words: list[str], name: str) -> tuple[list[str], float | None]:
     return words[:i] + words[i + 2:], v
 
 
+def _cable_pairs(words: list[str]) -> list[tuple[int, float]]:
+    """``--cable N RATE`` (repeatable) -> [(N, RATE m/s)]; N counts from 1 in the description's cable order."""
+    pairs: list[tuple[int, float]] = []
+    i = 0
+    while i < len(words):
+        if words[i] != "--cable" or len(words) - i < 3:
+            raise InputError(f"jog: expected --cable N RATE, got {' '.join(words[i:])!r}")
+        n_word, rate = words[i + 1], _floats(words[i + 2:i + 3], 1, "jog --cable N RATE")[0]
+        if not n_word.isdigit() or int(n_word) < 1:
+            raise InputError(f"jog --cable {n_word!r}: the cable's number, 1, 2, ...")
+        if any(n == int(n_word) for n, _r in pairs):
+            raise InputError(f"jog: cable {n_word} given twice")
+        pairs.append((int(n_word), rate))
+        i += 3
+    return pairs
+
+
+def cable_rates(pairs: list[tuple[int, float]], n: int) -> list[float]:
+    """The ``cable_m_s`` of a ``jog`` (one rate per cable, m/s) for a robot of ``n`` cables."""
+    rates = [0.0] * n
+    for k, r in pairs:
+        if k > n:
+            raise InputError(f"jog --cable {k}: the robot has {n} cables")
+        rates[k - 1] = r
+    return rates
+
+
 def request_of(verb: str, words: list[str]) -> tuple[str, dict[str, Any], float | None]:
     """(cmd, args, jog duration) of a verb and its words; InputError for bad ones."""
     if verb == "goto":
@@ -87,6 +114,8 @@ def request_of(verb: str, words: list[str]) -> tuple[str, dict[str, Any], float 
         args, extra = {"pose_m": _floats(words, 3, "reference X Y Z")}, words[3:]
     elif verb == "jog":
         words, dur = _option(words, "--for")
+        if "--cable" in words:
+            return "jog", {"cables": _cable_pairs(words)}, dur
         args, extra = {"velocity_m_s": _floats(words, 3, "jog VX VY VZ")}, words[3:]
         if extra:
             raise InputError(f"jog: unexpected {' '.join(extra)!r}")
@@ -245,6 +274,18 @@ def _run(cl: Client, args: argparse.Namespace, cmd: str, cargs: dict[str, Any], 
                 print(json.dumps(msg) if args.json else f"{msg['event']}: {json.dumps({k: v for k, v in msg.items() if k != 'event'})}",
                       flush=True)
     events: list[dict[str, Any]] = []
+    if cmd == "jog" and "cables" in cargs:
+        # one rate per cable: the service's cable count from its state
+        st = cl.reply(cl.send("status"), events)
+        if not st["ok"]:
+            return _fail(st, args.json)
+        try:
+            # (no load cell read yet, while starting: as many rates as named; the service refuses it anyway)
+            n = len(st["result"].get("tensions_N") or ()) or max(k for k, _r in cargs["cables"])
+            cargs = {"cable_m_s": cable_rates(cargs["cables"], n)}
+        except InputError as exc:
+            sys.stderr.write(f"cablebot ctl: {exc}\n")
+            return 2
     if args.wait and cmd in JOB_VERBS:
         rid = cl.send("subscribe", {"rate_hz": 1})
         rep = cl.reply(rid, events)

@@ -506,7 +506,8 @@ class Controller:
                 cyc.hold_actual(io.position)
                 req = cyc.target_counts
             elif phase == RUNNING:
-                req = hold if hooks is not None and hooks.holding else cyc.target_counts
+                # (the service's hold, or its cable jog's targets moved from the hold: held_targets)
+                req = hooks.held_targets(hold) if hooks is not None and hooks.holding else cyc.target_counts
             else:
                 req = hold  # quick stop / shutdown: the drives ramp down themselves; hold the last target
             # The last line: no step beyond the drives' speed / acceleration, whatever was read.

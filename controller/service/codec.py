@@ -33,17 +33,21 @@ OUTCOMES = ("done", "stopped", "refused", "faulted")
 #: The most waypoints a ``path`` may carry (a 64 KiB line holds fewer anyway).
 MAX_WAYPOINTS = 4096
 
+#: The most cables a ``jog``'s ``cable_m_s`` may name (the service checks it has one per cable).
+MAX_CABLES = 64
+
 #: The highest subscription rate, Hz, and the default.
 MAX_RATE_HZ = 100.0
 DEFAULT_RATE_HZ = 10.0
 
 # ---- argument schemas: name -> (kind, required) ---------------------------------------------------------
-_VEC3, _POS, _RATE, _NAME, _WAYPOINTS = "vec3", "positive", "rate", "name", "waypoints"
+_VEC3, _POS, _RATE, _NAME, _WAYPOINTS, _RATES = "vec3", "positive", "rate", "name", "waypoints", "rates"
 COMMANDS: dict[str, dict[str, tuple[str, bool]]] = {
     "status": {},
     "goto": {"pose_m": (_VEC3, True), "speed_m_s": (_POS, False)},
     "path": {"name": (_NAME, False), "waypoints_m": (_WAYPOINTS, False)},
-    "jog": {"velocity_m_s": (_VEC3, True)},
+    # either a Cartesian velocity (frame {A}) or each cable's length rate (positive: paid out)
+    "jog": {"velocity_m_s": (_VEC3, False), "cable_m_s": (_RATES, False)},
     "pause": {},
     "resume": {},
     "stop": {},
@@ -180,6 +184,10 @@ def _check_arg(name: str, kind: str, v: Any) -> tuple[Any, str | None]:
         if not isinstance(v, str) or v not in PATH_NAMES:
             return None, f"{name} must be one of {', '.join(PATH_NAMES)}"
         return v, None
+    if kind == _RATES:
+        if not (isinstance(v, list) and 1 <= len(v) <= MAX_CABLES and all(_number(x) for x in v)):
+            return None, f"{name} must be a list of 1 to {MAX_CABLES} finite numbers (m/s, one per cable)"
+        return [float(x) for x in v], None
     if kind == _WAYPOINTS:
         if not (isinstance(v, list) and 1 <= len(v) <= MAX_WAYPOINTS):
             return None, f"{name} must be a list of 1 to {MAX_WAYPOINTS} poses [x, y, z]"
@@ -237,6 +245,8 @@ def parse_request(line: bytes | str) -> Request | Error:
             return Error(rid, BAD_REQUEST, f"{cmd}: missing argument {k}")
     if cmd == "path" and ("name" in out) == ("waypoints_m" in out):
         return Error(rid, BAD_REQUEST, "path: give either name or waypoints_m")
+    if cmd == "jog" and ("velocity_m_s" in out) == ("cable_m_s" in out):
+        return Error(rid, BAD_REQUEST, "jog: give either velocity_m_s or cable_m_s")
     if cmd == "subscribe":
         out.setdefault("rate_hz", DEFAULT_RATE_HZ)
     return Request(rid, cmd, out)

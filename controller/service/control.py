@@ -37,6 +37,7 @@ class Control:
         self.mass_step_kg = mass_step_kg
         self.last_end: list[float] | None = None   # where the last accepted job ends
         self.active_jog: int | None = None          # the jog job a new jog request renews
+        self.active_jog_cable = False               # ... a cable jog (cable_m_s), not a Cartesian one
 
     def job_ended(self, jid: int) -> None:
         """A job's outcome went out (the socket thread, draining the loop's outbox)."""
@@ -138,8 +139,15 @@ class Control:
             if reply["ok"]:
                 self.last_end = list(wps[-1])
             return reply
+        if cmd == "jog" and "cable_m_s" in a:
+            return self._cable_jog(req, st)
         if cmd == "jog":
             kind = self._snap("job_kind")
+            if st == S.NEEDS_REFERENCE:
+                return self._refuse(req, "jog: the reference is not known (needs-reference): a Cartesian jog needs "
+                                         "the pose; jog the cables (cable_m_s) to the dock, then `reference X Y Z`")
+            if self.active_jog is not None and self.active_jog_cable:
+                return self._refuse(req, "jog: a cable jog runs; let it come to rest first")
             if st not in (S.IDLE, S.MOVING) or (kind is not None and kind != "jog") or self._snap("queue"):
                 return self._refuse(req, f"jog: refused while a job runs (state {st}"
                                          + (f", job {kind}" if kind else "") + ")")
@@ -163,7 +171,7 @@ class Control:
                 return codec.ok_reply(req.id, {"job": self.active_jog, "queue": 0})
             reply = self._queue(req, True)
             if reply["ok"]:
-                self.active_jog = reply["result"]["job"]
+                self.active_jog, self.active_jog_cable = reply["result"]["job"], False
             return reply
         if cmd == "pause":
             if st != S.MOVING or self._snap("job_kind") in ("jog", "calibrate"):
@@ -189,3 +197,28 @@ class Control:
                 return self._refuse(req, "calibrate: the rope identification is off (serve --rope-identification on)")
             return self._queue(req, True)
         return codec.error_reply(req.id, codec.UNKNOWN_COMMAND, f"unknown command {cmd!r}")  # (subscribe: the server's)
+
+    def _cable_jog(self, req: Request, st: str) -> dict[str, Any]:
+        """``jog`` with ``cable_m_s``: each cable's length rate (m/s, positive: paid out). Allowed at rest
+        in ``needs-reference`` and ``idle`` (no pose needed: the operator's way to the dock before
+        ``reference``); its bounds (drive limits, load cells) are the loop's (controller/service/cable_jog.py)."""
+        rates = req.args["cable_m_s"]
+        n = len(self.svc.robot.node_ids)
+        if len(rates) != n:
+            return self._refuse(req, f"jog: cable_m_s has {len(rates)} rates, the robot has {n} cables")
+        renewal = self.active_jog is not None
+        if renewal and not self.active_jog_cable:
+            return self._refuse(req, "jog: a Cartesian jog runs; let it come to rest first")
+        kind = self._snap("job_kind")
+        if not renewal:
+            if st not in (S.NEEDS_REFERENCE, S.IDLE) or kind is not None or self._snap("queue"):
+                return self._refuse(req, f"jog: a cable jog starts at rest in needs-reference or idle (state {st}"
+                                         + (f", job {kind}" if kind else "") + ")")
+            reply = self._queue(req, True)
+            if reply["ok"]:
+                self.active_jog, self.active_jog_cable = reply["result"]["job"], True
+            return reply
+        if len(self.svc.inbox) >= INBOX_SIZE:
+            return codec.error_reply(req.id, BUSY, "the loop's queue is full; try again")
+        self.svc.inbox.append(("jog", req.args, self.active_jog))
+        return codec.ok_reply(req.id, {"job": self.active_jog, "queue": 0})

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from controller.service import states as S
+from controller.service.cable_jog import CableJog
 from controller.service.motion import HOLD, JOG, JOG_STOPPING, PAUSED as M_PAUSED, MotionError, OnlineMotion, \
     plan_legs
 from controller.service.reference import Reference, load_reference, read_identities
@@ -102,6 +103,11 @@ class ServiceLoop:
         self._pending_log: list[tuple[str, str, str, Any]] = []
         self.k = -1
         self._t_rec = 0.0
+        # the joint-space jog (needs no reference): its targets replace the hold while it runs
+        self.cable_jog = CableJog.from_robot(robot, motion.v_max, motion.a_max, motion.j_max)
+        self._cable_saved: tuple[bool, bool] | None = None  # (holding, supervising) before it
+        self._cable_stopped = False           # the operator's stop (or the controlled stop) ended it
+        self._t_now = 0.0
 
     # ---- wiring -----------------------------------------------------------------------------------------
     def attach(self, ctl: Any) -> None:
@@ -253,6 +259,9 @@ class ServiceLoop:
         r = self.motion.update(t)
         if r is not None:
             self._motion_event(r, t)
+        self._t_now = t
+        if self.cable_jog.active and self.cable_jog.update(t, ctl.cycle.tensions) == "stopped":
+            self._cable_jog_done(t)
         if self._weigh is not None:
             self._weigh_step()
         job = self.job
@@ -300,7 +309,14 @@ class ServiceLoop:
 
     def ready_to_stop(self) -> bool:
         """The controlled stop's shutdown waits for the motion to come to rest."""
-        return self.motion.mode in (HOLD, M_PAUSED)
+        return self.motion.mode in (HOLD, M_PAUSED) and not self.cable_jog.active
+
+    def held_targets(self, hold: list[int]) -> list[int]:
+        """What the runner sends while the service holds (``holding``): the targets held, or, while a
+        cable jog runs, those moved by each cable's length change since it began (counts)."""
+        if self.cable_jog.active:
+            return self.cable_jog.targets(self._t_now, hold)
+        return hold
 
     # ---- commands ---------------------------------------------------------------------------------------
     def _command(self, cmd: str, args: dict[str, Any], jid: int | None, t: float, k: int) -> None:
@@ -322,6 +338,8 @@ class ServiceLoop:
                 self.queue.append(job)
             else:
                 self._job_event(jid, "refused", reason=f"the service is {st}")
+        elif cmd == "jog" and "cable_m_s" in args:
+            self._cable_command(args["cable_m_s"], jid, t, st, enabled)
         elif cmd == "jog":
             job = self.job
             if job is not None and job.kind == "jog" and job.id == jid and st == S.MOVING and m.mode in (JOG, JOG_STOPPING):
@@ -351,6 +369,47 @@ class ServiceLoop:
         elif cmd == "reference":
             if st in (S.IDLE, S.NEEDS_REFERENCE) and self.job is None and self._weigh is None:
                 self._begin_weighing(args["pose_m"], "set")
+
+    # ---- the cable jog -------------------------------------------------------------------------------------
+    def _cable_command(self, rates: list[float], jid: int | None, t: float, st: str, enabled: bool) -> None:
+        cj, job = self.cable_jog, self.job
+        tensions = self.ctl.cycle.tensions
+        if job is not None and job.kind == "jog" and job.id == jid and cj.active and not self._cable_stopped:
+            cj.command(t, rates, tensions)   # renewed (the same job)
+        elif st in (S.NEEDS_REFERENCE, S.IDLE) and job is None and enabled and self.motion.mode == HOLD:
+            self.job = Job(jid, "jog", {"cable_m_s": list(rates)})
+            self._cable_saved = (self.holding, self.supervising)
+            self._cable_stopped = False
+            cj.command(t, rates, tensions)
+            # the runner sends the jog's targets (held_targets) in place of the IPK's; in idle its
+            # supervision stays on, in needs-reference it stays off (no pose to compare with)
+            self.holding = True
+            self.sm.fire(S.JOG_CABLE, {"job": jid, "cable_m_s": list(cj.rates)})
+        else:
+            self._job_event(jid, "refused", reason=f"a cable jog starts at rest in needs-reference or idle (state {st}"
+                                                   + (f", job {job.kind}" if job is not None else "") + ")")
+
+    def _cable_restore(self) -> None:
+        if self._cable_saved is not None:
+            self.holding, self.supervising = self._cable_saved
+            self._cable_saved = None
+
+    def _cable_jog_done(self, t: float) -> None:
+        """The cable jog came to rest: the targets stay where it left them."""
+        outcome = "stopped" if self._cable_stopped else "done"
+        self._cable_stopped = False
+        self._cable_restore()
+        if self.sm.state == S.NEEDS_REFERENCE:
+            job = self.job
+            if job is not None:
+                self._job_event(job.id, outcome, kind=job.kind)
+            self.job = None
+            self.sm.fire(S.JOG_CABLE_DONE, {"outcome": outcome})
+            return
+        # referenced: the pose the lengths give now is the one to hold (the IPK's targets from here on)
+        pose = [float(v) for v in self.ctl.cycle.estimator.pose]
+        self.motion.hold(pose)
+        self._end_job(outcome, t)
 
     def _start_job(self, job: Job, t: float, event: str = S.START_JOB) -> None:
         m = self.motion
@@ -405,6 +464,12 @@ class ServiceLoop:
         for q in self.queue:
             self._job_event(q.id, outcome, kind=q.kind, reason=why)
         self.queue.clear()
+        if self.job is not None and self.cable_jog.active:
+            self._cable_stopped = True
+            self.cable_jog.stop(t)
+            if self.sm.state == S.MOVING:
+                self.sm.fire(S.STOP, {"why": why})
+            return
         if self.job is not None and self.sm.state in (S.MOVING, S.PAUSED):
             if self.job.kind == "calibrate":
                 return  # (the calibration's raise and lower runs to its end: the ropes come back to rest)
@@ -430,6 +495,10 @@ class ServiceLoop:
         self.fault_nodes = [f.node for f in group.faults]
         for f in self.faults:
             self.outbox.append(("fault", f))
+        if self.cable_jog.active:  # (the drives stop on their own; the targets stay where they were)
+            self.cable_jog.cancel()
+            self._cable_stopped = False
+            self._cable_restore()
         if self.job is not None:
             self._job_event(self.job.id, "faulted", kind=self.job.kind, reason=self.faults[0]["reason"] if self.faults else "")
             self.job = None

@@ -1,7 +1,8 @@
 """The service's state machine, as a table (like CiA 402's in protocol/cia402.py).
 
 States (cli.md): ``starting`` (configuring, enabling, checking the reference), ``needs-reference``
-(enabled and holding, the reference unknown: nothing moves until ``reference X Y Z``),
+(enabled and holding, the reference unknown: nothing moves until ``reference X Y Z`` but the
+operator's cable jog, which needs no pose),
 ``idle`` (holding, referenced: jobs may start), ``moving`` (a job's motion), ``paused`` (a job
 come to rest on its path, jerk-limited, holding), ``stopping`` (the running job coming to rest, to
 end; also the controlled stop on SIGTERM), ``faulted`` (the drives stopped by a fault or an
@@ -35,6 +36,8 @@ AT_REST = "at-rest"              # stopping: come to rest
 FAULT = "fault"                  # a safety fault, a drive fault, an estop
 RESET = "reset"                  # the operator's reset, every cause gone
 RESET_UNREFERENCED = "reset-unreferenced"  # the same, before any reference was set
+JOG_CABLE = "jog-cable"          # a cable jog (each cable's length rate) begins: needs no reference
+JOG_CABLE_DONE = "jog-cable-done"  # a cable jog in needs-reference came to rest (the reference still unknown)
 
 _ANY_BUT_FAULTED = (STARTING, NEEDS_REFERENCE, IDLE, MOVING, PAUSED, STOPPING)
 
@@ -42,6 +45,10 @@ TRANSITIONS: dict[tuple[str, str], str] = {
     (STARTING, READY): IDLE,
     (STARTING, UNREFERENCED): NEEDS_REFERENCE,
     (NEEDS_REFERENCE, REFERENCED): IDLE,
+    # the operator's way to the dock before `reference`: the state stays needs-reference, the jog its job
+    (NEEDS_REFERENCE, JOG_CABLE): NEEDS_REFERENCE,
+    (NEEDS_REFERENCE, JOG_CABLE_DONE): NEEDS_REFERENCE,
+    (IDLE, JOG_CABLE): MOVING,
     (IDLE, REFERENCED): IDLE,
     (IDLE, START_JOB): MOVING,
     (MOVING, PAUSE): PAUSED,
