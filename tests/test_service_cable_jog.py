@@ -139,13 +139,12 @@ def test_ctl_jog_cable_names_a_cable_and_its_rate():
         cable_rates([(5, 0.1)], 4)
 
 
-def test_the_table_lets_a_cable_jog_run_in_needs_reference_and_in_idle():
+def test_the_table_lets_a_cable_jog_run_in_needs_reference_only():
     m = S.StateMachine(state=S.NEEDS_REFERENCE)
     assert m.fire(S.START_JOB) is None
     assert m.fire(S.JOG_CABLE) == S.NEEDS_REFERENCE and m.fire(S.JOG_CABLE_DONE) == S.NEEDS_REFERENCE
     assert m.fire(S.REFERENCED) == S.IDLE
-    assert m.fire(S.JOG_CABLE_DONE) is None and m.fire(S.JOG_CABLE) == S.MOVING and m.fire(S.JOB_DONE) == S.IDLE
-    for st in (S.MOVING, S.PAUSED, S.STOPPING, S.FAULTED, S.STARTING):
+    for st in (S.IDLE, S.MOVING, S.PAUSED, S.STOPPING, S.FAULTED, S.STARTING):
         assert S.StateMachine(state=st).fire(S.JOG_CABLE) is None
 
 
@@ -203,5 +202,9 @@ def test_a_cable_jog_is_refused_while_a_job_runs_or_the_service_is_not_at_rest(r
     assert c.handle(_req("jog", {"velocity_m_s": [0.05, 0.0, 0.0]}))["ok"]      # a Cartesian jog runs
     r = c.handle(_req("jog", {"cable_m_s": [0.05, 0.0, 0.0, 0.0]}, 2))
     assert not r["ok"] and "Cartesian jog runs" in r["error"]["message"]
+    c = _control(robot, tmp_path, S.NEEDS_REFERENCE, job_id=3, job_kind="jog")  # (weighing: the loop refuses)
+    r = c.handle(_req("jog", {"cable_m_s": [0.05, 0.0, 0.0, 0.0]}))
+    assert not r["ok"] and r["error"]["code"] == codec.REFUSED
     c = _control(robot, tmp_path, S.IDLE)
-    assert c.handle(_req("jog", {"cable_m_s": [0.0, 0.0, -0.05, 0.0]}))["ok"]   # idle: referenced, allowed too
+    r = c.handle(_req("jog", {"cable_m_s": [0.0, 0.0, -0.05, 0.0]}))   # referenced: the Cartesian jog's
+    assert not r["ok"] and "velocity_m_s" in r["error"]["message"] and not c.svc.inbox

@@ -18,7 +18,14 @@ Bounds:
   at or above that, no cable is reeled in (reeling in a cable of a hanging platform raises every
   tension). The rates so refused come to rest, jerk-limited, the others go on. In
   ``needs-reference`` the runner's own tension supervision is off (the pose it compares with is not
-  known), so this is the jog's guard there; in ``idle`` the runner's supervision runs as well.
+  known), so this is the jog's guard.
+
+Only in ``needs-reference``: with the reference known the Cartesian jog is the tool. A cable jog
+changes the internal tension of the redundant cables as well as the pose, and handing the targets
+back to the IPK at its end (at the pose the lengths give, once the estimate had settled) moved the
+platform ~50 mm on the rig to the IPK's own tension distribution and tripped the encoder
+supervision; in ``needs-reference`` the ``reference X Y Z`` that follows maps the counts where they
+are to the lengths at the pose given, and nothing moves.
 - renewal: like the Cartesian jog, the rates hold for :data:`~controller.service.motion.JOG_HOLD_S`
   after the last request, then every cable comes to rest.
 

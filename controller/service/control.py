@@ -200,8 +200,11 @@ class Control:
 
     def _cable_jog(self, req: Request, st: str) -> dict[str, Any]:
         """``jog`` with ``cable_m_s``: each cable's length rate (m/s, positive: paid out). Allowed at rest
-        in ``needs-reference`` and ``idle`` (no pose needed: the operator's way to the dock before
-        ``reference``); its bounds (drive limits, load cells) are the loop's (controller/service/cable_jog.py)."""
+        in ``needs-reference`` only (no pose needed: the operator's way to the dock before
+        ``reference``); its bounds (drive limits, load cells) are the loop's (controller/service/cable_jog.py).
+        Referenced, the Cartesian jog is the tool: a cable jog there changes the internal tension of
+        the redundant cables, and the IPK's targets taking over at its end moved the platform ~50 mm on
+        the rig (and tripped the encoder supervision)."""
         rates = req.args["cable_m_s"]
         n = len(self.svc.robot.node_ids)
         if len(rates) != n:
@@ -211,8 +214,11 @@ class Control:
             return self._refuse(req, "jog: a Cartesian jog runs; let it come to rest first")
         kind = self._snap("job_kind")
         if not renewal:
-            if st not in (S.NEEDS_REFERENCE, S.IDLE) or kind is not None or self._snap("queue"):
-                return self._refuse(req, f"jog: a cable jog starts at rest in needs-reference or idle (state {st}"
+            if st == S.IDLE and kind is None:
+                return self._refuse(req, "jog: the reference is known (idle): jog the pose (velocity_m_s); "
+                                         "a cable jog is for needs-reference")
+            if st != S.NEEDS_REFERENCE or kind is not None or self._snap("queue"):
+                return self._refuse(req, f"jog: a cable jog starts at rest in needs-reference (state {st}"
                                          + (f", job {kind}" if kind else "") + ")")
             reply = self._queue(req, True)
             if reply["ok"]:

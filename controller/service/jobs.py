@@ -376,17 +376,17 @@ class ServiceLoop:
         tensions = self.ctl.cycle.tensions
         if job is not None and job.kind == "jog" and job.id == jid and cj.active and not self._cable_stopped:
             cj.command(t, rates, tensions)   # renewed (the same job)
-        elif st in (S.NEEDS_REFERENCE, S.IDLE) and job is None and enabled and self.motion.mode == HOLD:
+        elif st == S.NEEDS_REFERENCE and job is None and enabled and self.motion.mode == HOLD:
             self.job = Job(jid, "jog", {"cable_m_s": list(rates)})
             self._cable_saved = (self.holding, self.supervising)
             self._cable_stopped = False
             cj.command(t, rates, tensions)
-            # the runner sends the jog's targets (held_targets) in place of the IPK's; in idle its
-            # supervision stays on, in needs-reference it stays off (no pose to compare with)
+            # the runner sends the jog's targets (held_targets); its supervision stays off (no pose to
+            # compare with)
             self.holding = True
             self.sm.fire(S.JOG_CABLE, {"job": jid, "cable_m_s": list(cj.rates)})
         else:
-            self._job_event(jid, "refused", reason=f"a cable jog starts at rest in needs-reference or idle (state {st}"
+            self._job_event(jid, "refused", reason=f"a cable jog starts at rest in needs-reference (state {st}"
                                                    + (f", job {job.kind}" if job is not None else "") + ")")
 
     def _cable_restore(self) -> None:
@@ -395,21 +395,16 @@ class ServiceLoop:
             self._cable_saved = None
 
     def _cable_jog_done(self, t: float) -> None:
-        """The cable jog came to rest: the targets stay where it left them."""
+        """The cable jog came to rest: the targets stay where it left them, still held (the state
+        needs-reference: `reference X Y Z` maps those counts to the lengths at the pose given)."""
         outcome = "stopped" if self._cable_stopped else "done"
         self._cable_stopped = False
         self._cable_restore()
-        if self.sm.state == S.NEEDS_REFERENCE:
-            job = self.job
-            if job is not None:
-                self._job_event(job.id, outcome, kind=job.kind)
-            self.job = None
-            self.sm.fire(S.JOG_CABLE_DONE, {"outcome": outcome})
-            return
-        # referenced: the pose the lengths give now is the one to hold (the IPK's targets from here on)
-        pose = [float(v) for v in self.ctl.cycle.estimator.pose]
-        self.motion.hold(pose)
-        self._end_job(outcome, t)
+        job = self.job
+        if job is not None:
+            self._job_event(job.id, outcome, kind=job.kind)
+        self.job = None
+        self.sm.fire(S.JOG_CABLE_DONE, {"outcome": outcome})
 
     def _start_job(self, job: Job, t: float, event: str = S.START_JOB) -> None:
         m = self.motion
@@ -466,9 +461,7 @@ class ServiceLoop:
         self.queue.clear()
         if self.job is not None and self.cable_jog.active:
             self._cable_stopped = True
-            self.cable_jog.stop(t)
-            if self.sm.state == S.MOVING:
-                self.sm.fire(S.STOP, {"why": why})
+            self.cable_jog.stop(t)   # (the state stays needs-reference; the jog's rest ends the job)
             return
         if self.job is not None and self.sm.state in (S.MOVING, S.PAUSED):
             if self.job.kind == "calibrate":

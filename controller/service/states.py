@@ -48,7 +48,6 @@ TRANSITIONS: dict[tuple[str, str], str] = {
     # the operator's way to the dock before `reference`: the state stays needs-reference, the jog its job
     (NEEDS_REFERENCE, JOG_CABLE): NEEDS_REFERENCE,
     (NEEDS_REFERENCE, JOG_CABLE_DONE): NEEDS_REFERENCE,
-    (IDLE, JOG_CABLE): MOVING,
     (IDLE, REFERENCED): IDLE,
     (IDLE, START_JOB): MOVING,
     (MOVING, PAUSE): PAUSED,
