@@ -1,6 +1,6 @@
 """A cable jog in `needs-reference` on the embedded rig (`cablebot serve`, static plant, paced at
 100 Hz), through the socket: the named cable's length moves (its drive's RPDO targets in can.log),
-the others' do not, it stops when not renewed, the state stays `needs-reference`, and `reference`
+the others' do not, it stops when not renewed and at a `stop`, the state stays `needs-reference`, and `reference`
 at the pose the robot came to ends it in `idle` (the operator's way to the dock)."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.paced]
 RATE = 0.05   # m/s, cable 1 paid out
 
 
-def test_a_cable_jog_in_needs_reference_moves_its_cable_and_stops_when_not_renewed(tmp_path):
+def test_a_cable_jog_in_needs_reference_moves_its_cable_stops_when_not_renewed_or_stopped(tmp_path):
     robot = load_robot(None)
     nodes = list(robot.node_ids)
     cpm = scaling_from_robot(robot).counts_per_metre
@@ -45,6 +45,14 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_and_stops_when_not_renew
         c.wait(lambda s: s["cycle"] >= k_end + 50, 20, what="0.5 s after the jog")
         moved = s["truth"]["pose_m"]
         assert dist_mm(moved, p0) > 5.0   # the robot went somewhere the lengths alone tell
+        # cable 3 reeled in, renewed, then `stop`: it comes to rest at once, outcome stopped
+        job = c.ok("jog", {"cable_m_s": [0.0, 0.0, -RATE, 0.0]})["job"]
+        k_start = c.status()["cycle"]
+        while c.status()["cycle"] < k_start + 50:
+            c.ok("jog", {"cable_m_s": [0.0, 0.0, -RATE, 0.0]})
+        c.ok("stop")
+        assert c.wait_job(job, 15)["outcome"] == "stopped"
+        assert c.status()["state"] == "needs-reference"
         # the dock's procedure: the pose surveyed there given, the service idle
         c.ok("reference", {"pose_m": c.status()["truth"]["pose_m"]})
         s = c.wait(lambda s: s["state"] == "idle", 20, what="idle after the reference")
@@ -55,8 +63,12 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_and_stops_when_not_renew
     assert rc == 0, srv.err()
     run = srv.run_dir()
     targets = rpdo_targets(run)
-    for n in nodes[1:]:
-        assert len(set(targets[n])) == 1, (n, sorted(set(targets[n]))[:5])   # only cable 1 moved
+    for n in (nodes[1], nodes[3]):
+        assert len(set(targets[n])) == 1, (n, sorted(set(targets[n]))[:5])   # only cables 1 and 3 moved
+    t3 = targets[nodes[2]]
+    steps3 = [b - a for a, b in zip(t3, t3[1:])]
+    assert all(-RATE / 100.0 * cpm - 1 <= d <= 0 for d in steps3)   # reeled in, at most its rate
+    assert 0 < t3[0] - t3[-1] < RATE * 1.0 * cpm   # 0.5 s at its rate and the stop's ramp
     t1 = targets[nodes[0]]
     steps = [b - a for a, b in zip(t1, t1[1:])]
     assert all(d >= 0 for d in steps)    # paid out, never reeled in
@@ -72,5 +84,6 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_and_stops_when_not_renew
     assert long > RATE * 1.2 * cpm > 2 * short     # 1.5 s renewed: over 60 mm
     assert t1[-1] == t1[moves[-1] + 1]             # at rest after it, until the end
     trans = [(e["detail"]["from"], e["detail"]["to"], e["detail"]["event"]) for e in events(run) if e["kind"] == "service"]
-    assert trans.count(("needs-reference", "needs-reference", "jog-cable")) == 2
+    assert trans.count(("needs-reference", "needs-reference", "jog-cable")) == 3
+    assert trans.count(("needs-reference", "needs-reference", "jog-cable-done")) == 3
     assert ("needs-reference", "idle", "referenced") in trans
