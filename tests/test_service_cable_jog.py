@@ -18,6 +18,8 @@ from controller.service.motion import JOG_HOLD_S, OnlineMotion
 from protocol.errors import InputError
 from protocol.robot import load_robot
 
+from test_service_server import server  # noqa: F401 - the fixture (a control socket in `starting`)
+
 DT = 0.01
 CPM = 1000.0   # counts per metre (a round number: the test's, not the robot's)
 TAUT = [8000.0] * 4
@@ -208,3 +210,12 @@ def test_a_cable_jog_is_refused_while_a_job_runs_or_the_service_is_not_at_rest(r
     c = _control(robot, tmp_path, S.IDLE)
     r = c.handle(_req("jog", {"cable_m_s": [0.0, 0.0, -0.05, 0.0]}))   # referenced: the Cartesian jog's
     assert not r["ok"] and "velocity_m_s" in r["error"]["message"] and not c.svc.inbox
+
+
+def test_ctl_jog_cable_over_the_socket(server, capsys):  # noqa: F811
+    from controller.cli import main
+
+    sock = str(server.path)
+    assert main(["ctl", "--socket", sock, "jog", "--cable", "2", "0.05"]) == 3     # refused: starting
+    assert "starting" in capsys.readouterr().err
+    assert main(["ctl", "--socket", sock, "jog", "--cable", "0", "0.05"]) == 2     # bad input
