@@ -105,7 +105,8 @@ class _Serve:
 
 
 def _truth(warm=None):
-    """The emulated plant's pose now (see the module docstring): the next TPDO1 of every drive."""
+    """The emulated plant's pose now (see the module docstring): the next TPDO1 of every drive (the
+    lockstep emulator sends them at each SYNC: only while a serve runs)."""
     from winch_emulator.plant import Plant
 
     mpc = scaling_from_robot(ROBOT).metres_per_count
@@ -162,8 +163,6 @@ def _sequence(tmp: Path, emulator: Proc) -> None:
     assert "Traceback" not in a.proc.stderr(), a.proc.stderr()[-3000:]
     ref = json.loads((state / "reference.json").read_text())
     assert ref["reason"] == "controlled stop" and ref["source"] == "set", ref
-    stopped = _truth()
-    assert dist_mm(stopped, dock) > 100.0 and dist_mm(stopped, GOAL) > 100.0, (dock, stopped)  # mid-way
 
     # 2. the same state directory, the robot where it stopped (the emulator never restarted)
     b = _Serve(tmp, state, "b")
@@ -171,8 +170,10 @@ def _sequence(tmp: Path, emulator: Proc) -> None:
         c, s = b.up()
         assert s["state"] == "idle", s
         assert s["reference"]["source"] == "persisted", s["reference"]
+        # (the lockstep emulator answers SYNCs only: its truth is read while a serve runs)
         truth = _truth()
-        assert dist_mm(truth, stopped) <= 2.0, (truth, stopped)  # nothing moved across the restart
+        assert dist_mm(truth, dock) > 100.0 and dist_mm(truth, GOAL) > 100.0, (dock, truth)  # stopped mid-way
+        assert dist_mm(ref["pose_m"], truth) <= 10.0, (ref["pose_m"], truth)  # persisted where it stopped
         assert dist_mm(s["pose_m"], truth) <= 10.0, (s["pose_m"], truth)
         c.ok("subscribe", {"rate_hz": 1})
         job = c.ok("goto", {"pose_m": GOAL, "speed_m_s": SPEED_M_S})["job"]
