@@ -25,6 +25,8 @@ under test, not the rope).
 from __future__ import annotations
 
 import json
+import shutil
+import tempfile
 import os
 import signal
 import sys
@@ -75,8 +77,8 @@ def _emulator(out: Path) -> Proc:
 class _Serve:
     """``python -m controller serve`` on vcan0 (this worktree's code: PYTHONPATH), its socket in ``out``."""
 
-    def __init__(self, out: Path, state_dir: Path, name: str) -> None:
-        self.sock = out / f"{name}.sock"
+    def __init__(self, out: Path, state_dir: Path, name: str, sock_dir: Path) -> None:
+        self.sock = sock_dir / f"{name}.sock"
         self.log_dir = out / f"{name}-logs"
         argv = [sys.executable, "-m", "controller", "serve", "--interface", "socketcan", "--channel", CHANNEL,
                 "--rate", f"{RATE_HZ:g}", "--no-realtime", "--state-dir", str(state_dir), "--socket", str(self.sock),
@@ -137,16 +139,26 @@ def test_serve_restarts_on_vcan_from_the_persisted_reference_and_waits_without_o
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (repo, os.environ.get("PYTHONPATH")) if p))
     emulator = _emulator(tmp_path / "emulator")
     try:
-        _sequence(tmp_path, emulator)
+        _sequence(tmp_path)
     finally:
         assert emulator.popen.poll() is None, f"the emulator ended during the sequence:\n{emulator.describe()}"
         emulator.stop(signal.SIGINT)
 
 
-def _sequence(tmp: Path, emulator: Proc) -> None:
+def _sequence(tmp: Path) -> None:
+    # the control sockets on a local file system: the guest's results folder (tmp's) is a 9p share,
+    # where bind() on a UNIX socket fails (ENXIO)
+    socks = Path(tempfile.mkdtemp(prefix="cablebot-hil-"))
+    try:
+        _steps(tmp, socks)
+    finally:
+        shutil.rmtree(socks, ignore_errors=True)
+
+
+def _steps(tmp: Path, socks: Path) -> None:
     state = tmp / "state"
     # 1. the first serve: no reference; the surveyed pose given; a goto; SIGTERM mid-way
-    a = _Serve(tmp, state, "a")
+    a = _Serve(tmp, state, "a", socks)
     try:
         c, s = a.up()
         assert s["state"] == "needs-reference" and s["reference"] is None, s
@@ -165,7 +177,7 @@ def _sequence(tmp: Path, emulator: Proc) -> None:
     assert ref["reason"] == "controlled stop" and ref["source"] == "set", ref
 
     # 2. the same state directory, the robot where it stopped (the emulator never restarted)
-    b = _Serve(tmp, state, "b")
+    b = _Serve(tmp, state, "b", socks)
     try:
         c, s = b.up()
         assert s["state"] == "idle", s
@@ -189,7 +201,7 @@ def _sequence(tmp: Path, emulator: Proc) -> None:
 
     # 3. an empty state directory: nothing moves until the surveyed pose is given
     dump = Candump(tmp)
-    e = _Serve(tmp, tmp / "empty", "e")
+    e = _Serve(tmp, tmp / "empty", "e", socks)
     try:
         c, s = e.up()
         assert s["state"] == "needs-reference" and s["reference"] is None, s
@@ -215,4 +227,3 @@ def _sequence(tmp: Path, emulator: Proc) -> None:
     assert sorted(targets) == sorted(NODES) and all(len(v) >= 8 for v in targets.values()), \
         {n: len(v) for n, v in targets.items()}
     assert all(len(set(v)) == 1 for v in targets.values()), {n: sorted(set(v))[:5] for n, v in targets.items()}
-    assert emulator.popen.poll() is None
