@@ -1,14 +1,17 @@
 """`cablebot serve` across a restart on a real SocketCAN ``vcan0``: the emulator one process that keeps
-running (its drives keep their absolute counts, its plant stays where the robot stopped) while three
+running (its drives keep their absolute counts, its plant stays where the robot stopped) while two
 ``serve`` processes come and go (issue 24, "the same sequence on vcan").
 
-1. ``serve`` A with a state directory of its own: ``needs-reference``; ``reference`` at the pose the
-   plant has; a ``goto`` through the control socket; SIGTERM mid-way: a controlled stop (exit 0) that
-   persists the reference (``reason`` "controlled stop").
-2. ``serve`` B with the same state directory: ``idle`` with ``reference.source`` ``persisted``, its
-   pose within 10 mm of the plant's, and it finishes a ``goto``.
-3. ``serve`` E with an empty state directory: ``needs-reference``, and not one RPDO1 target changes on
-   the bus (``candump -l``) until ``reference X Y Z``; then ``idle``.
+1. ``serve`` A with an empty state directory of its own: ``needs-reference``, a ``goto`` refused, and
+   not one RPDO1 target changes on the bus (``candump -l``) until ``reference X Y Z`` at the pose the
+   plant has; then a ``goto`` through the control socket; SIGTERM mid-way: a controlled stop (exit 0)
+   that persists the reference (``reason`` "controlled stop").
+2. ``serve`` B with the same state directory (``--skip-preflight``, as the unit starts it after its
+   ``ExecStartPre=``): ``idle`` with ``reference.source`` ``persisted``, its pose within 10 mm of the
+   plant's, and it finishes a ``goto``.
+
+Each ``serve`` start costs about 3 minutes under the guest's software emulation: the empty state
+directory's wait is the first serve's, not a third process.
 
 The plant's truth: the emulator does not publish its plant state; the drives' TPDO1 carry every
 encoder count at each SYNC, and the rig's length convention (protocol/units.py) makes the paid-out
@@ -77,14 +80,14 @@ def _emulator(out: Path) -> Proc:
 class _Serve:
     """``python -m controller serve`` on vcan0 (this worktree's code: PYTHONPATH), its socket in ``out``."""
 
-    def __init__(self, out: Path, state_dir: Path, name: str, sock_dir: Path) -> None:
+    def __init__(self, out: Path, state_dir: Path, name: str, sock_dir: Path, extra: tuple[str, ...] = ()) -> None:
         self.sock = sock_dir / f"{name}.sock"
         self.log_dir = out / f"{name}-logs"
         argv = [sys.executable, "-m", "controller", "serve", "--interface", "socketcan", "--channel", CHANNEL,
                 "--rate", f"{RATE_HZ:g}", "--no-realtime", "--state-dir", str(state_dir), "--socket", str(self.sock),
                 "--log-dir", str(self.log_dir), "--run-id", name, "--rope-identification", "off",
                 "--set", f"bus.master_heartbeat_timeout_ms={MASTER_HB_TIMEOUT_MS:.0f}",
-                "--set", f"bus.drive_heartbeat_timeout_ms={DRIVE_HB_TIMEOUT_MS:.0f}"]
+                "--set", f"bus.drive_heartbeat_timeout_ms={DRIVE_HB_TIMEOUT_MS:.0f}", *extra]
         self.proc = Proc(name, argv, out)
 
     def up(self) -> tuple[Client, dict]:
@@ -157,14 +160,25 @@ def _sequence(tmp: Path) -> None:
 
 def _steps(tmp: Path, socks: Path) -> None:
     state = tmp / "state"
-    # 1. the first serve: no reference; the surveyed pose given; a goto; SIGTERM mid-way
+    # 1. the first serve, an empty state directory: it waits in needs-reference and not one RPDO1 target
+    #    changes until the surveyed pose is given; then a goto, and SIGTERM mid-way
+    dump = Candump(tmp)
     a = _Serve(tmp, state, "a", socks)
     try:
-        c, s = a.up()
-        assert s["state"] == "needs-reference" and s["reference"] is None, s
-        dock = _truth()
-        c.ok("reference", {"pose_m": dock})
-        _at_rest(c)
+        try:
+            c, s = a.up()
+            assert s["state"] == "needs-reference" and s["reference"] is None, s
+            k0 = s["cycle"]
+            c.wait(lambda s: s["cycle"] >= k0 + 8, 20.0 * PERIOD_S * SLOW, poll=0.5, what="8 cycles in needs-reference")
+            r = c.call("goto", {"pose_m": GOAL})
+            assert not r["ok"] and r["error"]["code"] == "refused", r
+            dock = _truth()
+            t_ref = time.time()  # candump's timestamps are the wall clock's
+            c.ok("reference", {"pose_m": dock})
+            s = _at_rest(c)
+            assert s["reference"]["source"] == "set" and dist_mm(s["pose_m"], dock) <= 10.0, s
+        finally:
+            capture = dump.stop()  # (what the kernel queued before the reference is long drained)
         c.ok("goto", {"pose_m": GOAL, "speed_m_s": SPEED_M_S})
         c.wait(lambda s: s["job"] is not None and s["job"]["progress"] >= 0.3, JOB_TIMEOUT_S, poll=0.25,
                what="30 % of the goto")
@@ -173,11 +187,19 @@ def _steps(tmp: Path, socks: Path) -> None:
         rc = a.terminate()
     assert rc == 0, a.proc.describe()
     assert "Traceback" not in a.proc.stderr(), a.proc.stderr()[-3000:]
+    targets: dict[int, list[int]] = {}
+    for f in read_candump_log(capture):
+        if 0x201 <= f.can_id <= 0x27F and len(f.data) == 6 and f.t < t_ref:
+            targets.setdefault(f.can_id - 0x200, []).append(pdo.decode_rpdo1(f.data).target_position)
+    assert sorted(targets) == sorted(NODES) and all(len(v) >= 8 for v in targets.values()), \
+        {n: len(v) for n, v in targets.items()}
+    assert all(len(set(v)) == 1 for v in targets.values()), {n: sorted(set(v))[:5] for n, v in targets.items()}
     ref = json.loads((state / "reference.json").read_text())
     assert ref["reason"] == "controlled stop" and ref["source"] == "set", ref
 
-    # 2. the same state directory, the robot where it stopped (the emulator never restarted)
-    b = _Serve(tmp, state, "b", socks)
+    # 2. the same state directory, the robot where it stopped (the emulator never restarted); started as
+    #    the unit starts it after its ExecStartPre= preflight (the first serve ran the preflight itself)
+    b = _Serve(tmp, state, "b", socks, ("--skip-preflight",))
     try:
         c, s = b.up()
         assert s["state"] == "idle", s
@@ -198,32 +220,3 @@ def _steps(tmp: Path, socks: Path) -> None:
     finally:
         rc = b.terminate()
     assert rc == 0, b.proc.describe()
-
-    # 3. an empty state directory: nothing moves until the surveyed pose is given
-    dump = Candump(tmp)
-    e = _Serve(tmp, tmp / "empty", "e", socks)
-    try:
-        c, s = e.up()
-        assert s["state"] == "needs-reference" and s["reference"] is None, s
-        k0 = s["cycle"]
-        c.wait(lambda s: s["cycle"] >= k0 + 8, 20.0 * PERIOD_S * SLOW, poll=0.5, what="8 cycles in needs-reference")
-        r = c.call("goto", {"pose_m": GOAL})
-        assert not r["ok"] and r["error"]["code"] == "refused", r
-        here = _truth()
-        t_ref = time.time()  # candump's timestamps are the wall clock's
-        c.ok("reference", {"pose_m": here})
-        s = _at_rest(c)
-        assert s["reference"]["source"] == "set" and dist_mm(s["pose_m"], here) <= 10.0, s
-        c.close()
-    finally:
-        rc = e.terminate()
-        time.sleep(1.0 + 0.1 * SLOW)  # candump drains what the kernel queued
-        capture = dump.stop()
-    assert rc == 0, e.proc.describe()
-    targets: dict[int, list[int]] = {}
-    for f in read_candump_log(capture):
-        if 0x201 <= f.can_id <= 0x27F and len(f.data) == 6 and f.t < t_ref:
-            targets.setdefault(f.can_id - 0x200, []).append(pdo.decode_rpdo1(f.data).target_position)
-    assert sorted(targets) == sorted(NODES) and all(len(v) >= 8 for v in targets.values()), \
-        {n: len(v) for n, v in targets.items()}
-    assert all(len(set(v)) == 1 for v in targets.values()), {n: sorted(set(v))[:5] for n, v in targets.items()}
