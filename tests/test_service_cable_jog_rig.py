@@ -5,6 +5,8 @@ at the pose the robot came to ends it in `idle` (the operator's way to the dock)
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from protocol.robot import load_robot
@@ -14,6 +16,10 @@ from service_harness import Serve, dist_mm, events, rpdo_targets
 pytestmark = [pytest.mark.slow, pytest.mark.paced]
 
 RATE = 0.05   # m/s, cable 1 paid out
+#: How often the client renews a jog, s: a pendant's or a joystick's rate, well inside the jog's 0.3 s
+#: hold. (Renewing as fast as the socket answers fills the loop's command queue, which takes at most 4
+#: a cycle: the contract's `busy`.)
+RENEW_S = 0.05
 
 
 def test_a_cable_jog_in_needs_reference_moves_its_cable_stops_when_not_renewed_or_stopped(tmp_path):
@@ -37,6 +43,7 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_stops_when_not_renewed_o
         job = c.ok("jog", {"cable_m_s": [RATE, 0.0, 0.0, 0.0]})["job"]
         k_start = c.status()["cycle"]
         while c.status()["cycle"] < k_start + 150:
+            time.sleep(RENEW_S)
             assert c.ok("jog", {"cable_m_s": [RATE, 0.0, 0.0, 0.0]})["job"] == job
             assert c.status()["state"] == "needs-reference"
         assert c.wait_job(job, 15)["outcome"] == "done"
@@ -49,6 +56,7 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_stops_when_not_renewed_o
         job = c.ok("jog", {"cable_m_s": [0.0, 0.0, -RATE, 0.0]})["job"]
         k_start = c.status()["cycle"]
         while c.status()["cycle"] < k_start + 50:
+            time.sleep(RENEW_S)
             c.ok("jog", {"cable_m_s": [0.0, 0.0, -RATE, 0.0]})
         c.ok("stop")
         assert c.wait_job(job, 15)["outcome"] == "stopped"
