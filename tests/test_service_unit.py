@@ -228,11 +228,11 @@ def _without_hardening(text: str) -> str:
 SECURITY = shutil.which("systemd-analyze")
 
 
-def _exposure(root: Path) -> float:
-    """Overall exposure of the unit installed under ``root`` (systemd-analyze security, offline)."""
-    proc = subprocess.run([SECURITY, "security", "--offline=true", f"--root={root}", "cablebot.service"],
+def _exposure(root: Path, name: str = "cablebot.service") -> float:
+    """Overall exposure of the unit ``name`` installed under ``root`` (systemd-analyze security, offline)."""
+    proc = subprocess.run([SECURITY, "security", "--offline=true", f"--root={root}", name],
                           capture_output=True, text=True, timeout=120)
-    m = re.search(r"Overall exposure level for cablebot\.service: (\d+\.\d+)", proc.stdout + proc.stderr)
+    m = re.search(rf"Overall exposure level for {re.escape(name)}: (\d+\.\d+)", proc.stdout + proc.stderr)
     assert m, proc.stdout + proc.stderr
     return float(m.group(1))
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from controller.cli import main
-from test_service_unit import CABLEBOT, HARDENING, _install, _unit, _verify
+from test_service_unit import CABLEBOT, HARDENING, _exposure, _install, _unit, _verify
 
 ROOT = Path(__file__).resolve().parents[1]
 SECURITY = shutil.which("systemd-analyze")
@@ -155,14 +155,6 @@ def test_both_units_pass_systemd_analyze_verify(tmp_path):
         proc = _verify(path)
         problems = [l for l in (proc.stdout + proc.stderr).splitlines() if path.name in l]
         assert proc.returncode == 0 and not problems, proc.stdout + proc.stderr
-
-
-def _exposure(root: Path, name: str) -> float:
-    proc = subprocess.run([SECURITY, "security", "--offline=true", f"--root={root}", name],
-                          capture_output=True, text=True, timeout=120)
-    m = re.search(rf"Overall exposure level for {re.escape(name)}: (\d+\.\d+)", proc.stdout + proc.stderr)
-    assert m, proc.stdout + proc.stderr
-    return float(m.group(1))
 
 
 @pytest.mark.skipif(SECURITY is None, reason="systemd-analyze not installed (Debian: apt-get install systemd)")
