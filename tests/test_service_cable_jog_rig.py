@@ -70,7 +70,16 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_stops_when_not_renewed_o
         rc = srv.terminate()
     assert rc == 0, srv.err()
     run = srv.run_dir()
-    targets = rpdo_targets(run)
+    trans = [(e["detail"]["from"], e["detail"]["to"], e["detail"]["event"]) for e in events(run) if e["kind"] == "service"]
+    k_ref = next(e["cycle"] for e in events(run) if e["kind"] == "service" and e["detail"]["event"] == "referenced")
+    sent = rpdo_targets(run)
+    # One RPDO per drive per cycle from cycle 0 (the index is the cycle). Up to the reference weighed the
+    # service holds the targets (and its jogs move them); from there the IPK's lengths at the pose given,
+    # rounded to counts, take over: within a count of where the cables were (1 count = 24 um).
+    assert all(len(v) == len(sent[nodes[0]]) for v in sent.values())
+    targets = {n: v[:k_ref] for n, v in sent.items()}
+    for n in nodes:
+        assert max(abs(x - targets[n][-1]) for x in sent[n][k_ref:]) <= 1, (n, sorted(set(sent[n][k_ref:]))[:5])
     for n in (nodes[1], nodes[3]):
         assert len(set(targets[n])) == 1, (n, sorted(set(targets[n]))[:5])   # only cables 1 and 3 moved
     t3 = targets[nodes[2]]
@@ -90,8 +99,7 @@ def test_a_cable_jog_in_needs_reference_moves_its_cable_stops_when_not_renewed_o
     long = t1[moves[-1] + 1] - t1[split]
     assert 0 < short < RATE * 0.6 * cpm            # 0.3 s at 0.05 m/s and its ramps: under 30 mm
     assert long > RATE * 1.2 * cpm > 2 * short     # 1.5 s renewed: over 60 mm
-    assert t1[-1] == t1[moves[-1] + 1]             # at rest after it, until the end
-    trans = [(e["detail"]["from"], e["detail"]["to"], e["detail"]["event"]) for e in events(run) if e["kind"] == "service"]
+    assert t1[-1] == t1[moves[-1] + 1]             # at rest after it, until the reference
     assert trans.count(("needs-reference", "needs-reference", "jog-cable")) == 3
     assert trans.count(("needs-reference", "needs-reference", "jog-cable-done")) == 3
     assert ("needs-reference", "idle", "referenced") in trans
