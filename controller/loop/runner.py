@@ -493,14 +493,14 @@ class Controller:
             io.begin_cycle(k)
             io.send_sync()
             t0 = perf()
-            # A drive declared lost is not waited for (lockstep would spend 0.5 s per cycle on it
-            # until the controlled stop ends): the others answer within a period or two.
+            # A drive or a load cell declared lost is not waited for (lockstep would spend 0.5 s per
+            # cycle on it until the controlled stop ends): the others answer within a period or two.
             io.wait_tpdos(wait_lost_s if lost_any else wait_s)
             t_wait = (perf() - t0) / 1000.0
             # read (supervision first: a fault quick-stops every drive in this very cycle)
             group.step(k, io)
             phase = group.phase
-            lost_any = any(group.lost)
+            lost_any = any(group.lost) or any(group.lc_lost)
             if hooks is not None:
                 hooks.before_compute(k, t_s, t_rec)  # (may quick-stop or re-enable the group)
                 phase = group.phase

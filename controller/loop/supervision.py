@@ -143,6 +143,8 @@ class DriveGroup:
         self._lc_wall = [0.0] * self.n
         self._lchb_mark = [None] * self.n
         self._lchb_wall = [0.0] * self.n
+        # cable i's load cell declared lost (its own TPDO or heartbeat timed out): not waited for either
+        self.lc_lost = [False] * self.n
 
     # ---- phase control ---------------------------------------------------------------------------
     def _enter(self, phase: str, cycle: int) -> None:
@@ -180,6 +182,7 @@ class DriveGroup:
             return
         self.faults.clear()
         self.lost = [False] * self.n
+        self.lc_lost = [False] * self.n
         self._resets = [0] * self.n
         self.stop_reason = ""
         self.quick_stop_cycle = -1
@@ -255,6 +258,7 @@ class DriveGroup:
             wall_ms = (now - self._lc_wall[i]) * 1000.0
             if not wall or wall_ms > lim.tpdo_timeout_s * 1000.0:
                 why = f" ({wall_ms:.0f} ms)" if wall else ""
+                self.lc_lost[i] = True
                 self.quick_stop_all(cycle, f"{who}: no TPDO for {age_c} cycles{why}", node, "tpdo")
                 return True
         if lc is not None and io.lc_hb_count[i] > 0:
@@ -263,6 +267,7 @@ class DriveGroup:
                 age = min(age, (now - self._lchb_wall[i]) * 1000.0)
             if age > lim.heartbeat_timeout_ms:
                 self.events.append((cycle, "heartbeat", lc, {"lost": True, "age_ms": round(age, 1), "cable": i + 1}))
+                self.lc_lost[i] = True
                 self.quick_stop_all(cycle, f"{who}: heartbeat lost ({age:.0f} ms)", lc, "heartbeat")
                 return True
             if io.lc_hb_state[i] != obj.NMT_STATE_OPERATIONAL:
