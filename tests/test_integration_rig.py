@@ -58,11 +58,14 @@ def test_a_drive_fault_quick_stops_every_drive_in_the_same_cycle(tmp_path):
                                 rig_hooks=_at_sync(120, lambda rig: rig.write_hook(1, obj.HOOK_RAISE_FAULT, obj.EMCY_OVERCURRENT)))
     assert summary["stop_reason"] == "fault"
     assert summary["faults"][0]["node"] == 2
+    assert f"EMCY 0x{obj.EMCY_OVERCURRENT:04X}" in summary["faults"][0]["reason"], summary["faults"]
     frames = _frames(summary["run_dir"])
-    # the first frame that tells the controller about the fault: EMCY or a faulted statusword of node 2
+    # the first frame that tells the controller about the fault: its EMCY or a faulted statusword of node 2
+    # (the injected overcurrent's EMCY: the fault of the run, named first, is that one)
     first = None
+    over = obj.EMCY_OVERCURRENT.to_bytes(2, "little")
     for k, m in enumerate(frames):
-        if m.is_rx and m.arbitration_id == 0x082 and m.data[:2] != b"\x00\x00":
+        if m.is_rx and m.arbitration_id == 0x082 and m.data[:2] == over:
             first = k
             break
         if m.is_rx and m.arbitration_id == 0x182 and decode_statusword(int.from_bytes(m.data[:2], "little")) in (

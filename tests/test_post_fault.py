@@ -26,6 +26,8 @@ from hypothesis import strategies as st
 from controller.commands.run import exit_code, run_embedded
 from controller.loop.post_fault import LIMIT_S, REST_HOLD_S, REST_SPEED_M_S, PostFaultRecording, RestCriterion
 from controller.loop.runner import RunOptions, check_options
+from controller.report.budget import summary_dict
+from controller.report.load import load_run
 from protocol.errors import InputError
 from protocol.robot import load_robot
 from winch_emulator.scenario import load_scenario, parse_scenario
@@ -229,6 +231,16 @@ def _check_figures_against_the_rows(s, rows, events):
     for cob in range(0x201, 0x205):
         targets = {h[cob][2:6] for h in held if cob in h}  # (can.log may lack the last cycle's last frames)
         assert len(targets) == 1, (hex(cob), targets)
+    # the cycle times of the recording after the stop (every drive stopped) are counted apart from those
+    # of the controlled cycles, in the summary and in the report's budget
+    t = _col(rows, "t_cycle_us")
+    ts, tc = s["cycle_time_stopped_us"], s["cycle_time_us"]
+    assert ts["cycles"] == done
+    assert ts["p50"] == pytest.approx(float(np.percentile(t[phase == 4], 50)))
+    assert tc["p99"] == pytest.approx(float(np.percentile(t[phase != 4], 99)))
+    assert tc["max"] == pytest.approx(float(t[phase != 4].max()))
+    bud = summary_dict(load_run(s["run_dir"]))
+    assert bud["cycles_stopped"] == done and bud["stages"]["cycle"]["n"] == len(rows) - done
 
 
 def _rpdos(run_dir):

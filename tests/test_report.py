@@ -89,6 +89,13 @@ def _read_csv_independently(path: Path) -> dict[str, np.ndarray]:
     return {k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows]) for k in rows[0]}
 
 
+def _controlled(cycles: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The rows of the cycles that controlled the drives: phase not ``done`` (4), which the budget
+    counts apart (the last cycle here)."""
+    keep = cycles["phase"] != 4
+    return {k: v[keep] for k, v in cycles.items()}
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     run = _copy(tmp_path_factory.mktemp("report"))
@@ -119,7 +126,9 @@ def test_figures_are_png_files_and_embedded_in_the_html(report):
 
 def test_budget_table_matches_the_records(report):
     run, _result, md, _html = report
-    cycles = _read_csv_independently(run / "cycles.csv")
+    every = _read_csv_independently(run / "cycles.csv")
+    cycles = _controlled(every)
+    assert every["phase"][-1] == 4 and cycles["phase"].size == every["phase"].size - 1
     rows = _table_rows(_section(md, "Budget"))
     meta = _run_json(run)
     budgets = meta["budgets_us"] | {"cycle": meta["budgets_us"].get("cycle", meta["period_us"])}
@@ -141,7 +150,7 @@ def test_budget_table_matches_the_records(report):
 
 def test_lateness_summary_histogram_and_overruns(report):
     run, _result, md, _html = report
-    cycles = _read_csv_independently(run / "cycles.csv")
+    cycles = _controlled(_read_csv_independently(run / "cycles.csv"))
     late = cycles["lateness_us"]
     sec = _section(md, "Lateness")
     line = re.search(r"^T: 0 \(.*\) P:\s*(\S+) I:(\d+) C:\s*(\d+) Min:\s*(\d+) Act:\s*(\d+) Avg:\s*(\d+) Max:\s*(\d+)$",
@@ -355,7 +364,9 @@ def test_cli_exit_codes(tmp_path):
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert out["problems"] == ["can.log is missing"]
-    assert out["budget"]["stages"]["cycle"]["n"] == len(_read_csv_independently(FIXTURE / "cycles.csv")["cycle"])
+    every = _read_csv_independently(FIXTURE / "cycles.csv")
+    assert out["budget"]["stages"]["cycle"]["n"] == len(_controlled(every)["cycle"]) == len(every["cycle"]) - 1
+    assert out["budget"]["cycles_stopped"] == 1
 
 
 CYCLICTEST_OUTPUT = """# /dev/cpu_dma_latency set to 0us

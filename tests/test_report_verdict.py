@@ -123,8 +123,9 @@ def test_the_verdict_names_outcome_tracking_cycle_time_overruns_and_faults(repor
     if name in ("run_dynamic", "run_estimator_fault"):  # over the motion's rows (phase 1) since 2026-12-23
         err = np.sqrt(sum((cyc[f"true_{a}"] - cyc[f"desired_{a}"]) ** 2 for a in "xyz")) * 1e3
         assert tr["max"] == pytest.approx(np.nanmax(err[cyc["phase"] == 1]), abs=1e-3)
-    # cycle compute against the period, recomputed from cycles.csv
-    t = cyc["t_cycle_us"][np.isfinite(cyc["t_cycle_us"])]
+    # cycle compute against the period, recomputed from cycles.csv over the cycles that controlled the
+    # drives (phase done, every drive stopped, is counted apart)
+    t = cyc["t_cycle_us"][np.isfinite(cyc["t_cycle_us"]) & (cyc["phase"] != 4)]
     p50, p99 = np.percentile(t, [50, 99])
     period = meta["period_us"]
     value = rows["Cycle compute"][1]
@@ -146,7 +147,7 @@ def test_a_paced_run_is_judged_on_its_overruns_and_real_time_grant(reports):
     assert skipped > 0  # the recording keeps only runs with an overrun (record_run_small.py)
     periods = len(cyc["cycle"]) + skipped
     assert rows["Overruns"][0] == ("WARN" if skipped <= 0.01 * periods else "FAIL")
-    late = cyc["lateness_us"]
+    late = cyc["lateness_us"][cyc["phase"] != 4]   # (the controlled cycles: phase done apart)
     assert f"start lateness p99 {human(np.percentile(late, 99))} us" in rows["Overruns"][1]
     rt = _meta(run)["realtime"]
     assert rows["Real-time grant"][0] == ("PASS" if rt["sched_fifo"] and rt["mlockall"] else "WARN")
@@ -166,7 +167,8 @@ def test_the_marks_follow_the_recorded_bounds(tmp_path):
     run = _copy(tmp_path, "run_dynamic")
     meta = _meta(run)
     tr_max = meta["summary"]["tracking_error_mm"]["max"]
-    t = _cycles(run)["t_cycle_us"]
+    cyc = _cycles(run)
+    t = cyc["t_cycle_us"][cyc["phase"] != 4]
     robot = meta["robot"]
 
     def judge(**edit) -> dict[str, list[str]]:

@@ -612,6 +612,10 @@ class Controller:
         t = kept.get("t_cycle_us", np.zeros(0))
         phase = kept.get("phase", np.zeros(0))
         running = phase == PHASE_CODES[RUNNING]
+        # The cycle times are those of the cycles that control the drives; the ones with every drive
+        # stopped (phase done: the last cycle, the post-fault recording, a faulted service) apart.
+        stopped = phase == PHASE_CODES[DONE] if phase.size == t.size else np.zeros(t.size, dtype=bool)
+        t_stop, t = t[stopped], t[~stopped]
 
         def pct(a, q):
             a = a[np.isfinite(a)]
@@ -641,6 +645,8 @@ class Controller:
             "overruns": int(loop.overruns) if loop is not None else 0,
             "skipped_periods": int(loop.skipped_total) if loop is not None else 0,
             "cycle_time_us": {"p50": pct(t, 50), "p99": pct(t, 99), "max": float(np.nanmax(t)) if t.size else math.nan},
+            "cycle_time_stopped_us": {"cycles": int(t_stop.size), "p50": pct(t_stop, 50), "p99": pct(t_stop, 99),
+                                      "max": float(np.nanmax(t_stop)) if t_stop.size else math.nan},
             "pose_error_mm": rms_max(pe[running] if pe.size else pe),
             "tracking_error_mm": rms_max(tr[running] if tr.size else tr),
             "ipk_iterations": {"mean": float(np.nanmean(it_run)) if it_run.size else math.nan,

@@ -3,6 +3,12 @@
 Inputs are the columns of ``cycles.csv`` (microseconds) and the budgets and period of ``run.json``.
 Percentiles are numpy's default (linear interpolation between order statistics) over the finite
 values of a column; a stage the loop did not time (empty cells) has no statistics.
+
+The budget is that of the cycles that control the drives: the cycles of phase ``done`` (every drive
+stopped: the last cycle of a run, a service's ``faulted`` wait, the embedded rig's recording after a
+fault stop until the platform is at rest, controller/loop/post_fault.py) command nothing, and the
+estimator there may work on a robot its model no longer describes (a broken cable), so they are
+counted apart (:func:`stopped_cycles`), not in the stage, lateness and overrun figures.
 """
 
 from __future__ import annotations
@@ -16,6 +22,9 @@ import numpy as np
 from controller.loop.records import STAGES
 
 from .load import RunData
+
+#: The ``phase`` column's code of a cycle with every drive stopped (controller/loop/runner.py PHASE_CODES).
+DONE_PHASE = 4
 
 #: Rows of the budget table: the stages, then the whole cycle.
 BUDGET_ROWS = STAGES + ("cycle",)
@@ -51,6 +60,18 @@ def stats(values: np.ndarray) -> Stats | None:
         return None
     p50, p99, p999 = np.percentile(v, [50.0, 99.0, 99.9])
     return Stats(int(v.size), float(v.min()), float(p50), float(p99), float(p999), float(v.max()), float(v.mean()))
+
+
+def controlled(data: RunData) -> np.ndarray:
+    """Mask of the cycles that control the drives: every phase but ``done`` (all True without a phase
+    column, e.g. an older run folder)."""
+    phase = data.col("phase")
+    return ~(phase == DONE_PHASE)
+
+
+def stopped_cycles(data: RunData) -> Stats | None:
+    """Cycle compute time (us) of the cycles with every drive stopped (phase ``done``), None if none."""
+    return stats(data.col("t_cycle_us")[~controlled(data)])
 
 
 @dataclass
@@ -108,8 +129,9 @@ def budget_table(data: RunData) -> list[BudgetRow]:
     budgets = stage_budgets(data)
     period = period_us(data)
     rows: list[BudgetRow] = []
+    mask = controlled(data)
     for name in BUDGET_ROWS:
-        col = data.col(f"t_{name}_us")
+        col = data.col(f"t_{name}_us")[mask]
         st = stats(col)
         budget = budgets.get(name, math.nan)
         over = int(np.sum(col[np.isfinite(col)] > budget)) if math.isfinite(budget) else 0
@@ -150,7 +172,7 @@ class Lateness:
 
 def lateness(data: RunData, buckets: int | None = None) -> Lateness:
     """Lateness statistics and a 1 us histogram over ``buckets`` buckets (default: up to the period)."""
-    col = data.col("lateness_us")
+    col = data.col("lateness_us")[controlled(data)]
     v = col[np.isfinite(col)]
     st = stats(v)
     if buckets is None:
@@ -177,9 +199,10 @@ class Overruns:
 
 def overruns(data: RunData) -> Overruns:
     period = period_us(data)
-    t = data.col("t_cycle_us")
-    skipped = data.col("skipped")
-    late = data.col("lateness_us")
+    mask = controlled(data)
+    t = data.col("t_cycle_us")[mask]
+    skipped = data.col("skipped")[mask]
+    late = data.col("lateness_us")[mask]
     ok = np.isfinite(skipped)
     over = int(np.sum(t[np.isfinite(t)] > period)) if math.isfinite(period) else 0
     late_n = int(np.sum(late[np.isfinite(late)] > period)) if math.isfinite(period) else 0
@@ -201,9 +224,13 @@ def summary_dict(data: RunData) -> dict[str, Any]:
     rows = budget_table(data)
     late = lateness(data)
     ov = overruns(data)
+    stopped = stopped_cycles(data)
     return {
         "period_us": period_us(data),
         "cycles": data.n_cycles,
+        # the cycles with every drive stopped, not in the figures below (see the module docstring)
+        "cycles_stopped": int(np.sum(~controlled(data))),
+        "stopped_cycle_us": stopped.to_dict() if stopped else None,
         "stages": {r.name: (r.stats.to_dict() if r.stats else {"n": 0}) | {"budget_us": r.budget_us,
                                                                           "over_budget": r.over_budget}
                    for r in rows},

@@ -85,7 +85,8 @@ def stage_times(data: RunData, path: Path) -> Path | None:
         return None
     fig, ax = _new(2, 1)
     a = ax[0, 0]
-    series = [data.col(f"t_{r.name}_us") for r in present]
+    mask = budget.controlled(data)   # (the budget's cycles: those with every drive stopped apart)
+    series = [data.col(f"t_{r.name}_us")[mask] for r in present]
     series = [s[np.isfinite(s)] for s in series]
     a.boxplot(series, whis=(1, 99), showfliers=True, flierprops={"markersize": 2})
     a.set_xticks(range(1, len(present) + 1), [r.name for r in present])

@@ -140,9 +140,17 @@ def budget_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
             continue
         rows.append([r.name, str(s.n), fmt(s.min), fmt(s.p50), fmt(s.p99), fmt(s.p999), fmt(s.max),
                      fmt(r.budget_us), str(r.over_budget), _pct(r.share_of_period_p99)])
+    n_ctl = int(budget.controlled(data).sum())
     doc.add(Para(f"Compute time per stage and for the whole cycle (read to the final targets: the safety stage included), us, over "
-                 f"{data.n_cycles} cycles; period {fmt(period)} us. Percentiles are linear interpolations "
+                 f"the {n_ctl} cycles that controlled the drives; period {fmt(period)} us. Percentiles are linear interpolations "
                  f"(numpy). \"over\" counts the cycles above the budget."))
+    stopped = budget.stopped_cycles(data)
+    if stopped is not None:
+        # (after a fault stop on the embedded rig these are the post-fault recording: many, and costly)
+        doc.add(Para(f"Not in the table: {stopped.n} cycles with every drive stopped (phase done: the run's last "
+                     f"cycle, a service's faulted wait, the recording after a fault stop until the platform is "
+                     f"at rest), which command nothing: cycle p50 {fmt(stopped.p50)}, p99 {fmt(stopped.p99)}, "
+                     f"max {fmt(stopped.max)} us."))
     wait = budget.stats(data.col("t_wait_us"))
     if wait is not None:
         # waiting for the drives' TPDOs is not compute: shown apart, not part of t_cycle_us
