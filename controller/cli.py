@@ -15,7 +15,7 @@ import sys
 import traceback
 from typing import Any, Sequence
 
-from protocol.errors import InputError
+from protocol.errors import ConfigurationError, InputError
 
 # Sub-command modules, in the order `cablebot --help` lists them.
 COMMANDS = ("ipk", "fpk", "run", "report", "bench", "study", "check", "service", "serve", "ctl")
@@ -84,6 +84,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         sys.stderr.write(f"cablebot {args.command}: error: {exc}\n")
         return 2
+    except ConfigurationError as exc:   # the deployment refused to move the robot (cli.md: exit 3)
+        sys.stderr.write(f"cablebot {args.command}: refused: {exc}\n")
+        return 3
     except KeyboardInterrupt:
         sys.stderr.write(f"cablebot {args.command}: interrupted\n")
         return 130

@@ -10,6 +10,9 @@ the fast tier, the whole path under ``slow``.
 from __future__ import annotations
 
 import csv
+import json
+import subprocess
+import sys
 import time
 import itertools
 from pathlib import Path
@@ -150,6 +153,23 @@ def test_a_drive_that_refuses_the_load_cell_object_fails_the_configuration_namin
     msg = str(err.value)
     assert msg.startswith("drive 2: TPDO1 mapping 0x1A00:03 = 0x21000010 (object 0x2100:00/16) refused: "
                           "SDO abort 0x06040041"), msg
+
+
+def test_cablebot_run_says_a_refused_mapping_in_one_line_exits_3_and_records_it(tmp_path):
+    # cli.md: the configuration phase refusing to move the robot is exit 3 (as a failed preflight), not
+    # an internal error (1); the run folder keeps the refusal (the summary's fault, the events)
+    p = subprocess.run([sys.executable, "-m", "controller", "run", "--plant-set", "winch.2.eds=servo_drive_b.eds",
+                        "--duration", "1", "--lockstep", "--no-report", "--log-dir", str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 3, p.stderr
+    assert p.stderr.count("\n") == 1 and p.stderr.startswith("cablebot run: refused: drive 2: TPDO1 mapping 0x1A00:03"), p.stderr
+    (run,) = [d for d in tmp_path.iterdir() if (d / "run.json").exists()]
+    summary = json.loads((run / "run.json").read_text())["summary"]
+    assert summary["stop_reason"] == "refused" and summary["cycles"] == 0
+    (f,) = summary["faults"]
+    assert f["kind"] == "configuration" and f["reason"].startswith("drive 2: TPDO1 mapping") and f["cycle"] == -1
+    events = [json.loads(x) for x in (run / "events.jsonl").read_text().splitlines()]
+    assert [e["detail"]["reason"] for e in events if e["kind"] == "stop"] == ["refused"]
 
 
 @pytest.fixture

@@ -35,7 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from protocol import objects as obj
-from protocol.errors import InputError
+from protocol.errors import ConfigurationError, InputError
 
 from controller.loop import realtime
 from controller.loop.can_io import CanIO
@@ -248,6 +248,14 @@ class Controller:
             reason = self._run(network, io, rec)
         except InputError:
             reason = "refused"
+            raise
+        except ConfigurationError as exc:
+            # the configuration phase refused to move the robot: on record with its reason (the
+            # summary's faults, an event), then on to the front end (cli.py: exit 3)
+            reason = "refused"
+            self.refusal = exc
+            rec.event(0.0, -1, "fault", None, {"reason": str(exc), "kind": "configuration"})
+            rec.event(0.0, -1, "stop", None, {"reason": "refused"})
             raise
         except KeyboardInterrupt:
             reason = "interrupted"
@@ -633,6 +641,8 @@ class Controller:
         group = getattr(self, "group", None)
         loop = getattr(self, "loop", None)
         faults = [f.to_dict() for f in group.faults] if group is not None else []
+        if not faults and getattr(self, "refusal", None) is not None:
+            faults = [{"cycle": -1, "node": None, "kind": "configuration", "reason": str(self.refusal)}]
         it_run = it[running] if it.size else it
         me = kept.get("mass_est_kg", np.zeros(0))
         me = me[running] if me.size else me

@@ -42,6 +42,7 @@ from typing import Any, Callable, Sequence
 from protocol import cia402
 from protocol import objects as obj
 from protocol.cia402 import COMMAND_OPS, Command, State
+from protocol.errors import ConfigurationError  # noqa: F401 - raised here, and importable from here as before
 
 # Phases of the group.
 ENABLING, RUNNING, QUICK_STOP, SHUTDOWN, DONE = "enabling", "running", "quick_stop", "shutdown", "done"
@@ -429,10 +430,6 @@ def drive_config_from_robot(robot: Any, period_s: float) -> DriveConfig:
 def eds_path() -> str:
     """The packaged EDS of the winch drive."""
     return str(resources.files("protocol").joinpath("winch_drive.eds"))
-
-
-class ConfigurationError(RuntimeError):
-    """The configuration phase failed (a drive did not boot, an SDO was refused...)."""
 
 
 class _LoadCellLayout:
