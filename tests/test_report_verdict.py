@@ -290,6 +290,37 @@ def test_every_summary_key_is_shown_grouped_with_a_label_and_in_the_appendix(rep
                f"{safety['targets_clamped_cycles']} | cycles |" in run_sec
 
 
+def test_the_post_fault_bus_line_and_stopped_cycle_keys_have_labels(tmp_path):
+    """The summary keys of today's recorder after a fault stop (post_fault.py's figures, every one of
+    them), the bus lines and the stopped cycles' times are labelled, grouped, never raw keys."""
+    from types import SimpleNamespace
+
+    from controller.loop.post_fault import PostFaultRecording
+
+    rec = PostFaultRecording(4)
+    truth = SimpleNamespace(pose_m=np.array([1.0, 2.0, 0.5]), velocity_m_s=np.zeros(3),
+                            tensions_tower_N=np.array([9e3, 0.0, 8e3, 7e3]), mass_kg=258.6)
+    k = 0
+    while k == 0 or rec.active:
+        rec.step(k * 0.01, k * 0.01, 100 + k, True, truth)
+        k += 1
+    run = _copy(tmp_path, "run_dynamic")
+    meta = _meta(run)
+    meta["summary"]["post_fault"] = rec.summary()
+    meta["summary"]["cycle_time_stopped_us"] = {"cycles": 101, "p50": 4501.0, "p99": 8578.0, "max": 10686.0}
+    meta["summary"]["bus_lines"] = [{"name": "can0", "bitrate_bit_s": 1e6, "max_load": 0.6, "load_mean": 0.11,
+                                     "load_max": 0.13, "bits_per_cycle_max": 1315, "drives": [1, 2, 3, 4]}]
+    (run / "run.json").write_text(json.dumps(meta))
+    md = write_report(run, figures=False).markdown.read_text()
+    run_sec = md.split("## Appendix: the summary as recorded", 1)[0]
+    assert "Other recorded figures" not in run_sec
+    after = run_sec.split("### After the fault stop", 1)[1].split("\n#", 1)[0]
+    assert "| outcome | at rest | - |" in after and "| lowest z (the pond's surface is z = 0) | 0.5 | m |" in after
+    assert "| peak tension at each tower (cables 1..n) | [9000, 0, 8000, 7000] | N |" in after
+    assert "| cycles with every drive stopped (not in the budget) | 101 | cycles |" in run_sec
+    assert "| line 1: drives (node ids) | [1, 2, 3, 4] | - |" in run_sec
+
+
 def test_a_key_no_label_names_is_shown_under_its_raw_name(tmp_path):
     run = _copy(tmp_path, "run_dynamic")
     meta = _meta(run)

@@ -15,10 +15,10 @@ from typing import Any
 
 from .numbers import human, human_json
 
-CONFIGURATION, TIMING, MOTION, ESTIMATOR, SAFETY, STARTUP, OTHER = (
-    "Configuration", "Timing", "Tracking and solvers", "Estimator and payload", "Safety counters", "Start-up times",
-    "Other recorded figures")
-GROUPS = (CONFIGURATION, TIMING, MOTION, ESTIMATOR, SAFETY, STARTUP, OTHER)
+CONFIGURATION, TIMING, BUS, MOTION, ESTIMATOR, SAFETY, AFTER_FAULT, STARTUP, OTHER = (
+    "Configuration", "Timing", "Bus lines", "Tracking and solvers", "Estimator and payload", "Safety counters",
+    "After the fault stop (the platform, from the plant's truth)", "Start-up times", "Other recorded figures")
+GROUPS = (CONFIGURATION, TIMING, BUS, MOTION, ESTIMATOR, SAFETY, AFTER_FAULT, STARTUP, OTHER)
 
 # (dotted-key pattern, group, label, unit). Patterns are full matches; the first that matches wins.
 # "{1}" in a label is the pattern's first group.
@@ -46,7 +46,17 @@ LABELS: tuple[tuple[str, str, str, str], ...] = (
     (r"overruns", TIMING, "overruns (cycles that missed their period)", ""),
     (r"skipped_periods", TIMING, "periods skipped", ""),
     (r"cycle_time_us\.(p50|p99|max)", TIMING, "cycle compute {1}", "us"),
+    (r"cycle_time_stopped_us\.cycles", TIMING, "cycles with every drive stopped (not in the budget)", "cycles"),
+    (r"cycle_time_stopped_us\.(p50|p99|max)", TIMING, "cycle compute {1}, every drive stopped", "us"),
     (r"dropped_rows", TIMING, "cycle rows the recorder dropped (queue full)", ""),
+    # bus lines (controller/loop/runner.py _bus_lines: per line, numbered from 1)
+    (r"bus_lines\.(\d+)\.name", BUS, "line {1}: name", ""),
+    (r"bus_lines\.(\d+)\.bitrate_bit_s", BUS, "line {1}: bitrate", "bit/s"),
+    (r"bus_lines\.(\d+)\.max_load", BUS, "line {1}: load limit (`bus.max_load`)", ""),
+    (r"bus_lines\.(\d+)\.load_mean", BUS, "line {1}: bus load, mean over the cycles", ""),
+    (r"bus_lines\.(\d+)\.load_max", BUS, "line {1}: bus load, max of a cycle", ""),
+    (r"bus_lines\.(\d+)\.bits_per_cycle_max", BUS, "line {1}: bits in a cycle, max", "bit"),
+    (r"bus_lines\.(\d+)\.drives", BUS, "line {1}: drives (node ids)", ""),
     (r"tx_drops", TIMING, "frames the bus refused at send", ""),
     # motion
     (r"tracking_error_mm\.(rms|max)", MOTION, "tracking error (true - desired pose) {1}", "mm"),
@@ -82,6 +92,29 @@ LABELS: tuple[tuple[str, str, str, str], ...] = (
     (r"safety\.targets_clamped_cycles", SAFETY, "cycles with a target clamped to the drives' speed and "
      "acceleration", "cycles"),
     (r"stop_reason", SAFETY, "stop reason", ""),
+    # after a fault stop on the embedded rig (controller/loop/post_fault.py)
+    (r"post_fault", AFTER_FAULT, "recording after a fault stop", ""),
+    (r"post_fault\.outcome", AFTER_FAULT, "outcome", ""),
+    (r"post_fault\.fault_cycle", AFTER_FAULT, "fault at cycle", ""),
+    (r"post_fault\.fault_t_s", AFTER_FAULT, "fault at", "s"),
+    (r"post_fault\.recorded_s", AFTER_FAULT, "recorded after the fault", "s"),
+    (r"post_fault\.at_rest_after_s", AFTER_FAULT, "at rest after the fault", "s"),
+    (r"post_fault\.rest\.speed_m_s", AFTER_FAULT, "at rest: speed under", "m/s"),
+    (r"post_fault\.rest\.hold_s", AFTER_FAULT, "at rest: held for", "s"),
+    (r"post_fault\.limit_s", AFTER_FAULT, "recording limit", "s"),
+    (r"post_fault\.truth_cycles", AFTER_FAULT, "cycles with the plant's truth", "cycles"),
+    (r"post_fault\.pose_at_fault_m", AFTER_FAULT, "pose at the fault (x, y, z)", "m"),
+    (r"post_fault\.pose_end_m", AFTER_FAULT, "pose at the end (x, y, z)", "m"),
+    (r"post_fault\.speed_end_m_s", AFTER_FAULT, "speed at the end", "m/s"),
+    (r"post_fault\.displacement_m", AFTER_FAULT, "displacement, fault to end", "m"),
+    (r"post_fault\.lowest_z_m", AFTER_FAULT, "lowest z (the pond's surface is z = 0)", "m"),
+    (r"post_fault\.lowest_z_after_s", AFTER_FAULT, "lowest z reached after the fault", "s"),
+    (r"post_fault\.lowest_z_pose_m", AFTER_FAULT, "pose at the lowest z (x, y, z)", "m"),
+    (r"post_fault\.peak_speed_m_s", AFTER_FAULT, "peak speed", "m/s"),
+    (r"post_fault\.peak_tensions_tower_N", AFTER_FAULT, "peak tension at each tower (cables 1..n)", "N"),
+    (r"post_fault\.peak_tension_N", AFTER_FAULT, "peak tension, any tower", "N"),
+    (r"post_fault\.peak_tension_cable", AFTER_FAULT, "peak tension's cable", ""),
+    (r"post_fault\.(.+)", AFTER_FAULT, "{1}", ""),
     # start-up: seconds from the command's start (controller/loop/runner.py wall)
     (r"wall_s\.constructed", STARTUP, "controller built (robot model, solvers)", "s"),
     (r"wall_s\.rig_built", STARTUP, "embedded rig built (drives, plant)", "s"),
@@ -97,6 +130,8 @@ LABELS: tuple[tuple[str, str, str, str], ...] = (
 PER_DRIVE = {"tpdo_rejected": "TPDOs rejected (implausible jump)", "tpdo_bad_length": "TPDOs of a wrong length"}
 #: Keys whose null means the feature was off (the recorder writes null then).
 OFF_WHEN_NULL = ("mass_estimate_kg", "rope_identification")
+#: Keys whose null says something else (the text shown for it).
+NULL_TEXT = {"post_fault": "none (no fault stop, or no plant truth to record)"}
 _COMPILED = [(re.compile(p), g, label, unit) for p, g, label, unit in LABELS]
 
 
@@ -163,6 +198,8 @@ def grouped(summary: dict[str, Any], run: dict[str, Any] | None = None) -> dict[
             v = len(v) if isinstance(v, list) else v
         if v is None and key in OFF_WHEN_NULL:
             v = "off"
+        elif v is None and key in NULL_TEXT:
+            v = NULL_TEXT[key]
         items.append((key, v))
     if isinstance(faults, list) and faults and "faults" not in flat:
         items.append(("faults", len(faults)))
