@@ -229,7 +229,8 @@ def _check_figures_against_the_rows(s, rows, events):
     assert phase[-1] == 4 and done > 1
     held = _rpdos(s["run_dir"])[-done:]
     for cob in range(0x201, 0x205):
-        targets = {h[cob][2:6] for h in held if cob in h}  # (can.log may lack the last cycle's last frames)
+        assert all(cob in h for h in held), hex(cob)   # (every cycle's frames, the last one's too: drain_echoes)
+        targets = {h[cob][2:6] for h in held}
         assert len(targets) == 1, (hex(cob), targets)
     # the cycle times of the recording after the stop (every drive stopped) are counted apart from those
     # of the controlled cycles, in the summary and in the report's budget

@@ -62,6 +62,8 @@ class FrameListener(can.Listener):
         # COB-ID, not by msg.is_rx: python-can's socketcan sets is_rx from MSG_DONTROUTE, and on vcan
         # every frame is local, so is_rx is False for the drives' frames too (python-can #1274).
         if msg.arbitration_id in io.own_ids and not msg.is_extended_id:
+            if msg.arbitration_id in io.sent_ids:
+                io.echoes[line] += 1   # (one of the frames _send counted: drain_echoes waits for them)
             return
         io.rx_frames[line] += 1
         dlc = len(msg.data)
@@ -284,6 +286,8 @@ class CanIO:
         self.own_ids: frozenset[int] = frozenset(
             [obj.COB_SYNC, obj.COB_NMT, obj.COB_HEARTBEAT + self.master_node_id]
             + [obj.COB_RPDO1 + nid for nid in self.node_ids] + [0x600 + nid for nid in self.node_ids + lc_ids])
+        # ... of which those sent through _send (counted in sent; the SDO requests go through canopen)
+        self.sent_ids: frozenset[int] = frozenset(x for x in self.own_ids if not 0x600 <= x < 0x680)
         # caches (notifier threads write, cycle thread reads)
         self.cycle = -1
         self.statusword = [0] * n
@@ -323,6 +327,8 @@ class CanIO:
         self.rx_frames = [0] * self.n_lines
         self.rx_bits = [0] * self.n_lines
         self.tx_frames = [0] * self.n_lines
+        self.sent = [0] * self.n_lines     # frames sent by _send in all (tx_frames counts per cycle)
+        self.echoes = [0] * self.n_lines   # ... and seen back (receive_own_messages)
         self.tx_bits = [0] * self.n_lines
         self.tx_drops = 0
         self.syncs_sent = 0
@@ -422,8 +428,25 @@ class CanIO:
             self.tx_drops += 1  # never block or raise in the loop: this frame is lost, counted
             return False
         self.tx_frames[line] += 1
+        self.sent[line] += 1
         self.tx_bits[line] += bits
         return True
+
+    def drain_echoes(self, timeout_s: float = 0.2) -> bool:
+        """After the loop (not on the cycle path): wait, bounded, until the notifier threads have seen
+        back every frame this master sent (``receive_own_messages``), so that can.log holds the last
+        cycle's frames too before the buses are shut down. True when every line is drained; a line that
+        echoes nothing (no ``receive_own_messages``) is not waited for."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = [k for k in range(self.n_lines) if self.echoes[k] and self.echoes[k] < self.sent[k]]
+            if not left:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
 
     def send_sync(self) -> bool:
         """SYNC on every line (the same cycle); True when every one went out."""

@@ -265,6 +265,9 @@ class Controller:
             if self.grant is not None:
                 realtime.release_realtime(self.grant)
                 self._helpers_other()
+            io_ = getattr(self, "io", None)
+            if io_ is not None and network:
+                io_.drain_echoes()   # (the last cycle's frames into can.log before the notifiers stop)
             for net in network or ():
                 try:
                     net.disconnect()
