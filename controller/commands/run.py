@@ -290,10 +290,10 @@ def post_fault_message(fig: dict[str, Any]) -> str:
     return outcome_message(fig)
 
 
-def main(args: argparse.Namespace) -> int:
-    from controller.loop.runner import RunOptions, check_options
-
-    robot = load_robot_from_args(args)
+def rig_from_args(args: argparse.Namespace, robot: Any) -> tuple[Any, Any, str | None]:
+    """The embedded rig's (plant robot, scenario, plant kind) from ``--plant``, ``--plant-set`` and
+    ``--scenario`` (``run`` and ``serve``); (None, None, None) on a bus, where those flags are refused
+    (the emulator in its own process takes them). InputError names a bad flag."""
     if (args.interface is None) != (args.channel is None):
         raise InputError("--interface and --channel go together")
     if args.interface is not None and (args.plant is not None or args.plant_set or args.scenario is not None):
@@ -311,6 +311,14 @@ def main(args: argparse.Namespace) -> int:
             raise InputError(f"the plant's description: {exc}") from None
         scenario = load_scenario(args.scenario, plant_robot) if args.scenario is not None else None
         plant = plant or default_plant_kind(plant_robot)
+    return plant_robot, scenario, plant
+
+
+def main(args: argparse.Namespace) -> int:
+    from controller.loop.runner import RunOptions, check_options
+
+    robot = load_robot_from_args(args)
+    plant_robot, scenario, plant = rig_from_args(args, robot)
     opts = RunOptions(rate_hz=args.rate, duration_s=args.duration, trajectory=args.trajectory, method=args.method,
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir,
                       paced=not args.lockstep, realtime=not args.no_realtime, cpus=args.cpu, run_id=args.run_id,

@@ -56,28 +56,13 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from controller.commands.run import process_start_monotonic, run_embedded, run_on_bus, summary_text
+    from controller.commands.run import (process_start_monotonic, rig_from_args, run_embedded, run_on_bus,
+                                         summary_text)
     from controller.loop.runner import RunOptions, check_options
     from controller.service.host import Service, default_socket, default_state_dir
 
     robot = load_robot_from_args(args)
-    if (args.interface is None) != (args.channel is None):
-        raise InputError("--interface and --channel go together")
-    if args.interface is not None and (args.plant is not None or args.plant_set or args.scenario is not None):
-        raise InputError("--plant, --plant-set and --scenario shape the embedded rig's robot; on a bus give them "
-                         "to the emulator (python -m winch_emulator ...)")
-    plant_robot = scenario = None
-    plant = args.plant
-    if args.interface is None:
-        from winch_emulator.rig import default_plant_kind
-        from winch_emulator.scenario import load_scenario
-
-        try:
-            plant_robot = robot.with_overrides(args.plant_set, flag="--plant-set")
-        except InputError as exc:
-            raise InputError(f"the plant's description: {exc}") from None
-        scenario = load_scenario(args.scenario, plant_robot) if args.scenario is not None else None
-        plant = plant or default_plant_kind(plant_robot)
+    plant_robot, scenario, plant = rig_from_args(args, robot)
     rid = args.rope_identification == "on" and args.method == "consistent" and math.isfinite(float(robot.axial_stiffness))
     opts = RunOptions(rate_hz=args.rate, duration_s=None, trajectory="thesis", method=args.method,
                       interface=args.interface, channel=args.channel, log_dir=args.log_dir, paced=True,
