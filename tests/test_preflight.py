@@ -329,6 +329,11 @@ def test_run_refuses_to_move_the_robot_when_the_preflight_fails(emulated, tmp_pa
     assert "FAIL  drive 3 (node 3)" in err and "not moving the robot" in err
     assert not (tmp_path / "logs").exists()          # the controller never started: no run folder
     assert all(n.nmt == obj.NMT_STATE_PRE_OPERATIONAL for n in adapter.nodes)   # nobody was started
-    # --skip-preflight hands over to the controller, which then meets the missing drive itself.
-    assert main(argv + ["--skip-preflight"]) != EXIT_PREFLIGHT_FAILED
-    assert "not moving the robot" not in capsys.readouterr().err
+    # --skip-preflight hands over to the controller, which then meets the missing drive itself: its
+    # configuration phase refuses (exit 3 too, cli.md), in one line, and the run folder records it
+    assert main(argv + ["--skip-preflight"]) == EXIT_PREFLIGHT_FAILED
+    err = capsys.readouterr().err
+    assert "not moving the robot" not in err
+    assert err == "cablebot run: refused: no boot-up from node(s) [3] within 3.0 s\n", err
+    (run,) = (tmp_path / "logs").iterdir()
+    assert json.loads((run / "run.json").read_text())["summary"]["faults"][0]["kind"] == "configuration"
