@@ -151,7 +151,7 @@ def budget_section(doc: Document, data: RunData, figs: dict[str, Path]) -> None:
                      f"cycle, a service's faulted wait, the recording after a fault stop until the platform is "
                      f"at rest), which command nothing: cycle p50 {fmt(stopped.p50)}, p99 {fmt(stopped.p99)}, "
                      f"max {fmt(stopped.max)} us."))
-    wait = budget.stats(data.col("t_wait_us"))
+    wait = budget.stats(data.col("t_wait_us")[budget.controlled(data)])
     if wait is not None:
         # waiting for the drives' TPDOs is not compute: shown apart, not part of t_cycle_us
         rows.append(["(wait for TPDOs)", str(wait.n), fmt(wait.min), fmt(wait.p50), fmt(wait.p99), fmt(wait.p999),
