@@ -1,7 +1,9 @@
 """`cablebot study NAME [--out DIR] [--quick]`: the thesis' studies as CSV and PNG.
 
 NAME is one of snapshot, trajectory, diameter, density, mass, area, aspect, materials, iterations,
-or ``all``. Each study shows the thesis method and the consistent method side by side and, for each,
+or ``all``; or ``sweep-oracles`` (controller/commands/sweep_oracles.py: the harvesting sweep on the
+embedded rig with the controller told the plant's true mass and/or pose; ``--oracle``, ``--duration``,
+``--tabulate``). Each study shows the thesis method and the consistent method side by side and, for each,
 where the plant settles when commanded that method's lengths. This command is a command-line
 composition: it hands the emulator's plant (the independent static-equilibrium solve) to the studies,
 which themselves know only the controller.
@@ -21,9 +23,19 @@ def register(subparsers, common) -> None:
     p = subparsers.add_parser("study", parents=[common], help="the thesis' studies as CSV and PNG",
                               description=__doc__.splitlines()[0])
     p.add_argument("name", metavar="NAME", help="snapshot, trajectory, diameter, density, mass, area, aspect, "
-                                               "materials, iterations, or all")
+                                               "materials, iterations, all, or sweep-oracles")
     p.add_argument("--out", metavar="DIR", default="studies", help="output folder (default: ./studies)")
     p.add_argument("--quick", action="store_true", help="fewer parameter values (for tests)")
+    from controller.offline.oracles import ORACLES
+
+    g = p.add_argument_group("sweep-oracles (the harvesting sweep on the embedded rig, lockstep)")
+    g.add_argument("--oracle", action="append", choices=ORACLES, default=None,
+                   help="none, mass (the plant's true mass), pose (its true pose) or both; repeatable "
+                        "(default: all four, one after the other)")
+    g.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop each run after S s of motion (default: the whole sweep)")
+    g.add_argument("--tabulate", action="store_true",
+                   help="run nothing: the table and figure of the oracle runs already in --out")
     p.set_defaults(func=run)
 
 
@@ -37,10 +49,16 @@ def make_plant(robot):
 def run(args: argparse.Namespace) -> int:
     from controller.offline.studies import STUDIES, StudyContext, run_study
 
+    if args.name == "sweep-oracles":
+        from controller.commands.sweep_oracles import run as run_sweep_oracles
+
+        return run_sweep_oracles(args)
+    if args.oracle or args.duration is not None or args.tabulate:
+        raise InputError("--oracle, --duration and --tabulate are sweep-oracles' options")
     names = list(STUDIES) if args.name == "all" else [args.name]
     for n in names:
         if n not in STUDIES:
-            raise InputError(f"unknown study {n!r}; expected one of {', '.join(STUDIES)} or all")
+            raise InputError(f"unknown study {n!r}; expected one of {', '.join(STUDIES)}, all or sweep-oracles")
     robot = load_robot_from_args(args)
     # Progress on a terminal's stderr: one line, poses evaluated, the study that runs.
     with Progress(wanted(args), "study", unit="pose") as progress:

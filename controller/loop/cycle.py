@@ -226,6 +226,10 @@ class ControlCycle:
         # cycle (controller/commands/payload_floor.py), to measure what perfect knowledge of the mass
         # leaves to the ropes' dynamics.
         self.known_mass_kg = math.nan
+        # A study's oracle (controller/offline/oracles.py; None in every run): ``before_estimate(cycle)``
+        # and ``after_estimate(cycle)`` around the estimate stage, to tell the estimator and the wrench
+        # the plant's truth. Only offline studies set it (one attribute test per cycle otherwise).
+        self.oracle: Any = None
         tau = float(((getattr(robot, "raw", {}) or {}).get("payload", {}) or {}).get("mass_filter_s", DEFAULT_MASS_FILTER_S))
         self._mass_alpha = 1.0 if tau <= 0.0 else 1.0 - math.exp(-self.period_s / tau)
         # The pretension calibration before the path (rope_identification.py, RopeIdParams.pretension_N):
@@ -303,6 +307,9 @@ class ControlCycle:
         # Load-cell tensions only help the consistent model: the thesis and straight models predict
         # tensions the real cables do not have, and their FPK would be pulled off by them.
         use = self.cfg.use_tensions and self.cfg.method == "consistent"
+        oracle = self.oracle
+        if oracle is not None:
+            oracle.before_estimate(self)
         if self.mass_estimation:
             a = self.accel_now
             if self.moving and self.trajectory is not None:
@@ -334,6 +341,8 @@ class ControlCycle:
                     self.mass_used = est.mass_estimate
         else:
             self.estimator.update(self.lengths, self.tensions if use else None, None, self.fresh)
+        if oracle is not None:
+            oracle.after_estimate(self)
 
     def start_motion(self, t_s: float, trajectory: Any) -> None:
         """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
