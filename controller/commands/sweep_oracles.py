@@ -25,6 +25,7 @@ import json
 import math
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,10 +36,19 @@ from controller.offline.oracles import ORACLES, TruthOracle
 RUNS = "sweep_oracles_runs"
 
 
+@dataclass
+class OracleRun:
+    """One run's summary (run.json's), its oracle (its counts) and the controller (its last cycle's state)."""
+
+    summary: dict[str, Any]
+    oracle: TruthOracle
+    controller: Any
+
+
 def run_oracle(robot: Any, oracle: str, log_dir: Path, duration_s: float | None = None,
-               plant_robot: Any = None, plant: str | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
-    """One run of the sweep with ``oracle`` (lockstep, `cablebot run`'s defaults) into ``log_dir/oracle``:
-    (the run's summary, the oracle's counts)."""
+               plant_robot: Any = None, plant: str | None = None, trajectory: str = "sweep") -> OracleRun:
+    """One run of ``trajectory`` (default the sweep) with ``oracle`` (lockstep, `cablebot run`'s defaults)
+    into ``log_dir/oracle``."""
     from controller.commands.run import run_embedded
     from controller.loop.runner import RunOptions, check_options
     from winch_emulator.rig import default_plant_kind
@@ -48,7 +58,7 @@ def run_oracle(robot: Any, oracle: str, log_dir: Path, duration_s: float | None 
     folder = log_dir / oracle
     if folder.exists():
         shutil.rmtree(folder)
-    opts = RunOptions(rate_hz=100.0, duration_s=duration_s, trajectory="sweep", method="consistent",
+    opts = RunOptions(rate_hz=100.0, duration_s=duration_s, trajectory=trajectory, method="consistent",
                       log_dir=str(log_dir), paced=False, realtime=False, run_id=oracle,
                       feedforward=True, mass_estimation=True, damping=True,
                       command=f"cablebot study sweep-oracles --oracle {oracle}"
@@ -67,14 +77,14 @@ def run_oracle(robot: Any, oracle: str, log_dir: Path, duration_s: float | None 
         ctl.cycle.oracle = o
         told["o"] = o
 
-    summary, _ = run_embedded(robot, opts, rig_hooks=hook, plant_robot=plant_robot, plant=plant)
+    summary, ctl = run_embedded(robot, opts, rig_hooks=hook, plant_robot=plant_robot, plant=plant)
     counts = told["o"].summary()
     keep = {k: summary.get(k) for k in ("run_dir", "cycles", "stop_reason", "tracking_error_mm", "pose_error_mm",
                                         "mass_estimate_kg", "mass_true_kg", "load_cell_rejects",
                                         "innovation_rejects", "innovation_releases", "faults", "plant",
                                         "trajectory_s")}
     (folder / "oracle.json").write_text(json.dumps({**counts, "summary": keep}, indent=1, default=str) + "\n")
-    return summary, counts
+    return OracleRun(summary, told["o"], ctl)
 
 
 def tabulate(robot: Any, out: Path) -> dict[str, Any]:
@@ -113,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     ran = {}
     for oracle in oracles:
-        summary, counts = run_oracle(robot, oracle, out / RUNS, duration_s=args.duration)
+        res = run_oracle(robot, oracle, out / RUNS, duration_s=args.duration)
+        summary, counts = res.summary, res.oracle.summary()
         ran[oracle] = summary["stop_reason"]
         if summary["stop_reason"] != "finished":
             code = 1
