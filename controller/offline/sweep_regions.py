@@ -11,8 +11,9 @@ mass estimate drifted. A cycle belongs to the region of its *planned* pose at it
 rows of two runs compare the same stretches of the path.
 
 Figures per region, over the cycles of the RUNNING phase (cycles.csv ``phase`` 1): the tracking error
-(|true - planned| at the SYNC, mm) rms and max, the estimator's pose error (|true - estimate|, mm)
-rms, the mass the estimator shows less the plant's (kg) mean and largest magnitude, the cycles and
+(|true - planned| at the SYNC, mm) rms and max, the mean height error (true - planned z, mm: how
+much of the error is the platform riding low or high), the estimator's pose error (|true - estimate|,
+mm) rms, the mass the estimator shows less the plant's (kg) mean and largest magnitude, the cycles and
 the share of the path's time.
 """
 
@@ -28,8 +29,8 @@ import numpy as np
 #: Region names, north row first, west to east (the table's order); "all" is the whole run.
 REGIONS: tuple[str, ...] = ("NW", "N", "NE", "W", "C", "E", "SW", "S", "SE")
 
-COLUMNS = ("t_s", "phase", "desired_x", "desired_y", "tracking_error_mm", "pose_error_mm", "mass_est_kg",
-           "mass_true_kg")
+COLUMNS = ("t_s", "phase", "desired_x", "desired_y", "desired_z", "true_z", "tracking_error_mm", "pose_error_mm",
+           "mass_est_kg", "mass_true_kg")
 
 
 def load_cycles(run_dir: str | Path, columns: Sequence[str] = COLUMNS) -> dict[str, np.ndarray]:
@@ -65,12 +66,13 @@ def _rms_max(a: np.ndarray) -> tuple[float, float]:
 def region_rows(cycles: dict[str, np.ndarray], x_box: Sequence[float], y_box: Sequence[float],
                 label: str) -> list[dict[str, Any]]:
     """One row per region (and "all") of a run's RUNNING cycles: ``label`` (the oracle), ``region``,
-    ``cycles``, ``share`` of the running cycles, ``tracking_rms_mm``, ``tracking_max_mm``,
-    ``pose_error_rms_mm``, ``mass_error_mean_kg``, ``mass_error_max_kg`` (largest |estimate - truth|)."""
+    ``cycles``, ``share`` of the running cycles, ``tracking_rms_mm``, ``tracking_max_mm``, ``z_error_mean_mm``
+    (true - planned z), ``pose_error_rms_mm``, ``mass_error_mean_kg``, ``mass_error_max_kg`` (largest |estimate - truth|)."""
     run = cycles["phase"] == 1
     reg = region_index(cycles["desired_x"][run], cycles["desired_y"][run], x_box, y_box)
     tr, pe = cycles["tracking_error_mm"][run], cycles["pose_error_mm"][run]
     dm = cycles["mass_est_kg"][run] - cycles["mass_true_kg"][run]
+    dz = 1000.0 * (cycles["true_z"][run] - cycles["desired_z"][run])
     total = int(run.sum())
     rows = []
     for k, name in enumerate(REGIONS + ("all",)):
@@ -80,8 +82,11 @@ def region_rows(cycles: dict[str, np.ndarray], x_box: Sequence[float], y_box: Se
         p_rms, _ = _rms_max(pe[sel])
         d = dm[sel]
         d = d[np.isfinite(d)]
+        z = dz[sel]
+        z = z[np.isfinite(z)]
         rows.append({"oracle": label, "region": name, "cycles": n, "share": n / total if total else math.nan,
-                     "tracking_rms_mm": t_rms, "tracking_max_mm": t_max, "pose_error_rms_mm": p_rms,
+                     "tracking_rms_mm": t_rms, "tracking_max_mm": t_max,
+                     "z_error_mean_mm": float(z.mean()) if z.size else math.nan, "pose_error_rms_mm": p_rms,
                      "mass_error_mean_kg": float(d.mean()) if d.size else math.nan,
                      "mass_error_max_kg": float(np.abs(d).max()) if d.size else math.nan})
     return rows
