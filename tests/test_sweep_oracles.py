@@ -120,11 +120,13 @@ def test_the_regions_are_a_3x3_grid_over_the_workspace_named_by_compass():
            "desired_y": np.array([0.0, 0.0, 22.0, 0.0]), "desired_z": np.full(4, 1.0),
            "true_z": np.array([0.997, 0.996, 1.01, 0.0]), "tracking_error_mm": np.array([3.0, 4.0, 10.0, 99.0]),
            "pose_error_mm": np.array([1.0, 1.0, 1.0, 1.0]), "mass_est_kg": np.array([250.0, 252.0, 254.0, 0.0]),
-           "mass_true_kg": np.full(4, 250.0)}
+           "mass_true_kg": np.full(4, 250.0), "damping_active": np.array([1.0, 0.0, 1.0, 0.0]),
+           "estimate_source": np.array([2.0, 1.0, 3.0, 2.0])}
     rows = {r["region"]: r for r in region_rows(cyc, xb, yb, "none")}
     assert rows["C"]["cycles"] == 2 and rows["C"]["tracking_rms_mm"] == pytest.approx(math.sqrt(12.5))
     assert rows["C"]["tracking_max_mm"] == 4.0 and rows["C"]["mass_error_mean_kg"] == pytest.approx(1.0)
     assert rows["C"]["z_error_mean_mm"] == pytest.approx(-3.5)
+    assert rows["C"]["damping_on"] == 0.5 and rows["C"]["tensions_used"] == 0.5 and rows["NE"]["tensions_used"] == 0.0
     assert rows["NE"]["tracking_max_mm"] == 10.0 and rows["NE"]["mass_error_max_kg"] == 4.0
     assert rows["all"]["cycles"] == 3 and rows["all"]["tracking_max_mm"] == 10.0  # (not the stopped cycle's 99)
     assert rows["SW"]["cycles"] == 0 and math.isnan(rows["SW"]["tracking_rms_mm"])

@@ -14,7 +14,10 @@ Figures per region, over the cycles of the RUNNING phase (cycles.csv ``phase`` 1
 (|true - planned| at the SYNC, mm) rms and max, the mean height error (true - planned z, mm: how
 much of the error is the platform riding low or high), the estimator's pose error (|true - estimate|,
 mm) rms, the mass the estimator shows less the plant's (kg) mean and largest magnitude, the cycles and
-the share of the path's time.
+the share of the path's time, and two shares of the cycles that say how much the estimator's
+load-cell gate shaped them: ``damping_on`` (the dampers fed back, cycles.csv ``damping_active``: the
+per-cable damper runs only while the estimator trusts the load cells) and ``tensions_used`` (the
+estimate's pose measured with the tensions, not from the lengths alone).
 """
 
 from __future__ import annotations
@@ -26,11 +29,14 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+# cycles.csv ``estimate_source`` of a cycle whose pose was measured with the load cells' tensions
+from controller.loop.estimator import SOURCE_TENSIONS
+
 #: Region names, north row first, west to east (the table's order); "all" is the whole run.
 REGIONS: tuple[str, ...] = ("NW", "N", "NE", "W", "C", "E", "SW", "S", "SE")
 
 COLUMNS = ("t_s", "phase", "desired_x", "desired_y", "desired_z", "true_z", "tracking_error_mm", "pose_error_mm",
-           "mass_est_kg", "mass_true_kg")
+           "mass_est_kg", "mass_true_kg", "damping_active", "estimate_source")
 
 
 def load_cycles(run_dir: str | Path, columns: Sequence[str] = COLUMNS) -> dict[str, np.ndarray]:
@@ -73,6 +79,8 @@ def region_rows(cycles: dict[str, np.ndarray], x_box: Sequence[float], y_box: Se
     tr, pe = cycles["tracking_error_mm"][run], cycles["pose_error_mm"][run]
     dm = cycles["mass_est_kg"][run] - cycles["mass_true_kg"][run]
     dz = 1000.0 * (cycles["true_z"][run] - cycles["desired_z"][run])
+    damp = cycles["damping_active"][run]
+    used = cycles["estimate_source"][run] == SOURCE_TENSIONS
     total = int(run.sum())
     rows = []
     for k, name in enumerate(REGIONS + ("all",)):
@@ -88,7 +96,9 @@ def region_rows(cycles: dict[str, np.ndarray], x_box: Sequence[float], y_box: Se
                      "tracking_rms_mm": t_rms, "tracking_max_mm": t_max,
                      "z_error_mean_mm": float(z.mean()) if z.size else math.nan, "pose_error_rms_mm": p_rms,
                      "mass_error_mean_kg": float(d.mean()) if d.size else math.nan,
-                     "mass_error_max_kg": float(np.abs(d).max()) if d.size else math.nan})
+                     "mass_error_max_kg": float(np.abs(d).max()) if d.size else math.nan,
+                     "damping_on": float(np.nanmean(damp[sel])) if n else math.nan,
+                     "tensions_used": float(np.mean(used[sel])) if n else math.nan})
     return rows
 
 
