@@ -71,4 +71,5 @@ nav:
       - The winch controller PC: deployment.md
       - The robot description for real drives: real-drives.md
   - Measured figures: figures.md
+  - "The sweep with oracles": sweep-oracles.md
   - Development: development.md
