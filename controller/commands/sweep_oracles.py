@@ -5,7 +5,7 @@ Each oracle (controller/offline/oracles.py) is one run of ``cablebot run --traje
 on the embedded rig in lockstep (the description's plant, dynamic by default; feed-forward, the payload
 estimator and the dampers on; 100 Hz; the whole sweep unless ``--duration``): ``none`` as it is,
 ``mass`` with the estimator's and the wrench's mass the plant's, ``pose`` with the estimate's pose and
-velocity the plant's, ``both``. Default: all four, one after the other (~12 minutes each for the
+velocity the plant's, ``both``. Default: all four, one after the other (24-27 minutes each for the
 whole sweep on a 2-core VM). The run folders go to ``DIR/sweep_oracles_runs/ORACLE/`` (replaced when
 run again); the table of every oracle whose run folder is there (those run now and any run before into
 the same DIR; ``--tabulate`` runs nothing and tabulates those), one row per oracle and region of the
