@@ -154,7 +154,7 @@ def test_materials_study(snapshot, inextensible_ctx, tmp_path):
             assert _col(rows, k, "consistent_pose_error_mm", material=name)[0] < 1e-3
 
 
-@pytest.mark.parametrize("name", [n for n in STUDIES if n not in ("snapshot", "materials")])
+@pytest.mark.parametrize("name", [n for n in STUDIES if n not in ("snapshot", "materials", "remaining-workspace")])
 def test_every_study_writes_csv_and_png(name, tmp_path):
     ctx = StudyContext(load_robot(), _plant, quick=True)
     res = run_study(name, ctx, tmp_path)

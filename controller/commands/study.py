@@ -1,7 +1,7 @@
 """`cablebot study NAME [--out DIR] [--quick]`: the thesis' studies as CSV and PNG.
 
 NAME is one of snapshot, trajectory, diameter, density, mass, area, aspect, materials, iterations,
-or ``all``. Each study shows the thesis method and the consistent method side by side and, for each,
+remaining-workspace (issue 25: where the remaining cables can hold the platform after one breaks), or ``all``. Each study shows the thesis method and the consistent method side by side and, for each,
 where the plant settles when commanded that method's lengths. This command is a command-line
 composition: it hands the emulator's plant (the independent static-equilibrium solve) to the studies,
 which themselves know only the controller.
@@ -21,7 +21,7 @@ def register(subparsers, common) -> None:
     p = subparsers.add_parser("study", parents=[common], help="the thesis' studies as CSV and PNG",
                               description=__doc__.splitlines()[0])
     p.add_argument("name", metavar="NAME", help="snapshot, trajectory, diameter, density, mass, area, aspect, "
-                                               "materials, iterations, or all")
+                                               "materials, iterations, remaining-workspace, or all")
     p.add_argument("--out", metavar="DIR", default="studies", help="output folder (default: ./studies)")
     p.add_argument("--quick", action="store_true", help="fewer parameter values (for tests)")
     p.set_defaults(func=run)

@@ -50,7 +50,9 @@ VARIATION_POSES: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.0), (8.0
 # Table 8's cable materials, kg/m^3.
 MATERIALS: tuple[tuple[str, float], ...] = (("steel", 7860.0), ("polythene", 1150.0), ("Kevlar", 1440.0))
 
-STUDIES = ("snapshot", "trajectory", "diameter", "density", "mass", "area", "aspect", "materials", "iterations")
+# (remaining-workspace is not the thesis': issue 25's static workspace after a cable break, in its own module)
+STUDIES = ("snapshot", "trajectory", "diameter", "density", "mass", "area", "aspect", "materials", "iterations",
+           "remaining-workspace")
 
 
 class SolverSet:
@@ -565,7 +567,14 @@ _REGISTRY: dict[str, Callable[[StudyContext], StudyResult]] = {
     "snapshot": study_snapshot, "trajectory": study_trajectory, "diameter": study_diameter,
     "density": study_density, "mass": study_mass, "area": study_area, "aspect": study_aspect,
     "materials": study_materials, "iterations": study_iterations,
+    "remaining-workspace": lambda ctx: _remaining_workspace(ctx),
 }
+
+
+def _remaining_workspace(ctx: StudyContext) -> StudyResult:
+    from controller.offline.remaining_workspace import study_remaining_workspace
+
+    return study_remaining_workspace(ctx)
 
 
 def run_study(name: str, ctx: StudyContext, out_dir: str | os.PathLike) -> StudyResult:
