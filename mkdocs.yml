@@ -59,6 +59,7 @@ nav:
       - Estimator, payload and damping: estimator.md
       - Safety supervision: safety.md
       - "After a cable break: the post-fault recording": cable-break.md
+      - "After a cable break: the remaining cables' workspace": remaining-workspace.md
   - The command line: cli.md
   - "The service: serve and ctl": service.md
   - The plant and scenarios: plant.md
