@@ -4,9 +4,11 @@ remaining cables can hold, at least h_min above the pond."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from controller.mechanics.model import RobotModel
 from controller.mechanics.recovery_target import FOUND, NONE_FOUND, recovery_target
@@ -87,3 +89,36 @@ def test_nothing_within_a_small_search_is_reported_as_such():
     assert res.hold.status == OUTSIDE  # the evidence: why the start cannot be held
     capped = recovery_target(ws, (20.0, 10.0, 2.0), max_evaluations=5)
     assert capped.status == NONE_FOUND and capped.evaluations <= 6
+
+
+# A pose deep inside each remaining triangle (its incentre, at z 1.5 m), holdable with room to spare.
+def _incentre(j: int) -> tuple[float, float, float]:
+    P = [MODEL.anchors[i, :2] for i in range(4) if i != j - 1]
+    a, b, c = (np.linalg.norm(P[(k + 1) % 3] - P[(k + 2) % 3]) for k in range(3))
+    x, y = (a * P[0] + b * P[1] + c * P[2]) / (a + b + c)
+    return float(x), float(y), 1.5
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.tuples(st.floats(-40.0, 40.0), st.floats(-24.0, 24.0), st.floats(0.0, 4.0)), st.sampled_from([1, 3]))
+def test_the_target_is_never_farther_than_a_pose_known_to_be_holdable(p, j):
+    """Wherever the platform is, the target is holdable, above the floor, and no farther than the
+    remaining triangle's incentre (plus half a coarse lattice diagonal: some lattice pose near the
+    incentre is holdable too, and the search stops at the nearest it finds)."""
+    ws = WS[j]
+    ref = _incentre(j)
+    assert ws.hold(ref).holdable and ws.hold(ref).band_distance_N > 1000.0
+    step = 4.0
+    res = recovery_target(ws, p, h_min_m=0.5, step_m=step, fine_step_m=1.0)
+    assert res.found and res.hold.holdable and res.target_m[2] >= 0.5 - 1e-9
+    assert res.distance_m <= math.dist(p, ref) + 0.5 * math.sqrt(3.0) * step + 1e-9
+
+
+def test_eight_cables_after_a_break_the_path_is_its_own_target():
+    """Seven cables remain redundant: a pose of the thesis path stays where it is (no motion needed)."""
+    eight = RobotModel.from_description(load_robot(Path(__file__).resolve().parents[1] / "protocol" / "robots"
+                                                   / "eight_cables.toml"))
+    ws = RemainingWorkspace(eight, 1)
+    res = recovery_target(ws, (0.0, 0.0, 2.0))
+    assert res.found and res.distance_m == 0.0 and res.hold.holdable
+    assert np.isnan(res.hold.tensions_N[0]) and np.all(np.isfinite(res.hold.tensions_N[1:]))

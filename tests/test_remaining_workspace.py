@@ -20,12 +20,13 @@ from controller.mechanics.cable_shape import polyline, through_length
 from controller.mechanics.catenary import inv_stiffness
 from controller.mechanics.ipk import make_ipk
 from controller.mechanics.model import RobotModel
-from controller.mechanics.remaining import HOLDABLE, IN_POND, NOT_CONVERGED, OUTSIDE, SLACK, RemainingWorkspace
+from controller.mechanics.remaining import IN_POND, NOT_CONVERGED, OUTSIDE, SLACK, RemainingWorkspace
 from protocol.errors import InputError
 from protocol.robot import load_robot
 
 MODEL = RobotModel.from_description(load_robot(None))
-EIGHT = RobotModel.from_description(load_robot(Path(__file__).resolve().parents[1] / "protocol" / "robots" / "eight_cables.toml"))
+EIGHT = RobotModel.from_description(load_robot(Path(__file__).resolve().parents[1] / "protocol" / "robots"
+                                               / "eight_cables.toml"))
 WS = {j: RemainingWorkspace(MODEL, j) for j in (None, 1, 2, 3, 4)}
 MG = MODEL.mass * MODEL.g
 
@@ -65,7 +66,8 @@ def test_three_cable_equilibrium_balances_the_weight(p, j):
         assert r.extra["length_to_chord"] > 10.0, r.detail
         return
     assert r.converged, r.status
-    assert r.iterations <= (12 if r.holdable else WS[j].max_iter) and r.equilibrium_residual_N < 1e-6 * MG and r.span_residual_m < 1e-10 * np.nanmax(r.lengths_m)
+    assert r.iterations <= (12 if r.holdable else WS[j].max_iter)
+    assert r.equilibrium_residual_N < 1e-6 * MG and r.span_residual_m < 1e-10 * np.nanmax(r.lengths_m)
     lowest: list = []
     assert np.linalg.norm(net_force_independent(MODEL, r, lowest)) < 1e-6 * MG
     # the lowest point of each cable, sampled on the independently solved curve, against the result's

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 
 import numpy as np
@@ -17,9 +19,6 @@ def quick(tmp_path_factory):
     from controller.cli import main
 
     out = tmp_path_factory.mktemp("rw")
-    import contextlib
-    import io
-
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         code = main(["study", "remaining-workspace", "--quick", "--out", str(out), "--json"])
@@ -47,7 +46,8 @@ def test_the_study_writes_its_csv_png_and_the_sweeps_share(quick):
         sw = [r for r in rows if r["kind"] == "sweep" and int(r["broken_cable"]) == j]
         s = np.array([float(r["s_m"]) for r in sw])
         ok = np.array([r["holdable"] == "True" for r in sw], dtype=float)
-        assert float(np.sum(np.diff(s) * 0.5 * (ok[1:] + ok[:-1])) / (s[-1] - s[0])) == pytest.approx(share[f"cable_{j}"])
+        inside = float(np.sum(np.diff(s) * 0.5 * (ok[1:] + ok[:-1])))
+        assert inside / (s[-1] - s[0]) == pytest.approx(share[f"cable_{j}"])
 
 
 def test_grid_rows_are_holdable_only_inside_the_remaining_triangle(quick):
@@ -57,7 +57,8 @@ def test_grid_rows_are_holdable_only_inside_the_remaining_triangle(quick):
     for r in grid:
         if r["holdable"] == "True":
             x, y, j = float(r["x_m"]), float(r["y_m"]), int(r["broken_cable"])
-            # cable 1 (-, -) or 3 (+, +) broken: the triangle lies on the other tower's side of the diagonal y = -0.668 x
+            # cable 1 (-, -) or 3 (+, +) broken: the triangle lies on the far side of the diagonal
+            # y = -(31.1/46.55) x from the broken cable's tower
             side = y + (31.1 / 46.55) * x
             assert (side > 0) if j == 1 else (side < 0) if j == 3 else True
             assert float(r["min_tension_N"]) >= 2536.866 * 1.1 - 1e-6

@@ -39,7 +39,8 @@ STATUS_COLOURS = {HOLDABLE: "#2ca02c", SLACK: "#ffbb78", OVERLOAD: "#d62728", IN
                   OUTSIDE: "#f0f0f0", NO_ALLOCATION: "#c5b0d5", NOT_CONVERGED: "#7f7f7f", TOO_FEW: "#ffffff"}
 
 
-def sweep_samples(step: float = SWEEP_STEP_M[False], poses=SWEEP_POSES_M) -> list[tuple[float, tuple[float, float, float]]]:
+def sweep_samples(step: float = SWEEP_STEP_M[False],
+                  poses=SWEEP_POSES_M) -> list[tuple[float, tuple[float, float, float]]]:
     """The sweep's path (straight legs between its waypoints) sampled every ``step`` m of arc length:
     (s, pose) pairs, both ends of every leg included once."""
     out: list[tuple[float, tuple[float, float, float]]] = []
