@@ -61,9 +61,11 @@ def test_three_cable_equilibrium_balances_the_weight(p, j):
     under 1e-6 of m g, and a pose called holdable has every remaining tension inside the band."""
     r = WS[j].hold(p)
     assume(r.status != OUTSIDE)
-    if r.status == NOT_CONVERGED:
-        # only where a cable would need kilometres of rope: a float of lambda moves its V by more than 1e-8 m g
-        assert r.extra["length_to_chord"] > 10.0, r.detail
+    if not r.converged:
+        # only where a cable would need kilometres of rope (a float of lambda moves its V by more than 1e-8
+        # m g), which then hangs into the pond
+        assert r.status in (IN_POND, NOT_CONVERGED) and not r.holdable
+        assert r.extra["length_to_chord"] > 10.0 and r.extra["lowest_cable_z_m"] < 0.0, r.detail
         return
     assert r.converged, r.status
     assert r.iterations <= (12 if r.holdable else WS[j].max_iter)

@@ -303,11 +303,15 @@ class RemainingWorkspace:
                 # The bracket has collapsed to a few floats with g still off by more than the tolerance: a
                 # cable so slack (H of a few N, kilometres of rope) that one float of lambda moves its V
                 # by more than that. Not a way to hold the platform; reported with that cable.
+                # If that cable, as it is at the bracket, hangs into the pond, so it does at the equilibrium
+                # a float away: the answer (not holdable, and why) is certain even if the residual is not met.
                 k = max(range(3), key=lambda i: L[i] / le[i])
-                r = self._empty(p, NOT_CONVERGED, f"ill-conditioned: cable {self.remaining[k] + 1} nearly slack "
-                                                  f"(H {Hp[k] + lam * c[k]:.3g} N, {L[k]:.4g} m of rope for a "
-                                                  f"{le[k]:.4g} m chord)", it)
-                r.extra = {"length_to_chord": L[k] / le[k]}
+                Hk = Hp[k] + lam * c[k]
+                z_low = self._lowest_z(pz, Hk, V[k])
+                why = (f"ill-conditioned: cable {self.remaining[k] + 1} nearly slack (H {Hk:.3g} N, {L[k]:.4g} m of "
+                       f"rope for a {le[k]:.4g} m chord, down to z = {z_low:.4g} m)")
+                r = self._empty(p, IN_POND if z_low < self.surface_z else NOT_CONVERGED, why, it)
+                r.extra = {"length_to_chord": L[k] / le[k], "lowest_cable_z_m": z_low}
                 return r
             lam = step
         return self._empty(p, NOT_CONVERGED, f"no equilibrium to {self.tol_force:.2g} N after {self.max_iter} "
