@@ -74,8 +74,9 @@ def study_remaining_workspace(ctx) -> Any:
     n = model.n
     step = GRID_STEP_M[bool(ctx.quick)]
     (x0, x1), (y0, y1) = ((-40.45, 40.45), (-25.0, 25.0)) if model.workspace is None else model.workspace[:2]
-    xs = np.arange(x0, x1 + 1e-9, step)
-    ys = np.arange(y0, y1 + 1e-9, step)
+    # both edges of the pond on the grid (a spacing of at most ``step``), symmetric about its centre
+    xs = np.linspace(x0, x1, int(math.ceil((x1 - x0) / step - 1e-9)) + 1)
+    ys = np.linspace(y0, y1, int(math.ceil((y1 - y0) / step - 1e-9)) + 1)
     heights = sorted({float(p[2]) for p in SWEEP_POSES_M})
     sweep = sweep_samples(SWEEP_STEP_M[bool(ctx.quick)])
     rows: list[dict[str, Any]] = []
@@ -109,7 +110,8 @@ def study_remaining_workspace(ctx) -> Any:
                 length_in += ds
             prev = (s, r.holdable)
         share["none" if j is None else f"cable_{j}"] = inside / length_in if length_in > 0 else math.nan
-    summary = {"sweep_share_holdable": share, "sweep_length_m": sweep[-1][0], "grid_step_m": step,
+    summary = {"sweep_share_holdable": share, "sweep_length_m": sweep[-1][0],
+               "grid_spacing_m": [float(xs[1] - xs[0]), float(ys[1] - ys[0])],
                "heights_m": heights, "margin": DEFAULT_MARGIN, "band_N": list(RemainingWorkspace(model, None).band)}
     fig = _plot(model, xs, ys, heights, grids, rows, share, step)
     return StudyResult("remaining-workspace", rows, summary=summary, figure=fig)
