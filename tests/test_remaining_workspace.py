@@ -196,3 +196,20 @@ def test_a_heavier_platform_needs_more_tension():
 def test_bad_arguments_are_input_errors(kwargs, msg):
     with pytest.raises(InputError, match=msg):
         RemainingWorkspace(MODEL, **kwargs)
+
+
+@pytest.mark.xfail(strict=True, reason="the consistent IPK's SQP reports 'linearised bounds infeasible' where many "
+                                       "lower bounds are active on 8 cables (a false negative of the >= 4-cable path)")
+def test_eight_cables_sweep_corner_is_holdable_within_the_band():
+    """The 8-cable robot, no cable broken, at the sweep's corner (-36, -22, 1): the plant's independent
+    solver (SLSQP on the same catenaries, winch_emulator.plant.rest_solution) finds tensions inside the
+    10 % band, so the pose is holdable; the IPK with the band as its bounds does not find them today."""
+    from winch_emulator.plant import Plant
+
+    lo, hi = RemainingWorkspace(EIGHT, None).band
+    robot = load_robot(Path(__file__).resolve().parents[1] / "protocol" / "robots" / "eight_cables.toml",
+                       overrides=[f"tension.min_N={lo}", f"tension.max_N={hi}"])
+    rest = Plant(robot).rest_solution((-36.0, -22.0, 1.0))
+    T = np.maximum(rest.tensions_tower_N, rest.tensions_effector_N)
+    assert np.all(T >= lo * (1 - 1e-6)) and np.all(T <= hi) and rest.equilibrium_residual_N < 1e-6 * MG
+    assert RemainingWorkspace(EIGHT, None).hold((-36.0, -22.0, 1.0)).holdable
