@@ -213,6 +213,12 @@ class RemainingWorkspace:
     def _hold_ipk(self, p) -> HoldResult:
         res = self._ipk.solve(p)
         if not res.converged:
+            # The IPK's SQP can call a pose infeasible where many lower bounds are active (the 8-cable robot
+            # at the sweep's corners): a second opinion from SciPy's SLSQP on the same catenaries.
+            second = self._hold_slsqp(p, res.H_N)
+            if second is not None:
+                second.detail = (f"{second.detail}; " if second.detail else "") + f"SLSQP after the IPK's {res.status!r}"
+                return second
             alloc = res.allocation
             infeasible = alloc is not None and not alloc.ok
             return self._empty(p, NO_ALLOCATION if infeasible else NOT_CONVERGED, res.status,
@@ -223,6 +229,92 @@ class RemainingWorkspace:
         tol = 1e-6 * (1.0 + self.band[0])
         if not r.holdable and r.band_distance_N >= -tol:
             r.holdable, r.status, r.detail = True, HOLDABLE, f"on the band's edge within {tol:.2g} N (QP tolerance)"
+        return r
+
+    def _hold_slsqp(self, p, H_guess) -> HoldResult | None:
+        """min sum_i T_e,i^2 over the remaining cables' H_i (SciPy SLSQP, analytic gradients) subject to the
+        equilibrium and the band on each cable's largest tension; each cable's (V_i, L_i) from its catenary
+        through the fixed (s_i, h_i). None if SLSQP finds no point meeting both to their tolerances."""
+        from scipy.optimize import minimize
+
+        A = self.sub.anchors
+        k_n = A.shape[0]
+        w, iea = self.w, self.inv_EA
+        bx, by, bz = self.target
+        d = A - np.asarray(p, dtype=float)
+        s = np.hypot(d[:, 0], d[:, 1])
+        h = d[:, 2]
+        ux, uy = d[:, 0] / s, d[:, 1] / s
+        lo, hi = self.band
+        scale = self.mass * self.model.g  # variables H / (m g): the problem is of order 1
+        cache: dict[bytes, tuple] = {}
+
+        def cables(x):
+            key = x.tobytes()
+            if key not in cache:
+                cache.clear()
+                V, L, dV, T, dT = (np.empty(k_n) for _ in range(5))
+                for i in range(k_n):
+                    H = float(x[i]) * scale
+                    Vi, Li, k, mL, *_r = solve_given_H(H, float(s[i]), float(h[i]), w, iea, math.nan, math.nan, 1e-13, 40)
+                    vt = Vi + w * Li
+                    V[i], L[i], dV[i] = Vi, Li, k
+                    if abs(vt) >= abs(Vi):  # the largest tension at the tower end
+                        T[i] = math.sqrt(H * H + vt * vt)
+                        dT[i] = (H + vt * (k + w * mL)) / T[i]
+                    else:
+                        T[i] = math.sqrt(H * H + Vi * Vi)
+                        dT[i] = (H + Vi * k) / T[i]
+                cache[key] = (V, L, dV, T, dT)
+            return cache[key]
+
+        def obj(x):
+            V, _, dV, _, _ = cables(x)
+            H = x * scale
+            return float(np.sum(H * H + V * V)) / scale**2, (2.0 * (H + V * dV)) / scale
+
+        def eq(x):
+            V = cables(x)[0]
+            H = x * scale
+            return np.array([H @ ux - bx, H @ uy - by, V.sum() - bz]) / scale
+
+        def eq_jac(x):
+            dV = cables(x)[2]
+            return np.vstack([ux, uy, dV])
+
+        def ineq(x):
+            T = cables(x)[3]
+            top = (hi - T) if math.isfinite(hi) else np.ones(k_n)
+            return np.concatenate([T - lo, top]) / scale
+
+        def ineq_jac(x):
+            dT = cables(x)[4]
+            return np.vstack([np.diag(dT), -np.diag(dT) if math.isfinite(hi) else np.zeros((k_n, k_n))])
+
+        x0 = np.asarray(H_guess, dtype=float)[list(self.remaining)] if H_guess is not None else np.full(k_n, math.nan)
+        if not np.all(np.isfinite(x0) & (x0 > 0.0)):
+            x0 = np.full(k_n, 4.0 * scale)
+        x0 = x0 / scale
+        try:
+            with np.errstate(all="ignore"):
+                sol = minimize(obj, x0, jac=True, method="SLSQP", bounds=[(1e-3, None)] * k_n,
+                               constraints=[{"type": "eq", "fun": eq, "jac": eq_jac},
+                                            {"type": "ineq", "fun": ineq, "jac": ineq_jac}],
+                               options={"maxiter": 200, "ftol": 1e-14})
+        except (ValueError, ArithmeticError):
+            return None
+        x = np.asarray(sol.x, dtype=float)
+        V, L, _, T, _ = cables(x)
+        if not (np.all(np.isfinite(V)) and np.all(np.isfinite(L))):
+            return None
+        H = x * scale
+        resid = float(np.linalg.norm(eq(x)) * scale)
+        if resid > 1e-6 * scale or np.min(T) < lo * (1.0 - 1e-9) or (math.isfinite(hi) and np.max(T) > hi * (1.0 + 1e-9)):
+            return None
+        r = self._classify(p, H.tolist(), V.tolist(), L.tolist(), int(sol.nit), resid, 0.0)
+        tol = 1e-6 * (1.0 + lo)
+        if not r.holdable and r.band_distance_N >= -tol:
+            r.holdable, r.status, r.detail = True, HOLDABLE, f"on the band's edge within {tol:.2g} N"
         return r
 
     def _hold3(self, p) -> HoldResult:
