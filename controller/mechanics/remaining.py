@@ -29,7 +29,10 @@ platform in equilibrium: sum_i f_i = b = -F - m g_vec.
   then those of the only equilibrium there is: the pose is holdable iff they lie in the band.
 - **Four or more remaining cables** (the 8-cable robot, or no break at all): redundant; the consistent
   IPK (:class:`~controller.mechanics.ipk.ConsistentIPK`, its QP allocation) on the remaining cables with the
-  band as its tension bounds: holdable iff it converges to an allocation inside them.
+  band as its tension bounds: holdable iff it converges to an allocation inside them. Where it reports no
+  allocation, SciPy's SLSQP on the same catenaries (the least sum of squared tensions at the platform,
+  analytic gradients) gives a second opinion: the IPK's SQP can miss a solution where many cables sit on
+  the band's floor (the 8-cable robot at the sweep's corners).
 
 Every answer is a :class:`HoldResult` with its status, iterations and residuals. Plain Python on
 floats, about a millisecond a pose (a map of the pond is a few thousand of them); the planning side of
