@@ -20,7 +20,8 @@ from controller.mechanics.cable_shape import polyline, through_length
 from controller.mechanics.catenary import inv_stiffness
 from controller.mechanics.ipk import make_ipk
 from controller.mechanics.model import RobotModel
-from controller.mechanics.remaining import IN_POND, NOT_CONVERGED, OUTSIDE, SLACK, RemainingWorkspace
+from controller.mechanics.remaining import (HOLDABLE, IN_POND, NO_ALLOCATION, NOT_CONVERGED, OUTSIDE, SLACK,
+                                            RemainingWorkspace)
 from protocol.errors import InputError
 from protocol.robot import load_robot
 
@@ -159,6 +160,11 @@ def test_eight_cables_after_a_break_still_hold_the_thesis_path():
     over the seven), the broken cable carries nothing."""
     for j in (1, 6):
         ws = RemainingWorkspace(EIGHT, j)
+        # a sweep corner after a break (the IPK finds no allocation; the SLSQP second opinion runs on 7)
+        corner = ws.hold((36.0, 22.0, 1.0))
+        assert corner.status in (HOLDABLE, NO_ALLOCATION) and corner.iterations > 0
+        if corner.holdable:
+            assert np.linalg.norm(net_force_independent(EIGHT, corner)) < 1e-6 * EIGHT.mass * EIGHT.g
         for p in THESIS_POSES_M[::4]:
             r = ws.hold(p)
             assert r.holdable, (j, p, r.status, r.detail)

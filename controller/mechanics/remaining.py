@@ -294,7 +294,10 @@ class RemainingWorkspace:
             dT = cables(x)[4]
             return np.vstack([np.diag(dT), -np.diag(dT) if math.isfinite(hi) else np.zeros((k_n, k_n))])
 
-        x0 = np.asarray(H_guess, dtype=float)[list(self.remaining)] if H_guess is not None else np.full(k_n, math.nan)
+        # (H_guess: the IPK's, per remaining cable: it solved the robot on them)
+        x0 = np.asarray(H_guess, dtype=float) if H_guess is not None else np.full(k_n, math.nan)
+        if x0.shape != (k_n,):
+            x0 = np.full(k_n, math.nan)
         if not np.all(np.isfinite(x0) & (x0 > 0.0)):
             x0 = np.full(k_n, 4.0 * scale)
         x0 = x0 / scale
