@@ -1,7 +1,8 @@
 """`cablebot study NAME [--out DIR] [--quick]`: the thesis' studies as CSV and PNG.
 
 NAME is one of snapshot, trajectory, diameter, density, mass, area, aspect, materials, iterations,
-or ``all``; or ``sweep-oracles`` (controller/commands/sweep_oracles.py: the harvesting sweep on the
+remaining-workspace (issue 25: where the remaining cables can hold the platform after one breaks), or
+``all``; or ``sweep-oracles`` (controller/commands/sweep_oracles.py: the harvesting sweep on the
 embedded rig with the controller told the plant's true mass and/or pose; ``--oracle``, ``--duration``,
 ``--tabulate``). Each study shows the thesis method and the consistent method side by side and, for each,
 where the plant settles when commanded that method's lengths. This command is a command-line
@@ -23,7 +24,7 @@ def register(subparsers, common) -> None:
     p = subparsers.add_parser("study", parents=[common], help="the thesis' studies as CSV and PNG",
                               description=__doc__.splitlines()[0])
     p.add_argument("name", metavar="NAME", help="snapshot, trajectory, diameter, density, mass, area, aspect, "
-                                               "materials, iterations, all, or sweep-oracles")
+                                               "materials, iterations, remaining-workspace, all, or sweep-oracles")
     p.add_argument("--out", metavar="DIR", default="studies", help="output folder (default: ./studies)")
     p.add_argument("--quick", action="store_true", help="fewer parameter values (for tests)")
     from controller.offline.oracles import ORACLES
