@@ -13,14 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, example, given, settings, strategies as st
 
 from controller.loop.trajectories_data import THESIS_POSES_M
 from controller.mechanics.cable_shape import polyline, through_length
 from controller.mechanics.catenary import inv_stiffness
 from controller.mechanics.ipk import make_ipk
 from controller.mechanics.model import RobotModel
-from controller.mechanics.remaining import (HOLDABLE, IN_POND, NO_ALLOCATION, NOT_CONVERGED, OUTSIDE, SLACK,
+from controller.mechanics.remaining import (HOLDABLE, IN_POND, NO_ALLOCATION, NOT_CONVERGED, OUTSIDE, OVERLOAD,
+                                            SLACK,
                                             RemainingWorkspace)
 from protocol.errors import InputError
 from protocol.robot import load_robot
@@ -57,11 +58,16 @@ pond = st.tuples(st.floats(-40.45, 40.45), st.floats(-25.0, 25.0), st.floats(0.0
 
 @settings(max_examples=60, deadline=None)
 @given(pond, st.sampled_from([1, 2, 3, 4]))
+@example((-26.3125, 0.0, 0.0), 3)   # the platform at the surface, a remaining cable dipping 15 um below it (CI found it)
 def test_three_cable_equilibrium_balances_the_weight(p, j):
     """Wherever the 3-cable equilibrium exists, the lengths found hold the platform: the net force is
     under 1e-6 of m g, and a pose called holdable has every remaining tension inside the band."""
     r = WS[j].hold(p)
     assume(r.status != OUTSIDE)
+    if not r.converged and r.status == OVERLOAD:
+        # certain before the equilibrium: a horizontal tension already above the band on the way to it
+        assert r.extra["H_lower_bound_N"] > r.band_N[1] and not r.holdable
+        return
     if not r.converged:
         # only where a cable would need kilometres of rope (a float of lambda moves its V by more than 1e-8
         # m g), which then hangs into the pond
@@ -81,7 +87,11 @@ def test_three_cable_equilibrium_balances_the_weight(p, j):
     T = np.delete(r.tensions_N, j - 1)
     assert np.all(T > 0.0)
     lo, hi = r.band_N
-    assert r.holdable == (bool(np.all((T >= lo) & (T <= hi))) and min(lowest) >= 0.0)
+    # (the pond criterion on the result's own lowest point, which the sampled curve bounds above: the
+    # samples miss a dip of micrometres next to a platform at the surface, not one of centimetres)
+    assert r.holdable == (bool(np.all((T >= lo) & (T <= hi))) and r.extra["lowest_cable_z_m"] >= 0.0)
+    if r.extra["lowest_cable_z_m"] < -0.01:
+        assert min(lowest) < 0.0
     assert r.band_distance_N == pytest.approx(min(np.min(T - lo), np.min(hi - T)), abs=1e-6)
 
 

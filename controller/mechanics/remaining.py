@@ -394,6 +394,17 @@ class RemainingWorkspace:
                 hi = lam
             else:
                 lo = lam
+                # The equilibrium lies above lam, where every H_i = Hp_i + lambda c_i (c_i > 0) is larger
+                # still: a cable whose H alone is above the band here is above it there. Certain, without
+                # the equilibrium (near a diagonal, lambda runs to 1e8 N and takes the bracket's floats).
+                k = max(range(3), key=lambda i: Hp[i] + lam * c[i])
+                Hk = Hp[k] + lam * c[k]
+                if Hk > self.band[1]:
+                    why = (f"cable {self.remaining[k] + 1}: its horizontal tension alone is over {Hk:.3g} N, above "
+                           f"{self.band[1]:.0f} N (the equilibrium lies beyond; a nearly collinear triangle)")
+                    r = self._empty(p, OVERLOAD, why, it)
+                    r.extra = {"H_lower_bound_N": Hk}
+                    return r
             step = lam - g / dg if dg > 0.0 else math.nan
             if not (lo < step < hi):
                 step = 0.5 * (lo + hi) if hi < math.inf else 2.0 * lam
