@@ -114,31 +114,33 @@ def recovery_target(ws: RemainingWorkspace, pose, h_min_m: float = 0.5, radius_m
     if r is not None:
         return RecoveryTarget(FOUND, True, p, np.array(start), dist(start), r, evals, 0.0, h_min_m,
                               "the pose itself" if start[2] == p[2] else "straight up to the height floor")
-    best, best_r, best_d = None, None, math.inf
+    def first_holdable(candidates):
+        """The first candidate the remaining cables hold, in the order given, within the evaluation budget."""
+        for q in candidates:
+            if evals >= max_evaluations:
+                return None
+            r = holdable(q)
+            if r is not None:
+                return q, r
+        return None
+
     # The coarse lattice is anchored at the raised start, so that "straight up" is one of its lines.
-    for q in _lattice(start, step_m, radius_m, h_min_m, z_hi):
-        if evals >= max_evaluations:
-            break
-        r = holdable(q)
-        if r is not None:
-            best, best_r, best_d = q, r, dist(q)
-            break
-    if best is None:
+    found = first_holdable(_lattice(start, step_m, radius_m, h_min_m, z_hi))
+    if found is None:
         why = ws.hold(p)
         return RecoveryTarget(NONE_FOUND, False, p, np.full(3, math.nan), math.inf, why, evals + 1, math.nan, h_min_m,
                               f"no holdable pose within {radius_m:g} m at z in [{h_min_m:g}, {z_hi:g}] m "
                               f"({evals} holds evaluated, lattice {step_m:g} m)")
+    best, best_r = found
+    best_d = dist(best)
     # The fine lattice around it: whatever is nearer to the pose than the coarse find, nearest first.
     cands = [q for q in _lattice(best, fine_step_m, step_m * math.sqrt(3.0), h_min_m, z_hi)
              if dist(q) < best_d]
     cands.sort(key=dist)
-    for q in cands:
-        if evals >= max_evaluations:
-            break
-        r = holdable(q)
-        if r is not None:
-            best, best_r, best_d = q, r, dist(q)
-            break
+    found = first_holdable(cands)
+    if found is not None:
+        best, best_r = found
+        best_d = dist(best)
     # Bisection on the segment from the (raised) start toward the best: the start is not holdable.
     a, b = np.array(start), np.array(best)
     while np.linalg.norm(b - a) > tol_m and evals < max_evaluations:
