@@ -46,12 +46,18 @@ def _running(run_dir):
     return {k: v[run] for k, v in c.items()}
 
 
-def test_the_mass_oracle_gives_the_estimator_and_the_wrench_the_plants_mass_and_leaves_the_pose(west):
+def _oracle_run(west, oracle):
+    """1 s of the west lane's stretch with ``oracle``: the result and its running cycles (at least 90)."""
     robot, traj, d = west
-    res = run_oracle(robot, "mass", d / "runs", duration_s=1.0, plant="dynamic", trajectory=traj)
+    res = run_oracle(robot, oracle, d / "runs", duration_s=1.0, plant="dynamic", trajectory=traj)
     assert res.summary["stop_reason"] == "finished"
     c = _running(res.summary["run_dir"])
     assert len(c["t_s"]) >= 90
+    return res, c
+
+
+def test_the_mass_oracle_gives_the_estimator_and_the_wrench_the_plants_mass_and_leaves_the_pose(west):
+    res, c = _oracle_run(west, "mass")
     assert res.oracle.told > len(c["t_s"]) and res.oracle.missed == 0
     # every cycle: the estimator's mass is the plant's (set, not estimated), and so the wrench's
     assert np.all(np.isfinite(c["mass_true_kg"]))
@@ -64,11 +70,7 @@ def test_the_mass_oracle_gives_the_estimator_and_the_wrench_the_plants_mass_and_
 
 
 def test_the_pose_oracle_gives_the_cycle_the_plants_pose_and_leaves_the_mass(west):
-    robot, traj, d = west
-    res = run_oracle(robot, "pose", d / "runs", duration_s=1.0, plant="dynamic", trajectory=traj)
-    assert res.summary["stop_reason"] == "finished"
-    c = _running(res.summary["run_dir"])
-    assert len(c["t_s"]) >= 90
+    res, c = _oracle_run(west, "pose")
     assert res.oracle.missed == 0
     # every cycle: what the loop reads of the estimate is the plant's pose (the runner's pose error
     # is |truth - estimator.pose| of the same cycle)
