@@ -645,7 +645,7 @@ class Controller:
         loop = getattr(self, "loop", None)
         faults = [f.to_dict() for f in group.faults] if group is not None else []
         if not faults and getattr(self, "refusal", None) is not None:
-            faults = [{"cycle": -1, "node": None, "kind": "configuration", "reason": str(self.refusal)}]
+            faults = [Fault(-1, 0, str(self.refusal), "configuration").to_dict()]
         it_run = it[running] if it.size else it
         me = kept.get("mass_est_kg", np.zeros(0))
         me = me[running] if me.size else me
