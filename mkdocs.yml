@@ -63,6 +63,7 @@ nav:
   - The command line: cli.md
   - "The service: serve and ctl": service.md
   - The plant and scenarios: plant.md
+  - "The ropes' own modes": rope-modes.md
   - Reports:
       - The verdict and the sections: reports.md
       - Reading a run's figures: reading-reports.md
