@@ -10,7 +10,7 @@ The thread also drains the loop's ``outbox`` (job outcomes, faults to the subscr
 or a rope calibration to persist: the file I/O is this thread's, never the loop's), sends the
 subscribers their state lines at their rate (at most 100 Hz; the state object built once per tick
 from the loop's snapshot), and pings systemd (controller/service/notify.py): READY=1 once the
-socket listens and the service left ``starting``, WATCHDOG=1 while the loop's last cycle is recent.
+socket listens and the service left ``starting``, WATCHDOG=1 from then on while the loop's last cycle is recent.
 """
 
 from __future__ import annotations
@@ -317,7 +317,9 @@ class ControlServer:
         if not self.ready_sent and svc.snapshot[2] not in ("starting",):
             n.ready()
             self.ready_sent = True
-        if n.watchdog_s and now >= self._next_wd:
+        # The watchdog from READY on: systemd arms it once the start-up is complete (systemd.service,
+        # WatchdogSec=), and a ping before READY=1 would only race it out of order.
+        if n.watchdog_s and self.ready_sent and now >= self._next_wd:
             if now - svc.last_cycle_mono < HEALTHY_S:
                 n.watchdog()
             self._next_wd = now + n.watchdog_s / 2.0
