@@ -99,7 +99,10 @@ def test_the_listener_of_any_layout_never_raises_and_decodes_only_whole_frames(w
     for i in range(4):
         if io.tension_cycle[i] == 3:
             assert any(m.arbitration_id & 0x7F == (i + 1 if which == "servo-b" else 33 + i) for m in valid)
-            assert -70000 <= io.tension[i] <= 2**31 / 10
+            # the decoded value's whole range: servo drive B's signed 16-bit analog input x 2.0 - 500 N,
+            # a CiA 404 node's signed 32-bit process value x 0.1 N (0x80000000 included)
+            lo, hi = (2.0 * -2**15 - 500.0, 2.0 * (2**15 - 1) - 500.0) if which == "servo-b" else (-2**31 / 10, (2**31 - 1) / 10)
+            assert lo - 1e-6 <= io.tension[i] <= hi + 1e-6, (which, io.tension[i])
     assert io.all_fresh.is_set() == (io.fresh >= 8)
 
 
