@@ -20,6 +20,8 @@ from controller.mechanics.rope_modes import rope_modes
 from protocol.errors import InputError
 from protocol.robot import load_robot
 
+from rope_pluck import interpolated, pluck, spectrum
+
 ROBOT = load_robot()
 MODEL = RobotModel.from_description(ROBOT)
 POSE = np.array(ROBOT.start_pose, dtype=float)
@@ -64,42 +66,21 @@ def test_a_broken_cable_is_left_out():
         chain_modes(MODEL, POSE, IPK.lengths_m, IPK.H_N, IPK.V_N, 1)
 
 
-def _peaks(x, dt, lo, hi, k):
-    """The k largest local maxima of x's spectrum in (lo, hi) Hz (Hann, 8x zero padding, parabolic)."""
-    x = x - x.mean()
-    n = 8 * x.size
-    f = np.fft.rfftfreq(n, dt)
-    p = np.abs(np.fft.rfft(x * np.hanning(x.size), n=n))
+def _peaks(x, lo, hi, k):
+    """The k largest local maxima of x's spectrum in (lo, hi) Hz, interpolated (tests/rope_pluck.py)."""
+    f, p = spectrum(x)
     idx = [j for j in range(1, f.size - 1) if lo < f[j] < hi and p[j] > p[j - 1] and p[j] > p[j + 1]]
-    idx = sorted(idx, key=lambda j: -p[j])[:k]
-    out = []
-    for j in idx:
-        a, b, c = np.log(p[j - 1:j + 2])
-        out.append(float(f[j] + 0.5 * (a - c) / (a - 2 * b + c) * (f[1] - f[0])))
-    return out
+    return [interpolated(f, p, j) for j in sorted(idx, key=lambda j: -p[j])[:k]]
 
 
 def test_the_dynamic_plants_load_cells_ring_at_the_chains_coupled_modes():
-    from winch_emulator.dynamic_plant import DynamicPlant
-
     cm = _modes(air_kg_m=0.0)
-    plant = DynamicPlant(ROBOT)
-    L = plant.rest_lengths(POSE)
-    plant.start(L)
-    dt, n = 0.001, 46000
-    rec = np.zeros((n, 4))
-    for k in range(n):
-        t = k * dt
-        v = 0.1 if t < 0.02 else (-0.1 if t < 0.04 else 0.0)
-        d = 0.1 * t if t < 0.02 else (0.1 * (0.04 - t) if t < 0.04 else 0.0)
-        plant.step(L + d, np.full(4, v), dt)
-        rec[k] = plant.tower_tensions()
-    plant.close()
+    rec = pluck(ROBOT, POSE, 46.0)
     f = cm.frequencies_hz
     resp = np.abs(cm.pluck_response(np.ones(4)))
     band = (f > 0.4) & (f < 2.5)
     for i in range(4):
-        peaks = _peaks(rec[1000:, i], dt, 0.4, 2.5, 4)
+        peaks = _peaks(rec[1000:, i], 0.4, 2.5, 4)
         for fp in peaks:
             assert np.min(np.abs(f - fp)) < 0.005 * fp, f"cable {i + 1}: a peak at {fp:.3f} Hz no chain mode has"
         strongest = f[int(np.argmax(np.where(band, resp[i], 0.0)))]

@@ -25,6 +25,8 @@ from controller.mechanics.rope_modes import rope_modes, symmetric_root
 from protocol.errors import InputError
 from protocol.robot import load_robot
 
+from rope_pluck import interpolated, pluck, spectrum
+
 ROBOT = load_robot()
 MODEL = RobotModel.from_description(ROBOT)
 
@@ -78,40 +80,19 @@ def _start_pose_modes():
     return out
 
 
-def _peak_hz(x, dt, lo, hi):
-    """The largest peak of x's spectrum in (lo, hi) Hz: Hann window, 8x zero padding, parabolic interpolation."""
-    x = x - x.mean()
-    n = 8 * x.size
-    f = np.fft.rfftfreq(n, dt)
-    p = np.abs(np.fft.rfft(x * np.hanning(x.size), n=n))
-    j = int(np.argmax(np.where((f > lo) & (f < hi), p, 0.0)))
-    a, b, c = np.log(p[j - 1:j + 2])
-    return float(f[j] + 0.5 * (a - c) / (a - 2 * b + c) * (f[1] - f[0]))
+def _peak_hz(x, lo, hi):
+    """The largest bin of x's spectrum in (lo, hi) Hz, interpolated (tests/rope_pluck.py)."""
+    f, p = spectrum(x)
+    return interpolated(f, p, int(np.argmax(np.where((f > lo) & (f < hi), p, 0.0))))
 
 
 def test_the_dynamic_plants_ropes_ring_at_irvines_frequencies():
-    from winch_emulator.dynamic_plant import DynamicPlant
-
     modes = _start_pose_modes()
-    plant = DynamicPlant(ROBOT)
-    big = 1e6
-    plant.payload_kg = big
-    plant.external_force_N = np.array([0.0, 0.0, big * plant.g])
-    L = plant.rest_lengths(np.array(ROBOT.start_pose, dtype=float))
-    plant.start(L)
-    dt, n = 0.001, 16000
-    rec = np.zeros((n, 4))
-    for k in range(n):
-        t = k * dt
-        v = 0.1 if t < 0.02 else (-0.1 if t < 0.04 else 0.0)
-        d = 0.1 * t if t < 0.02 else (0.1 * (0.04 - t) if t < 0.04 else 0.0)
-        plant.step(L + d, np.full(4, v), dt)
-        rec[k] = plant.tower_tensions()
-    plant.close()
+    rec = pluck(ROBOT, ROBOT.start_pose, 16.0, held_still=True)
     for i, m in enumerate(modes):
         x = rec[1000:, i]
-        assert _peak_hz(x, dt, 0.7 * m.symmetric_hz[0], 0.5 * (m.symmetric_hz[0] + m.symmetric_hz[1])) == \
+        assert _peak_hz(x, 0.7 * m.symmetric_hz[0], 0.5 * (m.symmetric_hz[0] + m.symmetric_hz[1])) == \
             pytest.approx(m.symmetric_hz[0], rel=0.01), f"cable {i + 1}: first symmetric mode"
-        assert _peak_hz(x, dt, 0.5 * (m.symmetric_hz[0] + m.symmetric_hz[1]), 2.5) == \
+        assert _peak_hz(x, 0.5 * (m.symmetric_hz[0] + m.symmetric_hz[1]), 2.5) == \
             pytest.approx(m.symmetric_hz[1], rel=0.02), f"cable {i + 1}: second symmetric mode"
-        assert _peak_hz(x, dt, 15.0, 40.0) == pytest.approx(m.axial_hz[0], rel=0.01), f"cable {i + 1}: axial mode"
+        assert _peak_hz(x, 15.0, 40.0) == pytest.approx(m.axial_hz[0], rel=0.01), f"cable {i + 1}: axial mode"
