@@ -3,7 +3,8 @@
 :mod:`controller.mechanics.rope_modes` gives each rope's own frequencies with both ends fixed; on the
 robot the ropes hang from one platform and their modes couple with it and with each other (at the
 thesis' start pose the load cells ring most at 1.12 Hz, then 1.26 and 1.18 Hz, where the ropes alone
-would at 1.01-1.08 Hz and the platform on massless ropes at 0.81 Hz). This module is the coupled linear model, the issue's "reduced lumped-mass chain":
+would at 1.01-1.08 Hz and the platform on massless ropes at 0.81 Hz). This module is the coupled
+linear model, issue 29's "reduced lumped-mass chain":
 
 - each rope a chain of ``segments`` straight elastic segments (unstretched l = L / N, axial stiffness
   EA / l, tension T = EA (|d| - l) / l), its internal nodes carrying mu l (mu the mass per metre,
@@ -20,7 +21,7 @@ would at 1.01-1.08 Hz and the platform on massless ropes at 0.81 Hz). This modul
   the axial stretch of the rope's first segment).
 
 Drag, damping and the platform's own damping are not in it (they shift the frequencies by far less
-than the 1 % the check holds them to). Built once per pose: a 4-rope, 20-segment chain has 231 degrees
+than the 0.5 % the check holds them to). Built once per pose: a 4-rope, 20-segment chain has 231 degrees
 of freedom, its eigenproblem a few milliseconds. Checked against the dynamic plant: tests/test_rope_chain.py.
 Units SI, frame {A}.
 """
@@ -138,12 +139,11 @@ def chain_modes(model: RobotModel, pose, lengths_m, H_N, V_N, segments: int = 20
     m_diag = np.zeros(dof)
     ip = dof - 3                   # the platform's block
     m_diag[ip:] = model.mass
-    nodes_all, T_all, first_axis = [], [], []
+    nodes_m, T_m, first_axis = [None] * n, [None] * n, []   # (the broken cable's stay None)
     for c, i in enumerate(cables):
         a = np.asarray(model.anchors[i], dtype=float)
         nodes, T = _chain_shape(a, p, float(lengths_m[i]), N, w, EA, (float(H_N[i]), float(V_N[i])))
-        nodes_all.append(nodes)
-        T_all.append(T)
+        nodes_m[i], T_m[i] = nodes, T
         l0 = float(lengths_m[i]) / N
         kax = EA / l0
         base = 3 * nint * c
@@ -183,8 +183,5 @@ def chain_modes(model: RobotModel, pose, lengths_m, H_N, V_N, segments: int = 20
         kax, e, j = first_axis[c]
         tt[i] = kax * (e @ phi[j:j + 3, :])
     # (the broken cable's row stays 0: nothing on its load cell)
-    nodes_full, T_full = [None] * n, [None] * n
-    for c, i in enumerate(cables):
-        nodes_full[i], T_full[i] = nodes_all[c], T_all[c]
-    return ChainModes(p, freqs, phi, tt, phi[ip:ip + 3, :], nodes_full, T_full, M, dof, tuple(cables),
+    return ChainModes(p, freqs, phi, tt, phi[ip:ip + 3, :], nodes_m, T_m, M, dof, tuple(cables),
                       tuple(first_axis[c][2] for c in range(len(cables))))

@@ -28,8 +28,8 @@ axial stiffness EA), the frequencies of its modes with **both ends fixed**, from
 The first symmetric and the antisymmetric frequency cross at lambda^2 = 4 pi^2; the thesis' ropes at
 the pond's centre sit near it (lambda^2 ~ 30-40). The platform at the rope's lower end is not a fixed
 end: in the robot the ropes' modes couple with the platform's (winch_emulator.modes, whose ropes are
-massless) and with each other's. That coupled model is the next step (issue 29, item 2); these are the
-ropes' own frequencies it starts from. Checked against the dynamic plant (MoorDyn's lumped ropes, the
+massless) and with each other's: :mod:`controller.mechanics.rope_chain` is that coupled model; these
+are the ropes' own frequencies it starts from. Checked against the dynamic plant (MoorDyn's lumped ropes, the
 platform made too heavy to move): tests/test_rope_modes.py.
 
 Plain Python on floats (a few microseconds a cable): planning and offline tools, and the estimator's
