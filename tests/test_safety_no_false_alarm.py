@@ -3,7 +3,7 @@ ramped in over 1 s run to "finished" with ``faults: []`` (lockstep, embedded rig
 
 The plant is the command line's default (``default_plant_kind()``: the dynamic MoorDyn plant when this
 build has it, else the static twin; the run records which). The thesis path runs whole (27 s); the
-sweep (928 s, about 7 minutes of lockstep per run) runs whole with the gust and the payload, and is cut
+sweep (928 s, about 15 minutes of lockstep) runs whole once with two gusts and the payload, and is cut
 at 30 s (``finished`` at --duration) with every scenario; ``python tests/test_safety_no_false_alarm.py``
 gives the table of docs/figures.md (safety supervision).
 With TPDOs lost the lockstep loop waits 50 ms for the missing one instead of 0.5 s (the in-process
@@ -57,18 +57,22 @@ def test_sweep_runs_without_a_fault(tmp_path, name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ("gust", "payload_50kg"))
-def test_the_whole_sweep_runs_without_a_fault(tmp_path, name):
-    """The whole sweep (928 s of emulated time through the four far corners, ~7 minutes each): before
-    the estimator's validation gate these stopped on a false `estimator` fault after 62-246 s (the
-    ropes' waves in the tower tensions taken for the pose). The gate must have worked in it."""
+def test_the_whole_sweep_with_gusts_and_a_payload_runs_without_a_fault(tmp_path):
+    """The whole sweep (928 s of emulated time through the four far corners, ~15 minutes of lockstep)
+    with a 300 N gust, 50 kg loaded, and a second gust mid-sweep with the payload aboard
+    (safety_scenarios/sweep_disturbed.toml): before the estimator's validation gate a gust or the
+    payload alone stopped it on a false `estimator` fault after 62-246 s (the ropes' waves in the tower
+    tensions taken for the pose). The gate must have worked in it. (One run with the three events
+    instead of one run each: CI's 90 minutes hold one whole sweep beside the vcan suite.)"""
+    name = "sweep_disturbed"
     s = no_false_alarm(tmp_path, name, "sweep")
     assert s["stop_reason"] == "finished" and s["faults"] == [], s["faults"]
     assert s["safety"]["targets_clamped_cycles"] == 0
     assert s["innovation_rejects"] > 0
     # the rejected cycles are in the records, measured from the lengths alone (but for one whose
     # lengths-only FPK did not converge either: measured 950 of 951 with TPDO loss)
-    source = col(rows_of(tmp_path / f"{name}-sweep"), "estimate_source")
+    rows = rows_of(tmp_path / f"{name}-sweep")
+    source = col(rows, "estimate_source")
     n_rejected = int(np.sum(source == SOURCE_REJECTED))
     assert 0.99 * s["innovation_rejects"] <= n_rejected <= s["innovation_rejects"]
 

@@ -26,7 +26,9 @@ Usage (from anywhere; run it with the project's interpreter, e.g. ``.venv/bin/py
 failure inside the guest reaches the runner's exit status. Environment: ``CABLEBOT_HIL`` =
 ``auto`` (default) | ``native`` | ``vm`` | ``skip``; ``CABLEBOT_HIL_TOOLS`` = folder of the tool venv
 holding virtme-ng (default ``~/.cache/cablebot-hil``); ``CABLEBOT_HIL_VM_TIMEOUT`` = seconds the
-whole guest run may take (default 1500).
+whole guest run may take (default 1500); ``CABLEBOT_HIL_VM_DEADLINE`` = the Unix time by which the
+guest must have ended (CI's: its 90 minutes less the report), the guest's time then being what is left
+of it after the runner's install.
 """
 
 from __future__ import annotations
@@ -239,6 +241,21 @@ exit $rc
 """
 
 
+def vm_timeout_s(now: float | None = None) -> float:
+    """Seconds the guest may run: ``CABLEBOT_HIL_VM_TIMEOUT`` when set; else, when
+    ``CABLEBOT_HIL_VM_DEADLINE`` (a Unix time) is set, what is left until it, counted after this
+    runner's own install and precompile (their time differs from machine to machine: a few seconds
+    where the tools are cached, minutes where apt must fetch them); else 1500 s. Never less than 1500 s,
+    so that a deadline already spent still lets the suite try (and fail loudly) rather than not run."""
+    if os.environ.get("CABLEBOT_HIL_VM_TIMEOUT"):
+        return float(os.environ["CABLEBOT_HIL_VM_TIMEOUT"])
+    deadline = os.environ.get("CABLEBOT_HIL_VM_DEADLINE")
+    if deadline:
+        left = float(deadline) - (time.time() if now is None else now)
+        return max(1500.0, left)
+    return 1500.0
+
+
 def run_vm(results: Path, selftest_fail: bool, extra: list[str], timings: dict,
            measure_imports: bool = False) -> int:
     install_vm_tools(timings)
@@ -261,7 +278,8 @@ def run_vm(results: Path, selftest_fail: bool, extra: list[str], timings: dict,
     cmd = [str(vng_path()), "--run", str(kernel), "--disable-kvm", "--cpus", "2", "--memory", "2G",
            "--user", "root", "--rwdir", str(results), "--exec", str(script)]
     log(f"booting {kernel.name} under qemu (TCG): {' '.join(shlex.quote(c) for c in cmd)}")
-    timeout = float(os.environ.get("CABLEBOT_HIL_VM_TIMEOUT", "1500"))
+    timeout = vm_timeout_s()
+    log(f"the guest may take up to {timeout:.0f} s")
     t0 = time.monotonic()
     # vng calls virtme-run and friends by name: its venv's bin must be on PATH.
     env = dict(os.environ, PATH=f"{vng_path().parent}{os.pathsep}{os.environ.get('PATH', '')}")
