@@ -1,0 +1,253 @@
+"""The ropes' modes as states of a Kalman filter: the tower tensions' dynamic part, tracked and predicted.
+
+The estimator's quasi-static model gives each tower's tension from the catenary that spans the tower and
+the platform with the paid-out length; on the dynamic plant the load cells depart from it because the
+ropes and the platform ring in their coupled modes (:mod:`controller.mechanics.rope_chain`). Measured
+along the harvesting sweep (lockstep, dynamic plant, the true pose, noise-free tensions): 180-560 N rms
+per cable, 64-89 % of it in 0.9-2.5 Hz, where the chain's coupled modes are, 10-28 % in 2.5-10 Hz,
+under 1 % below 0.3 Hz. A rope is ~360 N per mm of stretch, so to the quasi-static model this is a
+millimetre of pose, and the estimator rejects the tensions where they ring most (issue 29).
+
+This filter carries the modes the load cells see as states, issue 29's "modes as states of the
+filterpy filter":
+
+- per mode j of the chain (mass-normalised coordinate q_j, kg^0.5 m), the state (q_j, dq_j/dt), a
+  damped oscillator at the chain's omega_j with damping ratio ``zeta``, driven by a white modal force
+  of density ``modal_force`` (kg^0.5 m / s^1.5): the winches' motion and the wind are not modelled
+  as inputs, they are what excites the modes;
+- per load cell a bias b_i (N), a random walk of density ``bias_rate`` (N / s^0.5): what the static
+  catenary at the reference pose gets wrong (the pose, the mass) and that does not ring;
+- the measurement z = T_measured - T_static (N, per cable) = C q + b + v, C the towers' tension per
+  unit of each mode (``ChainModes.tower_tension_N``), v the load cells' noise (``sigma_N``), T_static
+  the static equilibrium's tower tensions for the paid-out lengths (the FPK from the lengths alone);
+- as a known input, the inertia of the quasi-static configuration: as the platform's static pose for
+  the lengths accelerates by a (m/s^2), the chain's static shape does too (each rope's node k of N by
+  about k/N of it), and mode j feels the modal force -phi_j^T M S a (S the nodes' share of the motion:
+  the modal-superposition split of a driven structure into its quasi-static motion and its modes).
+
+Each mode's transition over dt is exact (the matrix exponential of the oscillator), its process noise
+Van Loan's integral of the modal force. The modes come from the chain at a pose and are rebuilt as the
+platform moves (tens of milliseconds each: off the cycle's path); :meth:`TensionModeFilter.set_modes`
+carries the state over by projecting the chain's motion onto the new shapes (q_new = Phi_new^T M Phi_old
+q_old), so a ring in progress survives the rebuild. The filter's size is fixed at construction (``k_max``
+modes; unused slots have no dynamics and no weight): its buffers are allocated once.
+
+Units SI; the tensions are the towers' (what a load cell at the top of each tower reads).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from filterpy.kalman import KalmanFilter
+
+from controller.mechanics.rope_chain import ChainModes
+
+
+@dataclass
+class TensionModeParams:
+    """The filter's noise model. ``zeta``: the modes' damping ratio (1); ``modal_force``: the density of
+    the white modal force exciting each mode (kg^0.5 m s^-1.5); ``bias_rate``: the random-walk density of
+    each load cell's bias (N s^-0.5); ``sigma_N``: a load cell's noise (N); ``f_max_hz``: the highest
+    mode carried; ``min_share``: a mode is carried when some tower sees at least this share of the most
+    visible mode's tension per unit of its coordinate."""
+
+    # Measured on the dynamic plant at rest after a pluck (tests/test_tension_modes.py): its ropes
+    # barely damp (a fit of the free ring is best at zeta 0-0.002), and a filter driven harder than
+    # 0.002 follows the load cells' noise instead of the modes (0.02: its 0.25 s forecast 29-44 N rms
+    # off, 0.002: 6 N, the noise's level).
+    zeta: float = 0.002
+    modal_force: float = 0.002
+    bias_rate: float = 20.0
+    sigma_N: float = 5.0
+    # The ropes' axial modes (24-29 Hz on this robot) ring in the load cells too and are below a 100 Hz
+    # loop's Nyquist frequency: carried, as the first transverse ones are.
+    f_max_hz: float = 35.0
+    min_share: float = 0.0
+
+
+def select_modes(modes: ChainModes, k_max: int, f_max_hz: float, min_share: float) -> np.ndarray:
+    """Indices (ascending frequency) of at most ``k_max`` modes below ``f_max_hz`` that the load cells
+    see ring: a mode's visibility is its largest tower tension per unit coordinate times how far an
+    impulse moves the coordinate where the robot is excited (the platform: gusts, payload, the path's
+    inertia; each rope's first node: the winches), |phi_platform| + sum_i |phi_node1,i|, over omega
+    (mode j's impulse response is (phi_j^T f) / omega_j sin(omega_j t)). Those with at least
+    ``min_share`` of the most visible one's, the most visible first when more qualify."""
+    f = modes.frequencies_hz
+    om = 2.0 * math.pi * np.maximum(f, 1e-9)
+    phi = modes.shapes
+    drive = np.linalg.norm(modes.platform, axis=0)
+    for j0 in modes.first_node_dof:
+        drive = drive + np.linalg.norm(phi[j0:j0 + 3, :], axis=0)
+    vis = np.max(np.abs(modes.tower_tension_N), axis=0) * drive / om
+    cand = np.flatnonzero((f < f_max_hz) & (f > 0.0))
+    if cand.size == 0:
+        return cand
+    keep = cand[vis[cand] >= min_share * float(np.max(vis[cand]))]
+    keep = keep[np.argsort(-vis[keep])][:k_max]
+    return np.sort(keep)
+
+
+def _oscillator(omega: float, zeta: float, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi 2x2, Q 2x2): the exact transition of x'' + 2 zeta omega x' + omega^2 x = w over dt, and Van
+    Loan's integral of the white force w of density q."""
+    A = np.array([[0.0, 1.0], [-omega * omega, -2.0 * zeta * omega]])
+    G = np.array([[0.0], [1.0]])
+    M = np.zeros((4, 4))
+    M[:2, :2] = -A
+    M[:2, 2:] = G @ G.T * (q * q)
+    M[2:, 2:] = A.T
+    E = scipy.linalg.expm(M * dt)
+    Phi = E[2:, 2:].T
+    Q = Phi @ E[:2, 2:]
+    return Phi, 0.5 * (Q + Q.T)
+
+
+class TensionModeFilter:
+    """The tower tensions' modal part and each load cell's bias, in one filterpy KalmanFilter.
+
+    ``n_cables`` load cells, at most ``k_max`` modes, cycle ``dt`` (s). State x = [q_1, dq_1, ...,
+    q_k_max, dq_k_max, b_1, ..., b_n] (kg^0.5 m, kg^0.5 m/s, N). After :meth:`set_modes`, each
+    :meth:`step` takes z = T_measured - T_static (N) and fills ``dynamic_N`` (C q after the update: the
+    tensions' ringing part, N), ``predicted_N`` (C q + b before it: what the filter expected, N),
+    ``bias_N`` and ``innovation_N`` (z - predicted_N), in place."""
+
+    def __init__(self, n_cables: int, k_max: int, dt: float, params: TensionModeParams | None = None) -> None:
+        self.params = p = params or TensionModeParams()
+        self.n = int(n_cables)
+        self.k_max = int(k_max)
+        self.dt = float(dt)
+        nx = 2 * self.k_max + self.n
+        kf = KalmanFilter(dim_x=nx, dim_z=self.n)
+        kf.F = np.eye(nx)
+        kf.H = np.zeros((self.n, nx))
+        kf.H[:, 2 * self.k_max:] = np.eye(self.n)
+        kf.Q = np.zeros((nx, nx))
+        kf.Q[2 * self.k_max:, 2 * self.k_max:] = np.eye(self.n) * (p.bias_rate ** 2 * self.dt)
+        kf.R = np.eye(self.n) * p.sigma_N ** 2
+        kf.P = np.zeros((nx, nx))
+        kf.P[2 * self.k_max:, 2 * self.k_max:] = np.eye(self.n) * 100.0 ** 2
+        self.kf = kf
+        self._C = np.zeros((self.n, self.k_max))     # tower tension per unit of each carried mode, N
+        self.frequencies_hz = np.full(self.k_max, np.nan)
+        self.k = 0                                     # modes carried now
+        self._shapes = None                            # (dof x k) shapes of the carried modes
+        self.input_gain = np.zeros((self.k_max, 3))    # G = Phi^T M S: modal force per m/s^2, kg^0.5
+        kf.B = np.zeros((nx, 3))
+        self._u = np.zeros((3, 1))
+        self.dynamic_N = np.zeros(self.n)
+        self.predicted_N = np.zeros(self.n)
+        self.bias_N = np.zeros(self.n)
+        self.innovation_N = np.zeros(self.n)
+        self.nis = math.nan
+        self._z = np.zeros((self.n, 1))
+
+    def set_modes(self, modes: ChainModes) -> int:
+        """Carry ``modes`` (the chain at the platform's present pose) from now on; the state of a ring in
+        progress is projected onto them. Returns the number of modes carried. Not for the cycle's path
+        (a few milliseconds for the projection and the exponentials)."""
+        p = self.params
+        sel = select_modes(modes, self.k_max, p.f_max_hz, p.min_share)
+        k = int(sel.size)
+        K = self.k_max
+        kf = self.kf
+        shapes = modes.shapes[:, sel]
+        Mdiag = np.diag(modes.mass_matrix) if modes.mass_matrix.ndim == 2 else modes.mass_matrix
+        # The old modal state carried over: q_new = Phi_new^T M Phi_old q_old (the same dof layout: the
+        # same robot and segments), for positions and velocities alike.
+        T = np.zeros((2 * K + self.n, 2 * K + self.n))
+        T[2 * K:, 2 * K:] = np.eye(self.n)
+        if self._shapes is not None and self._shapes.shape[0] == shapes.shape[0]:
+            proj = shapes.T @ (Mdiag[:, None] * self._shapes)        # k_new x k_old
+            for a in range(k):
+                for b in range(self.k):
+                    T[2 * a, 2 * b] = T[2 * a + 1, 2 * b + 1] = proj[a, b]
+        kf.x = T @ kf.x
+        kf.P = T @ kf.P @ T.T
+        F = kf.F
+        Q = kf.Q
+        F[:2 * K, :] = 0.0
+        F[:, :2 * K] = 0.0
+        Q[:2 * K, :2 * K] = 0.0
+        H = kf.H
+        H[:, :2 * K] = 0.0
+        self._C[:] = 0.0
+        self.frequencies_hz[:] = np.nan
+        for a, j in enumerate(sel):
+            om = 2.0 * math.pi * float(modes.frequencies_hz[j])
+            Phi, Qj = _oscillator(om, p.zeta, p.modal_force, self.dt)
+            F[2 * a:2 * a + 2, 2 * a:2 * a + 2] = Phi
+            Q[2 * a:2 * a + 2, 2 * a:2 * a + 2] = Qj
+            # a newly carried mode starts from its stationary variance's order: its forcing over ~1/(2 zeta omega)
+            if kf.P[2 * a, 2 * a] == 0.0:
+                var = p.modal_force ** 2 / (4.0 * p.zeta * om ** 3)
+                kf.P[2 * a, 2 * a] = var
+                kf.P[2 * a + 1, 2 * a + 1] = var * om * om
+            self._C[:, a] = modes.tower_tension_N[:, j]
+            H[:, 2 * a] = self._C[:, a]
+            self.frequencies_hz[a] = modes.frequencies_hz[j]
+        # The quasi-static configuration's share of a unit platform motion: each rope's internal node k
+        # of N (tower 0) at k / N of it, the platform at all of it (a taut rope's straight-line share;
+        # the sag's change of shape along a path is second order here).
+        S = np.zeros((shapes.shape[0], 3))
+        nseg = (shapes.shape[0] - 3) // (3 * len(modes.cables)) + 1 if modes.cables else 1
+        for c in range(len(modes.cables)):
+            base = 3 * (nseg - 1) * c
+            for node in range(1, nseg):
+                S[base + 3 * (node - 1):base + 3 * node] = np.eye(3) * (node / nseg)
+        S[-3:] = np.eye(3)
+        G = shapes.T @ (Mdiag[:, None] * S)
+        self.input_gain[:] = 0.0
+        self.input_gain[:k] = G
+        B = kf.B
+        B[:] = 0.0
+        dt = self.dt
+        for a in range(k):
+            B[2 * a] = -0.5 * dt * dt * G[a]
+            B[2 * a + 1] = -dt * G[a]
+        self.k = k
+        self._shapes = shapes
+        return k
+
+    def step(self, residual_N, accel=None) -> None:
+        """One cycle: predict over dt (with ``accel``, the static pose's acceleration, m/s^2 {A}, as the
+        modes' input; None: none), then update with ``residual_N`` = T_measured - T_static (N, per
+        cable; a NaN entry (a load cell out) skips the update, the prediction stands)."""
+        kf = self.kf
+        if accel is None:
+            kf.predict()
+        else:
+            u = self._u
+            u[0, 0], u[1, 0], u[2, 0] = accel[0], accel[1], accel[2]
+            kf.predict(u=u)
+        x = kf.x
+        K2 = 2 * self.k_max
+        H = kf.H
+        self.predicted_N[:] = (H @ x)[:, 0]
+        z = self._z
+        z[:, 0] = residual_N
+        if not np.all(np.isfinite(z)):
+            self.innovation_N[:] = np.nan
+            self.nis = math.nan
+        else:
+            kf.update(z)
+            self.innovation_N[:] = kf.y[:, 0]
+            self.nis = float(kf.y[:, 0] @ kf.SI @ kf.y[:, 0])
+        x = kf.x
+        self.dynamic_N[:] = self._C @ x[0:K2:2, 0]
+        self.bias_N[:] = x[K2:, 0]
+
+    def forecast(self, steps: int, accels=None) -> np.ndarray:
+        """C q + b after ``steps`` more cycles with no measurement (N, per cable), with ``accels``
+        (steps x 3, m/s^2) the static pose's accelerations over them (None: none): what the filter
+        expects of the tensions' departure from the static equilibrium then (for judging the model)."""
+        x = self.kf.x.copy()
+        F, B = self.kf.F, self.kf.B
+        for h in range(int(steps)):
+            x = F @ x
+            if accels is not None:
+                x += B @ np.asarray(accels[h], dtype=float).reshape(3, 1)
+        return (self.kf.H @ x)[:, 0]

@@ -1,0 +1,199 @@
+"""The ropes' modes as Kalman-filter states (controller/loop/tension_modes.py) against the dynamic plant.
+
+The plant (MoorDyn's 20-segment ropes, the real platform) at the thesis' start pose, every winch plucked
+(5 mm paid out and back in 40 ms, tests/rope_pluck.py), each tower's tension read at 100 Hz with 5 N of
+load-cell noise added. The filter carries the 40 most visible modes below 35 Hz of the chain at that pose
+(controller/mechanics/rope_chain.py) and takes the departure from the static catenary as its
+measurement. If its modes are the plant's, it predicts the ring: its innovation is the load cells' noise
+and it forecasts the tensions a quarter second ahead as well as it measures them; holding the last
+reading instead is 42-51 N rms off. Measured: innovation 5.8-5.9 N rms, forecast 5.6-6.5 N rms.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.loop.tension_modes import TensionModeFilter, TensionModeParams, _oscillator, select_modes
+from controller.mechanics.ipk import ConsistentIPK
+from controller.mechanics.model import RobotModel
+from controller.mechanics.rope_chain import chain_modes
+from protocol.robot import load_robot
+
+from rope_pluck import pluck
+
+ROBOT = load_robot()
+MODEL = RobotModel.from_description(ROBOT)
+POSE = np.array(ROBOT.start_pose, dtype=float)
+IPK = ConsistentIPK(MODEL, "exact").solve(POSE)
+DT = 0.01
+AHEAD = 25  # cycles: a quarter second, a quarter to a half period of the modes that ring most
+
+
+def _modes(**kw):
+    return chain_modes(MODEL, POSE, IPK.lengths_m, IPK.H_N, IPK.V_N, 20, **kw)
+
+
+def _static_tower_tensions() -> np.ndarray:
+    return np.hypot(IPK.H_N, IPK.V_N + MODEL.w * IPK.lengths_m)
+
+
+def test_the_oscillators_transition_is_exact_and_its_noise_is_van_loans():
+    om, dt = 2.0 * math.pi * 1.3, 0.01
+    Phi, Q = _oscillator(om, 0.0, 1.0, dt)
+    c, s = math.cos(om * dt), math.sin(om * dt)
+    assert np.allclose(Phi, [[c, s / om], [-om * s, c]], atol=1e-12)
+    # the white force's integral over dt: Q = int_0^dt e^(A t) G G^T e^(A^T t) dt, by quadrature
+    ts = np.linspace(0.0, dt, 2001)
+    v = np.array([[math.sin(om * t) / om, math.cos(om * t)] for t in ts])
+    Qn = np.trapezoid(v[:, :, None] * v[:, None, :], ts, axis=0)
+    assert np.allclose(Q, Qn, rtol=1e-6, atol=1e-15)
+
+
+def test_the_carried_modes_are_those_below_the_limit_and_a_rebuild_keeps_a_ring():
+    cm = _modes()
+    sel = select_modes(cm, 40, 35.0, 0.0)
+    assert sel.size == 40 and np.all(cm.frequencies_hz[sel] < 35.0)
+    assert np.all(np.diff(sel) > 0)
+    f = TensionModeFilter(4, 40, DT)
+    assert f.set_modes(cm) == 40
+    f.kf.x[0:80:2, 0] = np.linspace(0.01, 0.02, 40)
+    x0 = f.kf.x.copy()
+    f.set_modes(cm)  # the same chain again: the projection is the identity (mass-normalised shapes)
+    assert np.allclose(f.kf.x, x0, atol=1e-9)
+    # fewer modes: the ring of the ones kept stays, the others' is dropped
+    f2 = TensionModeFilter(4, 40, DT, TensionModeParams(f_max_hz=2.0))
+    f2.set_modes(cm)
+    assert 0 < f2.k < 40 and np.all(f2.frequencies_hz[:f2.k] < 2.0) and np.all(np.isnan(f2.frequencies_hz[f2.k:]))
+
+
+@pytest.fixture(scope="module")
+def plucked():
+    return pluck(ROBOT, POSE, 30.0)[::10]  # 1 kHz -> the loop's 100 Hz
+
+
+def _run(rec, modes, seed=1):
+    z_true = rec - _static_tower_tensions()
+    z = z_true + np.random.default_rng(seed).normal(0.0, 5.0, z_true.shape)
+    f = TensionModeFilter(4, 40, DT)
+    f.set_modes(modes)
+    inn, fc, hold = [], [], []
+    for k in range(len(z)):
+        f.step(z[k])
+        if k >= 100:  # the first second: the filter finds the ring
+            inn.append(f.innovation_N.copy())
+            if k + AHEAD < len(z):
+                fc.append(z_true[k + AHEAD] - f.forecast(AHEAD))
+                hold.append(z_true[k + AHEAD] - z_true[k])
+    rms = lambda a: np.sqrt(np.mean(np.square(a), axis=0))
+    return rms(inn), rms(fc), rms(hold)
+
+
+def test_the_filter_predicts_the_plucked_plants_load_cells_to_their_noise(plucked):
+    inn, fc, hold = _run(plucked, _modes())
+    assert np.all(hold > 35.0), hold                 # the ring is there (measured 42-51 N)
+    assert np.all(inn < 8.0), inn                   # measured 5.8-5.9 N (the noise alone: 5 N)
+    assert np.all(fc < 10.0), fc                    # measured 5.6-6.5 N
+    assert np.all(fc < 0.25 * hold), (fc, hold)
+
+
+def test_the_static_poses_acceleration_drives_the_modes_through_their_participation():
+    # G = Phi^T M S: a rigid motion of the whole robot (every node with the platform, S = I per node)
+    # would give sum_j G_j^2 = the total mass; with each rope's nodes at k/N of it, less.
+    cm = _modes()
+    f = TensionModeFilter(4, 231, DT, TensionModeParams(f_max_hz=1e9))
+    assert f.set_modes(cm) == 231
+    total = float(np.trace(cm.mass_matrix)) / 3.0
+    share = np.sum(f.input_gain ** 2, axis=0)
+    assert np.all(share < total) and np.all(share > MODEL.mass), (share, total, MODEL.mass)
+    # On the filter's own model driven by a known acceleration, the forecast with the input beats the
+    # one without it (a sign or a gain wrong in B would not).
+    f = TensionModeFilter(4, 40, DT)
+    f.set_modes(cm)
+    F, B, H = f.kf.F, f.kf.B, f.kf.H
+    t = np.arange(1500) * DT
+    acc = np.c_[0.3 * np.sin(2 * np.pi * 0.8 * t), 0.2 * np.sin(2 * np.pi * 1.2 * t + 1.0), 0.1 * np.sin(2 * np.pi * 1.1 * t)]
+    x = np.zeros((F.shape[0], 1))
+    z = np.zeros((t.size, 4))
+    for k in range(t.size):
+        x = F @ x + B @ acc[k].reshape(3, 1)
+        z[k] = (H @ x)[:, 0]
+    with_input, without = [], []
+    for k in range(t.size - AHEAD):
+        f.step(z[k], acc[k])
+        if k > 300:
+            with_input.append(z[k + AHEAD] - f.forecast(AHEAD, acc[k + 1:k + 1 + AHEAD]))
+            without.append(z[k + AHEAD] - f.forecast(AHEAD))
+    rms = lambda a: float(np.sqrt(np.mean(np.square(a))))
+    assert rms(z) > 20.0
+    assert rms(with_input) < 0.05 * rms(without), (rms(with_input), rms(without))
+
+
+def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.02, use_input: bool = True,
+                 rebuild_m: float = 0.5) -> dict:
+    """The filter on a recorded lockstep run (its cycles.csv: the measured lengths and tensions, the
+    plant's true tensions and mass): the tensions' departure from the lengths' static equilibrium, the
+    filter's innovation, and its forecast AHEAD cycles on against holding the last reading (N rms per
+    cable). ``python tests/test_tension_modes.py RUN_DIR [SECONDS]`` prints the docs' row."""
+    import csv
+    from pathlib import Path
+
+    from scipy.signal import savgol_filter
+
+    from controller.mechanics.fpk import ConsistentFPK
+
+    with open(Path(run_dir) / "cycles.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    col = lambda name: np.array([float(r[name]) if r[name] != "" else np.nan for r in rows])
+    t = col("t_s")
+    keep = t <= (seconds if seconds is not None else np.inf)
+    t = t[keep]
+    L = np.c_[[col(f"length_meas_{i}")[keep] for i in range(1, 5)]].T
+    Tm = np.c_[[col(f"tension_meas_{i}")[keep] for i in range(1, 5)]].T
+    Tt = np.c_[[col(f"tension_true_{i}")[keep] for i in range(1, 5)]].T
+    mass = col("mass_true_kg")[keep]
+    n, dt = t.size, float(np.median(np.diff(t)))
+    fpk = ConsistentFPK(MODEL)
+    tr = fpk.new_track()
+    Peq, Teq = np.full((n, 3), np.nan), np.full((n, 4), np.nan)
+    for k in range(n):
+        fpk.set_wrench(0.0, 0.0, mass[k] * MODEL.g)
+        fpk.track(L[k], None, tr, 30)
+        if tr.converged:
+            Peq[k] = tr.pose_m
+            Teq[k] = np.hypot(tr.H_N, tr.V_N + MODEL.w * L[k])
+    acc = savgol_filter(Peq, 31, 3, deriv=2, delta=dt, axis=0)
+    z_true, z = Tt - Teq, Tm - Teq
+    f = TensionModeFilter(4, 40, dt, TensionModeParams(modal_force=modal_force))
+    last, inn, fc, hold = None, [], [], []
+    for k in range(n):
+        if not np.all(np.isfinite(Peq[k])):
+            continue
+        if last is None or np.linalg.norm(Peq[k] - last) > rebuild_m:
+            m = MODEL.replace(mass=float(mass[k]))
+            r = ConsistentIPK(m, "exact").solve(Peq[k])
+            f.set_modes(chain_modes(m, Peq[k], r.lengths_m, r.H_N, r.V_N, 20))
+            last = Peq[k].copy()
+        a = acc[k] if use_input and np.all(np.isfinite(acc[k])) else None
+        f.step(z[k], a)
+        if k > 200 and np.all(np.isfinite(z_true[k])):
+            inn.append(f.innovation_N.copy())
+            if k % 10 == 0 and k + AHEAD < n and np.all(np.isfinite(z_true[k + AHEAD])):
+                fut = acc[k + 1:k + 1 + AHEAD] if use_input else None
+                fc.append(z_true[k + AHEAD] - f.forecast(AHEAD, fut))
+                hold.append(z_true[k + AHEAD] - z_true[k])
+    rms = lambda a: np.sqrt(np.nanmean(np.square(np.asarray(a)), axis=0))
+    return {"departure_N": rms(z_true[200:]), "innovation_N": rms(inn), "forecast_N": rms(fc), "hold_N": rms(hold)}
+
+
+if __name__ == "__main__":
+    import sys
+
+    run = sys.argv[1]
+    secs = float(sys.argv[2]) if len(sys.argv) > 2 else None
+    for use in (False, True):
+        res = evaluate_run(run, secs, use_input=use)
+        cells = " | ".join(f"{res[k].min():.0f}-{res[k].max():.0f}" for k in ("departure_N", "innovation_N", "forecast_N", "hold_N"))
+        print(f"| {run} ({'the whole run' if secs is None else f'first {secs:g} s'}), input {'on' if use else 'off'} | {cells} |", flush=True)
