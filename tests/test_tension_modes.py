@@ -164,7 +164,9 @@ def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.0
         if tr.converged:
             Peq[k] = tr.pose_m
             Teq[k] = np.hypot(tr.H_N, tr.V_N + MODEL.w * L[k])
-    acc = savgol_filter(Peq, 31, 3, deriv=2, delta=dt, axis=0)
+    # (a short window: the active damper moves the lengths at 2.5-10 Hz too, 0.05-0.13 mm rms on the
+    # sweep, and a rope is ~360 N per mm; 31 cycles of smoothing left the filter 35-51 N, 5 leaves it 27-38)
+    acc = savgol_filter(Peq, 5, 3, deriv=2, delta=dt, axis=0)
     z_true, z = Tt - Teq, Tm - Teq
     f = TensionModeFilter(4, 40, dt, TensionModeParams(modal_force=modal_force))
     last, inn, fc, hold = None, [], [], []
