@@ -142,6 +142,13 @@ def _wait_bound(proc: Proc, before: int, what: str) -> None:
 #: the heartbeat timeouts span 4: (b) is about the emulator's loss, not the load cells.
 DYNAMIC_HIL_LOAD_CELL_HOLD_S = max(PayloadParams.from_robot(ROBOT).load_cell_hold_s, 16.0 * PERIOD_S)
 
+#: The estimator supervision's window for (b), for the same reason. The packaged 500 ms is 50 samples
+#: of the filter's NIS at 100 Hz, but 2 at the guest's 4 Hz, whose chi-square bound (191) one skipped
+#: period can pass: on a CI run (b) stopped on a false `estimator` fault at cycle 23, before the
+#: kill. A period was skipped at cycle 17, the payload estimator's gate released the tensions at 22
+#: (NIS 529), and the 2-cycle mean was 278. Over 16 samples the bound is 69 and that run's mean at most 43.
+DYNAMIC_HIL_ESTIMATOR_WINDOW_MS = max(float(ROBOT.section("safety")["estimator_window_ms"]), 16000.0 * PERIOD_S)
+
 #: The one scenario on the dynamic plant, (b): MoorDyn with 5 segments per cable and 10 ms sub-steps
 #: costs 1.5 ms per 4 Hz SYNC on the (loaded) development VM (p99 63 ms; `python -m winch_emulator
 #: plant-bench --rate 4 --segments 5 --set plant.substep_s=0.01`), about 27 ms at the guest's ~18x:
@@ -414,7 +421,8 @@ def test_b_emulator_killed_controller_detects_and_stops(vcan0, tmp_path):
     dump = Candump(tmp_path)
     # The preflight (cablebot check) runs in the full run; here it would only cost a process start.
     ctl = _controller(tmp_path, "emu_killed", 120.0, "--skip-preflight",
-                      "--set", f"payload.load_cell_hold_s={DYNAMIC_HIL_LOAD_CELL_HOLD_S:g}")
+                      "--set", f"payload.load_cell_hold_s={DYNAMIC_HIL_LOAD_CELL_HOLD_S:g}",
+                      "--set", f"safety.estimator_window_ms={DYNAMIC_HIL_ESTIMATOR_WINDOW_MS:g}")
     try:
         _wait_running_rows(tmp_path / "logs" / "emu_killed" / "cycles.csv", ctl, 20)
         emulator.stop(signal.SIGKILL)
