@@ -71,8 +71,7 @@ def test_the_whole_sweep_with_gusts_and_a_payload_runs_without_a_fault(tmp_path)
     assert s["innovation_rejects"] > 0
     # the rejected cycles are in the records, measured from the lengths alone (but for one whose
     # lengths-only FPK did not converge either: measured 950 of 951 with TPDO loss)
-    rows = rows_of(tmp_path / f"{name}-sweep")
-    source = col(rows, "estimate_source")
+    source = col(rows_of(tmp_path / f"{name}-sweep"), "estimate_source")
     n_rejected = int(np.sum(source == SOURCE_REJECTED))
     assert 0.99 * s["innovation_rejects"] <= n_rejected <= s["innovation_rejects"]
 

@@ -36,8 +36,14 @@ def _modes(**kw):
     return chain_modes(MODEL, POSE, IPK.lengths_m, IPK.H_N, IPK.V_N, 20, **kw)
 
 
-def _static_tower_tensions() -> np.ndarray:
-    return np.hypot(IPK.H_N, IPK.V_N + MODEL.w * IPK.lengths_m)
+def _tower_tensions(H_N, V_N, lengths_m) -> np.ndarray:
+    """The catenaries' tensions at the towers (N) from their platform-end forces and lengths."""
+    return np.hypot(H_N, V_N + MODEL.w * lengths_m)
+
+
+def _rms(a) -> np.ndarray:
+    """Root mean square over the samples (axis 0), NaN samples left out."""
+    return np.sqrt(np.nanmean(np.square(np.asarray(a)), axis=0))
 
 
 def test_the_oscillators_transition_is_exact_and_its_noise_is_van_loans():
@@ -75,7 +81,7 @@ def plucked():
 
 
 def _run(rec, modes, seed=1):
-    z_true = rec - _static_tower_tensions()
+    z_true = rec - _tower_tensions(IPK.H_N, IPK.V_N, IPK.lengths_m)
     z = z_true + np.random.default_rng(seed).normal(0.0, 5.0, z_true.shape)
     f = TensionModeFilter(4, 40, DT)
     f.set_modes(modes)
@@ -87,8 +93,7 @@ def _run(rec, modes, seed=1):
             if k + AHEAD < len(z):
                 fc.append(z_true[k + AHEAD] - f.forecast(AHEAD))
                 hold.append(z_true[k + AHEAD] - z_true[k])
-    rms = lambda a: np.sqrt(np.mean(np.square(a), axis=0))
-    return rms(inn), rms(fc), rms(hold)
+    return _rms(inn), _rms(fc), _rms(hold)
 
 
 def test_the_filter_predicts_the_plucked_plants_load_cells_to_their_noise(plucked):
@@ -126,9 +131,9 @@ def test_the_static_poses_acceleration_drives_the_modes_through_their_participat
         if k > 300:
             with_input.append(z[k + AHEAD] - f.forecast(AHEAD, acc[k + 1:k + 1 + AHEAD]))
             without.append(z[k + AHEAD] - f.forecast(AHEAD))
-    rms = lambda a: float(np.sqrt(np.mean(np.square(a))))
-    assert rms(z) > 20.0
-    assert rms(with_input) < 0.05 * rms(without), (rms(with_input), rms(without))
+    total = lambda a: float(np.sqrt(np.mean(np.square(a))))  # over every sample and cable
+    assert total(z) > 20.0
+    assert total(with_input) < 0.05 * total(without), (total(with_input), total(without))
 
 
 def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.02, use_input: bool = True,
@@ -163,7 +168,7 @@ def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.0
         fpk.track(L[k], None, tr, 30)
         if tr.converged:
             Peq[k] = tr.pose_m
-            Teq[k] = np.hypot(tr.H_N, tr.V_N + MODEL.w * L[k])
+            Teq[k] = _tower_tensions(tr.H_N, tr.V_N, L[k])
     # (a short window: the active damper moves the lengths at 2.5-10 Hz too, 0.05-0.13 mm rms on the
     # sweep, and a rope is ~360 N per mm; 31 cycles of smoothing left the filter 35-51 N, 5 leaves it 27-38)
     acc = savgol_filter(Peq, 5, 3, deriv=2, delta=dt, axis=0)
@@ -186,8 +191,7 @@ def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.0
                 fut = acc[k + 1:k + 1 + AHEAD] if use_input else None
                 fc.append(z_true[k + AHEAD] - f.forecast(AHEAD, fut))
                 hold.append(z_true[k + AHEAD] - z_true[k])
-    rms = lambda a: np.sqrt(np.nanmean(np.square(np.asarray(a)), axis=0))
-    return {"departure_N": rms(z_true[200:]), "innovation_N": rms(inn), "forecast_N": rms(fc), "hold_N": rms(hold)}
+    return {"departure_N": _rms(z_true[200:]), "innovation_N": _rms(inn), "forecast_N": _rms(fc), "hold_N": _rms(hold)}
 
 
 if __name__ == "__main__":

@@ -13,8 +13,8 @@ filterpy filter":
 
 - per mode j of the chain (mass-normalised coordinate q_j, kg^0.5 m), the state (q_j, dq_j/dt), a
   damped oscillator at the chain's omega_j with damping ratio ``zeta``, driven by a white modal force
-  of density ``modal_force`` (kg^0.5 m / s^1.5): the winches' motion and the wind are not modelled
-  as inputs, they are what excites the modes;
+  of density ``modal_force`` (kg^0.5 m / s^1.5): what excites the modes beyond the known input below
+  (the wind, the payload, what the input's model leaves out);
 - per load cell a bias b_i (N), a random walk of density ``bias_rate`` (N / s^0.5): what the static
   catenary at the reference pose gets wrong (the pose, the mass) and that does not ring;
 - the measurement z = T_measured - T_static (N, per cable) = C q + b + v, C the towers' tension per
@@ -52,8 +52,8 @@ class TensionModeParams:
     """The filter's noise model. ``zeta``: the modes' damping ratio (1); ``modal_force``: the density of
     the white modal force exciting each mode (kg^0.5 m s^-1.5); ``bias_rate``: the random-walk density of
     each load cell's bias (N s^-0.5); ``sigma_N``: a load cell's noise (N); ``f_max_hz``: the highest
-    mode carried; ``min_share``: a mode is carried when some tower sees at least this share of the most
-    visible mode's tension per unit of its coordinate."""
+    mode carried; ``min_share``: a mode is carried when its visibility (:func:`select_modes`) is at
+    least this share of the most visible mode's."""
 
     # Measured on the dynamic plant at rest after a pluck (tests/test_tension_modes.py): its ropes
     # barely damp (a fit of the free ring is best at zeta 0-0.002), and a filter driven harder than
@@ -148,7 +148,7 @@ class TensionModeFilter:
     def set_modes(self, modes: ChainModes) -> int:
         """Carry ``modes`` (the chain at the platform's present pose) from now on; the state of a ring in
         progress is projected onto them. Returns the number of modes carried. Not for the cycle's path
-        (a few milliseconds for the projection and the exponentials)."""
+        (16-48 ms with 40 modes on the development VM: the projection and the exponentials)."""
         p = self.params
         sel = select_modes(modes, self.k_max, p.f_max_hz, p.min_share)
         k = int(sel.size)
