@@ -60,30 +60,41 @@ def test_a_drive_fault_quick_stops_every_drive_in_the_same_cycle(tmp_path):
     assert summary["faults"][0]["node"] == 2
     assert f"EMCY 0x{obj.EMCY_OVERCURRENT:04X}" in summary["faults"][0]["reason"], summary["faults"]
     frames = _frames(summary["run_dir"])
-    # the first frame that tells the controller about the fault: its EMCY or a faulted statusword of node 2
-    # (the injected overcurrent's EMCY: the fault of the run, named first, is that one)
-    first = None
-    over = obj.EMCY_OVERCURRENT.to_bytes(2, "little")
-    for k, m in enumerate(frames):
-        if m.is_rx and m.arbitration_id == 0x082 and m.data[:2] == over:
-            first = k
-            break
-        if m.is_rx and m.arbitration_id == 0x182 and decode_statusword(int.from_bytes(m.data[:2], "little")) in (
-                State.FAULT, State.FAULT_REACTION_ACTIVE):
-            first = k
-            break
-    assert first is not None
-    # the RPDOs sent after it, up to the next SYNC: all four drives with the quick-stop bit cleared
-    rpdos = {}
-    for m in frames[first:]:
-        if not m.is_rx and m.arbitration_id == 0x080:
-            break
-        if not m.is_rx and 0x201 <= m.arbitration_id <= 0x204:
-            rpdos[m.arbitration_id] = int.from_bytes(m.data[:2], "little")
-    assert sorted(rpdos) == [0x201, 0x202, 0x203, 0x204]
-    assert all(not cw & CW_QUICK_STOP for cw in rpdos.values()), {hex(k): hex(v) for k, v in rpdos.items()}
-    # and before the fault, the drives were running with quick stop inactive
     rows = _rows(summary["run_dir"])
+    # The log's SYNCs: the configuration's first, then one per cycle of cycles.csv (lockstep: none
+    # skipped). The RPDOs between two SYNCs are that cycle's.
+    syncs = [k for k, m in enumerate(frames) if not m.is_rx and m.arbitration_id == 0x080]
+    n_config = len(syncs) - len(rows)
+    assert n_config > 0 and [int(r["cycle"]) for r in rows] == list(range(len(rows)))
+
+    def rpdos_of(cycle):
+        k0 = syncs[n_config + cycle]
+        k1 = syncs[n_config + cycle + 1] if n_config + cycle + 1 < len(syncs) else len(frames)
+        return {m.arbitration_id: int.from_bytes(m.data[:2], "little") for m in frames[k0:k1]
+                if not m.is_rx and 0x201 <= m.arbitration_id <= 0x204}
+
+    # The fault was raised at the rig's 120th SYNC: the drive's faulted statusword answers that SYNC,
+    # and the controller names it in that cycle, or in the next when the answer came after its wait
+    # (a loaded machine: the emulator's thread shares the GIL).
+    c = summary["faults"][0]["cycle"]
+    c_raised = 120 - 1 - n_config
+    assert c in (c_raised, c_raised + 1), (c, c_raised)
+    over = obj.EMCY_OVERCURRENT.to_bytes(2, "little")
+    first = next(k for k, m in enumerate(frames) if m.is_rx and (
+        (m.arbitration_id == 0x082 and m.data[:2] == over) or (
+            m.arbitration_id == 0x182 and decode_statusword(int.from_bytes(m.data[:2], "little")) in (
+                State.FAULT, State.FAULT_REACTION_ACTIVE))))
+    assert first >= syncs[n_config + c_raised]   # (the drive did not fault before the hook)
+    if c == c_raised + 1:  # named a cycle later only because that cycle's read had not seen it
+        assert int(rows[c_raised]["state_2"]) not in (State.FAULT, State.FAULT_REACTION_ACTIVE), \
+            "the controller read the faulted statusword, yet named the fault a cycle late"
+    # In the cycle that names it, every drive's RPDO has the quick-stop bit cleared; in the cycle
+    # before, every drive ran with quick stop inactive.
+    now, before = rpdos_of(c), rpdos_of(c - 1)
+    assert sorted(now) == sorted(before) == [0x201, 0x202, 0x203, 0x204]
+    assert all(not cw & CW_QUICK_STOP for cw in now.values()), {hex(k): hex(v) for k, v in now.items()}
+    assert all(cw & CW_QUICK_STOP for cw in before.values()), {hex(k): hex(v) for k, v in before.items()}
+    # and before the fault, the drives were running
     assert any(r["phase"] == "1" for r in rows) and rows[-1]["phase"] == "4"
 
 
