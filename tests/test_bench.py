@@ -98,6 +98,12 @@ def test_bench_json_keys_and_types(bench_json):
     assert isinstance(r["speedup_vs_scipy_thesis"], float) and r["speedup_vs_scipy_thesis"] > 0
     assert isinstance(r["machine"], str) and "Python" in r["machine"]
     assert r["trajectory"]["samples"] == 1500 and r["trajectory"]["rate_hz"] == 1000.0
+    # the rope-mode filter's step, compiled and filterpy's side by side (a reason instead with the JIT off)
+    tm = r["tension_modes_step_us"]
+    if "reason" not in tm:
+        assert tm["states"] == 2 * tm["modes"] + 4 and tm["modes"] == 40
+        assert 0 < tm["compiled"]["p50"] <= tm["compiled"]["p99"] and 0 < tm["filterpy"]["p50"]
+        assert tm["speedup"] == round(tm["filterpy"]["p50"] / tm["compiled"]["p50"], 2)
 
 
 def test_bench_iteration_counts_within_bounds(bench_json):

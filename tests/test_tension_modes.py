@@ -16,7 +16,8 @@ import math
 import numpy as np
 import pytest
 
-from controller.loop.tension_modes import TensionModeFilter, TensionModeParams, _oscillator, select_modes
+from controller.loop.tension_modes import (TensionModeFilter, TensionModeParams, _compiled_step, _oscillator, block_step,
+                                          select_modes)
 from controller.mechanics.ipk import ConsistentIPK
 from controller.mechanics.model import RobotModel
 from controller.mechanics.rope_chain import chain_modes
@@ -73,6 +74,52 @@ def test_the_carried_modes_are_those_below_the_limit_and_a_rebuild_keeps_a_ring(
     f2 = TensionModeFilter(4, 40, DT, TensionModeParams(f_max_hz=2.0))
     f2.set_modes(cm)
     assert 0 < f2.k < 40 and np.all(f2.frequencies_hz[:f2.k] < 2.0) and np.all(np.isnan(f2.frequencies_hz[f2.k:]))
+
+
+def test_the_block_step_is_filterpys_predict_and_update():
+    # The cycle's step (block_step, compiled where the JIT is on) against filterpy's general predict and
+    # update (Joseph form) on the same filter: a ring, a known input, a load cell out for a cycle, a
+    # rebuild in between. A wrong block, a dropped bias column or the update's sign would differ at
+    # the first step by far more than rounding.
+    cm = _modes()
+    a, b = TensionModeFilter(4, 40, DT, TensionModeParams(f_max_hz=2.0)), TensionModeFilter(4, 40, DT, compiled=False)
+    b.params = a.params
+    fast = a._step_fn is not None
+    if not fast:  # the JIT off: the same kernel as plain Python, over fewer steps
+        a._step_fn = block_step
+    a.set_modes(cm)
+    b.set_modes(cm)
+    assert 0 < a.k < 40 and a.k == b.k   # slots left empty: the kernel must zero them
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    steps = 400 if fast else 12
+    for k in range(steps):
+        z = 80.0 * np.sin(0.07 * k + np.arange(4)) + rng.normal(0.0, 5.0, 4)
+        acc = rng.normal(0.0, 0.2, 3) if k % 3 else None
+        if k == steps // 3:
+            z[2] = np.nan
+        if k == steps // 2:
+            a.set_modes(cm)
+            b.set_modes(cm)
+        a.step(z, acc)
+        b.step(z, acc)
+        for u, v in ((a.kf.x, b.kf.x), (a.kf.P, b.kf.P), (a.dynamic_N, b.dynamic_N),
+                     (a.predicted_N, b.predicted_N), (a.bias_N, b.bias_N), (a.innovation_N, b.innovation_N)):
+            if np.all(np.isnan(v)):
+                assert np.all(np.isnan(u))
+                continue
+            worst = max(worst, float(np.max(np.abs(u - v)) / max(1e-12, float(np.max(np.abs(v))))))
+        if math.isnan(b.nis):
+            assert math.isnan(a.nis)
+        else:
+            worst = max(worst, abs(a.nis - b.nis) / b.nis)
+    assert worst < 1e-9, worst
+    assert np.allclose(a.kf.P, a.kf.P.T, rtol=0.0, atol=0.0)   # exactly symmetric
+
+
+def test_the_compiled_step_is_the_default_where_the_jit_is_on():
+    f = TensionModeFilter(4, 40, DT)
+    assert (f._step_fn is not None) == (_compiled_step() is not None)
 
 
 @pytest.fixture(scope="module")

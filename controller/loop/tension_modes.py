@@ -30,7 +30,11 @@ Van Loan's integral of the modal force. The modes come from the chain at a pose 
 platform moves (tens of milliseconds each: off the cycle's path); :meth:`TensionModeFilter.set_modes`
 carries the state over by projecting the chain's motion onto the new shapes (q_new = Phi_new^T M Phi_old
 q_old), so a ring in progress survives the rebuild. The filter's size is fixed at construction (``k_max``
-modes; unused slots have no dynamics and no weight): its buffers are allocated once.
+modes; unused slots have no dynamics and no weight): its buffers are allocated once. A cycle's step is
+:func:`block_step`, the same predict and update as filterpy's on the same matrices but using the
+block-diagonal transition (O(states^2 x load cells) instead of filterpy's O(states^3)), compiled by
+numba (45 us against filterpy's 495 us at 84 states, side by side in ``cablebot bench``); with the JIT
+off, filterpy's own.
 
 Units SI; the tensions are the towers' (what a load cell at the top of each tower reads).
 """
@@ -106,8 +110,189 @@ def _oscillator(omega: float, zeta: float, q: float, dt: float) -> tuple[np.ndar
     return Phi, 0.5 * (Q + Q.T)
 
 
+def _rows_by_F(F, A, out, n_blocks, nb0) -> None:
+    """out = F A for the filter's block-diagonal F (2x2 oscillator blocks, then zero slots, then the
+    biases' identity); whole rows at a time, so that the inner loops run along contiguous memory."""
+    n = A.shape[0]
+    for a in range(n_blocks):
+        i = 2 * a
+        f00 = F[i, i]
+        f01 = F[i, i + 1]
+        f10 = F[i + 1, i]
+        f11 = F[i + 1, i + 1]
+        for j in range(n):
+            p0 = A[i, j]
+            p1 = A[i + 1, j]
+            out[i, j] = f00 * p0 + f01 * p1
+            out[i + 1, j] = f10 * p0 + f11 * p1
+    for i in range(2 * n_blocks, 2 * nb0):
+        for j in range(n):
+            out[i, j] = 0.0
+    for i in range(2 * nb0, n):
+        for j in range(n):
+            out[i, j] = A[i, j]
+
+
+def block_step(x, P, F, Q, H, R, B, u, use_u, z, n_blocks, nb0, y, S, SI, PHt_T, K_T, T1, C, predicted,
+               dynamic, bias) -> float:
+    """One predict + update of the filter, in place, using its structure: F is block diagonal (a 2x2
+    oscillator per mode slot, of which the first ``n_blocks`` of ``nb0`` carry a mode and the rest are
+    zero, then the biases' identity) and H has non-zeros only in the carried modes' position columns
+    and the biases' columns. The same filter as filterpy's ``predict(u)`` then ``update(z)``
+    (tests/test_tension_modes.py compares them to 1e-9), in O(states^2 x measurements) instead of the
+    general filter's O(states^3) (its Joseph-form covariance): P = (F P) F^T + Q, and the optimal gain's
+    P - K S K^T, symmetrised. Fills ``predicted`` (H x before the update, m), ``dynamic`` (C q after it,
+    C the carried modes' tower tensions, m x nb0) and ``bias`` (the states after the modes'), and returns
+    the normalised innovation squared y^T S^-1 y; NaN (and ``y`` NaN, the prediction kept) when ``z``
+    had a non-finite entry. Buffers: ``y`` (m), ``S``/``SI`` (m x m), ``PHt_T``/``K_T``
+    (m x n: (P H^T)^T and the gain's transpose), ``T1`` (n x n). Plain Python, compiled by numba
+    where the JIT is on (:func:`_compiled_step`)."""
+    n = x.shape[0]
+    m = z.shape[0]
+    b0 = 2 * nb0
+    # x = F x + B u
+    for a in range(n_blocks):
+        i = 2 * a
+        x0 = x[i]
+        x1 = x[i + 1]
+        x[i] = F[i, i] * x0 + F[i, i + 1] * x1
+        x[i + 1] = F[i + 1, i] * x0 + F[i + 1, i + 1] * x1
+        if use_u:
+            for c in range(3):
+                x[i] += B[i, c] * u[c]
+                x[i + 1] += B[i + 1, c] * u[c]
+    for i in range(2 * n_blocks, b0):
+        x[i] = 0.0
+    # P = (F P) F^T + Q: F's rows, then its columns within each row (contiguous memory both times)
+    _rows_by_F(F, P, T1, n_blocks, nb0)
+    k2 = 2 * n_blocks
+    for r in range(n):
+        for a in range(n_blocks):
+            i = 2 * a
+            t0 = T1[r, i]
+            t1 = T1[r, i + 1]
+            P[r, i] = t0 * F[i, i] + t1 * F[i, i + 1]
+            P[r, i + 1] = t0 * F[i + 1, i] + t1 * F[i + 1, i + 1]
+        for j in range(k2, b0):
+            P[r, j] = 0.0
+        for j in range(b0, n):
+            P[r, j] = T1[r, j]
+    for a in range(n_blocks):
+        i = 2 * a
+        P[i, i] += Q[i, i]
+        P[i, i + 1] += Q[i, i + 1]
+        P[i + 1, i] += Q[i + 1, i]
+        P[i + 1, i + 1] += Q[i + 1, i + 1]
+    for i in range(b0, n):
+        for j in range(b0, n):
+            P[i, j] += Q[i, j]
+    for c in range(m):
+        hx = 0.0
+        for j in range(n):
+            hx += H[c, j] * x[j]
+        predicted[c] = hx
+    finite = True
+    for c in range(m):
+        if not math.isfinite(z[c]):
+            finite = False
+    if not finite:
+        for d in range(m):
+            y[d] = math.nan
+        _outputs(x, C, n_blocks, nb0, dynamic, bias)
+        return math.nan
+    # (P H^T)^T = H P, rows of P combined; y = z - H x
+    for c in range(m):
+        for r in range(n):
+            PHt_T[c, r] = 0.0
+        for j in range(n):
+            if j < 2 * n_blocks and j % 2 == 1:
+                continue
+            if 2 * n_blocks <= j < b0:
+                continue
+            h = H[c, j]
+            if h == 0.0:
+                continue
+            for r in range(n):
+                PHt_T[c, r] += h * P[j, r]
+        y[c] = z[c] - predicted[c]
+    for c in range(m):
+        for d in range(m):
+            acc = R[c, d]
+            for j in range(n):
+                acc += H[c, j] * PHt_T[d, j]
+            S[c, d] = acc
+    SI[:, :] = np.linalg.inv(S)
+    # K^T = S^-1 (P H^T)^T; x += K y; P -= K (P H^T)^T
+    for c in range(m):
+        for r in range(n):
+            acc = 0.0
+            for d in range(m):
+                acc += SI[c, d] * PHt_T[d, r]
+            K_T[c, r] = acc
+    for c in range(m):
+        yc = y[c]
+        for r in range(n):
+            x[r] += K_T[c, r] * yc
+    # (whole rows: a triangle's ragged rows measured 2-3x slower than the symmetrisation they save)
+    for r in range(n):
+        for c in range(m):
+            k = K_T[c, r]
+            for j in range(n):
+                P[r, j] -= k * PHt_T[c, j]
+    for r in range(n):
+        for j in range(r + 1, n):
+            v = 0.5 * (P[r, j] + P[j, r])
+            P[r, j] = v
+            P[j, r] = v
+    _outputs(x, C, n_blocks, nb0, dynamic, bias)
+    nis = 0.0
+    for c in range(m):
+        for d in range(m):
+            nis += y[c] * SI[c, d] * y[d]
+    return nis
+
+
+def _outputs(x, C, n_blocks, nb0, dynamic, bias) -> None:
+    """dynamic = C q (the carried modes' positions), bias = the biases' states."""
+    m = dynamic.shape[0]
+    for c in range(m):
+        acc = 0.0
+        for a in range(n_blocks):
+            acc += C[c, a] * x[2 * a]
+        dynamic[c] = acc
+    for c in range(bias.shape[0]):
+        bias[c] = x[2 * nb0 + c]
+
+
+_COMPILED_STEP: list = []
+
+
+def _compiled_step():
+    """:func:`block_step` compiled by numba (kernels' policy: None when the JIT is off), once per
+    process, and called once with the filter's argument types so that no cycle pays for compilation."""
+    from controller.mechanics import kernels
+
+    if kernels.jit_off_reason() is not None:
+        return None
+    if not _COMPILED_STEP:
+        import numba
+        from numba.extending import register_jitable
+
+        for helper in (_rows_by_F, _outputs):
+            register_jitable(helper)  # (returns it unchanged: Python callers keep the plain function)
+        fn = numba.njit(cache=True, fastmath=False, nogil=True)(block_step)
+        n, m = 6, 2
+        e, v = np.eye(n), np.zeros(n)
+        fn(v.copy(), e.copy(), e, e, np.ones((m, n)), np.eye(m), np.zeros((n, 3)), np.zeros(3), True,
+           np.zeros(m), 1, 2, np.zeros(m), np.zeros((m, m)), np.zeros((m, m)), np.zeros((m, n)),
+           np.zeros((m, n)), np.zeros((n, n)), np.zeros((m, 2)), np.zeros(m), np.zeros(m), np.zeros(m))
+        _COMPILED_STEP.append(fn)
+    return _COMPILED_STEP[0]
+
+
 class TensionModeFilter:
-    """The tower tensions' modal part and each load cell's bias, in one filterpy KalmanFilter.
+    """The tower tensions' modal part and each load cell's bias, in one filterpy KalmanFilter (stepped by
+    the compiled :func:`block_step` unless ``compiled`` is False or the JIT is off).
 
     ``n_cables`` load cells, at most ``k_max`` modes, cycle ``dt`` (s). State x = [q_1, dq_1, ...,
     q_k_max, dq_k_max, b_1, ..., b_n] (kg^0.5 m, kg^0.5 m/s, N). After :meth:`set_modes`, each
@@ -115,7 +300,8 @@ class TensionModeFilter:
     tensions' ringing part, N), ``predicted_N`` (C q + b before it: what the filter expected, N),
     ``bias_N`` and ``innovation_N`` (z - predicted_N), in place."""
 
-    def __init__(self, n_cables: int, k_max: int, dt: float, params: TensionModeParams | None = None) -> None:
+    def __init__(self, n_cables: int, k_max: int, dt: float, params: TensionModeParams | None = None,
+                 compiled: bool = True) -> None:
         self.params = p = params or TensionModeParams()
         self.n = int(n_cables)
         self.k_max = int(k_max)
@@ -144,6 +330,18 @@ class TensionModeFilter:
         self.innovation_N = np.zeros(self.n)
         self.nis = math.nan
         self._z = np.zeros((self.n, 1))
+        # The cycle's step: the compiled block-diagonal one (filterpy's matrices, in place), or, with
+        # the JIT off or ``compiled=False``, filterpy's own predict and update.
+        self._step_fn = _compiled_step() if compiled else None
+        m = self.n
+        self._y = np.zeros(m)
+        self._S = np.zeros((m, m))
+        self._SI = np.zeros((m, m))
+        self._PHt_T = np.zeros((m, nx))
+        self._K_T = np.zeros((m, nx))
+        self._T1 = np.zeros((nx, nx))
+        self._u1 = np.zeros(3)
+        self._z1 = np.zeros(m)
 
     def set_modes(self, modes: ChainModes) -> int:
         """Carry ``modes`` (the chain at the platform's present pose) from now on; the state of a ring in
@@ -217,16 +415,24 @@ class TensionModeFilter:
         modes' input; None: none), then update with ``residual_N`` = T_measured - T_static (N, per
         cable; a NaN entry (a load cell out) skips the update, the prediction stands)."""
         kf = self.kf
+        if self._step_fn is not None:
+            u = self._u1
+            use_u = accel is not None
+            if use_u:
+                u[0], u[1], u[2] = accel[0], accel[1], accel[2]
+            z = self._z1
+            z[:] = residual_N
+            self.nis = self._step_fn(kf.x.reshape(-1), kf.P, kf.F, kf.Q, kf.H, kf.R, kf.B, u, use_u, z, self.k,
+                                     self.k_max, self.innovation_N, self._S, self._SI, self._PHt_T, self._K_T,
+                                     self._T1, self._C, self.predicted_N, self.dynamic_N, self.bias_N)
+            return
         if accel is None:
             kf.predict()
         else:
             u = self._u
             u[0, 0], u[1, 0], u[2, 0] = accel[0], accel[1], accel[2]
             kf.predict(u=u)
-        x = kf.x
-        K2 = 2 * self.k_max
-        H = kf.H
-        self.predicted_N[:] = (H @ x)[:, 0]
+        self.predicted_N[:] = (kf.H @ kf.x)[:, 0]
         z = self._z
         z[:, 0] = residual_N
         if not np.all(np.isfinite(z)):
@@ -236,9 +442,9 @@ class TensionModeFilter:
             kf.update(z)
             self.innovation_N[:] = kf.y[:, 0]
             self.nis = float(kf.y[:, 0] @ kf.SI @ kf.y[:, 0])
-        x = kf.x
-        self.dynamic_N[:] = self._C @ x[0:K2:2, 0]
-        self.bias_N[:] = x[K2:, 0]
+        K2 = 2 * self.k_max
+        self.dynamic_N[:] = self._C @ kf.x[0:K2:2, 0]
+        self.bias_N[:] = kf.x[K2:, 0]
 
     def forecast(self, steps: int, accels=None) -> np.ndarray:
         """C q + b after ``steps`` more cycles with no measurement (N, per cable), with ``accels``

@@ -465,6 +465,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "machine_detail": machine_description(),
         "cycle_compute_detail": cycle_info,
         "floor_us": floors,
+        "tension_modes_step_us": tension_modes_timing(robot, model, profile),
         "kalman": "controller.loop.estimator.PoseEstimator's filterpy KalmanFilter (constant velocity, 6 states, "
                   "3 position measurements): predict + update + symmetrise P",
         "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
@@ -481,6 +482,8 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
             "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead; "
             "speedup_vs_scipy_thesis_exact_allocator the loop's form with the closed-form one-redundancy allocator "
             "in place of piqp",
+            "tension_modes_step_us: the rope-mode filter's step (controller.loop.tension_modes, not on the cycle "
+            "yet): compiled block-diagonal against filterpy's general filter, side by side, per 100 Hz cycle",
             "floor_us: each cycle stage's compiled code alone (controller.mechanics.kernels; piqp's update + solve "
             "for the allocation, at the loop's settings) on preallocated arrays with the loop's data, p50 per call "
             "summed per stage (parts: per call); compare cycle_compute_detail.stages_p50_us",
@@ -670,6 +673,44 @@ def stage_floors(model, path: np.ndarray, profile: str = "full") -> dict:
         "ipk": parts["loop_finish"],
         "parts": parts,
     }
+
+
+def tension_modes_timing(robot, model, profile: str = "full") -> dict:
+    """The rope-mode filter's cycle step (controller.loop.tension_modes, issue 29; not on the cycle yet):
+    the 40 most visible modes below 35 Hz of the 20-segment chain at the start pose and one bias per load
+    cell, its compiled block-diagonal step against filterpy's general predict + update on the same
+    filter, side by side in alternating blocks, one 100 Hz cycle per call. None when the JIT is off."""
+    from controller.loop.tension_modes import TensionModeFilter
+    from controller.mechanics.ipk import ConsistentIPK
+    from controller.mechanics.rope_chain import chain_modes
+
+    fast = TensionModeFilter(model.n, 40, 0.01)
+    if fast._step_fn is None:
+        return {"reason": "the JIT is off"}
+    pose = np.array(robot.start_pose, dtype=float)
+    r = ConsistentIPK(model, "exact").solve(pose)
+    modes = chain_modes(model, pose, r.lengths_m, r.H_N, r.V_N, 20)
+    general = TensionModeFilter(model.n, 40, 0.01, compiled=False)
+    fast.set_modes(modes)
+    general.set_modes(modes)
+    rng = np.random.default_rng(0)
+    zs = rng.normal(0.0, 50.0, (64, model.n))
+    acc = np.array([0.01, -0.02, 0.005])
+    state = [0]
+
+    def step_of(f):
+        def call():
+            state[0] = (state[0] + 1) % len(zs)
+            f.step(zs[state[0]], acc)
+        return call
+
+    quick = profile == "quick"
+    side = time_interleaved({"compiled": step_of(fast), "filterpy": step_of(general)},
+                            {"compiled": 200, "filterpy": 20}, 5 if quick else 25, warmup=50)
+    return {"states": int(fast.kf.x.shape[0]), "modes": int(fast.k),
+            "compiled": {"p50": round(side["compiled"].p50_us, 3), "p99": round(side["compiled"].p99_us, 3)},
+            "filterpy": {"p50": round(side["filterpy"].p50_us, 3), "p99": round(side["filterpy"].p99_us, 3)},
+            "speedup": round(side["filterpy"].p50_us / side["compiled"].p50_us, 2)}
 
 
 def _time_cycle(robot, dt: float, profile: str) -> tuple[Timing, dict]:
