@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from controller.loop.tension_modes import (TensionModeFilter, TensionModeParams, _compiled_step, _oscillator, block_step,
-                                          select_modes)
+                                          mass_from_biases, select_modes, static_tower_tensions)
 from controller.mechanics.ipk import ConsistentIPK
 from controller.mechanics.model import RobotModel
 from controller.mechanics.rope_chain import chain_modes
@@ -183,6 +183,52 @@ def test_the_static_poses_acceleration_drives_the_modes_through_their_participat
     assert total(with_input) < 0.05 * total(without), (total(with_input), total(without))
 
 
+def test_a_payload_is_weighed_from_the_biases_once_the_modes_carry_its_ring():
+    # The dynamic plant at the start pose, the lengths held, 50 kg put aboard over 1 s at t = 3 s: the
+    # ring it starts is hundreds of newtons in the load cells (5 N of noise added). The static tensions
+    # are taken at the model's mass; what a heavier platform adds at these lengths is dT/dm per cable;
+    # the biases, with the ring in the modes, weigh the payload. Without the modes the ring is in the
+    # biases too. Measured (bias_rate 2): before 0.33 kg rms; 6-15 s after, 1.13 kg rms (max 2.95)
+    # with the modes, 2.67 (max 4.99) without.
+    from controller.mechanics.fpk import ConsistentFPK
+    from winch_emulator.dynamic_plant import DynamicPlant
+
+    plant = DynamicPlant(ROBOT)
+    L = plant.rest_lengths(POSE)
+    plant.start(L)
+    n = 15000
+    rec, m_true = np.zeros((n, 4)), np.zeros(n)
+    try:
+        for k in range(n):
+            plant.payload_kg = 50.0 * min(max((k * 0.001 - 3.0) / 1.0, 0.0), 1.0)
+            plant.step(L, np.zeros(4), 0.001)
+            rec[k], m_true[k] = plant.tower_tensions(), plant.mass_kg
+    finally:
+        plant.close()
+    rec, m_true = rec[::10], m_true[::10]
+    fpk = ConsistentFPK(MODEL)
+    T0, _ = static_tower_tensions(fpk, L, MODEL.mass, MODEL.g, MODEL.w)
+    T1, _ = static_tower_tensions(fpk, L, MODEL.mass + 10.0, MODEL.g, MODEL.w)
+    dT_dm = (T1 - T0) / 10.0
+    assert np.all(dT_dm > 10.0), dT_dm              # N/kg: every tower carries its share
+    z = rec - T0 + np.random.default_rng(1).normal(0.0, 5.0, rec.shape)
+    t = np.arange(len(z)) * DT
+    assert np.max(np.abs(rec[t > 4.0] - rec[-1])) > 150.0   # the payload rings the ropes
+    errors = {}
+    for name, params in (("modes", TensionModeParams(bias_rate=2.0)), ("none", TensionModeParams(bias_rate=2.0, f_max_hz=1e-6))):
+        f = TensionModeFilter(4, 40, DT, params)
+        f.set_modes(_modes())
+        e = np.zeros(len(z))
+        for k in range(len(z)):
+            f.step(z[k])
+            e[k] = mass_from_biases(f.bias_N, dT_dm, MODEL.mass) - m_true[k]
+        errors[name] = (float(_rms(e[(t > 1.0) & (t < 3.0)])), float(_rms(e[t >= 10.0])), float(np.max(np.abs(e[t >= 10.0]))))
+    (before, after, worst), (_, after_none, _) = errors["modes"], errors["none"]
+    assert errors["none"][0] < 1.0 and before < 1.0, errors   # at rest, the model's mass weighed
+    assert after < 1.6 and worst < 4.0, errors                 # 50 kg aboard, weighed to ~1 kg
+    assert after < 0.6 * after_none, errors                    # the modes keep the ring out of the weighing
+
+
 def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.02, use_input: bool = True,
                  rebuild_m: float = 0.5) -> dict:
     """The filter on a recorded lockstep run (its cycles.csv: the measured lengths and tensions, the
@@ -241,9 +287,78 @@ def evaluate_run(run_dir, seconds: float | None = None, modal_force: float = 0.0
     return {"departure_N": _rms(z_true[200:]), "innovation_N": _rms(inn), "forecast_N": _rms(fc), "hold_N": _rms(hold)}
 
 
+def weigh_run(run_dir, bias_rate: float = 2.0, windows=((2, 20), (26, 124), (124, 400), (400, 600), (600, 929))) -> list:
+    """Weighing from the biases replayed on a recorded lockstep run (open loop: the run's own lengths and
+    load cells): the static tensions at the model's mass for the measured lengths, dT/dm at those lengths
+    (every 10th cycle, interpolated), the filter with the static pose's acceleration as its input, the
+    mass from its biases; against the run's own estimate (``mass_est_kg``) and the truth. One row per
+    window: (window, (mean, rms, max, share within 2 kg) from the biases, the same for the run's estimate).
+    ``python tests/test_tension_modes.py weigh RUN_DIR`` prints the docs' table (5 minutes for the sweep)."""
+    import csv
+    from pathlib import Path
+
+    from scipy.signal import savgol_filter
+
+    from controller.mechanics.fpk import ConsistentFPK
+
+    with open(Path(run_dir) / "cycles.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    col = lambda name: np.array([float(r[name]) if r[name] != "" else np.nan for r in rows])
+    t = col("t_s")
+    n = t.size
+    L = np.c_[[col(f"length_meas_{i}") for i in range(1, 5)]].T
+    Tm = np.c_[[col(f"tension_meas_{i}") for i in range(1, 5)]].T
+    mass, m_run = col("mass_true_kg"), col("mass_est_kg")
+    fpk = ConsistentFPK(MODEL)
+    tr, tr2 = fpk.new_track(), fpk.new_track()
+    Teq, S, Peq = np.full((n, 4), np.nan), np.full((n, 4), np.nan), np.full((n, 3), np.nan)
+    for k in range(n):
+        if not np.all(np.isfinite(L[k])):
+            continue
+        Teq[k], Peq[k] = static_tower_tensions(fpk, L[k], MODEL.mass, MODEL.g, MODEL.w, tr)
+        if k % 10 == 0 and np.all(np.isfinite(Teq[k])):
+            T1, _ = static_tower_tensions(fpk, L[k], MODEL.mass + 10.0, MODEL.g, MODEL.w, tr2)
+            S[k] = (T1 - Teq[k]) / 10.0
+    idx = np.flatnonzero(np.isfinite(S[:, 0]))
+    S = np.array([np.interp(np.arange(n), idx, S[idx, i]) for i in range(4)]).T
+    Pf = Peq.copy()
+    for i in range(3):
+        bad = ~np.isfinite(Pf[:, i])
+        Pf[bad, i] = np.interp(np.flatnonzero(bad), np.flatnonzero(~bad), Pf[~bad, i])
+    acc = savgol_filter(Pf, 5, 3, deriv=2, delta=float(np.median(np.diff(t))), axis=0)
+    f = TensionModeFilter(4, 40, float(np.median(np.diff(t))), TensionModeParams(modal_force=0.02, bias_rate=bias_rate))
+    last, mh = None, np.full(n, np.nan)
+    for k in range(n):
+        if not (np.all(np.isfinite(Peq[k])) and np.all(np.isfinite(Tm[k]))):
+            continue
+        if last is None or np.linalg.norm(Peq[k] - last) > 0.5:
+            r = ConsistentIPK(MODEL, "exact").solve(Peq[k])
+            f.set_modes(chain_modes(MODEL, Peq[k], r.lengths_m, r.H_N, r.V_N, 20))
+            last = Peq[k].copy()
+        f.step(Tm[k] - Teq[k], acc[k])
+        mh[k] = mass_from_biases(f.bias_N, S[k], MODEL.mass)
+
+    def stats(e):
+        return (float(np.nanmean(e)), float(np.sqrt(np.nanmean(e ** 2))), float(np.nanmax(np.abs(e))),
+                float(np.nanmean(np.abs(e) <= 2.0)))
+    out = []
+    for lo, hi in windows:
+        w = (t >= lo) & (t < hi)
+        if w.any():
+            out.append(((lo, hi), stats(mh[w] - mass[w]), stats(m_run[w] - mass[w])))
+    return out
+
+
 if __name__ == "__main__":
     import sys
 
+    if sys.argv[1] == "weigh":
+        print("| window (s) | from the biases: mean / rms / max (kg), within 2 kg | the run's estimator: mean / rms / max (kg), within 2 kg |")
+        print("|---|---|---|")
+        for (lo, hi), a, b in weigh_run(sys.argv[2]):
+            cell = lambda v: f"{v[0]:+.2f} / {v[1]:.2f} / {v[2]:.2f}, {v[3] * 100:.0f} %"
+            print(f"| {lo}-{hi} | {cell(a)} | {cell(b)} |", flush=True)
+        sys.exit(0)
     run = sys.argv[1]
     secs = float(sys.argv[2]) if len(sys.argv) > 2 else None
     for use in (False, True):

@@ -95,6 +95,30 @@ def select_modes(modes: ChainModes, k_max: int, f_max_hz: float, min_share: floa
     return np.sort(keep)
 
 
+def static_tower_tensions(fpk, lengths_m, mass_kg: float, g: float, w: float, track=None) -> tuple[np.ndarray, np.ndarray]:
+    """The static equilibrium for the paid-out ``lengths_m`` (m) with the platform weighing ``mass_kg``:
+    (the towers' tensions, N; the pose, m {A}), from ``fpk`` (the consistent FPK: lengths alone, the
+    wrench set to the weight) warm from ``track`` when given. NaN where it did not converge. This is
+    what the filter's measurement departs from."""
+    fpk.set_wrench(0.0, 0.0, float(mass_kg) * float(g))
+    tr = fpk.new_track() if track is None else track
+    fpk.track(lengths_m, None, tr, 30)
+    if not tr.converged:
+        return np.full(len(lengths_m), math.nan), np.full(3, math.nan)
+    L = np.asarray(lengths_m, dtype=float)
+    return np.hypot(tr.H_N, tr.V_N + w * L), np.array(tr.pose_m, dtype=float)
+
+
+def mass_from_biases(bias_N, dT_dm_N_kg, mass_ref_kg: float) -> float:
+    """The platform's mass (kg) that the load cells' biases say: with the static tensions taken at
+    ``mass_ref_kg`` for the paid-out lengths, a platform heavier by dm shows in every tower as
+    dT/dm dm (``dT_dm_N_kg``, N/kg per cable at those lengths), and the ringing is in the modes, not
+    the biases; the least-squares dm of the biases on that direction, added to the reference. (A
+    load cell's own offset shows too; the four cells' direction of a mass change is one of four.)"""
+    s = np.asarray(dT_dm_N_kg, dtype=float)
+    return float(mass_ref_kg) + float(s @ np.asarray(bias_N, dtype=float)) / float(s @ s)
+
+
 def _oscillator(omega: float, zeta: float, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """(Phi 2x2, Q 2x2): the exact transition of x'' + 2 zeta omega x' + omega^2 x = w over dt, and Van
     Loan's integral of the white force w of density q."""
