@@ -314,6 +314,28 @@ def _compiled_step():
     return _COMPILED_STEP[0]
 
 
+@dataclass
+class PreparedModes:
+    """A set of modes made ready for :meth:`TensionModeFilter.apply_modes` (:meth:`~TensionModeFilter.prepare_modes`):
+    ``k`` modes carried, ``T`` the state's projection from the modes carried when it was prepared
+    (``old_shapes``), the modes' blocks of the transition ``F``, the process noise ``Q``, the towers'
+    tension per unit coordinate ``C`` (N), their frequencies (Hz), a new mode's prior variance ``var0``,
+    the input's modal gains and its matrix ``B``, the shapes, and the pose they were built at (m {A})."""
+
+    k: int
+    T: np.ndarray
+    F: np.ndarray
+    Q: np.ndarray
+    C: np.ndarray
+    frequencies_hz: np.ndarray
+    var0: np.ndarray
+    input_gain: np.ndarray
+    B: np.ndarray
+    shapes: np.ndarray
+    old_shapes: np.ndarray | None
+    pose_m: np.ndarray
+
+
 class TensionModeFilter:
     """The tower tensions' modal part and each load cell's bias, in one filterpy KalmanFilter (stepped by
     the compiled :func:`block_step` unless ``compiled`` is False or the JIT is off).
@@ -345,6 +367,7 @@ class TensionModeFilter:
         self.frequencies_hz = np.full(self.k_max, np.nan)
         self.k = 0                                     # modes carried now
         self._shapes = None                            # (dof x k) shapes of the carried modes
+        self.pose_m = np.full(3, np.nan)               # the pose the carried modes were built at, m {A}
         self.input_gain = np.zeros((self.k_max, 3))    # G = Phi^T M S: modal force per m/s^2, kg^0.5
         kf.B = np.zeros((nx, 3))
         self._u = np.zeros((3, 1))
@@ -370,47 +393,44 @@ class TensionModeFilter:
     def set_modes(self, modes: ChainModes) -> int:
         """Carry ``modes`` (the chain at the platform's present pose) from now on; the state of a ring in
         progress is projected onto them. Returns the number of modes carried. Not for the cycle's path
-        (16-48 ms with 40 modes on the development VM: the projection and the exponentials)."""
+        (16-48 ms with 40 modes on the development VM: the projection and the exponentials):
+        :meth:`prepare_modes` (anywhere, e.g. a helper thread) then :meth:`apply_modes` (the cycle)."""
+        return self.apply_modes(self.prepare_modes(modes))
+
+    def prepare_modes(self, modes: ChainModes) -> "PreparedModes":
+        """Everything :meth:`set_modes` computes from ``modes`` and the shapes carried now, without
+        touching the filter's state: safe on another thread while the cycle steps the filter, as long
+        as no other set of modes is applied meanwhile (then :meth:`apply_modes` refuses it)."""
         p = self.params
         sel = select_modes(modes, self.k_max, p.f_max_hz, p.min_share)
         k = int(sel.size)
         K = self.k_max
-        kf = self.kf
+        nx = 2 * K + self.n
         shapes = modes.shapes[:, sel]
         Mdiag = np.diag(modes.mass_matrix) if modes.mass_matrix.ndim == 2 else modes.mass_matrix
         # The old modal state carried over: q_new = Phi_new^T M Phi_old q_old (the same dof layout: the
         # same robot and segments), for positions and velocities alike.
-        T = np.zeros((2 * K + self.n, 2 * K + self.n))
+        T = np.zeros((nx, nx))
         T[2 * K:, 2 * K:] = np.eye(self.n)
         if self._shapes is not None and self._shapes.shape[0] == shapes.shape[0]:
             proj = shapes.T @ (Mdiag[:, None] * self._shapes)        # k_new x k_old
             for a in range(k):
                 for b in range(self.k):
                     T[2 * a, 2 * b] = T[2 * a + 1, 2 * b + 1] = proj[a, b]
-        kf.x = T @ kf.x
-        kf.P = T @ kf.P @ T.T
-        F = kf.F
-        Q = kf.Q
-        F[:2 * K, :] = 0.0
-        F[:, :2 * K] = 0.0
-        Q[:2 * K, :2 * K] = 0.0
-        H = kf.H
-        H[:, :2 * K] = 0.0
-        self._C[:] = 0.0
-        self.frequencies_hz[:] = np.nan
+        F = np.zeros((2 * K, 2 * K))
+        Q = np.zeros((2 * K, 2 * K))
+        C = np.zeros((self.n, K))
+        freqs = np.full(K, np.nan)
+        var0 = np.zeros(K)
         for a, j in enumerate(sel):
             om = 2.0 * math.pi * float(modes.frequencies_hz[j])
             Phi, Qj = _oscillator(om, p.zeta, p.modal_force, self.dt)
             F[2 * a:2 * a + 2, 2 * a:2 * a + 2] = Phi
             Q[2 * a:2 * a + 2, 2 * a:2 * a + 2] = Qj
             # a newly carried mode starts from its stationary variance's order: its forcing over ~1/(2 zeta omega)
-            if kf.P[2 * a, 2 * a] == 0.0:
-                var = p.modal_force ** 2 / (4.0 * p.zeta * om ** 3)
-                kf.P[2 * a, 2 * a] = var
-                kf.P[2 * a + 1, 2 * a + 1] = var * om * om
-            self._C[:, a] = modes.tower_tension_N[:, j]
-            H[:, 2 * a] = self._C[:, a]
-            self.frequencies_hz[a] = modes.frequencies_hz[j]
+            var0[a] = p.modal_force ** 2 / (4.0 * p.zeta * om ** 3)
+            C[:, a] = modes.tower_tension_N[:, j]
+            freqs[a] = modes.frequencies_hz[j]
         # The quasi-static configuration's share of a unit platform motion: each rope's internal node k
         # of N (tower 0) at k / N of it, the platform at all of it (a taut rope's straight-line share;
         # the sag's change of shape along a path is second order here).
@@ -421,17 +441,46 @@ class TensionModeFilter:
             for node in range(1, nseg):
                 S[base + 3 * (node - 1):base + 3 * node] = np.eye(3) * (node / nseg)
         S[-3:] = np.eye(3)
-        G = shapes.T @ (Mdiag[:, None] * S)
-        self.input_gain[:] = 0.0
-        self.input_gain[:k] = G
-        B = kf.B
-        B[:] = 0.0
+        G = np.zeros((K, 3))
+        G[:k] = shapes.T @ (Mdiag[:, None] * S)
+        B = np.zeros((nx, 3))
         dt = self.dt
         for a in range(k):
             B[2 * a] = -0.5 * dt * dt * G[a]
             B[2 * a + 1] = -dt * G[a]
+        return PreparedModes(k=k, T=T, F=F, Q=Q, C=C, frequencies_hz=freqs, var0=var0, input_gain=G, B=B,
+                             shapes=shapes, old_shapes=self._shapes, pose_m=np.array(modes.pose_m, dtype=float))
+
+    def apply_modes(self, pm: "PreparedModes") -> int:
+        """Carry the modes :meth:`prepare_modes` made ready: the state projected onto them (T x, T P T^T:
+        O(states^3), ~0.1-0.3 ms at 84 states), the transition, noise, measurement and input matrices
+        written in place. Returns the number of modes carried. Refuses (ValueError) a set prepared
+        against shapes other than the ones carried now (another set was applied in between)."""
+        if pm.old_shapes is not self._shapes:
+            raise ValueError("these modes were prepared against another set of carried modes")
+        K = self.k_max
+        k = pm.k
+        kf = self.kf
+        kf.x = pm.T @ kf.x
+        kf.P = pm.T @ kf.P @ pm.T.T
+        kf.F[:2 * K, :2 * K] = pm.F
+        kf.Q[:2 * K, :2 * K] = pm.Q
+        P = kf.P
+        for a in range(k):
+            if P[2 * a, 2 * a] == 0.0:
+                om = 2.0 * math.pi * float(pm.frequencies_hz[a])
+                P[2 * a, 2 * a] = pm.var0[a]
+                P[2 * a + 1, 2 * a + 1] = pm.var0[a] * om * om
+        H = kf.H
+        H[:, :2 * K] = 0.0
+        H[:, 0:2 * K:2] = pm.C
+        self._C[:] = pm.C
+        self.frequencies_hz[:] = pm.frequencies_hz
+        self.input_gain[:] = pm.input_gain
+        kf.B[:] = pm.B
         self.k = k
-        self._shapes = shapes
+        self._shapes = pm.shapes
+        self.pose_m = pm.pose_m
         return k
 
     def step(self, residual_N, accel=None) -> None:
@@ -469,6 +518,18 @@ class TensionModeFilter:
         K2 = 2 * self.k_max
         self.dynamic_N[:] = self._C @ kf.x[0:K2:2, 0]
         self.bias_N[:] = kf.x[K2:, 0]
+
+    def release_bias(self, direction_N, sigma: float) -> None:
+        """The biases' covariance raised along ``direction_N`` (N per unit, per cable) by ``sigma``^2
+        (units^2): a change the random walk would take long to follow (a payload put aboard is one
+        direction, dT/dm, of many newtons at once) is then taken up by the next updates. In place."""
+        K2 = 2 * self.k_max
+        P = self.kf.P
+        d = direction_N
+        s2 = float(sigma) * float(sigma)
+        for i in range(self.n):
+            for j in range(self.n):
+                P[K2 + i, K2 + j] += s2 * d[i] * d[j]
 
     def forecast(self, steps: int, accels=None) -> np.ndarray:
         """C q + b after ``steps`` more cycles with no measurement (N, per cable), with ``accels``
