@@ -65,6 +65,10 @@ def register(subparsers: Any, common: argparse.ArgumentParser) -> None:
     p.add_argument("--damping", default="on", choices=("on", "off"),
                    help="active damping of the platform's modes through the cables (with --mass-estimation on; "
                         "gains: the description's [damping]; default on)")
+    p.add_argument("--weighing", default="estimator", choices=("estimator", "rope-modes"),
+                   help="where the allocation's and the IPK's mass comes from (with --mass-estimation on): the payload "
+                        "estimator's (default), or weighed from the load cells' biases with the ropes' modes as states "
+                        "of a filter of their own (rope-modes; not with --rope-identification on)")
     p.add_argument("--rope-identification", default="off", choices=("on", "off"),
                    help="identify the ropes' EA and weight per metre online from the encoders and load cells; the "
                         "IPK, the FPK and the encoder reference use them (needs --mass-estimation on; default off)")
@@ -325,7 +329,7 @@ def main(args: argparse.Namespace) -> int:
                       feedforward=args.feedforward == "on", mass_estimation=args.mass_estimation == "on",
                       damping=args.damping == "on",
                       rope_identification=args.rope_identification == "on",
-                      rope_calibration=args.rope_calibration == "on",
+                      rope_calibration=args.rope_calibration == "on", weighing=args.weighing,
                       command="cablebot " + " ".join(sys.argv[1:]) if sys.argv[1:] else "cablebot run")
     check_options(robot, opts)
     t0 = process_start_monotonic()  # start-up figures count from the process's start (imports included)

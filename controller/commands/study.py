@@ -35,6 +35,9 @@ def register(subparsers, common) -> None:
                         "(default: all four, one after the other)")
     g.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop each run after S s of motion (default: the whole sweep)")
+    g.add_argument("--weighing", choices=("estimator", "rope-modes"), default="estimator",
+                   help="the controller's weighing in every run (cablebot run --weighing; default estimator); "
+                        "the truth's mass oracle replaces either")
     g.add_argument("--tabulate", action="store_true",
                    help="run nothing: the table and figure of the oracle runs already in --out")
     p.set_defaults(func=run)
@@ -54,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
         from controller.commands.sweep_oracles import run as run_sweep_oracles
 
         return run_sweep_oracles(args)
-    if args.oracle or args.duration is not None or args.tabulate:
-        raise InputError("--oracle, --duration and --tabulate are sweep-oracles' options")
+    if args.oracle or args.duration is not None or args.tabulate or args.weighing != "estimator":
+        raise InputError("--oracle, --duration, --weighing and --tabulate are sweep-oracles' options")
     names = list(STUDIES) if args.name == "all" else [args.name]
     for n in names:
         if n not in STUDIES:

@@ -1,12 +1,13 @@
-"""`cablebot study sweep-oracles [--oracle none|mass|pose|both ...] [--duration S] [--tabulate] [--out DIR]`:
-the harvesting sweep's tracking region by region, with the controller told the plant's truth.
+"""`cablebot study sweep-oracles [--oracle none|mass|pose|both ...] [--duration S] [--weighing estimator|rope-modes]
+[--tabulate] [--out DIR]`: the harvesting sweep's tracking region by region, with the controller told the plant's truth.
 
 Each oracle (controller/offline/oracles.py) is one run of ``cablebot run --trajectory sweep``'s defaults
 on the embedded rig in lockstep (the description's plant, dynamic by default; feed-forward, the payload
 estimator and the dampers on; 100 Hz; the whole sweep unless ``--duration``): ``none`` as it is,
 ``mass`` with the estimator's and the wrench's mass the plant's, ``pose`` with the estimate's pose and
 velocity the plant's, ``both``. Default: all four, one after the other (24-27 minutes each for the
-whole sweep on a 2-core VM). The run folders go to ``DIR/sweep_oracles_runs/ORACLE/`` (replaced when
+whole sweep on a 2-core VM). ``--weighing`` is ``cablebot run --weighing`` in every run (the mass
+oracle overrides either). The run folders go to ``DIR/sweep_oracles_runs/ORACLE/`` (replaced when
 run again); the table of every oracle whose run folder is there (those run now and any run before into
 the same DIR; ``--tabulate`` runs nothing and tabulates those), one row per oracle and region of the
 pond (controller/offline/sweep_regions.py: a 3 x 3 grid, NW .. SE, and "all"), goes to
@@ -46,9 +47,10 @@ class OracleRun:
 
 
 def run_oracle(robot: Any, oracle: str, log_dir: Path, duration_s: float | None = None,
-               plant_robot: Any = None, plant: str | None = None, trajectory: str = "sweep") -> OracleRun:
-    """One run of ``trajectory`` (default the sweep) with ``oracle`` (lockstep, `cablebot run`'s defaults)
-    into ``log_dir/oracle``."""
+               plant_robot: Any = None, plant: str | None = None, trajectory: str = "sweep",
+               weighing: str = "estimator") -> OracleRun:
+    """One run of ``trajectory`` (default the sweep) with ``oracle`` (lockstep, `cablebot run`'s defaults,
+    the wrench's mass from ``weighing``: `cablebot run --weighing`) into ``log_dir/oracle``."""
     from controller.commands.run import run_embedded
     from controller.loop.runner import RunOptions, check_options
     from winch_emulator.rig import default_plant_kind
@@ -60,9 +62,10 @@ def run_oracle(robot: Any, oracle: str, log_dir: Path, duration_s: float | None 
         shutil.rmtree(folder)
     opts = RunOptions(rate_hz=100.0, duration_s=duration_s, trajectory=trajectory, method="consistent",
                       log_dir=str(log_dir), paced=False, realtime=False, run_id=oracle,
-                      feedforward=True, mass_estimation=True, damping=True,
+                      feedforward=True, mass_estimation=True, damping=True, weighing=weighing,
                       command=f"cablebot study sweep-oracles --oracle {oracle}"
-                              + (f" --duration {duration_s:g}" if duration_s is not None else ""))
+                              + (f" --duration {duration_s:g}" if duration_s is not None else "")
+                              + (f" --weighing {weighing}" if weighing != "estimator" else ""))
     opts.extra["oracle"] = oracle
     check_options(robot, opts)
     told: dict[str, TruthOracle] = {}
@@ -82,7 +85,7 @@ def run_oracle(robot: Any, oracle: str, log_dir: Path, duration_s: float | None 
     keep = {k: summary.get(k) for k in ("run_dir", "cycles", "stop_reason", "tracking_error_mm", "pose_error_mm",
                                         "mass_estimate_kg", "mass_true_kg", "load_cell_rejects",
                                         "innovation_rejects", "innovation_releases", "faults", "plant",
-                                        "trajectory_s")}
+                                        "trajectory_s", "weighing")}
     (folder / "oracle.json").write_text(json.dumps({**counts, "summary": keep}, indent=1, default=str) + "\n")
     return OracleRun(summary, told["o"], ctl)
 
@@ -123,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     code = 0
     ran = {}
     for oracle in oracles:
-        res = run_oracle(robot, oracle, out / RUNS, duration_s=args.duration)
+        res = run_oracle(robot, oracle, out / RUNS, duration_s=args.duration, weighing=args.weighing)
         summary, counts = res.summary, res.oracle.summary()
         ran[oracle] = summary["stop_reason"]
         if summary["stop_reason"] != "finished":

@@ -117,6 +117,13 @@ class CycleConfig:
     # pose the internal force is raised and lowered, and what it shows of the rope is kept for the
     # identification (rope_identification.py, the description's [rope_identification] pretension_*).
     rope_calibration: bool = False
+    # Where the wrench's mass comes from (with mass_estimation): "estimator", the payload estimator's
+    # (default); "rope-modes", weighed from the load cells' biases with the ropes' modes as states of a
+    # filter of their own (controller/loop/rope_weighing.py; issue 29).
+    weighing: str = "estimator"
+    # The rope-modes weighing's rebuilds: applied at a fixed cycle, waited for (lockstep: reproducible),
+    # or at the first cycle they are ready (False: paced).
+    weighing_wait: bool = True
     budgets_us: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -185,6 +192,15 @@ class ControlCycle:
         else:
             self.estimator = PoseEstimator(self.fpk, self.period_s, self.start_pose, fpk_max_iter=cfg.fpk_max_iter,
                                            mass_kg=m.mass)
+        # The rope-modes weighing (cfg.weighing): its mass replaces the estimator's in the wrench.
+        self.weigher: Any = None
+        self._est_releases = 0             # the estimator's gate releases the weigher has been told of
+        if cfg.weighing == "rope-modes" and self.mass_estimation:
+            from controller.loop.rope_weighing import RopeModeWeighing
+
+            pp = self.payload_params
+            self.weigher = RopeModeWeighing(m, self.period_s, self.start_pose, (pp.mass_min_kg, pp.mass_max_kg),
+                                            wait=cfg.weighing_wait)
         self.rope_id: RopeIdentifier | None = None
         if cfg.rope_identification and self.mass_estimation and n == 4 and math.isfinite(m.EA):
             self.rope_id = RopeIdentifier(m, self.period_s, RopeIdParams.from_robot(robot),
@@ -327,6 +343,21 @@ class ControlCycle:
                     Tq[i] = T[i] - kz
                 T = Tq
             est = self.estimator
+            w = self.weigher
+            if w is not None:
+                # The weighed mass is the estimator's too: its load-cell gate and its pose then judge the
+                # tensions with the mass the commanded lengths were solved for (with its own, held while
+                # it rejects the load cells, the gate rejected them along the sweep and the dampers,
+                # which trust only that gate, were off for most of 330-480 s).
+                # While the gate has let the tensions in after a long rejection (a payload put on or
+                # taken off), the estimator's mass moves to the new one on its own and the weigher is
+                # released too (its biases' random walk alone is slow to follow a payload).
+                if est.innovation_releases != self._est_releases:
+                    self._est_releases = est.innovation_releases
+                    w.release(est.params.innovation_release_kg)
+                m = w.step(self.lengths, self.tensions, self.fresh)
+                if math.isfinite(m) and not est.releasing:
+                    est.set_mass(m)
             est.update(self.lengths, T, a, self.fresh)
             rid = self.rope_id
             if rid is not None and self.fresh and rid.step(est, self.lengths, T, a, self.g, self.F_ext, self.moving):
@@ -344,6 +375,19 @@ class ControlCycle:
         if oracle is not None:
             oracle.after_estimate(self)
 
+    def mass_estimate(self) -> float:
+        """The end-effector's mass this cycle's wrench follows, kg: the rope-modes weighing's once it has
+        weighed (cfg.weighing), else the payload estimator's."""
+        w = self.weigher
+        if w is not None and w.mass_kg == w.mass_kg:
+            return w.mass_kg
+        return self.estimator.mass_estimate
+
+    def close(self) -> None:
+        """Release what the cycle started beside it (the weighing's helper thread)."""
+        if self.weigher is not None:
+            self.weigher.close()
+
     def start_motion(self, t_s: float, trajectory: Any) -> None:
         """Begin the trajectory at loop time ``t_s`` (its first waypoint is the estimated start)."""
         self.trajectory = trajectory
@@ -355,7 +399,7 @@ class ControlCycle:
         self.moving = True
         if self.mass_estimation:
             # the wrench's (low-passed) mass starts at the estimate weighed at rest, not the model's
-            self.mass_used = float(self.estimator.mass_estimate)
+            self.mass_used = float(self.mass_estimate())
         # The dampers start from rest: the tensions allocated before (for the model's mass, before the
         # robot was weighed) are no reference for the motion's (a step of the reference would be read
         # as a tension change and paid out); the ring refills within (period + lead) / period cycles.
@@ -437,7 +481,7 @@ class ControlCycle:
             # Fed back at the estimator's own bandwidth the mass closes a loop through the ropes'
             # dynamics (IPK -> lengths -> platform and ropes -> tower tensions -> mass) that the
             # dynamic plant showed to be unstable; below it the loop only follows the payload.
-            m = self.mass_used + self._mass_alpha * (self.estimator.mass_estimate - self.mass_used)
+            m = self.mass_used + self._mass_alpha * (self.mass_estimate() - self.mass_used)
         else:
             m = self.model.mass
         self.mass_used = m
@@ -628,6 +672,8 @@ class ControlCycle:
             r[col["estimate_source"]] = est.source
         if "mass_est_kg" in col:
             r[col["mass_est_kg"]] = est.mass_estimate
+        if "mass_weighed_kg" in col and self.weigher is not None:
+            r[col["mass_weighed_kg"]] = self.weigher.mass_kg
         if "ea_scale" in col:
             rid = self.rope_id
             r[col["ea_scale"]] = rid.ea_scale if rid is not None else 1.0
@@ -775,6 +821,7 @@ def time_cycle_compute(robot: Any, rate_hz: float = 250.0, n_cycles: int = 2000,
             gc.unfreeze()
             if was:
                 gc.enable()
+        cyc.close()
     return {
         "p50_us": float(np.percentile(times, 50)), "p99_us": float(np.percentile(times, 99)),
         "max_us": float(times.max()), "mean_us": float(times.mean()), "cycles": n_cycles,

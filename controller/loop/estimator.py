@@ -524,6 +524,12 @@ class PayloadEstimator(PoseEstimator):
         self._track.valid = False
         self._track_L.valid = False
 
+    @property
+    def releasing(self) -> bool:
+        """The validation gate has let the tensions in after a rejection of ``innovation_release_s``
+        (a changed platform) and the mass is on its way to the new one: True for as long again."""
+        return self._open_left > 0
+
     def set_mass(self, mass_kg: float) -> None:
         """The end-effector's mass is known (kg; the pretension calibration with a known mass,
         cycle.py): the estimate is set there (within the bounds), its variance kept."""

@@ -49,6 +49,7 @@ def cycle_columns(n_cables: int = 4) -> list[str]:
         "qp_fallback",          # 1 when the exact one-redundancy solution replaced the QP
         "nis",                  # normalised innovation squared of the Kalman update
         "mass_est_kg",          # end-effector mass estimate, kg (--mass-estimation on; off: the model's mass)
+        "mass_weighed_kg",      # the mass weighed from the load cells' biases, kg (--weighing rope-modes; else empty)
         "frames_tx", "frames_rx", "bus_bits",  # frames and bits (worst-case stuffing) of this cycle
     ]
     cols += ["desired_x", "desired_y", "desired_z"]
@@ -97,6 +98,8 @@ EVENT_KEYS = ("t_s", "cycle", "kind", "node", "detail")
 ADDED_COLUMN_PREFIXES += ("ea_scale", "rope_weight_scale")
 # (the estimator's measurement source, added with its validation gate)
 ADDED_COLUMN_PREFIXES += ("estimate_source",)
+# (the rope-modes weighing's mass)
+ADDED_COLUMN_PREFIXES += ("mass_weighed_kg",)
 
 EVENT_KINDS = (
     "start",        # the cyclic phase began

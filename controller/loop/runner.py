@@ -52,7 +52,7 @@ from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasi
 
 PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
 SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iterations_max", "ipk_iterations_sum",
-                   "qp_fallback", "phase", "lateness_us", "mass_est_kg")
+                   "qp_fallback", "phase", "lateness_us", "mass_est_kg", "mass_weighed_kg")
 
 
 @dataclass
@@ -86,12 +86,18 @@ class RunOptions:
     rope_identification: bool = False  # the ropes' EA and weight identified online (cli.md: default on)
     # the pretension calibration at rest before the path (with rope_identification; default off)
     rope_calibration: bool = False
+    # the wrench's mass: "estimator" (the payload estimator's) or "rope-modes" (rope_weighing.py)
+    weighing: str = "estimator"
     run_id: str | None = None
     command: str = "cablebot run"
     plant: str | None = None        # the embedded rig's plant kind (recorded; None on a bus)
     plant_robot: dict[str, Any] | None = None  # the plant's raw description (recorded)
     scenario: dict[str, Any] | None = None     # the scenario played on the rig (recorded)
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+#: Where the wrench's mass comes from (--weighing): CycleConfig.weighing.
+WEIGHINGS = ("estimator", "rope-modes")
 
 
 class StopRequest:
@@ -129,6 +135,16 @@ def check_options(robot: Any, opts: RunOptions) -> None:
     if opts.rope_identification and not (opts.mass_estimation and opts.method == "consistent"):
         # (the identification eliminates the mass per cycle and reads the payload estimator's FPK)
         raise InputError("--rope-identification on: needs --mass-estimation on and --method consistent")
+    if opts.weighing not in WEIGHINGS:
+        raise InputError(f"--weighing {opts.weighing}: must be one of {', '.join(WEIGHINGS)}")
+    if opts.weighing == "rope-modes":
+        if not (opts.mass_estimation and opts.method == "consistent"):
+            raise InputError("--weighing rope-modes: needs --mass-estimation on and --method consistent")
+        if opts.rope_identification:
+            # (the chain's modes and the static tensions are the model's rope; the identified one is not carried over)
+            raise InputError("--weighing rope-modes: not with --rope-identification on (its modes are the model's rope)")
+        if not math.isfinite(float(robot.axial_stiffness)):
+            raise InputError("--weighing rope-modes: cable.axial_stiffness_N is inf (the ropes' modes need their EA)")
     if opts.rope_calibration and not opts.rope_identification:
         raise InputError("--rope-calibration on: needs --rope-identification on (it calibrates the identified rope)")
     if opts.rope_identification and not math.isfinite(float(robot.axial_stiffness)):
@@ -163,7 +179,8 @@ class Controller:
         self.cfg = CycleConfig(rate_hz=opts.rate_hz, method=opts.method, lead_s=lead,
                                feedforward=opts.feedforward, mass_estimation=opts.mass_estimation,
                                damping=opts.damping, rope_identification=opts.rope_identification,
-                               rope_calibration=opts.rope_calibration)
+                               rope_calibration=opts.rope_calibration, weighing=opts.weighing,
+                               weighing_wait=not opts.paced)
         self.cycle = ControlCycle(robot, self.cfg)
         # The path speed keeps the drives' lag e(v) = v^2/(2 a) well inside their following-error window.
         # A jerk limit (motion.max_jerk_m_s3) times the legs with ruckig: a continuous acceleration.
@@ -262,6 +279,7 @@ class Controller:
             raise
         finally:
             self.stop.restore()
+            self.cycle.close()
             if self.grant is not None:
                 realtime.release_realtime(self.grant)
                 self._helpers_other()
@@ -685,12 +703,28 @@ class Controller:
             "innovation_rejects": int(getattr(self.cycle.estimator, "innovation_rejects", 0)),
             "innovation_releases": int(getattr(self.cycle.estimator, "innovation_releases", 0)),
             "rope_identification": self._rope_summary(),
+            "weighing": self._weighing_summary(kept, running),
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
             "bus_lines": self._bus_lines(),
             # after a fault stop on the embedded rig: what the platform did until at rest (post_fault.py)
             "post_fault": self.post_fault.summary() if getattr(self, "post_fault", None) is not None else None,
         }
+
+    def _weighing_summary(self, kept: dict[str, Any], running: Any) -> dict[str, Any]:
+        """Where the wrench's mass came from (--weighing) and, with rope-modes, the weighed mass (final,
+        max, kg) and the weighing's counters (controller/loop/rope_weighing.py)."""
+        w = self.cycle.weigher
+        out: dict[str, Any] = {"source": self.opts.weighing if self.cycle.mass_estimation else "model"}
+        if w is None:
+            return out
+        mw = kept.get("mass_weighed_kg", np.zeros(0))
+        mw = mw[running] if mw.size else mw
+        mw = mw[np.isfinite(mw)]
+        out.update({"mass_kg": {"final": float(mw[-1]), "max": float(mw.max())} if mw.size else None,
+                    "rebuilds": w.rebuilds, "rebuild_failures": w.rebuild_failures, "rebuild_waits": w.rebuild_waits,
+                    "fpk_failures": w.fpk_failures, "releases": w.releases, "last_rebuild_error": w.last_rebuild_error or None})
+        return out
 
     def _bus_lines(self) -> list[dict[str, Any]] | None:
         """Each bus line's measured load over the cyclic phase (worst-case stuffing of the frames seen)."""
