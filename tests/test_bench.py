@@ -104,6 +104,11 @@ def test_bench_json_keys_and_types(bench_json):
         assert tm["states"] == 2 * tm["modes"] + 4 and tm["modes"] == 40
         assert 0 < tm["compiled"]["p50"] <= tm["compiled"]["p99"] and 0 < tm["filterpy"]["p50"]
         assert tm["speedup"] == round(tm["filterpy"]["p50"] / tm["compiled"]["p50"], 2)
+    # the cycle with the two weighings, side by side
+    wc = r["weighing_cycle_us"]
+    for name in ("estimator", "rope-modes"):
+        assert 0 < wc[name]["estimate_p50"] < wc[name]["cycle_p50"] <= wc[name]["cycle_p99"]
+    assert wc["estimate_ratio"] == round(wc["rope-modes"]["estimate_p50"] / wc["estimator"]["estimate_p50"], 2)
 
 
 def test_bench_iteration_counts_within_bounds(bench_json):

@@ -466,6 +466,7 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
         "cycle_compute_detail": cycle_info,
         "floor_us": floors,
         "tension_modes_step_us": tension_modes_timing(robot, model, profile),
+        "weighing_cycle_us": weighing_timing(robot, profile),
         "kalman": "controller.loop.estimator.PoseEstimator's filterpy KalmanFilter (constant velocity, 6 states, "
                   "3 position measurements): predict + update + symmetrise P",
         "trajectory": {"poses": len(THESIS_POSES_M), "speed_m_s": speed_m_s, "rate_hz": rate_hz, "samples": npath,
@@ -482,8 +483,11 @@ def run_bench(robot, quick: bool = False, speed_m_s: float = 0.5, rate_hz: float
             "speedup_vs_scipy_thesis_converged_solve uses solve() iterated to 1e-7 N instead; "
             "speedup_vs_scipy_thesis_exact_allocator the loop's form with the closed-form one-redundancy allocator "
             "in place of piqp",
-            "tension_modes_step_us: the rope-mode filter's step (controller.loop.tension_modes, not on the cycle "
-            "yet): compiled block-diagonal against filterpy's general filter, side by side, per 100 Hz cycle",
+            "tension_modes_step_us: the rope-mode filter's step (controller.loop.tension_modes) alone: compiled "
+            "block-diagonal against filterpy's general filter, side by side, per 100 Hz cycle",
+            "weighing_cycle_us: the whole cycle's compute and its estimate stage at 100 Hz along the thesis path, "
+            "the payload estimator's weighing against --weighing rope-modes (its static FPK, dT/dm and filter "
+            "step; the rebuilds on their helper thread), alternating blocks, medians of the blocks' p50",
             "floor_us: each cycle stage's compiled code alone (controller.mechanics.kernels; piqp's update + solve "
             "for the allocation, at the loop's settings) on preallocated arrays with the loop's data, p50 per call "
             "summed per stage (parts: per call); compare cycle_compute_detail.stages_p50_us",
@@ -711,6 +715,34 @@ def tension_modes_timing(robot, model, profile: str = "full") -> dict:
             "compiled": {"p50": round(side["compiled"].p50_us, 3), "p99": round(side["compiled"].p99_us, 3)},
             "filterpy": {"p50": round(side["filterpy"].p50_us, 3), "p99": round(side["filterpy"].p99_us, 3)},
             "speedup": round(side["filterpy"].p50_us / side["compiled"].p50_us, 2)}
+
+
+def weighing_timing(robot, profile: str = "full") -> dict:
+    """The cycle's compute at 100 Hz along the thesis path with the payload estimator's weighing and with
+    the rope-mode weighing (``--weighing rope-modes``: its static FPK, dT/dm and filter step in the
+    estimate stage; its rebuilds on the helper thread, applied when ready as in a paced run), in
+    alternating blocks of :func:`controller.loop.cycle.time_cycle_compute`; the medians of the blocks'
+    p50s (us)."""
+    from controller.loop.cycle import CycleConfig, time_cycle_compute
+
+    blocks, n = (2, 150) if profile == "quick" else (4, 600)
+    got: dict[str, dict[str, list[float]]] = {}
+    for _ in range(blocks):
+        for name in ("estimator", "rope-modes"):
+            cfg = CycleConfig(rate_hz=100.0, method="consistent", feedforward=True, mass_estimation=True,
+                              damping=True, weighing=name, weighing_wait=False)
+            r = time_cycle_compute(robot, rate_hz=100.0, n_cycles=n, trajectory="thesis", warmup=50, cfg=cfg)
+            g = got.setdefault(name, {"cycle": [], "estimate": [], "cycle_p99": []})
+            g["cycle"].append(r["p50_us"])
+            g["cycle_p99"].append(r["p99_us"])
+            g["estimate"].append(r["stages_p50_us"]["estimate"])
+    out: dict = {"rate_hz": 100.0, "blocks": blocks, "cycles_per_block": n}
+    for name, g in got.items():
+        out[name] = {"cycle_p50": round(float(np.median(g["cycle"])), 2),
+                     "cycle_p99": round(float(np.median(g["cycle_p99"])), 2),
+                     "estimate_p50": round(float(np.median(g["estimate"])), 2)}
+    out["estimate_ratio"] = round(out["rope-modes"]["estimate_p50"] / out["estimator"]["estimate_p50"], 2)
+    return out
 
 
 def _time_cycle(robot, dt: float, profile: str) -> tuple[Timing, dict]:
