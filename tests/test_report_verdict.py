@@ -321,6 +321,32 @@ def test_the_post_fault_bus_line_and_stopped_cycle_keys_have_labels(tmp_path):
     assert "| line 1: drives (node ids) | [1, 2, 3, 4] | - |" in run_sec
 
 
+def test_the_weighing_keys_have_labels(tmp_path):
+    """The summary's `weighing` of a --weighing rope-modes run (runner._weighing_summary's keys, every one
+    of them) is labelled in the estimator's group, never raw keys."""
+    from types import SimpleNamespace
+
+    from controller.loop.runner import Controller
+
+    w = SimpleNamespace(rebuilds=871, rebuild_failures=0, rebuild_waits=77, fpk_failures=0, releases=2,
+                        last_rebuild_error="")
+    fake = SimpleNamespace(opts=SimpleNamespace(weighing="rope-modes"), cycle=SimpleNamespace(weigher=w, mass_estimation=True))
+    kept = {"mass_weighed_kg": np.array([258.6, 309.0]), "phase": np.array([1, 1])}
+    summary = Controller._weighing_summary(fake, kept, np.array([True, True]))
+    assert set(summary) == {"source", "mass_kg", "rebuilds", "rebuild_failures", "rebuild_waits", "fpk_failures",
+                            "releases", "last_rebuild_error"}
+    run = _copy(tmp_path, "run_dynamic")
+    meta = _meta(run)
+    meta["summary"]["weighing"] = summary
+    (run / "run.json").write_text(json.dumps(meta))
+    md = write_report(run, figures=False).markdown.read_text()
+    run_sec = md.split("## Appendix: the summary as recorded", 1)[0]
+    assert "Other recorded figures" not in run_sec
+    assert "| weighing (the wrench's mass from) | rope-modes | - |" in run_sec
+    assert "| weighing: releases (the mass taken to have changed) | 2 | - |" in run_sec
+    assert "| weighing: mass at the end | 309 | kg |" in run_sec
+
+
 def test_a_key_no_label_names_is_shown_under_its_raw_name(tmp_path):
     run = _copy(tmp_path, "run_dynamic")
     meta = _meta(run)
