@@ -52,6 +52,9 @@ from controller.mechanics.model import RobotModel
 #: least-squares quadratic's (Savitzky-Golay, window 5, order 2 or 3).
 _D2 = np.array([2.0, -1.0, -2.0, -1.0, 2.0]) / 7.0
 
+#: The fewest innovations the release's window holds, whatever the rate (WeighingParams.release_window_s).
+RELEASE_MIN_SAMPLES = 10
+
 #: The interpreter's switch interval while a weigher's helper thread lives, s (module docstring).
 SWITCH_INTERVAL_S = 0.0005
 
@@ -189,11 +192,13 @@ class RopeModeWeighing:
         self.last_rebuild_error = ""
         self.releases = 0
         self.innovation_kg = math.nan          # this cycle's innovation along dT/dm, kg
-        self._e_ring = np.zeros(max(2, int(round(p.release_window_s / self.dt))))
+        # (at least RELEASE_MIN_SAMPLES: a sign kept through 2 samples says nothing; at a 4 Hz rate the
+        # 0.5 s window released 71 times in 38 cycles)
+        self._e_ring = np.zeros(max(RELEASE_MIN_SAMPLES, int(round(p.release_window_s / self.dt))))
         self._e_sum = 0.0                      # the window's sum, and its values > 0 and < 0
         self._e_pos = 0
         self._e_neg = 0
-        self._hold_cycles = int(round(p.release_hold_s / self.dt))
+        self._hold_cycles = max(self._e_ring.shape[0], int(round(p.release_hold_s / self.dt)))
         self._e_count = 0                      # fresh values in the window since the last release
         self._hold_left = 0
         Fe = model.external_force
