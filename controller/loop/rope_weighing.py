@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.loop.tension_modes import TensionModeFilter, TensionModeParams
+from controller.loop.tension_modes import (TensionModeFilter, TensionModeParams, mass_from_biases,
+                                          static_tensions_into)
 from controller.mechanics.model import RobotModel
 
 #: The causal second derivative of the last five samples (oldest first), times 1/dt^2: the
@@ -180,6 +181,7 @@ class RopeModeWeighing:
         self.static_tension_N = np.full(n, np.nan)
         self._T1 = np.zeros(n)
         self._dTdm = np.full(n, np.nan)
+        self._dTdm_ok = False                  # _dTdm holds a finite, nonzero direction
         self._resid = np.zeros(n)
         self._acc = np.zeros(3)
         self._ring = np.full((5, 3), np.nan)   # the static pose's last five values, oldest first by _k
@@ -207,20 +209,11 @@ class RopeModeWeighing:
     def _static(self, lengths: np.ndarray, mass_kg: float, tr: Any, out: np.ndarray) -> bool:
         """The towers' tensions (N, into ``out``) of the static equilibrium for ``lengths`` at ``mass_kg``."""
         m = self.model
-        Fe = self._Fe
-        self.fpk.set_wrench(-Fe[0], -Fe[1], mass_kg * m.g - Fe[2])
         try:
-            self.fpk.track(lengths, None, tr, self.p.fpk_max_iter)
+            return static_tensions_into(self.fpk, lengths, mass_kg, m.g, m.w, tr, self.p.fpk_max_iter, out, self._Fe)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             tr.valid = False
             return False
-        if not tr.converged:
-            return False
-        w = m.w
-        H, V = tr.H_N, tr.V_N
-        for i in range(self.n):
-            out[i] = math.hypot(H[i], V[i] + w * lengths[i])
-        return True
 
     def _rebuild(self) -> None:
         """Apply a finished rebuild (lockstep: at its due cycle, waiting for it), or ask for one."""
@@ -252,20 +245,15 @@ class RopeModeWeighing:
     def release(self, sigma_kg: float) -> None:
         """The platform has changed (told from outside: the payload estimator's gate released): the
         biases' covariance raised along dT/dm by ``sigma_kg`` (kg), and the window started again."""
-        if math.isfinite(self._dTdm[0]):
+        if self._dTdm_ok:
             self._let_go(sigma_kg)
 
     def _release(self) -> None:
         """The innovation's share along dT/dm (kg) into the window; a release when it kept its sign
         there and its mean is past ``release_kg`` (WeighingParams)."""
-        d, y = self._dTdm, self.filter.innovation_N
-        num = den = 0.0
-        for i in range(self.n):
-            num += d[i] * y[i]
-            den += d[i] * d[i]
-        if not (den > 0.0 and math.isfinite(num)):
+        e = mass_from_biases(self.filter.innovation_N, self._dTdm, 0.0)
+        if not math.isfinite(e):
             return
-        e = num / den
         self.innovation_kg = e
         ring = self._e_ring
         W = ring.shape[0]
@@ -324,14 +312,17 @@ class RopeModeWeighing:
         p = self._track.pose_m
         self.static_pose_m[0], self.static_pose_m[1], self.static_pose_m[2] = p[0], p[1], p[2]
         row[0], row[1], row[2] = p[0], p[1], p[2]
-        if k % self.p.dm_every == 0 or not math.isfinite(self._dTdm[0]):
+        if k % self.p.dm_every == 0 or not self._dTdm_ok:
             td, off = self._track_dm, self._dm_offset
             if td.valid and self._dm_offset_ok:
                 td.z[:] = tr.z
                 td.z += off
             if self._static(lengths, self.model.mass + self.p.dm_probe_kg, td, self._T1):
+                d = self._dTdm
                 for i in range(self.n):
-                    self._dTdm[i] = (self._T1[i] - self.static_tension_N[i]) / self.p.dm_probe_kg
+                    d[i] = (self._T1[i] - self.static_tension_N[i]) / self.p.dm_probe_kg
+                ss = float(d @ d)
+                self._dTdm_ok = ss > 0.0 and math.isfinite(ss)
                 np.subtract(td.z, tr.z, out=off)
                 self._dm_offset_ok = True
             else:
@@ -352,16 +343,11 @@ class RopeModeWeighing:
         for i in range(self.n):
             z[i] = tensions[i] - self.static_tension_N[i] if fresh else math.nan
         self.filter.step(z, acc)
-        if math.isfinite(self._dTdm[0]):
+        if self._dTdm_ok:
             if fresh:
                 self._release()
-            b, d = self.filter.bias_N, self._dTdm
-            num = den = 0.0
-            for i in range(self.n):
-                num += d[i] * b[i]
-                den += d[i] * d[i]
-            if den > 0.0:
-                m = self.model.mass + num / den
+            m = mass_from_biases(self.filter.bias_N, self._dTdm, self.model.mass)
+            if math.isfinite(m):
                 self.mass_kg = min(max(m, self.mass_min_kg), self.mass_max_kg)
         return self.mass_kg
 

@@ -95,18 +95,33 @@ def select_modes(modes: ChainModes, k_max: int, f_max_hz: float, min_share: floa
     return np.sort(keep)
 
 
+def static_tensions_into(fpk, lengths_m, mass_kg: float, g: float, w: float, track, max_iter: int,
+                         out: np.ndarray, external_force_N=(0.0, 0.0, 0.0)) -> bool:
+    """The towers' tensions (N, into ``out``) of the static equilibrium for the paid-out ``lengths_m`` (m)
+    with the platform weighing ``mass_kg`` under ``external_force_N`` (N {A}), from ``fpk`` (the consistent
+    FPK: lengths alone) warm from ``track`` (filled: its pose is the static pose, m {A}), at most
+    ``max_iter`` steps. Converged? (``out`` untouched when not.) Allocates nothing: the cycle's form."""
+    Fe = external_force_N
+    fpk.set_wrench(-Fe[0], -Fe[1], float(mass_kg) * float(g) - Fe[2])
+    fpk.track(lengths_m, None, track, max_iter)
+    if not track.converged:
+        return False
+    H, V = track.H_N, track.V_N
+    for i in range(out.shape[0]):
+        out[i] = math.hypot(H[i], V[i] + w * lengths_m[i])
+    return True
+
+
 def static_tower_tensions(fpk, lengths_m, mass_kg: float, g: float, w: float, track=None) -> tuple[np.ndarray, np.ndarray]:
     """The static equilibrium for the paid-out ``lengths_m`` (m) with the platform weighing ``mass_kg``:
     (the towers' tensions, N; the pose, m {A}), from ``fpk`` (the consistent FPK: lengths alone, the
     wrench set to the weight) warm from ``track`` when given. NaN where it did not converge. This is
-    what the filter's measurement departs from."""
-    fpk.set_wrench(0.0, 0.0, float(mass_kg) * float(g))
+    what the filter's measurement departs from (:func:`static_tensions_into`, allocating its results)."""
     tr = fpk.new_track() if track is None else track
-    fpk.track(lengths_m, None, tr, 30)
-    if not tr.converged:
+    T = np.zeros(len(lengths_m))
+    if not static_tensions_into(fpk, lengths_m, mass_kg, g, w, tr, 30, T):
         return np.full(len(lengths_m), math.nan), np.full(3, math.nan)
-    L = np.asarray(lengths_m, dtype=float)
-    return np.hypot(tr.H_N, tr.V_N + w * L), np.array(tr.pose_m, dtype=float)
+    return T, np.array(tr.pose_m, dtype=float)
 
 
 def mass_from_biases(bias_N, dT_dm_N_kg, mass_ref_kg: float) -> float:
