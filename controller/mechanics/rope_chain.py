@@ -16,7 +16,9 @@ linear model, issue 29's "reduced lumped-mass chain":
 - the stiffness of each segment about that shape, K_e = (EA / l) n n^T + (T / |d|) (I - n n^T) (its
   axial spring and the geometric stiffness of its tension turning with it), assembled over the nodes;
   the mass matrix diagonal (the platform: its mass plus half a segment of each rope);
-- the modes: the generalised symmetric eigenproblem K phi = omega^2 M phi (SciPy's ``eigh``), and
+- the modes: the generalised symmetric eigenproblem K phi = omega^2 M phi, M diagonal: the standard
+  problem of M^-1/2 K M^-1/2 (NumPy's ``eigh``; phi = M^-1/2 psi is M-orthonormal, as SciPy's
+  generalised ``eigh`` would give it), and
   for each mode the change of each tower's tension per unit of the mode (what a load cell sees of it:
   the axial stretch of the rope's first segment).
 
@@ -24,6 +26,12 @@ Drag, damping and the platform's own damping are not in it (they shift the frequ
 than the 0.5 % the check holds them to). Built once per pose: a 4-rope, 20-segment chain has 231 degrees
 of freedom, its eigenproblem a few milliseconds. Checked against the dynamic plant: tests/test_rope_chain.py.
 Units SI, frame {A}.
+
+Why NumPy's ``eigh`` and not SciPy's: the weighing rebuilds these modes on a helper thread beside the
+control cycle (:mod:`controller.loop.rope_weighing`). NumPy's LAPACK calls release the GIL, SciPy's
+f2py wrappers hold it for the whole ~10 ms decomposition: measured on the EPYC VM with a 231 x 231
+pair, a Python thread beside it was blocked for 2.3 s of 3 s (SciPy's generalised ``eigh``) against
+0.5 s (NumPy's on the scaled matrix).
 """
 
 from __future__ import annotations
@@ -32,7 +40,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from protocol.errors import InputError
 
@@ -175,7 +182,9 @@ def chain_modes(model: RobotModel, pose, lengths_m, H_N, V_N, segments: int = 20
         d0 = nodes[1] - nodes[0]
         first_axis.append((kax, d0 / np.linalg.norm(d0), idx(1)))
     M = np.diag(m_diag)
-    lam, phi = scipy.linalg.eigh(K, M)
+    s_inv = 1.0 / np.sqrt(m_diag)
+    lam, psi = np.linalg.eigh(K * s_inv[:, None] * s_inv[None, :])
+    phi = psi * s_inv[:, None]
     lam = np.clip(lam, 0.0, None)
     freqs = np.sqrt(lam) / (2.0 * math.pi)
     tt = np.zeros((n, dof))
