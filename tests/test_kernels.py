@@ -442,53 +442,6 @@ def test_fpk_track_step_kernel_matches_python(models, path):
     assert seen == {0, 3}
 
 
-def test_fpk_track_step_lengths_kernel_matches_python_and_lapack(models, path):
-    """kernels.fpk_track_step_lengths (the warm Newton step from the lengths alone, the rope-mode
-    weighing's static pose) compiled against the same function run by Python: the same codes and bits;
-    its step against numpy's solve (LAPACK's dgesv) of the same weighted system to its rounding; the
-    Jacobian buffer keeps its sparsity pattern (the elimination works on copies); a step larger than
-    ``big`` is refused (code 3)."""
-    from controller.mechanics.fpk import ConsistentFPK
-
-    k = kernels.compiled()
-    model = models["elastic"]
-    fpk = ConsistentFPK(model, jit=True)
-    ipk = ConsistentIPK(model)
-    rng = np.random.default_rng(7)
-    n = model.n
-    nu = 3 + 2 * n
-    wl, wf, _ = fpk._wts_L
-    seen = set()
-    for j in range(0, len(path), 2000):
-        r = ipk.solve(path[j])
-        for big, dp in ((0.01, 1e-3), (1e-6, 1e-3)):
-            z = np.concatenate([path[j] + rng.normal(scale=dp, size=3), r.H_N, r.V_N])
-            out = []
-            for f in (kernels.fpk_track_step_lengths, k.fpk_track_step_lengths):
-                zt, rl, Jl, A, b = np.zeros(nu), np.zeros(nu), np.zeros(nu * nu), np.zeros(nu * nu), np.zeros(nu)
-                res = f(z, zt, r.lengths_m, fpk._AX, fpk._AY, fpk._AZ, model.w, fpk.inv_EA, wl, wf,
-                        *fpk._target, rl, Jl, A, b, big)
-                out.append((res, zt, b, Jl))
-            (ca, a0, a1), za, ba, Ja = out[0]
-            (cb, b0, b1), zb, bb, Jb = out[1]
-            assert ca == cb, j
-            seen.add(ca)
-            assert a0 == b0 and np.array_equal(ba, bb), j
-            # the same weighted system solved by LAPACK
-            r0, J0 = np.zeros(nu), np.zeros(nu * nu)
-            kernels.fpk_residual(z, r.lengths_m, r.lengths_m, False, True, fpk._AX, fpk._AY, fpk._AZ, model.w,
-                                 fpk.inv_EA, wl, wf, 0.0, *fpk._target, r0, J0)
-            d = np.linalg.solve(J0.reshape(nu, nu), r0)
-            # (two eliminations of one 11 x 11 system differ by its rounding times its condition,
-            # ~1e5: relative to the step's largest entry, not entry by entry; its V entries are ~1e-8)
-            assert float(np.max(np.abs(ba - d))) <= 1e-10 * float(np.max(np.abs(d))), j
-            assert np.array_equal(Ja == 0.0, J0 == 0.0), j   # no fill-in left in the Jacobian's buffer
-            if ca == 0:
-                assert np.array_equal(za, zb) and a1 == b1, j
-                assert a1 < 1e-3 * a0, j                      # Newton from 1 mm off: quadratic
-    assert seen == {0, 3}
-
-
 @pytest.mark.parametrize("nx", [6, 7])
 def test_kalman_predict_kernel_is_filterpys_predict(nx):
     """kernels.kf_predict, compiled and as plain Python, against filterpy's KalmanFilter.predict, with

@@ -136,7 +136,6 @@ class ConsistentFPK:
         self._N = np.zeros((nu, nu))
         self._g = np.zeros(nu)
         self._zl = [0.0] * nu
-        self._zt_L, self._z1_L = np.zeros(nu), np.zeros(nu)   # the lengths-only step's (_track_lengths)
         # The residual's arithmetic (kernels.fpk_eval): compiled unless the JIT is off (as ConsistentIPK).
         kern = kernels.compiled() if jit is None or jit else None
         if jit and kern is None:
@@ -310,10 +309,9 @@ class ConsistentFPK:
         A cold state (``valid`` False) or a step that is not accepted continues with the robust
         iteration under ``max_iter`` (counted together with the first step).
 
-        The two executions take different routes to the same step: compiled, one call of
-        kernels.fpk_track_step (with tensions, its own Cholesky) or kernels.fpk_track_step_lengths
-        (lengths alone, its own LU); in Python, numpy's J'J and LAPACK's dposv, or numpy's solve
-        (whose kernels OpenBLAS picks for the CPU). They agree within 1e-12 relative in z, not in the last
+        With tensions the two executions take different routes to the same step: compiled, one call
+        of kernels.fpk_track_step (its own Cholesky); in Python, numpy's J'J and LAPACK's dposv (whose
+        kernels OpenBLAS picks for the CPU). They agree within 1e-12 relative in z, not in the last
         bit, so a decision taken at a threshold (a step accepted or not, convergence at the cap on an
         inconsistent load cell) may go either way between them; tests/test_kernels.py states it."""
         max_iter = self.max_iter if max_iter is None else int(max_iter)
@@ -321,10 +319,9 @@ class ConsistentFPK:
         if not state.valid:
             return state.take(self.solve(L, Tm, None, max_iter))
         n, nu = self.n, self._nu
+        withT = Tm is not None
         zs = state.z
-        if Tm is None:
-            return self._track_lengths(zs, L, max_iter, state)
-        if self.jit:
+        if withT and self.jit:
             # Compiled: the whole warm step in one call (kernels.fpk_track_step; its Cholesky in place of LAPACK's).
             Lc, Tc, zt = self._Lc, self._Tc, self._zt
             Lc[:] = L
@@ -342,21 +339,28 @@ class ConsistentFPK:
                 state.status = "tracked"
                 return state
             return self._track_robust(zs, L, Tm, max_iter, state)
-        # In Python, with tensions: numpy's J'J and LAPACK's dposv.
         zl = self._zl
         zl[:] = zs.tolist()
         norm0 = self._eval(zl, L, Tm)
         step = None
         if _isfinite(norm0):
-            J, rw = self._Jw[True], self._rw[True]
-            N, g = self._N, self._g
-            np.dot(J.T, J, out=N)
-            np.dot(J.T, rw, out=g)
-            # N is symmetric: its transpose is the Fortran-ordered view LAPACK takes without a copy.
-            _, d, info = _dposv(N.T, g, lower=0, overwrite_a=1, overwrite_b=1)
-            if info == 0:
-                step = d.tolist()
-                if not _isfinite(math.fsum(step)):
+            J, rw = self._Jw[withT], self._rw[withT]
+            if withT:
+                N, g = self._N, self._g
+                np.dot(J.T, J, out=N)
+                np.dot(J.T, rw, out=g)
+                # N is symmetric: its transpose is the Fortran-ordered view LAPACK takes without a copy.
+                _, d, info = _dposv(N.T, g, lower=0, overwrite_a=1, overwrite_b=1)
+                if info == 0:
+                    step = d.tolist()
+                    if not _isfinite(math.fsum(step)):
+                        step = None
+            else:
+                try:
+                    step = np.linalg.solve(J, rw).tolist() if np.isfinite(J).all() else None
+                except np.linalg.LinAlgError:
+                    step = None
+                if step is not None and not _isfinite(math.fsum(step)):
                     step = None
         if step is not None:
             # d solves J'J d = J'r (the sign folded in here): the Gauss-Newton step is -d.
@@ -369,9 +373,11 @@ class ConsistentFPK:
                     ok = False
             if ok:
                 norm1 = self._eval(zl, L, Tm, jac=False)
-                # The residual must not grow, up to the rounding floor of the weighted system (spans
-                # 1e-8 m weigh 1e-8/sigma_L), reached when the pose does not move.
-                if _isfinite(norm1) and (norm1 <= norm0 * (1.0 + 1e-9) or norm1 <= self._floor_T):
+                # With tensions: the residual must not grow, up to the rounding floor of the weighted
+                # system (spans 1e-8 m weigh 1e-8/sigma_L), reached when the pose does not move.
+                accept = _isfinite(norm1) and (
+                    (norm1 < self.tol_stop) if not withT else (norm1 <= norm0 * (1.0 + 1e-9) or norm1 <= self._floor_T))
+                if accept:
                     zs[:] = zl
                     state.iterations = 1
                     state.residual = norm1
@@ -379,65 +385,6 @@ class ConsistentFPK:
                     state.status = "tracked"
                     return state
         return self._track_robust(zs, L, Tm, max_iter, state)
-
-    def _track_lengths(self, zs, L, max_iter: int, state: FPKTrack) -> FPKTrack:
-        """The warm step from the lengths alone (the rope-mode weighing's static pose, every cycle): the
-        square system's Newton step, accepted when its residual is under ``tol_stop``; when it
-        converges short of that (a warm start a millimetre or more off), a second step from there
-        before the robust iteration would take it (counted as 2). Both executions take the same
-        decisions: compiled, kernels.fpk_track_step_lengths (its own LU); in Python, numpy's solve."""
-        zt = self._zt_L
-        code, norm0, norm1 = self._newton_lengths(zs, zt, L)
-        steps = 1
-        if (code == 0 and _isfinite(norm1) and not norm1 < self.tol_stop and norm1 < norm0 and max_iter > 1):
-            z1 = self._z1_L
-            z1[:] = zt
-            code, _, norm1 = self._newton_lengths(z1, zt, L)
-            steps = 2
-        if code == 0 and _isfinite(norm1) and norm1 < self.tol_stop:
-            zs[:] = zt
-            state.iterations = steps
-            state.residual = norm1
-            state.converged = True
-            state.status = "tracked"
-            return state
-        return self._track_robust(zs, L, None, max_iter, state)
-
-    def _newton_lengths(self, z, zt, L) -> tuple[int, float, float]:
-        """One Newton step of the lengths-only system from ``z`` into ``zt`` (both arrays of 3 + 2n):
-        (code, norm0, norm1) as kernels.fpk_track_step_lengths returns them."""
-        big = self.track_step_m
-        if self.jit:
-            Lc = self._Lc
-            Lc[:] = L
-            wl, wf, _ = self._wts_L
-            bx, by, bz = self._target
-            return self._k.fpk_track_step_lengths(z, zt, Lc, self._AX, self._AY, self._AZ, self.w, self.inv_EA,
-                                                  wl, wf, bx, by, bz, self._rw[False], self._Jflat[False],
-                                                  self._Nflat, self._g, big)
-        zl = self._zl
-        zl[:] = z.tolist()
-        norm0 = self._eval(zl, L, None)
-        if not _isfinite(norm0):
-            return 1, norm0, math.nan
-        J, rw = self._Jw[False], self._rw[False]
-        try:
-            step = np.linalg.solve(J, rw).tolist() if np.isfinite(J).all() else None
-        except np.linalg.LinAlgError:
-            step = None
-        if step is None or not _isfinite(math.fsum(step)):
-            return 2, norm0, math.nan
-        # d solves J d = r (the sign folded in): the Newton step is -d.
-        ok = abs(step[0]) <= big and abs(step[1]) <= big and abs(step[2]) <= big
-        for j in range(len(zl)):
-            zl[j] -= step[j]
-        for i in range(self.n):
-            if not zl[3 + i] > 0.0:
-                ok = False
-        zt[:] = zl
-        if not ok:
-            return 3, norm0, math.nan
-        return 0, norm0, self._eval(zl, L, None, jac=False)
 
     def _track_robust(self, zs, L, Tm, max_iter: int, state: FPKTrack) -> FPKTrack:
         # Not accepted: the robust iteration from the warm state, the first step counted.

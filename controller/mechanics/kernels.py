@@ -26,9 +26,8 @@ not used: CPython's own algorithm and the C library's differ by an ulp in about 
 (:func:`_hypot` writes it out). tests/test_kernels.py compares the two executions bit for bit, and
 CI runs it with NUMBA_CPU_NAME=generic as well. What is *not* bit-identical is a caller that takes
 another route in Python: ConsistentFPK.track's warm step with tensions calls :func:`fpk_track_step`
-when compiled and numpy's J'J with LAPACK's dposv otherwise, and its step from the lengths alone
-:func:`fpk_track_step_lengths` or numpy's ``solve`` (LAPACK's dgesv) (equal within 1e-12 relative,
-see fpk.py); and the allocation's residuals, which numpy computes outside the kernels (to 1e-9 N).
+when compiled and numpy's J'J with LAPACK's dposv otherwise (equal within 1e-12 relative, see
+fpk.py); and the allocation's residuals, which numpy computes outside the kernels (to 1e-9 N).
 
 The workspace ``W``: one row per per-cable quantity (row indices ``R_*`` below), one column per cable.
 The compiled execution gets a float64 ndarray (NROWS, n); the Python execution a list of NROWS
@@ -762,73 +761,6 @@ def fpk_track_step(z, zt, L, Tm, AX, AY, AZ, w: float, inv_EA: float, wl: float,
     return 0, norm0, norm1
 
 
-def fpk_track_step_lengths(z, zt, L, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
-                           bx: float, by: float, bz: float, rl, Jl, A, b, big: float):
-    """The consistent FPK's warm Newton step from the lengths alone (ConsistentFPK.track without
-    tensions: the rope-mode weighing's static pose), in one call: the weighted residual and its square
-    Jacobian at z (:func:`fpk_residual`, 3 + 2n rows and columns), J d = r solved by Gaussian
-    elimination with partial pivoting on copies (A: nu*nu scratch, row-major; b: nu, d in it; Jl keeps
-    its sparsity pattern's zeros, which fpk_residual never writes), zt := z - d, and the residual at zt
-    (no Jacobian; rl then holds it). Returns (code, norm0, norm1) with the codes of
-    :func:`fpk_track_step` (2: J singular or the step not finite). The caller decides acceptance."""
-    nu = len(z)
-    n = len(L)
-    norm0 = fpk_residual(z, L, L, False, True, AX, AY, AZ, w, inv_EA, wl, wf, 0.0, bx, by, bz, rl, Jl)
-    if not math.isfinite(norm0):
-        return 1, norm0, math.nan
-    for i in range(nu * nu):
-        A[i] = Jl[i]
-    for i in range(nu):
-        b[i] = rl[i]
-    for j in range(nu):
-        # the pivot: the largest magnitude in column j at or below row j
-        piv = j
-        best = abs(A[j * nu + j])
-        for i in range(j + 1, nu):
-            v = abs(A[i * nu + j])
-            if v > best:
-                best = v
-                piv = i
-        if not best > 0.0:
-            return 2, norm0, math.nan
-        if piv != j:
-            for c in range(nu):
-                t = A[j * nu + c]
-                A[j * nu + c] = A[piv * nu + c]
-                A[piv * nu + c] = t
-            t = b[j]
-            b[j] = b[piv]
-            b[piv] = t
-        d = A[j * nu + j]
-        for i in range(j + 1, nu):
-            f = A[i * nu + j] / d
-            if f != 0.0:
-                for c in range(j + 1, nu):
-                    A[i * nu + c] -= f * A[j * nu + c]
-                b[i] -= f * b[j]
-    for i in range(nu - 1, -1, -1):
-        acc = b[i]
-        for c in range(i + 1, nu):
-            acc -= A[i * nu + c] * b[c]
-        b[i] = acc / A[i * nu + i]
-    tot = 0.0
-    for i in range(nu):
-        tot += b[i]
-    if not math.isfinite(tot):
-        return 2, norm0, math.nan
-    # d solves J d = r (the sign folded in): the Newton step is -d.
-    ok = abs(b[0]) <= big and abs(b[1]) <= big and abs(b[2]) <= big
-    for j in range(nu):
-        zt[j] = z[j] - b[j]
-    for i in range(n):
-        if not zt[3 + i] > 0.0:
-            ok = False
-    if not ok:
-        return 3, norm0, math.nan
-    norm1 = fpk_residual(zt, L, L, False, False, AX, AY, AZ, w, inv_EA, wl, wf, 0.0, bx, by, bz, rl, Jl)
-    return 0, norm0, norm1
-
-
 def fpk_residual(z, L, Tm, with_t: bool, jac: bool, AX, AY, AZ, w: float, inv_EA: float, wl: float, wf: float,
                  wt: float, bx: float, by: float, bz: float, rl, Jl) -> float:
     """The consistent FPK's weighted residual at z = [p (m), H_i, V_i (N)] into rl (rows: 2n spans
@@ -1105,7 +1037,7 @@ def kf_update_position(x, P, z, R, y, S, SI, K, T) -> float:
 
 
 ENTRY_POINTS = (geometry, warm_state, linearise, unscale, finish, fpk_eval, tension_consistency, inv3,
-                kf_update_position, position_nis, fpk_track_step, fpk_track_step_lengths, kf_predict, loop_allocate, loop_finish, chords)
+                kf_update_position, position_nis, fpk_track_step, kf_predict, loop_allocate, loop_finish, chords)
 HELPERS = (_hypot, _asinh_diff, span, span_jac, inextensible_given_H, solve_sym3, solve_given_H, curvature_given_H,
            tension_effector, tension_tower, tension_largest, _hessian, norm2, _det3, adjugate_inverse3, fpk_residual,
            # (entry points that the fused step calls: compiled into it as well)
@@ -1206,8 +1138,6 @@ def _warm_up(k: SimpleNamespace, n: int = 4) -> None:
     nz = 3 + 2 * n
     k.fpk_track_step(z, z.copy(), Lv, Lv, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0,
                      np.zeros(3 + 3 * n), np.zeros((3 + 3 * n) * nz), np.zeros(nz * nz), np.zeros(nz), 0.01)
-    k.fpk_track_step_lengths(z, z.copy(), Lv, W[R_AX], W[R_AY], W[R_AZ], 1.0, 1e-6, 1.0, 1.0, 0.0, 0.0, 0.0,
-                             np.zeros(nz), np.zeros(nz * nz), np.zeros(nz * nz), np.zeros(nz), 0.01)
     # PayloadEstimator's: float64 C arrays of 4 and Python floats; a C 3 x 3 array (filterpy's S).
     v4 = np.full(4, 10.0)
     k.tension_consistency(v4 * 10.0, v4, v4, v4, np.arange(4.0), np.arange(4.0) + 1.0, 0.5, 0.5, 1.0, 1e-6)
