@@ -58,7 +58,7 @@ nav:
       - The cycle and the models: how-it-works.md
       - Estimator, payload and damping: estimator.md
       - Safety supervision: safety.md
-      - "After a cable break: the post-fault recording": cable-break.md
+      - "After a cable break: the post-fault recording and the recovery": cable-break.md
       - "After a cable break: the remaining cables' workspace": remaining-workspace.md
   - The command line: cli.md
   - "The service: serve and ctl": service.md

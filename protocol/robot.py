@@ -171,6 +171,10 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         "tpdo_tension_rate_N_s": ("float", "pos"),
         "tpdo_reject_limit": ("int", "pos"),
         "tpdo_reject_window_ms": ("float", "pos"),
+        # After a cable break (controller/loop/recovery.py): "recover" | "quick-stop", and the recovery
+        # target's least height above the pond surface, m.
+        "cable_break_response": ("str", None),
+        "recovery_height_m": ("float", "nonneg"),
     },
 }
 _OPTIONAL_TABLES = {"payload", "motion", "damping", "rope_identification", "pdo"}
@@ -199,7 +203,10 @@ SAFETY_DEFAULTS: dict[str, Any] = {
     "estimator_nis_scale": 10.0,   "estimator_debounce_ms": 300.0, "capacity_margin": 0.1, "capacity_window_ms": 500.0,
     "capacity_debounce_ms": 200.0, "tpdo_speed_factor": 1.5, "tpdo_tension_rate_N_s": 2.0e6,
     "tpdo_reject_limit": 5, "tpdo_reject_window_ms": 1000.0,
+    "cable_break_response": "quick-stop", "recovery_height_m": 1.0,
 }
+#: ``[safety] cable_break_response``'s values (controller/loop/recovery.py).
+CABLE_BREAK_RESPONSES = ("recover", "quick-stop")
 TENSION_SLACK_DEFAULT_N = 1500.0
 
 
@@ -500,6 +507,9 @@ def validate(raw: dict[str, Any]) -> None:
         raise InputError("bus.drive_heartbeat_timeout_ms: must exceed drive.heartbeat_ms")
     if raw["drive"]["quick_stop_option"] not in (-1, 0, 1, 2, 3, 4, 5, 6, 7, 8):
         raise InputError("drive.quick_stop_option: 0x605A must be one of -1, 0..8")
+    resp = raw["safety"]["cable_break_response"]
+    if resp not in CABLE_BREAK_RESPONSES:
+        raise InputError(f"safety.cable_break_response: must be one of {', '.join(CABLE_BREAK_RESPONSES)}, got {resp!r}")
     from .pdo_layout import validate_layouts
 
     validate_layouts(raw)

@@ -312,6 +312,11 @@ class ControlCycle:
         for i in range(self.n):
             out[i] = int(round((L[i] - off[i]) * cpm))
 
+    def counts_to_lengths(self, counts: Sequence[int]) -> list[float]:
+        """Drive counts -> the controller's lengths (m), the inverse of :meth:`lengths_to_counts`."""
+        mpc, off = self.mpc, self.offset_m
+        return [counts[i] * mpc + off[i] for i in range(self.n)]
+
     # ---- stages ----------------------------------------------------------------------------------------
     def read(self, positions: Sequence[int], tension_units: Sequence[int]) -> None:
         mpc, res = self.mpc, self.res_N

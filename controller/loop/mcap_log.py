@@ -36,7 +36,7 @@ from controller.loop import foxglove as fx
 from controller.loop.records import STAGES
 
 #: The ``phase`` column's codes (controller.loop.runner.PHASE_CODES).
-PHASE_NAMES = {0: "enabling", 1: "running", 2: "quick-stop", 3: "shutdown", 4: "done"}
+PHASE_NAMES = {0: "enabling", 1: "running", 2: "quick-stop", 3: "shutdown", 4: "done", 5: "recovery"}
 SYNC_ID = 0x080
 
 

@@ -120,6 +120,10 @@ EVENT_KINDS = (
 # after a fault stop, the recording until the platform is at rest (detail: step start | end, and at the
 # end outcome, message and the figures of controller/loop/post_fault.py)
 EVENT_KINDS += ("post_fault",)
+# after a cable break with [safety] cable_break_response = "recover" (controller/loop/recovery.py):
+# detail step start | target | at target lengths | to the dock | parking | at the dock's lengths |
+# recovered | fallback, with its figures
+EVENT_KINDS += ("recovery",)
 
 RUN_JSON_KEYS = (
     "run_id", "started_utc", "command", "rate_hz", "period_us", "duration_s", "trajectory", "method",

@@ -46,11 +46,13 @@ from controller.loop.post_fault import LIMIT_S as POST_FAULT_LIMIT_S, PostFaultR
 from controller.loop.recorder import Recorder, machine_description, new_run_id
 from controller.loop.records import cycle_columns
 from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
-from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RUNNING, SHUTDOWN, DriveGroup, Fault, Limits,
+from controller.loop.damping import CableDamping
+from controller.loop.recovery import RECOVER, CableBreakRecovery, RecoveryParams
+from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RECOVERY, RUNNING, SHUTDOWN, DriveGroup, Fault, Limits,
                                         configure_drives, cycles_of, drive_config_from_robot, tpdo_limits)
 from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
 
-PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4}
+PHASE_CODES = {ENABLING: 0, RUNNING: 1, QUICK_STOP: 2, SHUTDOWN: 3, DONE: 4, RECOVERY: 5}
 SUMMARY_COLUMNS = ("t_cycle_us", "tracking_error_mm", "pose_error_mm", "ipk_iterations_max", "ipk_iterations_sum",
                    "qp_fallback", "phase", "lateness_us", "mass_est_kg", "mass_weighed_kg")
 
@@ -458,6 +460,19 @@ class Controller:
         capacity = CapacityTable(cyc.model, opts.method, getattr(traj, "capacity_path", traj))
         safety = SafetyMonitor(robot.node_ids, slim, cyc.model, capacity)
         self.safety = safety
+        # After a cable break, with [safety] cable_break_response = "recover": the recovery mode
+        # (recovery.py), built here (per cable: the remaining workspace and its FPK). The service's
+        # jobs keep the quick stop for now (their hooks own the phases).
+        self.recovery = None
+        if robot.section("safety")["cable_break_response"] == RECOVER and self.hooks is None:
+            d = robot.section("drive")
+            dp, n_cab = cyc.damping_params, cyc.n
+            self.recovery = CableBreakRecovery(
+                cyc.model, period, float(d["max_speed_m_s"]), float(d["max_accel_m_s2"]), slim.max_N,
+                slim.overload_cycles, RecoveryParams(h_min_m=float(robot.section("safety")["recovery_height_m"])),
+                damper=CableDamping(n_cab, dp.cable_gain_m_s_N, dp.cable_highpass_s, dp.cable_leak_s,
+                                    dp.cable_max_offset_m, dp.max_rate_m_s, dp.max_accel_m_s2, period),
+                dock=robot.start_pose)
         rec.event(0.0, -1, "config", None, {"step": "safety supervision", "estimator_bound": slim.estimator_bound,
                                            "path_capacity_kg": capacity.remaining(0.0)[0]})
         # Before motion: the mass the load cells show at rest against the path's capacity (refuse).
@@ -486,6 +501,9 @@ class Controller:
         last_hb = -1e9
         n = cyc.n
         hold = list(cyc.target_counts)
+        rec_counts = [0] * n
+        recovery = self.recovery
+        robot_ids = list(self.robot.node_ids)
         truth = self.truth
         safety = self.safety
         col_tt = [col[f"tension_true_{i + 1}"] for i in range(n)]
@@ -542,21 +560,56 @@ class Controller:
             # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
             det = safety.step(k, phase == RUNNING and (hooks is None or hooks.supervising), io, cyc,
                               t_s - cyc.t_run0 if run_started else 0.0)
-            if det is not None and phase in (ENABLING, RUNNING):
+            if (det is not None and det[0] == "cable-break" and phase == RUNNING and recovery is not None
+                    and (hooks is None or not hooks.holding)):
+                # only the broken cable's drive stops; the others catch the platform (recovery.py)
+                group.recover(k, det[2], det[1])
+                group.refresh_controlwords(k)
+                phase = group.phase
+                mpc = cyc.mpc
+                rates = [s * mpc / period for s in safety.last_steps]
+                recovery.begin(k, t_s, robot_ids.index(det[1]), cyc.estimator.pose, cyc.counts_to_lengths(hold),
+                               rates, cyc.mass_used)
+            elif det is not None and phase in (ENABLING, RUNNING):
                 group.quick_stop_all(k, det[2], det[1], det[0])
                 group.refresh_controlwords(k)
                 phase = group.phase
+            if phase == RECOVERY:
+                why = recovery.step(k, t_s, cyc.lengths, cyc.tensions, io.fresh >= io.n_slots)
+                if why is not None:
+                    group.quick_stop_all(k, why[1], 0, why[0])   # the fallback: today's quick stop
+                    group.refresh_controlwords(k)
+                    phase = group.phase
+                elif recovery.phase == "recovered":
+                    group.end_recovery(k, f"{recovery.outcome}: the platform at rest at "
+                                          + ", ".join(f"{v:.3f}" for v in recovery.pose) + " m")
+                    group.refresh_controlwords(k)
+                    phase = group.phase
+                for kind, detail in recovery.events:
+                    rec.event(t_rec, k, "recovery", None, {"step": kind, **detail})
+                recovery.events.clear()
+            elif recovery is not None and recovery.active:
+                # a second fault during the recovery quick-stopped every drive (supervision.py)
+                recovery.cancel(group.faults[-1].reason if group.faults else "quick stop")
+                for kind, detail in recovery.events:
+                    rec.event(t_rec, k, "recovery", None, {"step": kind, **detail})
+                recovery.events.clear()
             if phase == ENABLING:
                 cyc.hold_actual(io.position)
                 req = cyc.target_counts
             elif phase == RUNNING:
                 # (the service's hold, or its cable jog's targets moved from the hold: held_targets)
                 req = hooks.held_targets(hold) if hooks is not None and hooks.holding else cyc.target_counts
+            elif phase == RECOVERY:
+                # the remaining cables at the recovery's lengths, the broken one's drive held
+                cyc.lengths_to_counts(recovery.lengths_cmd, rec_counts)
+                rec_counts[group.recovering] = hold[group.recovering]
+                req = rec_counts
             else:
                 req = hold  # quick stop / shutdown: the drives ramp down themselves; hold the last target
             # The last line: no step beyond the drives' speed / acceleration, whatever was read.
-            targets = safety.clamp(req, phase in (ENABLING, RUNNING))
-            if phase in (ENABLING, RUNNING):
+            targets = safety.clamp(req, phase in (ENABLING, RUNNING, RECOVERY))
+            if phase in (ENABLING, RUNNING, RECOVERY):
                 hold[:] = targets
             safety.record_targets(k, targets)
             cyc.supervised()  # (the cycle's compute time now includes the safety stage)
@@ -605,7 +658,7 @@ class Controller:
             if cyc.qp_fallback:
                 rec.event(t_rec, k, "fallback", None, {"status": getattr(cyc.last_sol, "detail", "")})
             if post is not None:
-                ev = post.step(t_s, t_rec, k, group.stop_reason == "fault" and group.phase in (QUICK_STOP, DONE),
+                ev = post.step(t_s, t_rec, k, group.stop_reason == "fault" and group.phase in (RECOVERY, QUICK_STOP, DONE),
                                tr, self.stop.reason)
                 if ev is not None:
                     rec.event(t_rec, k, ev[0], None, ev[1])
@@ -707,6 +760,8 @@ class Controller:
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
             "bus_lines": self._bus_lines(),
+            # after a cable break with the recovery response: what it did (recovery.py); null otherwise
+            "recovery": self.recovery.summary() if getattr(self, "recovery", None) is not None else None,
             # after a fault stop on the embedded rig: what the platform did until at rest (post_fault.py)
             "post_fault": self.post_fault.summary() if getattr(self, "post_fault", None) is not None else None,
         }

@@ -353,6 +353,11 @@ class SafetyMonitor:
         self.clamped += hit
         return out
 
+    @property
+    def last_steps(self) -> list[float]:
+        """Each drive's last target step through the clamp, counts per cycle (the commanded rate)."""
+        return list(self._prev_step)
+
     # ---- one cycle ----------------------------------------------------------------------------------------
     def step(self, k: int, running: bool, io: Any, cyc: Any, t_traj: float) -> tuple[str, int, str] | None:
         """The checks of cycle ``k`` after the compute; returns the first detection as

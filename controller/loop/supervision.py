@@ -46,6 +46,9 @@ from protocol.errors import ConfigurationError  # noqa: F401 - raised here, and 
 
 # Phases of the group.
 ENABLING, RUNNING, QUICK_STOP, SHUTDOWN, DONE = "enabling", "running", "quick_stop", "shutdown", "done"
+# After a cable break with [safety] cable_break_response = "recover" (controller/loop/recovery.py): the
+# broken cable's drive quick-stopped alone, the others enabled, following the recovery's targets.
+RECOVERY = "recovery"
 
 _CW_FR = cia402.CW_FAULT_RESET
 
@@ -128,6 +131,7 @@ class DriveGroup:
         self._resets = [0] * self.n
         self.stop_reason = ""
         self.quick_stop_cycle = -1    # cycle in which the quick stop was commanded
+        self.recovering = -1          # in RECOVERY: the index of the broken cable's drive
         self.enabled_cycle = -1       # cycle in which all drives reported OPERATION ENABLED
         self._started = False
         # wall-clock arrival (monotonic s, at step resolution) of each drive's last TPDO / heartbeat,
@@ -175,6 +179,30 @@ class DriveGroup:
         self.events.append((cycle, "quick_stop", None, {"reason": reason, "kind": kind}))
         self._enter(QUICK_STOP, cycle)
 
+    def recover(self, cycle: int, reason: str, node: int, kind: str = "cable-break") -> None:
+        """A cable break with the recovery response: quick-stop drive ``node`` alone in this cycle (its
+        fault recorded as the cause), keep the others enabled (phase RECOVERY). A later fault of any
+        other drive quick-stops every drive, as :meth:`quick_stop_all` always does."""
+        if self.phase != RUNNING:
+            return
+        i = self.node_ids.index(node)
+        self.faults.append(Fault(cycle, node, reason, kind))
+        self.events.append((cycle, "fault", node, {"reason": reason, "kind": kind}))
+        self.events.append((cycle, "quick_stop", node, {"reason": reason, "kind": kind, "drives": [node]}))
+        self.stop_reason = "fault"
+        self.quick_stop_cycle = cycle
+        self.recovering = i
+        self._enter(RECOVERY, cycle)
+
+    def end_recovery(self, cycle: int, reason: str) -> None:
+        """The recovery is over (the platform at rest at its target): stop every drive where it is (the
+        quick stop of a drive at rest, then the power stage off with the holding brakes closed); no
+        new fault: the cable break stays the run's."""
+        if self.phase != RECOVERY:
+            return
+        self.events.append((cycle, "quick_stop", None, {"reason": reason, "kind": "recovered"}))
+        self._enter(QUICK_STOP, cycle)
+
     def rearm(self, cycle: int) -> None:
         """After a stop for a fault (phase DONE), enable every drive again (the service's ``reset``, once
         its cause is gone): the faults are cleared (the caller keeps them), the drives' own FAULT is
@@ -187,6 +215,7 @@ class DriveGroup:
         self._resets = [0] * self.n
         self.stop_reason = ""
         self.quick_stop_cycle = -1
+        self.recovering = -1
         self.events.append((cycle, "rearm", None, {}))
         self._enter(ENABLING, cycle)
 
@@ -209,7 +238,11 @@ class DriveGroup:
                 self.quick_stop_all(cycle, f"drive {nid}: EMCY 0x{code:04X}", nid, "drive-fault")
         wall = lim.wall_clock
         now = self.now_s
+        recovering = self.recovering if self.phase == RECOVERY else -1
+        following = self.phase in (RUNNING, RECOVERY)
         for i in range(self.n):
+            if i == recovering:
+                continue  # its cable is broken and its drive quick-stopped: nothing more to learn from it
             nid = self.node_ids[i]
             age_c = io.tpdo_age(i)
             if age_c > lim.tpdo_timeout_cycles:
@@ -237,9 +270,9 @@ class DriveGroup:
             st = self.state[i]
             if st in (State.FAULT, State.FAULT_REACTION_ACTIVE) and (self.phase != ENABLING or self._resets[i] >= lim.fault_resets):
                 self.quick_stop_all(cycle, f"drive {nid}: {cia402.STATE_NAMES[st]} (statusword 0x{io.statusword[i]:04X})", nid)
-            elif self.phase == RUNNING and io.statusword[i] & cia402.SW_FOLLOWING_ERROR:
+            elif following and io.statusword[i] & cia402.SW_FOLLOWING_ERROR:
                 self.quick_stop_all(cycle, f"drive {nid}: following error (statusword bit 13)", nid, "drive-fault")
-            elif self.phase == RUNNING and st != State.OPERATION_ENABLED:
+            elif following and st != State.OPERATION_ENABLED:
                 self.quick_stop_all(cycle, f"drive {nid}: left OPERATION ENABLED ({cia402.STATE_NAMES[st]})", nid)
 
     def _check_load_cell(self, cycle: int, io: Any, i: int, now: float) -> bool:
@@ -337,7 +370,7 @@ class DriveGroup:
     def refresh_controlwords(self, cycle: int) -> None:
         """Recompute this cycle's controlwords after a fault raised after :meth:`step` (the safety
         supervision runs once the cycle's compute is done): the quick stop goes out in this cycle."""
-        if self.phase == QUICK_STOP and self.phase_cycle == cycle:
+        if self.phase in (QUICK_STOP, RECOVERY) and self.phase_cycle == cycle:
             self._controlwords(cycle)
 
     def _controlwords(self, cycle: int) -> None:
@@ -345,6 +378,11 @@ class DriveGroup:
         if self.phase in (ENABLING, RUNNING):
             for i in range(self.n):
                 self.controlword[i] = self._towards(i, State.OPERATION_ENABLED)
+        elif self.phase == RECOVERY:
+            qs = COMMAND_OPS[Command.QUICK_STOP]
+            for i in range(self.n):
+                self.controlword[i] = (qs.apply(self.controlword[i]) & ~_CW_FR if i == self.recovering
+                                       else self._towards(i, State.OPERATION_ENABLED))
         elif self.phase == QUICK_STOP:
             qs = COMMAND_OPS[Command.QUICK_STOP]
             # A drive in QUICK STOP ACTIVE has stopped once it stands still (statusword bit 10, target

@@ -1,0 +1,157 @@
+"""The cable-break recovery mode's parts (controller/loop/recovery.py, supervision.py's RECOVERY phase).
+
+The CiA 402 master: only the broken cable's drive is quick-stopped, the others stay enabled and
+supervised; a second fault quick-stops every drive; the end of the recovery stops them without a new
+fault. The recovery: its target search spends at most ``holds_per_cycle`` holds a cycle and ends at a
+pose the remaining cables hold, above the height floor; an overloaded remaining cable falls back.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.loop.recovery import MOVING, SEARCH, CableBreakRecovery, RecoveryParams
+from controller.loop.supervision import DONE, QUICK_STOP, RECOVERY, RUNNING
+from controller.mechanics.model import RobotModel
+from protocol.cia402 import CW_QUICK_STOP, STATE_STATUSWORD, SW_TARGET_REACHED, State
+from protocol.errors import InputError
+from protocol.robot import load_robot
+
+from tests.test_supervision import drive_like_a_drive, enabled_group
+
+ROBOT = load_robot()
+MODEL = RobotModel.from_description(ROBOT)
+DT = 0.01
+
+
+# ---- the master ------------------------------------------------------------------------------------
+
+def test_the_broken_cables_drive_alone_is_quick_stopped():
+    io, g, k = enabled_group()
+    k += 1
+    io.at(k)
+    g.step(k, io)
+    g.recover(k, "drive 2: cable break", 2)
+    g.refresh_controlwords(k)
+    assert g.phase == RECOVERY and g.recovering == 1 and g.stop_reason == "fault"
+    assert not g.controlword[1] & CW_QUICK_STOP          # quick stop: bit 2 low
+    assert all(g.controlword[i] & 0x0F == 0x0F for i in (0, 2, 3))  # the others: enable operation
+    assert [f.kind for f in g.faults] == ["cable-break"] and g.faults[0].node == 2
+    # the broken drive's own state (QUICK STOP ACTIVE) is no fault; the others are still supervised
+    io.statusword[1] = STATE_STATUSWORD[State.QUICK_STOP_ACTIVE]
+    for j in range(k + 1, k + 5):
+        io.at(j)
+        g.step(j, io)
+    assert g.phase == RECOVERY and len(g.faults) == 1
+
+
+def test_a_second_fault_during_the_recovery_quick_stops_every_drive():
+    io, g, k = enabled_group()
+    k += 1
+    io.at(k)
+    g.step(k, io)
+    g.recover(k, "drive 2: cable break", 2)
+    io.statusword[1] = STATE_STATUSWORD[State.QUICK_STOP_ACTIVE]
+    io.statusword[3] = STATE_STATUSWORD[State.FAULT]     # drive 4 faults
+    io.at(k + 1)
+    g.step(k + 1, io)
+    assert g.phase == QUICK_STOP and [f.node for f in g.faults] == [2, 4]
+    assert all(not cw & CW_QUICK_STOP for cw in g.controlword)
+
+
+def test_the_end_of_the_recovery_stops_every_drive_without_a_new_fault():
+    io, g, k = enabled_group()
+    k += 1
+    io.at(k)
+    g.step(k, io)
+    g.recover(k, "drive 2: cable break", 2)
+    io.statusword[1] = STATE_STATUSWORD[State.QUICK_STOP_ACTIVE] | SW_TARGET_REACHED
+    g.end_recovery(k + 1, "recovered")
+    for j in range(k + 1, k + 4):
+        io.at(j)
+        g.step(j, io)
+        for i in range(4):
+            io.statusword[i] = STATE_STATUSWORD[State.QUICK_STOP_ACTIVE] | SW_TARGET_REACHED
+    assert g.phase == DONE and len(g.faults) == 1 and g.stop_reason == "fault"
+
+
+def test_recover_outside_the_motion_does_nothing():
+    io, g, k = enabled_group()
+    g.quick_stop_all(k, "something else")
+    g.recover(k, "drive 2: cable break", 2)
+    assert g.phase == QUICK_STOP and g.recovering == -1
+
+
+# ---- the recovery ----------------------------------------------------------------------------------
+
+def _recovery(**kw):
+    d = ROBOT.section("drive")
+    return CableBreakRecovery(MODEL, DT, float(d["max_speed_m_s"]), float(d["max_accel_m_s2"]),
+                              float(ROBOT.section("tension")["max_N"]), 5, RecoveryParams(**kw))
+
+
+def _hold_lengths(pose):
+    from controller.mechanics.ipk import ConsistentIPK
+
+    return np.array(ConsistentIPK(MODEL, "exact").solve(pose).lengths_m, dtype=float)
+
+
+@pytest.mark.parametrize("cable", [1, 2, 3, 4])
+def test_the_search_is_spread_over_cycles_and_ends_at_a_holdable_pose(cable):
+    rc = _recovery(holds_per_cycle=3)
+    pose = (-3.0, -4.0, 1.0)
+    L = _hold_lengths(pose)
+    rc.begin(0, 0.0, cable - 1, pose, L, [0.0] * 4, MODEL.mass)
+    T = [10e3] * 4
+    cycles = 0
+    # the most holds the search may take: per height level and way in (across the nearest hull edge,
+    # toward the centroid) the start, the way's end, the bisection, the inset
+    bound = math.ceil(2 * len(rc.p.lift_levels_m) * (rc.p.bisect_steps + 3) / 3) + 1
+    while rc.phase == SEARCH:
+        before = rc.holds
+        assert rc.step(cycles, cycles * DT, L, T) is None
+        assert rc.holds - before <= 3
+        cycles += 1
+        assert cycles <= bound
+    assert rc.phase == MOVING
+    tgt = rc.target
+    # no remaining cable is paid out toward it (beyond payout_m) when a level allows it
+    rem = [i for i in range(4) if i != cable - 1]
+    if "no level without" not in rc.target_detail:
+        assert max(rc.target_lengths[rem] - L[rem]) <= rc.p.payout_m + 1e-9
+    assert tgt[2] >= rc.p.h_min_m - 1e-9
+    h = rc.ws[cable - 1].hold(tuple(tgt))
+    assert h.holdable
+    # the drives' targets: the remaining cables' hold lengths at the target, reached within the limits
+    rem = [i for i in range(4) if i != cable - 1]
+    assert np.allclose(rc.target_lengths[rem], h.lengths_m[rem], atol=1e-6)
+    steps = []
+    prev = rc.lengths_cmd[rem].copy()
+    for j in range(cycles, cycles + int(rc.out_traj.duration / DT) + 3):
+        rc.step(j, j * DT, L, T)
+        steps.append(np.abs(rc.lengths_cmd[rem] - prev).max() / DT)
+        prev = rc.lengths_cmd[rem].copy()
+    assert max(steps) <= rc.p.v_share * 1.0 + 1e-6
+    assert np.allclose(rc.lengths_cmd[rem], h.lengths_m[rem], atol=1e-6)
+
+
+def test_an_overloaded_remaining_cable_falls_back():
+    rc = _recovery()
+    pose = (0.0, 0.0, 1.0)
+    L = _hold_lengths(pose)
+    rc.begin(0, 0.0, 0, pose, L, [0.0] * 4, MODEL.mass)
+    T = [0.0, 60e3, 10e3, 10e3]
+    got = [rc.step(k, k * DT, L, T) for k in range(6)]
+    assert got[:4] == [None] * 4
+    kind, reason = got[4]
+    assert kind == "overload" and "cable 2 overloaded" in reason and rc.outcome.startswith("fallback")
+    assert rc.step(5, 5 * DT, L, T) is None   # over: nothing more
+
+
+def test_the_response_is_checked_in_the_description():
+    with pytest.raises(InputError, match="safety.cable_break_response"):
+        ROBOT.with_overrides(["safety.cable_break_response=catch"])
+    assert ROBOT.with_overrides(["safety.cable_break_response=recover"]).section("safety")["cable_break_response"] == "recover"
