@@ -24,7 +24,7 @@ simpler, and bounded in every cycle:
 3. **The motion** to those lengths is ruckig's time-synchronised, jerk-limited profile from the
    lengths' commanded state (position, rate, acceleration) of the cycle the target is found, within
    ``v_share`` / ``a_share`` of the drives' speed and acceleration limits (the runner's clamp holds
-   the limits themselves). Reeling the cables in to the hold lengths while the platform swings is
+   the limits themselves), and taking at least the pose's distance at ``platform_speed_m_s``. Reeling the cables in to the hold lengths while the platform swings is
    what keeps it from falling: the remaining cables pull it up and toward the target at the drives'
    pace instead of letting it drop through their sag.
    Meanwhile the collocated damper of the remaining cables (damping.py's :class:`CableDamping`, the
@@ -117,6 +117,7 @@ class RecoveryParams:
                                       # (lockstep, dynamic plant): 50-170 N once the plant's speed is
                                       # under 0.05 m/s; 30-110 N on the thesis path's motion itself
     rest_tension_filter_s: float = 0.2  # the low-pass (0.8 Hz) of the rest criterion's load cells
+    platform_speed_m_s: float = 0.5  # the motion to the target takes at least its distance at this
     park_spacing_m: float = 0.25    # redundant remaining cables: the way to the dock's holds this far apart
     park_speed_m_s: float = 0.25    # the platform's speed on the way to the dock (and its cables' at most
     park_accel_m_s2: float = 0.25   # this, and this acceleration, times the lengths' slope along it)
@@ -331,10 +332,11 @@ class CableBreakRecovery:
                 first = (cand[0], cand[1], cand[2] + f" (pays out up to {payout:.3f} m: no level without)")
         return first
 
-    def _plan(self, t_s: float, pos, vel, acc, target) -> None:
+    def _plan(self, t_s: float, pos, vel, acc, target, min_duration_s: float = 0.0) -> None:
         """A ruckig profile from (pos, vel, acc) of the remaining cables: to rest (target None) or to the
-        target lengths, time-synchronised."""
+        target lengths, time-synchronised, taking at least ``min_duration_s``."""
         inp = self.inp
+        inp.minimum_duration = float(min_duration_s) if min_duration_s > 0.0 else None
         m = len(pos)
         inp.current_position, inp.current_velocity, inp.current_acceleration = list(pos), list(vel), list(acc)
         inp.max_velocity = [self.p.v_share * self.v_max] * m
@@ -592,7 +594,12 @@ class CableBreakRecovery:
         self.target_detail = detail
         rem = self.remaining
         pos, vel, acc = self._sample(t_s)
-        self._plan(t_s, pos, vel, acc, [float(hold.lengths_m[i]) for i in rem])
+        # The lengths' limits do not bound the platform's motion: three cables shortened by 0.08 m lift it
+        # 2 m (the pose is that sensitive to them near the remaining workspace's edge). So the motion
+        # takes at least the pose's distance at platform_speed_m_s.
+        dist = float(np.linalg.norm(self.target - self.pose)) if np.all(np.isfinite(self.pose)) else 0.0
+        self._plan(t_s, pos, vel, acc, [float(hold.lengths_m[i]) for i in rem],
+                   dist / self.p.platform_speed_m_s if self.p.platform_speed_m_s > 0.0 else 0.0)
         self.phase = MOVING
         self.events.append(("target", {"target_m": _r(self.target), "detail": detail, "holds": self.holds,
                                        "after_s": round(t_s - self.t0, 3),
