@@ -4,7 +4,8 @@ NAME is one of snapshot, trajectory, diameter, density, mass, area, aspect, mate
 remaining-workspace (issue 25: where the remaining cables can hold the platform after one breaks), or
 ``all``; or ``sweep-oracles`` (controller/commands/sweep_oracles.py: the harvesting sweep on the
 embedded rig with the controller told the plant's true mass and/or pose; ``--oracle``, ``--duration``,
-``--tabulate``). Each study shows the thesis method and the consistent method side by side and, for each,
+``--tabulate``); or ``cable-break`` (controller/commands/cable_break_study.py: both responses to a
+cable break over poses at rest and times along a path, lockstep runs on a Dask cluster). Each study shows the thesis method and the consistent method side by side and, for each,
 where the plant settles when commanded that method's lengths. This command is a command-line
 composition: it hands the emulator's plant (the independent static-equilibrium solve) to the studies,
 which themselves know only the controller.
@@ -24,7 +25,8 @@ def register(subparsers, common) -> None:
     p = subparsers.add_parser("study", parents=[common], help="the thesis' studies as CSV and PNG",
                               description=__doc__.splitlines()[0])
     p.add_argument("name", metavar="NAME", help="snapshot, trajectory, diameter, density, mass, area, aspect, "
-                                               "materials, iterations, remaining-workspace, all, or sweep-oracles")
+                                               "materials, iterations, remaining-workspace, all, sweep-oracles "
+                                               "or cable-break")
     p.add_argument("--out", metavar="DIR", default="studies", help="output folder (default: ./studies)")
     p.add_argument("--quick", action="store_true", help="fewer parameter values (for tests)")
     from controller.offline.oracles import ORACLES
@@ -40,6 +42,9 @@ def register(subparsers, common) -> None:
                         "the truth's mass oracle replaces either")
     g.add_argument("--tabulate", action="store_true",
                    help="run nothing: the table and figure of the oracle runs already in --out")
+    from controller.commands.cable_break_study import register_options
+
+    register_options(p)
     p.set_defaults(func=run)
 
 
@@ -57,6 +62,12 @@ def run(args: argparse.Namespace) -> int:
         from controller.commands.sweep_oracles import run as run_sweep_oracles
 
         return run_sweep_oracles(args)
+    from controller.commands.cable_break_study import given as cable_break_given, run as run_cable_break
+
+    if args.name == "cable-break":
+        return run_cable_break(args)
+    if cable_break_given(args):
+        raise InputError("--pose, --cable, --at, --response, --scheduler and --workers are cable-break's options")
     if args.oracle or args.duration is not None or args.tabulate or args.weighing != "estimator":
         raise InputError("--oracle, --duration, --weighing and --tabulate are sweep-oracles' options")
     names = list(STUDIES) if args.name == "all" else [args.name]
