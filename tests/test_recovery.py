@@ -29,12 +29,18 @@ DT = 0.01
 
 # ---- the master ------------------------------------------------------------------------------------
 
-def test_the_broken_cables_drive_alone_is_quick_stopped():
+def _recovering():
+    """An enabled group in which cable 2 broke in cycle k (RECOVERY): (io, group, k)."""
     io, g, k = enabled_group()
     k += 1
     io.at(k)
     g.step(k, io)
     g.recover(k, "drive 2: cable break", 2)
+    return io, g, k
+
+
+def test_the_broken_cables_drive_alone_is_quick_stopped():
+    io, g, k = _recovering()
     g.refresh_controlwords(k)
     assert g.phase == RECOVERY and g.recovering == 1 and g.stop_reason == "fault"
     assert not g.controlword[1] & CW_QUICK_STOP          # quick stop: bit 2 low
@@ -49,11 +55,7 @@ def test_the_broken_cables_drive_alone_is_quick_stopped():
 
 
 def test_a_second_fault_during_the_recovery_quick_stops_every_drive():
-    io, g, k = enabled_group()
-    k += 1
-    io.at(k)
-    g.step(k, io)
-    g.recover(k, "drive 2: cable break", 2)
+    io, g, k = _recovering()
     io.statusword[1] = STATE_STATUSWORD[State.QUICK_STOP_ACTIVE]
     io.statusword[3] = STATE_STATUSWORD[State.FAULT]     # drive 4 faults
     io.at(k + 1)
@@ -63,11 +65,7 @@ def test_a_second_fault_during_the_recovery_quick_stops_every_drive():
 
 
 def test_the_end_of_the_recovery_stops_every_drive_without_a_new_fault():
-    io, g, k = enabled_group()
-    k += 1
-    io.at(k)
-    g.step(k, io)
-    g.recover(k, "drive 2: cable break", 2)
+    io, g, k = _recovering()
     io.statusword[1] = STATE_STATUSWORD[State.QUICK_STOP_ACTIVE] | SW_TARGET_REACHED
     g.end_recovery(k + 1, "recovered")
     for j in range(k + 1, k + 4):

@@ -29,7 +29,7 @@ import csv
 import json
 import math
 import traceback
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -113,11 +113,17 @@ def _window_trajectory(wps: Sequence[Sequence[float]], robot: Any = None) -> Any
     return Trajectory("window", wps, j_max=_j_max(robot))
 
 
-def run_case(robot: Any, case: Case, runs_dir: str) -> dict[str, Any]:
-    """One case (a worker's task): its row. Never raises: an error is the row's ``crashed`` status."""
+def _crashed_row(case: Case, error: str | None = None) -> dict[str, Any]:
+    """A case's row before (or without) its figures: status ``crashed``, every figure empty."""
     row: dict[str, Any] = {k: None for k in COLUMNS}
     row.update(case=case.name, response=case.response, kind=case.kind, path=case.path, t_break_s=case.t_s,
-               cable=case.cable, status="crashed")
+               cable=case.cable, status="crashed", error=error)
+    return row
+
+
+def run_case(robot: Any, case: Case, runs_dir: str) -> dict[str, Any]:
+    """One case (a worker's task): its row. Never raises: an error is the row's ``crashed`` status."""
+    row = _crashed_row(case)
     try:
         row.update(_run(robot, case, Path(runs_dir)))
         row["status"] = "ok"
@@ -153,9 +159,6 @@ def _run(robot: Any, case: Case, runs_dir: Path) -> dict[str, Any]:
     opts = RunOptions(rate_hz=RATE_HZ, trajectory=str(traj), paced=False, realtime=False,
                       log_dir=str(runs_dir), run_id=case.name, feedforward=True, mass_estimation=True,
                       damping=True, plant="dynamic", command=f"cablebot study cable-break ({case.name})")
-    # the run must last past the break and the post-fault recording: a path shorter than the break's
-    # time would end the run before it
-    opts.duration_s = None
     check_options(robot, opts)
     s, _ = run_embedded(robot, opts, plant="dynamic", scenario=scenario)
     pf = s.get("post_fault") or {}
@@ -179,13 +182,6 @@ def _run(robot: Any, case: Case, runs_dir: Path) -> dict[str, Any]:
 
 # ---- running them -----------------------------------------------------------------------------------------
 
-@dataclass
-class StudyResult:
-    rows: list[dict[str, Any]] = field(default_factory=list)
-    csv_path: Path | None = None
-    png_path: Path | None = None
-
-
 def guarded(task: Callable[[Any, Case, str], dict[str, Any]], robot: Any, case: Case, runs_dir: str) -> dict[str, Any]:
     """A worker's task: ``task`` run once per case, whatever the cluster does. Dask recomputes a result
     that a dying worker held in memory, and would run a case again on another worker: here a case
@@ -197,11 +193,7 @@ def guarded(task: Callable[[Any, Case, str], dict[str, Any]], robot: Any, case: 
     if row_file.is_file():
         return json.loads(row_file.read_text())
     if started.is_file():
-        row = {k: None for k in COLUMNS}
-        row.update(case=case.name, response=case.response, kind=case.kind, path=case.path, t_break_s=case.t_s,
-                   cable=case.cable, status="crashed",
-                   error="its worker died while running it (started, no row): not run again")
-        return row
+        return _crashed_row(case, "its worker died while running it (started, no row): not run again")
     started.write_text("")
     row = task(robot, case, runs_dir)
     row_file.write_text(json.dumps(row, default=str) + "\n")
@@ -256,13 +248,9 @@ def run_cases(robot: Any, cases: Sequence[Case], out: Path, scheduler: str | Non
                     row = f.result()
                 else:
                     err = f.exception()
-                    c = cases[i]
-                    row = {k: None for k in COLUMNS}
-                    row.update(case=c.name, response=c.response, kind=c.kind, path=c.path, t_break_s=c.t_s,
-                               cable=c.cable, status="crashed",
-                               error=("KilledWorker: its worker process died while running it"
-                                      if type(err).__name__ == "KilledWorker"
-                                      else f"{type(err).__name__}: {err}".splitlines()[0][:300]))
+                    row = _crashed_row(cases[i], "KilledWorker: its worker process died while running it"
+                                       if type(err).__name__ == "KilledWorker"
+                                       else f"{type(err).__name__}: {err}".splitlines()[0][:300])
                 f.release()   # the scheduler forgets it: nothing left to recompute
                 rows[i] = row
                 done += 1
@@ -350,19 +338,6 @@ def draw(rows: Sequence[dict[str, Any]], robot: Any, path: Path) -> None:
     fig.suptitle("After a cable break: where each case ended (arrow from the pose at the break)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def case_from_dict(d: dict[str, Any]) -> Case:
-    """(for the tests and a re-run of the crashed cases)"""
-    return Case(**{k: (tuple(v) if k == "pose" and v is not None else v) for k, v in d.items()})
-
-
-def case_to_dict(c: Case) -> dict[str, Any]:
-    return asdict(c)
-
-
-def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and math.isfinite(v)
 
 
 # ---- the command -----------------------------------------------------------------------------------------

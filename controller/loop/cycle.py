@@ -220,9 +220,8 @@ class ControlCycle:
                                     enabled=bool(cfg.damping) and self.mass_estimation)
         self.commanded = [0.0, 0.0, 0.0]   # the pose the IPK is solved for: desired + damping shift
         dp = self.damping_params
-        self.cable_damper = CableDamping(n, dp.cable_gain_m_s_N, dp.cable_highpass_s, dp.cable_leak_s,
-                                         dp.cable_max_offset_m, dp.max_rate_m_s, dp.max_accel_m_s2, self.period_s,
-                                         enabled=bool(cfg.damping) and self.mass_estimation)
+        self.cable_damper = CableDamping.from_params(n, dp, self.period_s,
+                                                     enabled=bool(cfg.damping) and self.mass_estimation)
         # The allocation's tower tensions (N) of the last cycles: the lengths commanded in cycle j are
         # for the pose at t_{j+1} + lead = t_{j+d} (d = (period + lead) / period), so the load cells at
         # t_k are compared with the tensions of cycle k - d, the ring's row d - 1 before its newest

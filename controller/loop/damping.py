@@ -221,6 +221,14 @@ class CableDamping:
         # room to the bound (m) beyond which the braking rate exceeds max_rate (no need to compute it)
         self._far = self.max_rate * self.max_rate / (2.0 * self.max_accel) + 2.0 * self.max_rate * self.dt
 
+    @classmethod
+    def from_params(cls, n: int, params: Any, period_s: float, enabled: bool = True) -> "CableDamping":
+        """The damper of ``n`` cables with the description's ``[damping] cable_*`` gains and limits
+        (:class:`DampingParams`), at ``period_s``."""
+        dp = params
+        return cls(n, dp.cable_gain_m_s_N, dp.cable_highpass_s, dp.cable_leak_s, dp.cable_max_offset_m,
+                   dp.max_rate_m_s, dp.max_accel_m_s2, period_s, enabled=enabled)
+
     def reset(self) -> None:
         for i in range(self.n):
             self.offset[i] = self.rate[i] = 0.0

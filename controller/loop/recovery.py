@@ -299,8 +299,9 @@ class CableBreakRecovery:
             b = np.array([bx, by, z])
             r = ws.hold(tuple(a))
             yield
+            itself = r.holdable and z == sp[2]
             if r.holdable:
-                cand = (a, r, "the pose itself" if z == sp[2] else f"straight up to z = {z:.2f} m")
+                cand = (a, r, "the pose itself" if itself else f"straight up to z = {z:.2f} m")
             else:
                 rb = ws.hold(tuple(b))
                 yield
@@ -326,7 +327,8 @@ class CableBreakRecovery:
                         cand = (q, rq, f"{min(p.inset_m, d):.2f} m inside the remaining workspace's edge "
                                        f"{way} at z = {z:.2f} m")
             payout = max(float(cand[1].lengths_m[i] - L0[i]) for i in rem)
-            if payout <= p.payout_m or (len(rem) > 3 and cand[2] == "the pose itself"):
+            # (more than three remaining cables: still redundant, the pose itself whatever it pays out)
+            if payout <= p.payout_m or (itself and len(rem) > 3):
                 return cand[0], cand[1], cand[2] + f" (largest pay-out {payout:+.3f} m)"
             if first is None:
                 first = (cand[0], cand[1], cand[2] + f" (pays out up to {payout:.3f} m: no level without)")
@@ -442,14 +444,7 @@ class CableBreakRecovery:
                 self.damper.update(Tm, self.target_T, fresh)
                 self.damper.apply(self.lengths_cmd)
             if self.phase == MOVING and t_s - self.t_plan >= self.out_traj.duration:
-                self.phase = SETTLING
-                self.t_moved = t_s
-                self.rest.reset()
-                self.tsamples = 0
-                self.tsum[:] = 0.0
-                self.tsq[:] = 0.0
-                self.events.append(("at target lengths", {"after_s": round(t_s - self.t0, 3),
-                                                          "pose_m": _r(self.pose)}))
+                self._settle(t_s, "at target lengths")
         except RuntimeError as e:
             return self._fail("cable-break", f"cable-break recovery: {e}")
         if self.phase == SETTLING:
@@ -579,13 +574,18 @@ class CableBreakRecovery:
             self.outcome = "parked at the dock"
             self.target = self.dock.copy()
             self.target_lengths[:] = self.park_L[nseg]
-            self.t_moved = t_s
-            self.rest.reset()
-            self.tsamples = 0
-            self.tsum[:] = 0.0
-            self.tsq[:] = 0.0
-            self.events.append(("at the dock's lengths", {"after_s": round(t_s - self.t0, 3),
-                                                          "pose_m": _r(self.pose)}))
+            self._settle(t_s, "at the dock's lengths")
+
+    def _settle(self, t_s: float, step: str) -> None:
+        """The motion has ended at ``t_s``: phase SETTLING, the rest criterion and its load cells' ring
+        started afresh; the event ``step``."""
+        self.phase = SETTLING
+        self.t_moved = t_s
+        self.rest.reset()
+        self.tsamples = 0
+        self.tsum[:] = 0.0
+        self.tsq[:] = 0.0
+        self.events.append((step, {"after_s": round(t_s - self.t0, 3), "pose_m": _r(self.pose)}))
 
     def _found(self, t_s: float, target, hold, detail: str) -> None:
         self.target = np.array(target, dtype=float)

@@ -47,7 +47,7 @@ from controller.loop.recorder import Recorder, machine_description, new_run_id
 from controller.loop.records import cycle_columns
 from controller.loop.safety import CapacityTable, SafetyLimits, SafetyMonitor
 from controller.loop.damping import CableDamping
-from controller.loop.recovery import RECOVER, CableBreakRecovery, RecoveryParams
+from controller.loop.recovery import RECOVER, RECOVERED, CableBreakRecovery, RecoveryParams
 from controller.loop.supervision import (DONE, ENABLING, QUICK_STOP, RECOVERY, RUNNING, SHUTDOWN, DriveGroup, Fault, Limits,
                                         configure_drives, cycles_of, drive_config_from_robot, tpdo_limits)
 from controller.loop.trajectory import DEFAULT_A_MAX, DEFAULT_V_MAX, check_feasible, ipk_pose_check, load_trajectory
@@ -466,13 +466,10 @@ class Controller:
         self.recovery = None
         if robot.section("safety")["cable_break_response"] == RECOVER and self.hooks is None:
             d = robot.section("drive")
-            dp, n_cab = cyc.damping_params, cyc.n
             self.recovery = CableBreakRecovery(
                 cyc.model, period, float(d["max_speed_m_s"]), float(d["max_accel_m_s2"]), slim.max_N,
                 slim.overload_cycles, RecoveryParams(h_min_m=float(robot.section("safety")["recovery_height_m"])),
-                damper=CableDamping(n_cab, dp.cable_gain_m_s_N, dp.cable_highpass_s, dp.cable_leak_s,
-                                    dp.cable_max_offset_m, dp.max_rate_m_s, dp.max_accel_m_s2, period),
-                dock=robot.start_pose)
+                damper=CableDamping.from_params(cyc.n, cyc.damping_params, period), dock=robot.start_pose)
         rec.event(0.0, -1, "config", None, {"step": "safety supervision", "estimator_bound": slim.estimator_bound,
                                            "path_capacity_kg": capacity.remaining(0.0)[0]})
         # Before motion: the mass the load cells show at rest against the path's capacity (refuse).
@@ -580,17 +577,15 @@ class Controller:
                     group.quick_stop_all(k, why[1], 0, why[0])   # the fallback: today's quick stop
                     group.refresh_controlwords(k)
                     phase = group.phase
-                elif recovery.phase == "recovered":
+                elif recovery.phase == RECOVERED:
                     group.end_recovery(k, f"{recovery.outcome}: the platform at rest at "
                                           + ", ".join(f"{v:.3f}" for v in recovery.pose) + " m")
                     group.refresh_controlwords(k)
                     phase = group.phase
-                for kind, detail in recovery.events:
-                    rec.event(t_rec, k, "recovery", None, {"step": kind, **detail})
-                recovery.events.clear()
             elif recovery is not None and recovery.active:
                 # a second fault during the recovery quick-stopped every drive (supervision.py)
                 recovery.cancel(group.faults[-1].reason if group.faults else "quick stop")
+            if recovery is not None and recovery.events:
                 for kind, detail in recovery.events:
                     rec.event(t_rec, k, "recovery", None, {"step": kind, **detail})
                 recovery.events.clear()
