@@ -175,6 +175,12 @@ _SCHEMA: dict[str, dict[str, tuple[str, str | None]]] = {
         # target's least height above the pond surface, m.
         "cable_break_response": ("str", None),
         "recovery_height_m": ("float", "nonneg"),
+        # The break-safe map (controller/loop/break_safe_region.py: `cablebot study break-safe`'s CSV; a
+        # bare name packaged in protocol/robots/, else relative to this file; "" none) and whether a path
+        # must stay where a break can be caught (run and serve refuse it otherwise; else the run reports
+        # the path's unsafe share).
+        "break_safe_map": ("str", None),
+        "require_break_safe": ("bool", None),
     },
 }
 _OPTIONAL_TABLES = {"payload", "motion", "damping", "rope_identification", "pdo"}
@@ -204,6 +210,7 @@ SAFETY_DEFAULTS: dict[str, Any] = {
     "capacity_debounce_ms": 200.0, "tpdo_speed_factor": 1.5, "tpdo_tension_rate_N_s": 2.0e6,
     "tpdo_reject_limit": 5, "tpdo_reject_window_ms": 1000.0,
     "cable_break_response": "quick-stop", "recovery_height_m": 1.0,
+    "break_safe_map": "", "require_break_safe": False,
 }
 #: ``[safety] cable_break_response``'s values (controller/loop/recovery.py).
 CABLE_BREAK_RESPONSES = ("recover", "quick-stop")
@@ -510,6 +517,8 @@ def validate(raw: dict[str, Any]) -> None:
     resp = raw["safety"]["cable_break_response"]
     if resp not in CABLE_BREAK_RESPONSES:
         raise InputError(f"safety.cable_break_response: must be one of {', '.join(CABLE_BREAK_RESPONSES)}, got {resp!r}")
+    if raw["safety"]["require_break_safe"] and not raw["safety"]["break_safe_map"]:
+        raise InputError("safety.require_break_safe: needs safety.break_safe_map (cablebot study break-safe's CSV)")
     from .pdo_layout import validate_layouts
 
     validate_layouts(raw)

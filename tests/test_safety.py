@@ -26,9 +26,11 @@ PERIOD = 0.01
 
 
 def test_packaged_descriptions_set_every_safety_key_to_the_documented_default():
-    for path in ("protocol/robots/thesis.toml", "controller/deploy/robot.toml"):
+    # (but the break-safe map: one robot's own, packaged for the thesis robot, none in the template)
+    for path, map_ in (("protocol/robots/thesis.toml", "thesis_break_safe.csv"), ("controller/deploy/robot.toml", "")):
         raw = tomllib.loads(open(path).read())
-        assert raw["safety"] == SAFETY_DEFAULTS, path
+        assert raw["safety"].pop("break_safe_map") == map_, path
+        assert raw["safety"] == {k: v for k, v in SAFETY_DEFAULTS.items() if k != "break_safe_map"}, path
         assert raw["tension"]["slack_N"] < raw["tension"]["min_N"] < raw["tension"]["max_N"] < math.inf
     # the rope: 0.356 x 20^2 x 1960 N = 279 kN, coefficient of utilisation 5
     assert ROBOT.tension_max == pytest.approx(0.356 * 20**2 * 1960 / 5, rel=0.002)

@@ -182,8 +182,10 @@ def _run(robot: Any, case: Case, runs_dir: Path) -> dict[str, Any]:
 
 # ---- running them -----------------------------------------------------------------------------------------
 
-def guarded(task: Callable[[Any, Case, str], dict[str, Any]], robot: Any, case: Case, runs_dir: str) -> dict[str, Any]:
-    """A worker's task: ``task`` run once per case, whatever the cluster does. Dask recomputes a result
+def guarded(task: Callable[[Any, Any, str], dict[str, Any]], robot: Any, case: Any, runs_dir: str,
+            crashed: Callable[[Any, str], dict[str, Any]] | None = None) -> dict[str, Any]:
+    """A worker's task: ``task`` run once per case (anything with a ``name``; ``crashed(case, error)``
+    its crashed row, :func:`_crashed_row` by default), whatever the cluster does. Dask recomputes a result
     that a dying worker held in memory, and would run a case again on another worker: here a case
     whose row is on disk returns that row, and one that was started but left no row (its worker died
     while running it) is reported as crashed, not run again."""
@@ -193,16 +195,18 @@ def guarded(task: Callable[[Any, Case, str], dict[str, Any]], robot: Any, case: 
     if row_file.is_file():
         return json.loads(row_file.read_text())
     if started.is_file():
-        return _crashed_row(case, "its worker died while running it (started, no row): not run again")
+        return (crashed or _crashed_row)(case, "its worker died while running it (started, no row): not run again")
     started.write_text("")
     row = task(robot, case, runs_dir)
     row_file.write_text(json.dumps(row, default=str) + "\n")
     return row
 
 
-def run_cases(robot: Any, cases: Sequence[Case], out: Path, scheduler: str | None = None,
+def run_cases(robot: Any, cases: Sequence[Any], out: Path, scheduler: str | None = None,
               workers: int | None = None, on_done: Callable[[dict[str, Any], int, int], None] | None = None,
-              task: Callable[[Any, Case, str], dict[str, Any]] = run_case) -> list[dict[str, Any]]:
+              task: Callable[[Any, Any, str], dict[str, Any]] = run_case,
+              crashed: Callable[[Any, str], dict[str, Any]] = _crashed_row, label: str = "cable-break"
+              ) -> list[dict[str, Any]]:
     """Every case on a Dask distributed cluster: ``scheduler`` an address (``tcp://host:8786``) or None for
     a local cluster of ``workers`` processes (default: the cores this process may use), one thread each.
     Rows in the cases' order; ``on_done(row, done, total)`` as each one ends. ``task`` is what a worker
@@ -215,7 +219,7 @@ def run_cases(robot: Any, cases: Sequence[Case], out: Path, scheduler: str | Non
     import dask
     from distributed import Client, LocalCluster, as_completed
 
-    runs_dir = (out / "cable_break_runs").resolve()
+    runs_dir = (out / (label.replace("-", "_") + "_runs")).resolve()
     runs_dir.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any] | None] = [None] * len(cases)
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
@@ -235,7 +239,7 @@ def run_cases(robot: Any, cases: Sequence[Case], out: Path, scheduler: str | Non
             def submit() -> Any:
                 i = pending.pop()
                 c = cases[i]
-                f = client.submit(guarded, task, robot, c, str(runs_dir), key=f"cable-break-case-{i}",
+                f = client.submit(guarded, task, robot, c, str(runs_dir), crashed, key=f"{label}-case-{i}",
                                   pure=False, retries=0)
                 futs[f] = i
                 return f
@@ -248,9 +252,9 @@ def run_cases(robot: Any, cases: Sequence[Case], out: Path, scheduler: str | Non
                     row = f.result()
                 else:
                     err = f.exception()
-                    row = _crashed_row(cases[i], "KilledWorker: its worker process died while running it"
-                                       if type(err).__name__ == "KilledWorker"
-                                       else f"{type(err).__name__}: {err}".splitlines()[0][:300])
+                    row = crashed(cases[i], "KilledWorker: its worker process died while running it"
+                                  if type(err).__name__ == "KilledWorker"
+                                  else f"{type(err).__name__}: {err}".splitlines()[0][:300])
                 f.release()   # the scheduler forgets it: nothing left to recompute
                 rows[i] = row
                 done += 1

@@ -285,7 +285,18 @@ def summary_text(summary: dict[str, Any]) -> str:
             f"  IPK iterations mean {human(it['mean'])}, max {human(it['max'])}; "
             f"QP fallbacks {summary['qp_fallbacks']}; faults {len(summary['faults'])}\n"
             + (f"  after the fault: {post_fault_message(summary['post_fault'])}\n" if summary.get("post_fault") else "")
+            + (f"  break safety: {break_safety_message(summary['break_safety'])}\n"
+               if summary.get("break_safety") else "")
             + (f"  report {summary['report']}\n" if summary.get("report") else ""))
+
+
+def break_safety_message(bs: dict[str, Any]) -> str:
+    """One line on the path against the break-safe map (controller/loop/break_safe_region.py)."""
+    share = bs.get("unsafe_share")
+    if not bs.get("unsafe_samples"):
+        return f"every one of the path's {bs.get('samples')} samples is break-safe ({bs.get('map')})"
+    return (f"{100.0 * share:.0f} % of the path's {bs.get('samples')} samples are outside the break-safe region; "
+            f"the first: {bs.get('first_unsafe')}")
 
 
 def post_fault_message(fig: dict[str, Any]) -> str:

@@ -5,7 +5,9 @@ remaining-workspace (issue 25: where the remaining cables can hold the platform 
 ``all``; or ``sweep-oracles`` (controller/commands/sweep_oracles.py: the harvesting sweep on the
 embedded rig with the controller told the plant's true mass and/or pose; ``--oracle``, ``--duration``,
 ``--tabulate``); or ``cable-break`` (controller/commands/cable_break_study.py: both responses to a
-cable break over poses at rest and times along a path, lockstep runs on a Dask cluster). Each study shows the thesis method and the consistent method side by side and, for each,
+cable break over poses at rest and times along a path, lockstep runs on a Dask cluster); or
+``break-safe`` (controller/commands/break_safe_study.py: where a break can be caught by any motion
+within the drives' limits, and with what winch speed the rest could be). Each study shows the thesis method and the consistent method side by side and, for each,
 where the plant settles when commanded that method's lengths. This command is a command-line
 composition: it hands the emulator's plant (the independent static-equilibrium solve) to the studies,
 which themselves know only the controller.
@@ -25,8 +27,8 @@ def register(subparsers, common) -> None:
     p = subparsers.add_parser("study", parents=[common], help="the thesis' studies as CSV and PNG",
                               description=__doc__.splitlines()[0])
     p.add_argument("name", metavar="NAME", help="snapshot, trajectory, diameter, density, mass, area, aspect, "
-                                               "materials, iterations, remaining-workspace, all, sweep-oracles "
-                                               "or cable-break")
+                                               "materials, iterations, remaining-workspace, all, sweep-oracles, "
+                                               "cable-break or break-safe")
     p.add_argument("--out", metavar="DIR", default="studies", help="output folder (default: ./studies)")
     p.add_argument("--quick", action="store_true", help="fewer parameter values (for tests)")
     from controller.offline.oracles import ORACLES
@@ -41,10 +43,18 @@ def register(subparsers, common) -> None:
                    help="the controller's weighing in every run (cablebot run --weighing; default estimator); "
                         "the truth's mass oracle replaces either")
     g.add_argument("--tabulate", action="store_true",
-                   help="run nothing: the table and figure of the oracle runs already in --out")
+                   help="run nothing: the table and figure of the oracle runs (sweep-oracles) or of the map "
+                        "(break-safe) already in --out")
     from controller.commands.cable_break_study import register_options
 
     register_options(p)
+    g = p.add_argument_group("break-safe (issue 25: where a cable break can be caught within the drives' limits)")
+    g.add_argument("--height", action="append", default=None, metavar="Z",
+                   help="a harvesting height of the map (m); repeatable (default: the sweep's 1, 1.5 and 2; "
+                        "--quick: 1)")
+    g.add_argument("--winch-speed", action="append", default=None, metavar="V",
+                   help="a winch speed to try where the drives' own cannot catch a break (m/s, the acceleration "
+                        "scaled alike); repeatable (default: the drives' own x1, x2, x4, x8)")
     p.set_defaults(func=run)
 
 
@@ -64,6 +74,12 @@ def run(args: argparse.Namespace) -> int:
         return run_sweep_oracles(args)
     from controller.commands.cable_break_study import given as cable_break_given, run as run_cable_break
 
+    if args.name == "break-safe":
+        from controller.commands.break_safe_study import run as run_break_safe
+
+        return run_break_safe(args)
+    if args.height or args.winch_speed:
+        raise InputError("--height and --winch-speed are break-safe's options")
     if args.name == "cable-break":
         return run_cable_break(args)
     if cable_break_given(args):

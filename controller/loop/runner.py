@@ -213,11 +213,21 @@ class Controller:
         self.wall: dict[str, float] = {"constructed": self._lap()}
 
     # ---- checks before anything moves --------------------------------------------------------------------
-    def check_trajectory(self, traj: Any) -> int:
+    def check_trajectory(self, traj: Any, record: bool = True) -> int:
+        """Refuse an infeasible path (InputError naming the sample); with ``[safety] require_break_safe``
+        also one that leaves the break-safe region. Without it, a description's break-safe map gives the
+        path's unsafe share (the summary's ``break_safety``; ``record`` False: not this path's, e.g. the
+        move from the estimated pose to the path's start)."""
+        from controller.loop.break_safe_region import combined_check, from_description
         from controller.mechanics.ipk import make_ipk
 
+        region = from_description(self.robot)
+        required = bool(self.robot.section("safety").get("require_break_safe"))
         checker = make_ipk(self.cycle.model, self.opts.method)
-        return check_feasible(traj, ipk_pose_check(checker, self.cycle.model))
+        n = check_feasible(traj, combined_check(ipk_pose_check(checker, self.cycle.model), region, required))
+        if region is not None and record:
+            self.break_safety = {**region.path_share(traj), "required": required}
+        return n
 
     # ---- the run -----------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -422,7 +432,7 @@ class Controller:
                                            "configured_m": list(robot.start_pose)})
         traj = self.trajectory.with_start(est)
         # the move from the estimated start (the path itself was checked above): still before any RPDO
-        self.check_trajectory(self.trajectory.start_move_only(est))
+        self.check_trajectory(self.trajectory.start_move_only(est), record=False)
         self.wall["start_checked"] = self._lap()
         cyc.trajectory = traj
         cyc.estimator.reset(est)
@@ -755,6 +765,8 @@ class Controller:
             "plant": self.opts.plant,
             "mass_true_kg": {"final": self.mass_true_final},
             "bus_lines": self._bus_lines(),
+            # the path against the description's break-safe map (break_safe_region.py); null: no map
+            "break_safety": getattr(self, "break_safety", None),
             # after a cable break with the recovery response: what it did (recovery.py); null otherwise
             "recovery": self.recovery.summary() if getattr(self, "recovery", None) is not None else None,
             # after a fault stop on the embedded rig: what the platform did until at rest (post_fault.py)

@@ -102,6 +102,14 @@ LABELS: tuple[tuple[str, str, str, str], ...] = (
     (r"safety\.targets_clamped_cycles", SAFETY, "cycles with a target clamped to the drives' speed and "
      "acceleration", "cycles"),
     (r"stop_reason", SAFETY, "stop reason", ""),
+    # the path against the description's break-safe map (controller/loop/break_safe_region.py)
+    (r"break_safety", SAFETY, "break safety of the path (the description's break-safe map)", ""),
+    (r"break_safety\.map", SAFETY, "break-safe map", ""),
+    (r"break_safety\.samples", SAFETY, "path samples judged", ""),
+    (r"break_safety\.unsafe_samples", SAFETY, "path samples where a break may not be caught", ""),
+    (r"break_safety\.unsafe_share", SAFETY, "share of the path where a break may not be caught", ""),
+    (r"break_safety\.first_unsafe", SAFETY, "first such sample", ""),
+    (r"break_safety\.required", SAFETY, "break safety required (safety.require_break_safe)", ""),
     # after a fault stop on the embedded rig (controller/loop/post_fault.py)
     (r"post_fault", AFTER_FAULT, "recording after a fault stop", ""),
     (r"post_fault\.outcome", AFTER_FAULT, "outcome", ""),

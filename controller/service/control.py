@@ -38,6 +38,13 @@ class Control:
         self.last_end: list[float] | None = None   # where the last accepted job ends
         self.active_jog: int | None = None          # the jog job a new jog request renews
         self.active_jog_cable = False               # ... a cable jog (cable_m_s), not a Cartesian one
+        # [safety] require_break_safe: a job's path must stay in the break-safe region (break_safe_region.py;
+        # the map is read here, at start: a bad map is exit 2 before the service runs)
+        from controller.loop.break_safe_region import from_description
+
+        robot = svc.robot
+        self.break_safe = (from_description(robot) if robot.section("safety").get("require_break_safe")
+                           else None)
 
     def job_ended(self, jid: int) -> None:
         """A job's outcome went out (the socket thread, draining the loop's outbox)."""
@@ -50,6 +57,7 @@ class Control:
 
     def _checker(self) -> Any:
         """The pose check at the heavier of the model's mass and the weighed one (rounded up to a step)."""
+        from controller.loop.break_safe_region import combined_check
         from controller.loop.trajectory import ipk_pose_check
         from controller.mechanics.ipk import make_ipk
 
@@ -59,7 +67,8 @@ class Control:
         chk = self._checkers.get(key)
         if chk is None:
             model = self.model.replace(mass=key) if key != self.model.mass else self.model
-            chk = self._checkers[key] = ipk_pose_check(make_ipk(model, self.method), model)
+            chk = self._checkers[key] = combined_check(ipk_pose_check(make_ipk(model, self.method), model),
+                                                       self.break_safe, self.break_safe is not None)
         return chk
 
     def _start_pose(self) -> list[float]:
