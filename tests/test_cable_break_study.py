@@ -50,6 +50,7 @@ def test_a_path_case_starts_at_its_legs_first_waypoint_with_the_path_from_there(
     (["--at", "thesis:-1"], "S must lie in"),
     (["--cable", "5"], "--cable 5: the robot has cables 1..4"),
     (["--workers", "0"], "--workers 0: must be at least 1"),
+    (["--tabulate", "--cable", "1"], "--tabulate runs nothing"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, argv, msg):
     p = subprocess.run([sys.executable, "-m", "controller", "study", "cable-break", "--out", str(tmp_path), *argv],
@@ -63,6 +64,42 @@ def test_its_options_belong_to_it(tmp_path):
     p = subprocess.run([sys.executable, "-m", "controller", "study", "snapshot", "--cable", "1", "--out", str(tmp_path)],
                        capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 2 and "cable-break's options" in p.stderr
+
+
+def _rest_row(pose, cable, response, lowest, at_rest, peak):
+    row = {k: None for k in cbs.COLUMNS}
+    row.update(case=cbs.Case("rest", cable, response, pose=pose).name, response=response, kind="rest", cable=cable,
+               status="ok", x0_m=pose[0], y0_m=pose[1], z0_m=pose[2], break_x_m=pose[0], break_y_m=pose[1],
+               break_z_m=pose[2], lowest_z_m=lowest, below_surface=lowest < 0,
+               at_rest_after_s=at_rest, end_x_m=0.0, end_y_m=0.0, end_z_m=max(lowest, 0.5), peak_tension_N=peak)
+    return row
+
+
+def test_the_map_splits_the_rest_cases_and_tabulate_reruns_nothing(tmp_path):
+    """The break-safe map's verdict joins each rest case: (0, 0, 1) with cable 1 is catchable (holding
+    catches it), (20, 10, 2) with cable 3 is not (it falls to the pond bottom whatever the winches do);
+    the summary counts the catchable ones' outcomes and the others apart with their evidence.
+    ``--tabulate`` recomputes that from the CSV in --out and keeps the crashed cases' tracebacks."""
+    rows = [_rest_row((0.0, 0.0, 1.0), 1, "recover", -0.1, 12.0, 60000.0),
+            _rest_row((20.0, 10.0, 2.0), 3, "recover", -3.0, None, 20000.0)]
+    cbs.join_map(rows, ROBOT)
+    assert rows[0]["map_catchable"] is True and rows[1]["map_catchable"] is False
+    assert rows[1]["map_best_lowest_z_m"] == pytest.approx(-3.0, abs=0.05)
+    m = cbs.summary(rows, ROBOT.tension_max)["recover"]["map"]
+    assert m == {"catchable": 1, "catchable_below_surface": 1, "catchable_at_rest_within_30s": 1,
+                 "catchable_above_max_N": 1, "uncatchable": 1,
+                 "uncatchable_best_lowest_z_m": [round(rows[1]["map_best_lowest_z_m"], 3)]}
+    for r in rows:
+        r["map_catchable"] = r["map_best_lowest_z_m"] = None
+    cbs.write_rows(tmp_path / "cable_break.csv", rows)
+    (tmp_path / "cable_break_crashed.json").write_text('[{"case": "x", "traceback": "kept"}]\n')
+    p = subprocess.run([sys.executable, "-m", "controller", "study", "cable-break", "--tabulate", "--json",
+                        "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["summary"]["recover"]["map"] == m
+    assert "kept" in (tmp_path / "cable_break_crashed.json").read_text()
+    back = list(csv.DictReader(open(tmp_path / "cable_break.csv")))
+    assert [r["map_catchable"] for r in back] == ["True", "False"]
 
 
 # ---- the cluster --------------------------------------------------------------------------------------

@@ -46,7 +46,8 @@ ISSUE_CABLES = (1, 3)
 COLUMNS = ("case", "response", "kind", "path", "t_break_s", "cable", "status", "error",
            "x0_m", "y0_m", "z0_m", "break_x_m", "break_y_m", "break_z_m",
            "lowest_z_m", "below_surface", "at_rest_after_s", "end_x_m", "end_y_m", "end_z_m", "speed_end_m_s",
-           "peak_tension_N", "peak_tension_cable", "recovery_outcome", "stop_reason", "faults", "run_dir")
+           "peak_tension_N", "peak_tension_cable", "recovery_outcome", "stop_reason", "faults", "run_dir",
+           "map_catchable", "map_best_lowest_z_m")
 
 
 @dataclass(frozen=True)
@@ -269,21 +270,26 @@ def run_cases(robot: Any, cases: Sequence[Any], out: Path, scheduler: str | None
     return [r for r in rows if r is not None]
 
 
-def write_rows(path: Path, rows: Sequence[dict[str, Any]]) -> None:
+def write_rows(path: Path, rows: Sequence[dict[str, Any]], crashed_json: bool = True) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
             w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS})
+    if not crashed_json:
+        return
     # the crashed cases' tracebacks beside the table (the CSV keeps the one-line error)
     crashed = [{"case": r["case"], "error": r.get("error"), "traceback": r.get("traceback")}
                for r in rows if r.get("status") != "ok"]
     (path.parent / "cable_break_crashed.json").write_text(json.dumps(crashed, indent=1) + "\n")
 
 
-def summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Per response: cases, crashed, below the surface, at rest, ending in the pond, largest peak tension."""
+def summary(rows: Sequence[dict[str, Any]], max_N: float = math.inf) -> dict[str, Any]:
+    """Per response: cases, crashed, below the surface, at rest, ending in the pond, largest peak tension;
+    and ``map``: the rest cases split by the break-safe map's verdict (:func:`join_map`), the catchable
+    ones with how many went below the surface, came to rest within 30 s (by the plant's truth) or went
+    above ``max_N``, the others counted apart with the best motion's lowest z as the evidence."""
     out: dict[str, Any] = {}
     for resp in RESPONSES:
         rs = [r for r in rows if r["response"] == resp]
@@ -295,7 +301,69 @@ def summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
                      "ends_below_surface": sum(r["end_z_m"] < 0.0 for r in ok),
                      "at_rest": sum(r["at_rest_after_s"] is not None for r in ok),
                      "peak_tension_N_max": max((r["peak_tension_N"] for r in ok), default=None)}
+        judged = [r for r in ok if r.get("map_catchable") is not None]
+        if judged:
+            c = [r for r in judged if r["map_catchable"]]
+            u = [r for r in judged if not r["map_catchable"]]
+            out[resp]["map"] = {
+                "catchable": len(c), "catchable_below_surface": sum(bool(r["below_surface"]) for r in c),
+                "catchable_at_rest_within_30s": sum(r["at_rest_after_s"] is not None and r["at_rest_after_s"] <= 30.0
+                                                    for r in c),
+                "catchable_above_max_N": sum(r["peak_tension_N"] > max_N for r in c),
+                "uncatchable": len(u),
+                "uncatchable_best_lowest_z_m": [round(r["map_best_lowest_z_m"], 3) for r in u]}
     return out
+
+
+def join_map(rows: Sequence[dict[str, Any]], robot: Any) -> None:
+    """The break-safe map's verdict on each rest case (in place): ``map_catchable`` and
+    ``map_best_lowest_z_m`` from :class:`~controller.offline.break_safety.BreakSafety` at the case's pose
+    and cable (the reduced model, the drives' own limits). Path cases break in motion, which the map
+    (platforms at rest) does not model: left empty."""
+    from controller.mechanics.model import RobotModel
+    from controller.offline.break_safety import BreakSafety, Limits
+
+    bs = None
+    for r in rows:
+        if r["kind"] != "rest" or r["status"] != "ok" or r.get("x0_m") is None:
+            continue
+        if bs is None:
+            bs = BreakSafety(RobotModel.from_description(robot), Limits.of(robot))
+        res = bs.catch((r["x0_m"], r["y0_m"], r["z0_m"]), int(r["cable"]))
+        if res.best is not None:
+            r["map_catchable"] = res.catchable
+            r["map_best_lowest_z_m"] = res.best.lowest_z_m
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """A cable_break.csv's rows, typed as :func:`run_case` makes them (``--tabulate``)."""
+    from protocol.errors import InputError
+
+    try:
+        with open(path, newline="") as f:
+            raw = list(csv.DictReader(f))
+    except OSError as exc:
+        raise InputError(f"--tabulate: cannot read {path}: {exc.strerror or exc}") from None
+    texts = {"case", "response", "kind", "path", "status", "error", "recovery_outcome", "stop_reason", "faults",
+             "run_dir"}
+    rows = []
+    for r in raw:
+        t: dict[str, Any] = {}
+        for k, v in r.items():
+            if k in texts:
+                t[k] = v or None
+            elif v == "":
+                t[k] = None
+            elif k in ("below_surface", "map_catchable"):
+                t[k] = v == "True"
+            elif k in ("cable", "peak_tension_cable"):
+                t[k] = int(v)
+            else:
+                t[k] = float(v)
+        rows.append(t)
+    if not rows:
+        raise InputError(f"--tabulate: {path} has no rows")
+    return rows
 
 
 def draw(rows: Sequence[dict[str, Any]], robot: Any, path: Path) -> None:
@@ -408,11 +476,10 @@ def run(args: Any) -> int:
     import sys
 
     from controller.cli import load_robot_from_args, print_json
-    from controller.commands.progress import Progress, wanted
     from protocol.errors import InputError
 
-    if args.oracle or args.duration is not None or args.tabulate or args.weighing != "estimator":
-        raise InputError("--oracle, --duration, --weighing and --tabulate are sweep-oracles' options")
+    if args.oracle or args.duration is not None or args.weighing != "estimator":
+        raise InputError("--oracle, --duration and --weighing are sweep-oracles' options")
     robot = load_robot_from_args(args)
     n = len(robot.node_ids)
     if args.workers is not None and args.workers < 1:
@@ -434,6 +501,42 @@ def run(args: Any) -> int:
     responses = args.response or list(RESPONSES)
     cases = grid_cases(poses, cables, responses, times)
     out = Path(args.out)
+    csv_path, png_path = out / "cable_break.csv", out / "cable_break.png"
+    if args.tabulate:
+        # run nothing: the map's verdict, the table's summary and the figure of the cases already in --out
+        if args.pose or args.at or args.cable or args.response:
+            raise InputError("--tabulate runs nothing: give it without --pose, --at, --cable or --response")
+        rows = read_rows(csv_path)
+    else:
+        rows = _run_all(args, robot, cases, out)
+    join_map(rows, robot)
+    write_rows(csv_path, rows, crashed_json=not args.tabulate)   # (--tabulate keeps the tracebacks' file)
+    draw(rows, robot, png_path)
+    summ = summary(rows, robot.tension_max)
+    crashed = sum(r["status"] != "ok" for r in rows)
+    if args.json:
+        print_json({"csv": str(csv_path), "png": str(png_path), "cases": len(rows), "crashed": crashed,
+                    "summary": summ})
+    else:
+        for resp, v in summ.items():
+            sys.stdout.write(f"{resp}: {v['cases']} cases, {v['below_surface']} below the surface, "
+                             f"{v['ends_below_surface']} ending below it, {v['at_rest']} at rest, "
+                             f"{v['crashed']} crashed; peak tension {(v['peak_tension_N_max'] or 0) / 1e3:.1f} kN\n")
+            m = v.get("map")
+            if m:
+                sys.stdout.write(f"  break-safe map: {m['catchable']} catchable ({m['catchable_below_surface']} below "
+                                 f"the surface, {m['catchable_at_rest_within_30s']} at rest within 30 s, "
+                                 f"{m['catchable_above_max_N']} above max_N), {m['uncatchable']} not (best lowest z "
+                                 f"{', '.join(f'{z:g}' for z in m['uncatchable_best_lowest_z_m'])} m)\n")
+        sys.stdout.write(f"{csv_path}, {png_path}\n")
+    return 1 if crashed else 0
+
+
+def _run_all(args: Any, robot: Any, cases: Sequence[Case], out: Path) -> list[dict[str, Any]]:
+    import sys
+
+    from controller.commands.progress import Progress, wanted
+
     out.mkdir(parents=True, exist_ok=True)
     with Progress(wanted(args), "cable-break", total=len(cases), unit="case") as progress:
         progress.note(f"{len(cases)} cases")
@@ -444,19 +547,4 @@ def run(args: Any) -> int:
                 progress.clear()
                 sys.stderr.write(f"cablebot study: case {row['case']} crashed: {row.get('error')}\n")
 
-        rows = run_cases(robot, cases, out, scheduler=args.scheduler, workers=args.workers, on_done=on_done)
-    csv_path, png_path = out / "cable_break.csv", out / "cable_break.png"
-    write_rows(csv_path, rows)
-    draw(rows, robot, png_path)
-    summ = summary(rows)
-    crashed = sum(r["status"] != "ok" for r in rows)
-    if args.json:
-        print_json({"csv": str(csv_path), "png": str(png_path), "cases": len(rows), "crashed": crashed,
-                    "summary": summ})
-    else:
-        for resp, v in summ.items():
-            sys.stdout.write(f"{resp}: {v['cases']} cases, {v['below_surface']} below the surface, "
-                             f"{v['ends_below_surface']} ending below it, {v['at_rest']} at rest, "
-                             f"{v['crashed']} crashed; peak tension {(v['peak_tension_N_max'] or 0) / 1e3:.1f} kN\n")
-        sys.stdout.write(f"{csv_path}, {png_path}\n")
-    return 1 if crashed else 0
+        return run_cases(robot, cases, out, scheduler=args.scheduler, workers=args.workers, on_done=on_done)

@@ -43,8 +43,8 @@ def register(subparsers, common) -> None:
                    help="the controller's weighing in every run (cablebot run --weighing; default estimator); "
                         "the truth's mass oracle replaces either")
     g.add_argument("--tabulate", action="store_true",
-                   help="run nothing: the table and figure of the oracle runs (sweep-oracles) or of the map "
-                        "(break-safe) already in --out")
+                   help="run nothing: the table and figure of the oracle runs (sweep-oracles), of the cases "
+                        "(cable-break) or of the map (break-safe) already in --out")
     from controller.commands.cable_break_study import register_options
 
     register_options(p)
