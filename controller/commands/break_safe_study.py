@@ -126,7 +126,8 @@ def caught_at(rows: Sequence[dict[str, Any]]) -> dict[tuple, float]:
 
 
 def pose_speed(rows: Sequence[dict[str, Any]], cables: Sequence[int]) -> dict[tuple, float]:
-    """(x, y, z) -> the winch speed at which a break of every cable is caught there (inf: none tried)."""
+    """(x, y, z) -> the winch speed at which a break of every cable is caught there (inf: at no speed
+    tried); poses missing a cable's row are left out."""
     ca = caught_at(rows)
     out: dict[tuple, float] = {}
     for (x, y, z, c), v in ca.items():

@@ -6,7 +6,7 @@ caught at all is a property of the robot and its drives, not of that strategy. T
 by a search over the winches' motions on a reduced model of the robot after the break, so that the
 map says where a break is survivable and the study can count apart the cases that no motion saves.
 
-**The reduced model** (:func:`simulate`). The platform is a point mass (``[effector] mass_kg``) at rest
+**The reduced model** (:func:`_simulate`). The platform is a point mass (``[effector] mass_kg``) at rest
 at the pose, held by all n cables at the consistent IPK's lengths. At t = 0 one cable breaks. The
 remaining n - 1 are elastic catenaries through their tower tops (mechanics.md, "Consistent catenary
 model"), quasi-static: each cycle's force of cable i on the platform is that of the catenary of
@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -272,7 +272,6 @@ class CatchResult:
     evaluations: int
     limits: Limits
     detail: str = ""
-    extra: dict = field(default_factory=dict)
 
     @property
     def catchable(self) -> bool:
