@@ -59,3 +59,40 @@ def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vc
     stopped = [int(r["cycle"]) for r in rows
                if int(r["cycle"]) >= f["cycle"] and all(r[f"state_{i}"] == qs_code for i in range(1, len(NODES) + 1))]
     assert stopped and stopped[0] - c_break <= 5, (c_break, stopped[:3])
+
+
+def test_a_cable_break_with_the_recovery_ends_recovered_on_the_remaining_cables(vcan0, tmp_path):
+    """The same break with ``[safety] cable_break_response = "recover"`` (controller/loop/recovery.py):
+    only the broken cable's drive is quick-stopped; the controller, with nothing but its own estimate on
+    the three remaining cables (the emulator is another process: no truth), moves them to a target it
+    can hold, sees the platform at rest there and stops the drives: recovered, above the pond."""
+    scenario = tmp_path / "break.toml"
+    scenario.write_text(f'[[event]]\nat_s = {BREAK_AT_S!r}\nkind = "break-cable"\nnode = {BREAK_NODE}\n')
+    emulator = _emulator(tmp_path / "emulator", "--scenario", str(scenario))
+    ctl = _controller(tmp_path, "recover", 120.0, "--skip-preflight", "--set", "safety.cable_break_response=recover")
+    try:
+        rc = ctl.wait(PROC_TIMEOUT_S)
+    finally:
+        if ctl.popen.poll() is None:
+            ctl.stop(signal.SIGKILL)
+        emulator.stop(signal.SIGINT)
+    _no_traceback(ctl)
+    _no_traceback(emulator)
+    assert rc == 3, ctl.describe()
+    summary, run_dir = run_dir_from_json(ctl.stdout())
+    assert [f["kind"] for f in summary["faults"]] == ["cable-break"] and summary["faults"][0]["node"] == BREAK_NODE
+    rec = summary["recovery"]
+    assert rec is not None and rec["outcome"] == "recovered", rec
+    h_min = float(ROBOT.section("safety")["recovery_height_m"])
+    assert rec["pose_m"][2] >= h_min - 0.05 and rec["recovered_after_s"] is not None, rec
+    rows = read_cycles(run_dir)
+    assert any(r["phase"] == "5" for r in rows)   # the recovery ran (phase 5)
+    # the broken cable's drive alone was quick-stopped at the break: the others stayed enabled then
+    k = summary["faults"][0]["cycle"]
+    broken = NODES.index(BREAK_NODE)
+    qs, oe = str(int(State.QUICK_STOP_ACTIVE)), str(int(State.OPERATION_ENABLED))
+    row = next(r for r in rows if int(r["cycle"]) >= k and r[f"state_{broken + 1}"] == qs)
+    assert int(row["cycle"]) - k <= 5, (k, row["cycle"])
+    assert all(row[f"state_{i + 1}"] == oe for i in range(len(NODES)) if i != broken), row
+    events = read_events(run_dir)
+    assert [e for e in events if e["kind"] == "recovery" and e["detail"].get("step") == "recovered"]
