@@ -8,12 +8,12 @@ controller/offline/break_safety.py). A case the drives of the description cannot
 again with faster winches (``--winch-speed``: speed and acceleration scaled by the same factor), so
 that the map also says what winch would make the rest of the pond safe.
 
-Then the sweep: its pose every second (``sweep``, timed as the runner times it), each taken to the
-nearest node of the map at the nearest height, is break-safe when a break of every cable can be
-caught there; the study reports the share of the sweep's time that is, per winch speed.
+Then the sweep: its pose every second (``sweep``, timed as the runner times it) is break-safe when
+the region of the map says so (controller/loop/break_safe_region.py: every node of its grid cell, at
+both bracketing heights, has a break of every cable caught); the study reports the share of the sweep's time that is, per winch speed.
 
 The cases (one per pose: every cable, every speed it needs) run on a Dask distributed cluster like
-`cablebot study cable-break`'s (its :func:`~controller.commands.cable_break_study.run_cases`: a local
+`cablebot study cable-break`'s (:func:`~controller.commands.study_cluster.run_cases`: a local
 cluster of the cores by default, ``--scheduler ADDRESS`` otherwise; no case retried, none lost). Units:
 m, s, N; frame {A}.
 """
@@ -147,8 +147,9 @@ def sweep_share(robot: Any, map_csv: Path, speeds: Sequence[float]) -> dict[str,
     n = int(traj.duration_s // SWEEP_SAMPLE_S) + 1
     poses = [traj.pose_at(i * SWEEP_SAMPLE_S) for i in range(n)]
     share = {}
+    rows = BreakSafeRegion.read(map_csv)
     for v in speeds:
-        reg = BreakSafeRegion.load(map_csv, robot, v_max=v)
+        reg = BreakSafeRegion.from_rows(rows, str(map_csv), robot, v_max=v)
         share[f"{v:g}"] = sum(reg.why(p) is None for p in poses) / n
     return {"samples": n, "sample_s": SWEEP_SAMPLE_S, "duration_s": traj.duration_s, "share_break_safe": share}
 
@@ -240,11 +241,8 @@ def _floats(texts: Sequence[str] | None, what: str, lo: float, hi: float) -> lis
 
 
 def run(args: Any) -> int:
-    import sys
-
     from controller.cli import load_robot_from_args
-    from controller.commands.cable_break_study import run_cases
-    from controller.commands.progress import Progress, wanted
+    from controller.commands.study_cluster import run_cases, run_with_progress
     from controller.offline.break_safety import Limits
     from protocol.errors import InputError
 
@@ -282,48 +280,20 @@ def run(args: Any) -> int:
         return _report(args, robot, rows, [], cables, heights, speeds, base, csv_path, png_path, len(
             {(r["x_m"], r["y_m"], r["z_m"]) for r in rows}))
     out.mkdir(parents=True, exist_ok=True)
-    with Progress(wanted(args), "break-safe", total=len(cases), unit="pose") as progress:
-        progress.note(f"{len(cases)} poses x {len(cables)} cables")
-
-        def on_done(res: dict[str, Any], done: int, total: int) -> None:
-            progress.step()
-            if res["status"] != "ok" and not args.json:
-                progress.clear()
-                sys.stderr.write(f"cablebot study: pose {res['case']} crashed: {res.get('error')}\n")
-
-        results = run_cases(robot, cases, out, scheduler=args.scheduler, workers=args.workers, on_done=on_done,
-                            task=run_pose, crashed=_crashed, label="break-safe")
+    results = run_with_progress(args, f"{len(cases)} poses x {len(cables)} cables", "break-safe", "pose", len(cases),
+                                lambda on_done: run_cases(robot, cases, out, run_pose, _crashed, "break-safe",
+                                                          scheduler=args.scheduler, workers=args.workers,
+                                                          on_done=on_done))
     rows = write_rows(csv_path, results)
     return _report(args, robot, rows, results, cables, heights, speeds, base, csv_path, png_path, len(cases))
 
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
     """The rows of a break_safe.csv, typed as :func:`run_pose` makes them."""
-    from protocol.errors import InputError
+    from controller.commands.study_cluster import read_typed_csv
 
-    try:
-        with open(path, newline="") as f:
-            raw = list(csv.DictReader(f))
-    except OSError as exc:
-        raise InputError(f"--tabulate: cannot read {path}: {exc.strerror or exc}") from None
-    ints, texts = {"cable", "evaluations", "best_peak_cable"}, {"case", "status", "error", "best_status",
-                                                                 "best_speeds_m_s"}
-    rows = []
-    for r in raw:
-        t: dict[str, Any] = {}
-        for k, v in r.items():
-            if k in texts:
-                t[k] = v or None
-            elif k == "catchable":
-                t[k] = v == "True"
-            elif v == "":
-                t[k] = None
-            else:
-                t[k] = int(v) if k in ints else float(v)
-        rows.append(t)
-    if not rows:
-        raise InputError(f"--tabulate: {path} has no rows")
-    return rows
+    return read_typed_csv(path, texts={"case", "status", "error", "best_status", "best_speeds_m_s"},
+                          ints={"cable", "evaluations", "best_peak_cable"}, bools={"catchable"})
 
 
 def _report(args: Any, robot: Any, rows: list[dict[str, Any]], results: Sequence[dict[str, Any]],

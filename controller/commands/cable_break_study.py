@@ -17,7 +17,7 @@ the fault to rest or 60 s) and the recovery's outcome: the lowest z, when the pl
 the peak tower tension, the pose at the break and at the end. A case that raises is a row with
 ``status`` ``crashed`` and the error, never dropped.
 
-The cases are independent: :func:`run_cases` runs them on a Dask distributed cluster (a local one of
+The cases are independent: :func:`run_cases` (controller/commands/study_cluster.py) runs them on a Dask distributed cluster (a local one of
 the machine's cores by default), one case per task, no task retried (a worker that dies fails its
 case: ``distributed.scheduler.allowed-failures`` = 0). Units: m, s, N; frame {A} (origin at the
 pond's surface centre, z up).
@@ -32,6 +32,8 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
+
+from controller.commands import study_cluster
 
 RESPONSES = ("recover", "quick-stop")
 PATHS = ("thesis", "sweep")
@@ -183,91 +185,13 @@ def _run(robot: Any, case: Case, runs_dir: Path) -> dict[str, Any]:
 
 # ---- running them -----------------------------------------------------------------------------------------
 
-def guarded(task: Callable[[Any, Any, str], dict[str, Any]], robot: Any, case: Any, runs_dir: str,
-            crashed: Callable[[Any, str], dict[str, Any]] | None = None) -> dict[str, Any]:
-    """A worker's task: ``task`` run once per case (anything with a ``name``; ``crashed(case, error)``
-    its crashed row, :func:`_crashed_row` by default), whatever the cluster does. Dask recomputes a result
-    that a dying worker held in memory, and would run a case again on another worker: here a case
-    whose row is on disk returns that row, and one that was started but left no row (its worker died
-    while running it) is reported as crashed, not run again."""
-    folder = Path(runs_dir) / case.name
-    folder.mkdir(parents=True, exist_ok=True)
-    row_file, started = folder / "row.json", folder / "started"
-    if row_file.is_file():
-        return json.loads(row_file.read_text())
-    if started.is_file():
-        return (crashed or _crashed_row)(case, "its worker died while running it (started, no row): not run again")
-    started.write_text("")
-    row = task(robot, case, runs_dir)
-    row_file.write_text(json.dumps(row, default=str) + "\n")
-    return row
-
-
 def run_cases(robot: Any, cases: Sequence[Any], out: Path, scheduler: str | None = None,
               workers: int | None = None, on_done: Callable[[dict[str, Any], int, int], None] | None = None,
-              task: Callable[[Any, Any, str], dict[str, Any]] = run_case,
-              crashed: Callable[[Any, str], dict[str, Any]] = _crashed_row, label: str = "cable-break"
-              ) -> list[dict[str, Any]]:
-    """Every case on a Dask distributed cluster: ``scheduler`` an address (``tcp://host:8786``) or None for
-    a local cluster of ``workers`` processes (default: the cores this process may use), one thread each.
-    Rows in the cases' order; ``on_done(row, done, total)`` as each one ends. ``task`` is what a worker
-    runs per case (:func:`run_case`; the tests give their own), through :func:`guarded`.
-
-    No case is retried, none is lost: a case that raises is a crashed row (:func:`run_case`); one whose
-    worker dies fails (``allowed-failures`` 0) and is a crashed row; as many cases are handed out as
-    the cluster has threads, the next one as one ends, so that a worker's death takes no case waiting
-    behind the one it ran."""
-    import dask
-    from distributed import Client, LocalCluster, as_completed
-
-    runs_dir = (out / (label.replace("-", "_") + "_runs")).resolve()
-    runs_dir.mkdir(parents=True, exist_ok=True)
-    rows: list[dict[str, Any] | None] = [None] * len(cases)
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        cluster = None
-        if scheduler is None:
-            import os
-
-            n = workers or len(os.sched_getaffinity(0))
-            # (the dashboard on a free port: two studies on one machine do not collide)
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0")
-        client = Client(scheduler if scheduler is not None else cluster)
-        try:
-            slots = max(1, sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()))
-            pending = list(range(len(cases)))[::-1]
-            futs: dict[Any, int] = {}
-
-            def submit() -> Any:
-                i = pending.pop()
-                c = cases[i]
-                f = client.submit(guarded, task, robot, c, str(runs_dir), crashed, key=f"{label}-case-{i}",
-                                  pure=False, retries=0)
-                futs[f] = i
-                return f
-
-            ac = as_completed([submit() for _ in range(min(slots, len(pending)))])
-            done = 0
-            for f in ac:
-                i = futs.pop(f)
-                if f.status == "finished":
-                    row = f.result()
-                else:
-                    err = f.exception()
-                    row = crashed(cases[i], "KilledWorker: its worker process died while running it"
-                                  if type(err).__name__ == "KilledWorker"
-                                  else f"{type(err).__name__}: {err}".splitlines()[0][:300])
-                f.release()   # the scheduler forgets it: nothing left to recompute
-                rows[i] = row
-                done += 1
-                if pending:
-                    ac.add(submit())
-                if on_done is not None:
-                    on_done(row, done, len(cases))
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    return [r for r in rows if r is not None]
+              task: Callable[[Any, Any, str], dict[str, Any]] = run_case) -> list[dict[str, Any]]:
+    """This study's cases on a Dask distributed cluster: :func:`controller.commands.study_cluster.run_cases`
+    with :func:`run_case` (the tests give their own ``task``) and this study's crashed rows."""
+    return study_cluster.run_cases(robot, cases, out, task, _crashed_row, "cable-break", scheduler=scheduler,
+                                   workers=workers, on_done=on_done)
 
 
 def write_rows(path: Path, rows: Sequence[dict[str, Any]], crashed_json: bool = True) -> None:
@@ -337,33 +261,10 @@ def join_map(rows: Sequence[dict[str, Any]], robot: Any) -> None:
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
     """A cable_break.csv's rows, typed as :func:`run_case` makes them (``--tabulate``)."""
-    from protocol.errors import InputError
-
-    try:
-        with open(path, newline="") as f:
-            raw = list(csv.DictReader(f))
-    except OSError as exc:
-        raise InputError(f"--tabulate: cannot read {path}: {exc.strerror or exc}") from None
-    texts = {"case", "response", "kind", "path", "status", "error", "recovery_outcome", "stop_reason", "faults",
-             "run_dir"}
-    rows = []
-    for r in raw:
-        t: dict[str, Any] = {}
-        for k, v in r.items():
-            if k in texts:
-                t[k] = v or None
-            elif v == "":
-                t[k] = None
-            elif k in ("below_surface", "map_catchable"):
-                t[k] = v == "True"
-            elif k in ("cable", "peak_tension_cable"):
-                t[k] = int(v)
-            else:
-                t[k] = float(v)
-        rows.append(t)
-    if not rows:
-        raise InputError(f"--tabulate: {path} has no rows")
-    return rows
+    return study_cluster.read_typed_csv(
+        path, texts={"case", "response", "kind", "path", "status", "error", "recovery_outcome", "stop_reason",
+                     "faults", "run_dir"},
+        ints={"cable", "peak_tension_cable"}, bools={"below_surface", "map_catchable"})
 
 
 def draw(rows: Sequence[dict[str, Any]], robot: Any, path: Path) -> None:
@@ -533,18 +434,6 @@ def run(args: Any) -> int:
 
 
 def _run_all(args: Any, robot: Any, cases: Sequence[Case], out: Path) -> list[dict[str, Any]]:
-    import sys
-
-    from controller.commands.progress import Progress, wanted
-
-    out.mkdir(parents=True, exist_ok=True)
-    with Progress(wanted(args), "cable-break", total=len(cases), unit="case") as progress:
-        progress.note(f"{len(cases)} cases")
-
-        def on_done(row: dict[str, Any], done: int, total: int) -> None:
-            progress.step()
-            if row["status"] != "ok" and not args.json:
-                progress.clear()
-                sys.stderr.write(f"cablebot study: case {row['case']} crashed: {row.get('error')}\n")
-
-        return run_cases(robot, cases, out, scheduler=args.scheduler, workers=args.workers, on_done=on_done)
+    return study_cluster.run_with_progress(args, f"{len(cases)} cases", "cable-break", "case", len(cases),
+                                           lambda on_done: run_cases(robot, cases, out, scheduler=args.scheduler,
+                                                                     workers=args.workers, on_done=on_done))

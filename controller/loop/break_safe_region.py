@@ -48,20 +48,31 @@ class BreakSafeRegion:
     def load(cls, path: str | Path, robot: Any, v_max: float | None = None) -> "BreakSafeRegion":
         """The map at ``path`` (a break_safe.csv) for ``robot`` (its cables, its drives' speed limit, or
         winches of ``v_max`` m/s: the study's what-if)."""
+        return cls.from_rows(cls.read(path), str(path), robot, v_max)
+
+    @staticmethod
+    def read(path: str | Path) -> list[dict[str, str]]:
+        """A map's rows as text (InputError naming the file when it cannot be read)."""
+        try:
+            with open(path, newline="") as f:
+                return list(csv.DictReader(f))
+        except OSError as exc:
+            raise InputError(f"safety.break_safe_map: cannot read {path}: {exc.strerror or exc}") from None
+
+    @classmethod
+    def from_rows(cls, rows: list[dict[str, str]], path: str, robot: Any,
+                  v_max: float | None = None) -> "BreakSafeRegion":
+        """The region of a map's rows (:meth:`read`) at winches of ``v_max`` m/s (default: the robot's)."""
         n = len(robot.node_ids)
         if v_max is None:
             v_max = float(robot.raw.get("drive", {}).get("max_speed_m_s", 1.0))
         caught: dict[tuple[float, float, float], set[int]] = {}
         try:
-            with open(path, newline="") as f:
-                rows = list(csv.DictReader(f))
             for r in rows:
                 k = (float(r["x_m"]), float(r["y_m"]), float(r["z_m"]))
                 caught.setdefault(k, set())
                 if r["catchable"] == "True" and float(r["v_max_m_s"]) <= v_max * (1 + 1e-9):
                     caught[k].add(int(r["cable"]))
-        except OSError as exc:
-            raise InputError(f"safety.break_safe_map: cannot read {path}: {exc.strerror or exc}") from None
         except (KeyError, ValueError) as exc:
             raise InputError(f"safety.break_safe_map: {path} is not a break-safe map (cablebot study "
                              f"break-safe's CSV): {type(exc).__name__} {exc}") from None
@@ -80,7 +91,7 @@ class BreakSafeRegion:
                     safe[iz, iy, ix] = not missing
                     if missing:
                         uncaught[(iz, iy, ix)] = missing
-        return cls(str(path), xs, ys, zs, safe, uncaught, v_max)
+        return cls(path, xs, ys, zs, safe, uncaught, v_max)
 
     @staticmethod
     def _bracket(grid: np.ndarray, v: float, tol: float) -> list[int] | None:

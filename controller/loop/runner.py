@@ -221,7 +221,9 @@ class Controller:
         from controller.loop.break_safe_region import combined_check, from_description
         from controller.mechanics.ipk import make_ipk
 
-        region = from_description(self.robot)
+        if not hasattr(self, "_break_safe_region"):   # read once per run (a CSV of ~1000 rows)
+            self._break_safe_region = from_description(self.robot)
+        region = self._break_safe_region
         required = bool(self.robot.section("safety").get("require_break_safe"))
         checker = make_ipk(self.cycle.model, self.opts.method)
         n = check_feasible(traj, combined_check(ipk_pose_check(checker, self.cycle.model), region, required))
