@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.loop.recovery import MOVING, SEARCH, CableBreakRecovery, RecoveryParams
+from controller.loop.recovery import MOVING, SEARCH, SETTLING, CableBreakRecovery, RecoveryParams
 from controller.loop.supervision import DONE, QUICK_STOP, RECOVERY, RUNNING
 from controller.mechanics.model import RobotModel
 from protocol.cia402 import CW_QUICK_STOP, STATE_STATUSWORD, SW_TARGET_REACHED, State
@@ -114,12 +114,15 @@ def test_the_search_is_spread_over_cycles_and_ends_at_a_holdable_pose(cable):
         assert rc.holds - before <= 3
         cycles += 1
         assert cycles <= bound
-    assert rc.phase == MOVING
     tgt = rc.target
-    # no remaining cable is paid out toward it (beyond payout_m) when a level allows it
     rem = [i for i in range(4) if i != cable - 1]
-    if "no level without" not in rc.target_detail:
-        assert max(rc.target_lengths[rem] - L[rem]) <= rc.p.payout_m + 1e-9
+    if rc.target_detail.startswith("holding"):   # every target pays out: the lengths are held (at rest
+        assert np.allclose(rc.target_lengths[rem], L[rem]) and np.all(np.isnan(tgt))   # already: settling)
+        assert rc.phase == SETTLING
+        return
+    assert rc.phase == MOVING
+    # no remaining cable is paid out toward it (beyond payout_m)
+    assert max(rc.target_lengths[rem] - L[rem]) <= rc.p.payout_m + 1e-9
     assert tgt[2] >= rc.p.h_min_m - 1e-9
     h = rc.ws[cable - 1].hold(tuple(tgt))
     assert h.holdable
@@ -134,6 +137,31 @@ def test_the_search_is_spread_over_cycles_and_ends_at_a_holdable_pose(cable):
         prev = rc.lengths_cmd[rem].copy()
     assert max(steps) <= rc.p.v_share * 1.0 + 1e-6
     assert np.allclose(rc.lengths_cmd[rem], h.lengths_m[rem], atol=1e-6)
+
+
+def test_where_every_target_pays_out_the_lengths_are_held():
+    # (0, 0, 1) with cable 3 broken: the pose is on the remaining triangle's edge, and every target
+    # inside pays a remaining cable out by metres (what took the platform into the pond on the dynamic
+    # plant); the lengths are held instead, while they still brake from their rates at the break
+    rc = _recovery()
+    pose = (0.0, 0.0, 1.0)
+    L = _hold_lengths(pose)
+    rates = [0.0, 0.2, 0.0, -0.1]
+    rc.begin(0, 0.0, 2, pose, L, rates, MODEL.mass)
+    T = [10e3] * 4
+    k = 0
+    while rc.phase == SEARCH:
+        assert rc.step(k, k * DT, L, T) is None
+        k += 1
+    assert rc.phase == MOVING and rc.target_detail.startswith("holding the lengths: every target pays out")
+    assert np.all(np.isnan(rc.target))
+    rem = [0, 1, 3]
+    # where the brake ends: past L by the rates' stopping distances, in their directions
+    stop = rc.target_lengths[rem] - L[rem]
+    assert stop[0] == pytest.approx(0.0, abs=1e-9) and 0.0 < stop[1] < 0.2 and -0.1 < stop[2] < 0.0
+    for j in range(k, k + 300):
+        rc.step(j, j * DT, L, T)
+    assert np.allclose(rc.lengths_cmd[rem], rc.target_lengths[rem], atol=1e-9)
 
 
 def test_an_overloaded_remaining_cable_falls_back():

@@ -20,7 +20,11 @@ simpler, and bounded in every cycle:
    above, at the same height: checked when the run starts), found by bisection, then ``inset_m``
    further along it (the edge of the band is no place to end a swing). The remaining cables' hold
    lengths there (the consistent model's unstretched lengths, for the mass estimated at the break)
-   are the target of the drives.
+   are the target of the drives. A target is taken only if it pays out no remaining cable by more
+   than ``payout_m`` (at some level: the start's height, then higher); where every one would, the
+   lengths are **held** where the brake leaves them instead, and the platform swings to wherever they
+   hold it (paying a cable out while the platform falls through the sag lets it fall further: at
+   (0, 0, 1) m with cable 3 broken that took it into the pond, where holding keeps it 0.54 m above).
 3. **The motion** to those lengths is ruckig's time-synchronised, jerk-limited profile from the
    lengths' commanded state (position, rate, acceleration) of the cycle the target is found, within
    ``v_share`` / ``a_share`` of the drives' speed and acceleration limits (the runner's clamp holds
@@ -274,7 +278,8 @@ class CableBreakRecovery:
         point of the segment toward the safe pose where the remaining workspace begins (bisection),
         ``inset_m`` further in. The first level whose target pays out no remaining cable by more than
         ``payout_m`` is taken (paying out a cable while the platform falls through the sag lets it fall
-        further; reeling them all in lifts it); none such: the first level's, saying so."""
+        further; reeling them all in lifts it). None such: the lengths are held where the brake leaves
+        them (hold result None), the least pay-out named in the detail; nothing holdable at all: None."""
         p = self.p
         sp = self.start_pose
         L0 = self.lengths_cmd.copy()
@@ -330,9 +335,16 @@ class CableBreakRecovery:
             # (more than three remaining cables: still redundant, the pose itself whatever it pays out)
             if payout <= p.payout_m or (itself and len(rem) > 3):
                 return cand[0], cand[1], cand[2] + f" (largest pay-out {payout:+.3f} m)"
-            if first is None:
-                first = (cand[0], cand[1], cand[2] + f" (pays out up to {payout:.3f} m: no level without)")
-        return first
+            if first is None or payout < first[0]:
+                first = (payout, cand[2])
+        if first is None:
+            return None
+        # Every target pays out: hold instead. Measured (lockstep, dynamic plant, issue 25's 12 poses at
+        # rest): the three cases that came here paid out 3.5-12 m; at (0, 0, 1) with cable 3 that took
+        # the platform to z = -0.09 m, where holding keeps it at 0.54 m; holding was above the surface,
+        # and higher, in the other two as well.
+        return (np.full(3, math.nan), None,
+                f"holding the lengths: every target pays out (the least, {first[0]:.3f} m: {first[1]})")
 
     def _plan(self, t_s: float, pos, vel, acc, target, min_duration_s: float = 0.0) -> None:
         """A ruckig profile from (pos, vel, acc) of the remaining cables: to rest (target None) or to the
@@ -422,7 +434,10 @@ class CableBreakRecovery:
                         if found is None:
                             return self._fail("cable-break", "cable-break recovery: no pose the remaining cables "
                                                              "can hold on the way to the safe pose")
-                        self._found(t_s, *found)
+                        if found[1] is None:
+                            self._hold_lengths(t_s, found[2], tensions_N)
+                        else:
+                            self._found(t_s, *found)
                         break
             if self.phase == PARK_PLAN:
                 why = self._park_plan(t_s)
@@ -492,6 +507,8 @@ class CableBreakRecovery:
         distance along it, the lengths interpolated between the holds."""
         if self.dock is None or len(self.remaining) <= 3 or self.parked or self.park_n:
             return False
+        if not np.all(np.isfinite(self.target)):   # the lengths were held (no target): from where it rests
+            self.target = self.pose.copy()
         d = self.dock - self.target
         dist = float(np.linalg.norm(d))
         if dist < 0.01:
@@ -605,6 +622,22 @@ class CableBreakRecovery:
                                        "after_s": round(t_s - self.t0, 3),
                                        "motion_s": round(float(self.out_traj.duration), 3),
                                        "tensions_N": [round(float(hold.tensions_N[i]), 1) for i in rem]}))
+
+    def _hold_lengths(self, t_s: float, detail: str, tensions_N: Sequence[float]) -> None:
+        """No target without paying out: the lengths brake to rest (the profile of :meth:`begin`, not
+        re-planned) and are held there; the platform swings to wherever they hold it (the target pose
+        is not known: NaN). The damper's reference is the load cells now (its high-pass takes the
+        static difference out)."""
+        self.target = np.full(3, math.nan)
+        end = self.out_traj.at_time(self.out_traj.duration)[0]
+        for j, i in enumerate(self.remaining):
+            self.target_lengths[i] = end[j]
+            self.target_T[i] = float(tensions_N[i])
+        self.target_detail = detail
+        self.phase = MOVING
+        self.events.append(("target", {"target_m": None, "detail": detail, "holds": self.holds,
+                                       "after_s": round(t_s - self.t0, 3),
+                                       "motion_s": round(float(self.out_traj.duration - (t_s - self.t_plan)), 3)}))
 
     def _fail(self, kind: str, reason: str) -> tuple[str, str]:
         self.phase = FAILED
