@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.loop.recovery import MOVING, SEARCH, SETTLING, CableBreakRecovery, RecoveryParams
+from controller.loop.recovery import MOVING, RECOVERED, SEARCH, SETTLING, CableBreakRecovery, RecoveryParams
 from controller.loop.supervision import DONE, QUICK_STOP, RECOVERY, RUNNING
 from controller.mechanics.model import RobotModel
 from protocol.cia402 import CW_QUICK_STOP, STATE_STATUSWORD, SW_TARGET_REACHED, State
@@ -162,6 +162,34 @@ def test_where_every_target_pays_out_the_lengths_are_held():
     for j in range(k, k + 300):
         rc.step(j, j * DT, L, T)
     assert np.allclose(rc.lengths_cmd[rem], rc.target_lengths[rem], atol=1e-9)
+
+
+def test_a_swing_that_the_estimate_does_not_see_is_not_rest():
+    # On three cables the platform's swing (0.2-0.6 Hz on the dynamic plant) hardly moves the
+    # quasi-static estimate; the load cells see it, over a window as long as its period. Lengths held,
+    # the estimate's speed under 0.05 m/s throughout: a 0.2 Hz, 200 N swing of every load cell is no
+    # rest for 20 s (a 1 s window saw 36 N of it and called it rest after 1.5 s); steady, it is
+    rc = _recovery()
+    pose = (0.0, 0.0, 1.0)
+    L = _hold_lengths(pose)
+    rc.begin(0, 0.0, 2, pose, L, [0.0] * 4, MODEL.mass)     # (cable 3 here: the lengths held)
+    T0 = np.array([10e3] * 4)
+    k = 0
+    while rc.phase == SEARCH:
+        assert rc.step(k, k * DT, L, T0) is None
+        k += 1
+    assert rc.phase == SETTLING
+    for j in range(k, k + 2000):
+        t = j * DT
+        assert rc.step(j, t, L, T0 + 200.0 * math.sin(2 * math.pi * 0.2 * t)) is None
+        assert rc.phase == SETTLING, t
+    assert rc.speed < 0.05 and rc.tension_std > rc.p.rest_tension_std_N
+    k = j + 1
+    for j in range(k, k + 1000):
+        assert rc.step(j, j * DT, L, T0) is None
+        if rc.phase == RECOVERED:
+            break
+    assert rc.phase == RECOVERED and (j - k) * DT <= rc.p.rest_tension_window_s + 1.0
 
 
 def test_an_overloaded_remaining_cable_falls_back():

@@ -37,9 +37,10 @@ simpler, and bounded in every cycle:
 4. **Rest**: the pose is estimated on the remaining cables alone (the consistent FPK of the
    remaining cables' model from their lengths and load cells, warm-started); once the motion has
    ended, the estimate's speed stays under 0.05 m/s for 1 s (:class:`RestCriterion`, the
-   post-fault recording's criterion) and the load cells, low-passed, are steady over that second
-   (the quasi-static FPK hardly moves while the lengths are held, whatever the platform does; the
-   load cells see its swing), the platform is *recovered*: the runner stops every drive at those
+   post-fault recording's criterion) and the load cells, low-passed, are steady over the last 5 s
+   (``rest_tension_window_s``: the quasi-static FPK hardly moves while the lengths are held, whatever
+   the platform does, and the swing on three cables, 0.2-0.6 Hz, moves the load cells little; a window
+   shorter than its period was fooled by it every time), the platform is *recovered*: the runner stops every drive at those
    lengths (their holding brakes keep them) and the run ends faulted (``cable-break``, recovered at
    the pose).
 5. **Redundant remaining cables** (more than 3: the 8-cable robot keeps 7): the target is the pose
@@ -114,12 +115,22 @@ class RecoveryParams:
     lost_s: float = 0.2             # the FPK failing this long: the estimate is lost
     speed_filter_s: float = 0.2     # time constant of the estimated pose's low-pass for its speed
     speed_window_s: float = 0.5     # the speed: the low-passed pose's change over this
-    rest_tension_std_N: float = 200.0  # at rest: every remaining load cell's standard deviation over
-                                      # the rest hold below this, the load cells low-passed first
-                                      # (rest_tension_filter_s): the swing, not the ropes' own modes
-                                      # (8-50 Hz, undamped in the plant). Measured on the 8-cable break
-                                      # (lockstep, dynamic plant): 50-170 N once the plant's speed is
-                                      # under 0.05 m/s; 30-110 N on the thesis path's motion itself
+    rest_tension_std_N: float = 100.0  # at rest: every remaining load cell's standard deviation over
+                                      # rest_tension_window_s below this, the load cells low-passed
+                                      # first (rest_tension_filter_s): the swing, not the ropes' own
+                                      # modes (8-50 Hz, undamped in the plant)
+    rest_tension_std_redundant_N: float = 200.0  # the same with more than 3 remaining cables, over 1 s
+                                      # (REST_HOLD_S): measured on the 8-cable break, 50-170 N once the
+                                      # plant's speed is under 0.05 m/s, 30-110 N on the thesis path's
+                                      # motion; 116 N over 5 s windows at rest (and those rests are
+                                      # real by the plant's truth: tests/test_recovery_rig.py)
+    rest_tension_window_s: float = 5.0  # ... over this (3 remaining cables): at least the longest swing period on three
+                                      # cables. Measured (lockstep, dynamic plant, issue 25's twelve
+                                      # cases): the swing is 0.2-0.6 Hz; over 1 s windows the load cells'
+                                      # std (low-passed) was 100-200 N while the platform swung at
+                                      # 0.12-0.46 m/s (every "recovered" of a 200 N / 1 s rule was
+                                      # declared so); over 5 s windows it stays above 100 N whenever the
+                                      # plant moves faster than 0.1 m/s (least 106 N)
     rest_tension_filter_s: float = 0.2  # the low-pass (0.8 Hz) of the rest criterion's load cells
     platform_speed_m_s: float = 0.5  # the motion to the target takes at least its distance at this
     park_spacing_m: float = 0.25    # redundant remaining cables: the way to the dock's holds this far apart
@@ -193,7 +204,8 @@ class CableBreakRecovery:
         self.park_otg = Ruckig(1, self.period_s)
         self.park_inp = InputParameter(1)
         self.park_traj = Trajectory(1)
-        self.tring = np.zeros((max(2, int(round(REST_HOLD_S / self.period_s)) + 1), n))
+        self.tring = np.zeros((max(2, int(round(max(REST_HOLD_S, p.rest_tension_window_s) / self.period_s)) + 1), n))
+        self.t_window, self.t_limit_N = self.tring.shape[0], p.rest_tension_std_N
         self.tsum = np.zeros(n)
         self.tsq = np.zeros(n)
         self.T_rest = np.zeros(n)
@@ -253,6 +265,10 @@ class CableBreakRecovery:
         self.phase = SEARCH
         self.broken = int(broken_index)
         self.remaining = self.ws[self.broken].remaining
+        # the load cells' rest window and limit: three cables' swing needs the long window (RecoveryParams)
+        three = len(self.remaining) == 3
+        self.t_window = self.tring.shape[0] if three else max(2, int(round(REST_HOLD_S / self.period_s)) + 1)
+        self.t_limit_N = self.p.rest_tension_std_N if three else self.p.rest_tension_std_redundant_N
         self.k0, self.t0 = int(k), float(t_s)
         self.start_pose = np.array([float(v) for v in pose])
         self.pose = self.start_pose.copy()
@@ -466,9 +482,10 @@ class CableBreakRecovery:
             # The tension's steadiness over the hold (running sums over a ring): the quasi-static FPK's
             # pose hardly moves while the lengths are held, whatever the platform does; the load
             # cells see its swing and bounce.
-            j = self.tsamples % self.tring.shape[0]
+            w = self.t_window
+            j = self.tsamples % w
             row = self.tring[j]
-            if self.tsamples >= self.tring.shape[0]:
+            if self.tsamples >= w:
                 self.tsum -= row
                 self.tsq -= row * row
             tl = self.T_rest
@@ -480,11 +497,10 @@ class CableBreakRecovery:
             self.tsum += row
             self.tsq += row * row
             self.tsamples += 1
-            m = min(self.tsamples, self.tring.shape[0])
-            if m == self.tring.shape[0]:
-                var = self.tsq / m - (self.tsum / m) ** 2
+            if self.tsamples >= w:
+                var = self.tsq / w - (self.tsum / w) ** 2
                 self.tension_std = float(math.sqrt(max(0.0, max(var[i] for i in rem))))
-            steady = self.tension_std < self.p.rest_tension_std_N
+            steady = self.tension_std < self.t_limit_N
             if self.rest.update(t_s, self.speed) and steady:
                 if self._park_from(t_s):
                     return None
@@ -602,6 +618,7 @@ class CableBreakRecovery:
         self.tsamples = 0
         self.tsum[:] = 0.0
         self.tsq[:] = 0.0
+        self.tension_std = math.inf          # (the window fills afresh: no verdict from the last rest)
         self.events.append((step, {"after_s": round(t_s - self.t0, 3), "pose_m": _r(self.pose)}))
 
     def _found(self, t_s: float, target, hold, detail: str) -> None:
