@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from controller.commands.break_safe_study import COLUMNS
-from controller.loop.break_safe_region import BreakSafeRegion, resolve_map
+from controller.loop.break_safe_region import BreakSafeRegion, from_description, made_for, resolve_map
 from controller.loop.trajectory import Trajectory
 from protocol.errors import InputError
 from protocol.robot import load_robot
@@ -24,10 +24,13 @@ XS = YS = (-10.0, 0.0, 10.0)
 ZS = (1.0, 2.0)
 
 
-def write_map(path: Path, uncaught: dict, faster: dict | None = None, xs=XS, ys=YS) -> Path:
+def write_map(path: Path, uncaught: dict, faster: dict | None = None, xs=XS, ys=YS, robot=ROBOT) -> Path:
     """A map on xs x ys x ZS where every cable's break is caught at 1 m/s except ``uncaught`` (node ->
-    cables); ``faster`` (node -> cables): caught, but only at 2 m/s (a row at 1 m/s not caught first)."""
+    cables); ``faster`` (node -> cables): caught, but only at 2 m/s (a row at 1 m/s not caught first).
+    Beside it the record of the robot it was made for (``robot``; None: no record)."""
     faster = faster or {}
+    if robot is not None:
+        path.with_suffix(".json").write_text(json.dumps({"made_for": made_for(robot)}))
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
         w.writeheader()
@@ -122,6 +125,29 @@ def test_run_refuses_a_path_leaving_the_region_when_required_and_reports_its_sha
     assert p.returncode == 2 and "needs safety.break_safe_map" in p.stderr
 
 
+def test_a_map_made_for_another_robot_is_stale(tmp_path):
+    # made for winches of 1 m/s, the description's are 2 m/s: a required region refuses the run (exit 2,
+    # one line naming the quantity), an unrequired one reports the share and why it may not hold;
+    # a map without its record is stale too
+    m = write_map(tmp_path / "m.csv", {(10.0, 10.0, 1.0): [1]})
+    p = _run(tmp_path, f'safety.break_safe_map="{m}"', "safety.require_break_safe=true", "drive.max_speed_m_s=2")
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert "stale" in lines[0] and "drive.max_speed_m_s 1.0 against the description's 2.0" in lines[0], lines
+    robot = ROBOT.with_overrides([f'safety.break_safe_map="{m}"'])
+    assert from_description(robot).stale is None
+    reg = from_description(robot.with_overrides(["effector.mass_kg=300"]))
+    assert "mass_kg 258.6 against the description's 300" in reg.stale
+    bare = write_map(tmp_path / "bare.csv", {}, robot=None)
+    reg = from_description(ROBOT.with_overrides([f'safety.break_safe_map="{bare}"']))
+    assert "no record of the robot it was made for" in reg.stale
+    from controller.loop.break_safe_region import combined_check
+
+    with pytest.raises(InputError, match="stale"):
+        combined_check(lambda pose: None, reg, True)
+    assert combined_check(lambda pose: None, reg, False)((0.0, 0.0, 1.0)) is None   # not required: no refusal
+
+
 def test_the_service_refuses_a_job_leaving_the_region(tmp_path):
     from controller.mechanics.model import RobotModel
     from controller.service import codec
@@ -149,10 +175,9 @@ def test_the_packaged_thesis_map_is_the_descriptions_and_holds_the_centre_only()
     """thesis.toml names the packaged map (protocol/robots/thesis_break_safe.csv, `cablebot study
     break-safe`'s): the pond's centre is break-safe at the sweep's heights, the thesis path's start
     is not (a break of cable 1 there is not caught)."""
-    from controller.loop.break_safe_region import from_description
-
     reg = from_description(ROBOT)
     assert reg is not None and Path(reg.path).name == "thesis_break_safe.csv"
+    assert reg.stale is None   # its record (thesis_break_safe.json) is this description's
     assert list(reg.zs) == [1.0, 1.5, 2.0] and reg.xs[0] == -36.0 and reg.ys[-1] == 22.0
     for z in reg.zs:
         assert reg.why((0.0, 0.0, z)) is None

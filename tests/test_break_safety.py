@@ -141,3 +141,10 @@ def test_the_quick_study_writes_its_map_and_counts(tmp_path):
     assert s["winch_speeds_m_s"] == [1.0, 2.0] and 0.0 <= s["sweep"]["share_break_safe"]["1"] <= 1.0
     assert Path(out["png"]).stat().st_size > 10_000
     assert out["crashed"] == 0
+    # beside the map, the record of the robot it was made for (a description naming it is checked)
+    from controller.loop.break_safe_region import made_for, staleness
+    from protocol.robot import load_robot
+
+    assert s["made_for"]["fingerprint"] == made_for(load_robot())["fingerprint"]
+    assert staleness(out["csv"], load_robot()) is None
+    assert "drive.max_speed_m_s" in staleness(out["csv"], load_robot().with_overrides(["drive.max_speed_m_s=2"]))

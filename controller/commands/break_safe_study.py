@@ -302,6 +302,7 @@ def _report(args: Any, robot: Any, rows: list[dict[str, Any]], results: Sequence
     import sys
 
     from controller.cli import print_json
+    from controller.loop.break_safe_region import made_for
 
     draw(rows, robot, cables, base.v_max, png_path)
     per_pose = pose_speed(rows, cables)
@@ -313,7 +314,19 @@ def _report(args: Any, robot: Any, rows: list[dict[str, Any]], results: Sequence
         "poses_break_safe": {f"{v:g}": sum(s <= v for s in per_pose.values()) for v in speeds},
         "failed": sum(r["status"] == "failed" for r in rows),
         "sweep": sweep_share(robot, csv_path, speeds)}
-    (csv_path.parent / "break_safe.json").write_text(json.dumps(summ, indent=1) + "\n")
+    # what the map was made for (break_safe_region.made_for: a description that names it is checked
+    # against it). --tabulate made nothing: it keeps the record of the run that made the CSV, if any
+    side = csv_path.parent / "break_safe.json"
+    if args.tabulate:
+        try:
+            old = json.loads(side.read_text()).get("made_for")
+        except (OSError, ValueError, AttributeError):
+            old = None
+        if old is not None:
+            summ["made_for"] = old
+    else:
+        summ["made_for"] = {"description": str(getattr(robot, "source", "")), **made_for(robot)}
+    side.write_text(json.dumps(summ, indent=1) + "\n")
     crashed = sum(r["status"] != "ok" for r in results)
     if args.json:
         print_json({"csv": str(csv_path), "png": str(png_path), "crashed": crashed, "summary": summ})

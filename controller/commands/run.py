@@ -293,10 +293,11 @@ def summary_text(summary: dict[str, Any]) -> str:
 def break_safety_message(bs: dict[str, Any]) -> str:
     """One line on the path against the break-safe map (controller/loop/break_safe_region.py)."""
     share = bs.get("unsafe_share")
+    stale = f" (the map is stale: {bs['stale']})" if bs.get("stale") else ""
     if not bs.get("unsafe_samples"):
-        return f"every one of the path's {bs.get('samples')} samples is break-safe ({bs.get('map')})"
+        return f"every one of the path's {bs.get('samples')} samples is break-safe ({bs.get('map')}){stale}"
     return (f"{100.0 * share:.0f} % of the path's {bs.get('samples')} samples are outside the break-safe region; "
-            f"the first: {bs.get('first_unsafe')}")
+            f"the first: {bs.get('first_unsafe')}{stale}")
 
 
 def post_fault_message(fig: dict[str, Any]) -> str:

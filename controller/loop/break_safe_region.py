@@ -16,11 +16,20 @@ file) and whether a path must stay in the region (``[safety] require_break_safe`
 run` and `cablebot serve` refuse a path with a sample outside it, naming the waypoint; otherwise the
 run's summary reports the path's unsafe share (``break_safety``). Planning side only: the pose check
 runs before a motion starts, never on a cycle.
+
+A map holds for the robot it was made for. The study writes beside the CSV (``<name>.json``, its
+summary) what it was made for (:func:`made_for`: the towers, the rope, the platform's mass, the
+tension band, the drives' limits: what the search's reduced model and limits read). A map whose robot
+differs from the description's, or that has no such record, is *stale*: a description that requires
+the region refuses it (InputError naming the first quantity that differs), and one that does not
+reports the share with the reason (``break_safety.stale``).
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -43,6 +52,7 @@ class BreakSafeRegion:
         self.safe = safe                            # (nz, ny, nx) bool
         self.uncaught = uncaught                    # node index -> cables whose break is not caught there
         self.v_max = v_max
+        self.stale: str | None = None               # why the map may not be this robot's (made_for)
 
     @classmethod
     def load(cls, path: str | Path, robot: Any, v_max: float | None = None) -> "BreakSafeRegion":
@@ -145,7 +155,48 @@ class BreakSafeRegion:
                 if first is None:
                     first = f"{label}: {w}"
         return {"map": self.path, "samples": n, "unsafe_samples": bad,
-                "unsafe_share": (bad / n) if n else math.nan, "first_unsafe": first}
+                "unsafe_share": (bad / n) if n else math.nan, "first_unsafe": first, "stale": self.stale}
+
+
+def made_for(robot: Any) -> dict[str, Any]:
+    """What a break-safe map of ``robot`` depends on (the quantities of the reduced model and the
+    search's limits: controller/offline/break_safety.py), rounded to 6 significant digits, and their
+    fingerprint (sha256 of their canonical JSON, 16 hex digits)."""
+    from controller.mechanics.model import RobotModel
+
+    m = RobotModel.from_description(robot)
+    d = robot.raw.get("drive", {})
+
+    def r(v: float) -> float | str:
+        v = float(v)
+        return float(f"{v:.6g}") if math.isfinite(v) else str(v)
+
+    q = {"anchors_m": [[r(v) for v in a] for a in m.anchors], "rope_weight_N_m": r(m.w), "rope_EA_N": r(m.EA),
+         "mass_kg": r(m.mass), "g_m_s2": r(m.g), "external_force_N": [r(v) for v in m.external_force],
+         "tension_min_N": r(m.Tmin), "tension_max_N": r(m.Tmax), "ground_z_m": r(m.ground_z),
+         "drive.max_speed_m_s": r(d.get("max_speed_m_s", 1.0)), "drive.max_accel_m_s2": r(d.get("max_accel_m_s2", 2.0))}
+    text = json.dumps(q, sort_keys=True, separators=(",", ":"))
+    return {"fingerprint": hashlib.sha256(text.encode()).hexdigest()[:16], "quantities": q}
+
+
+def staleness(path: str | Path, robot: Any) -> str | None:
+    """Why the map at ``path`` may not hold for ``robot`` (its record ``<name>.json`` missing, or made
+    for another robot: the first quantity that differs), or None when it was made for this one."""
+    side = Path(path).with_suffix(".json")
+    try:
+        rec = json.loads(side.read_text()).get("made_for")
+    except (OSError, ValueError, AttributeError):
+        rec = None
+    if not isinstance(rec, dict) or "fingerprint" not in rec:
+        return f"no record of the robot it was made for ({side.name}, written by cablebot study break-safe)"
+    now = made_for(robot)
+    if rec["fingerprint"] == now["fingerprint"]:
+        return None
+    theirs = rec.get("quantities", {}) or {}
+    for k, v in now["quantities"].items():
+        if theirs.get(k) != v:
+            return f"made for another robot: its {k} {theirs.get(k)} against the description's {v}"
+    return "made for another robot (its fingerprint differs)"
 
 
 def resolve_map(name: str, robot: Any) -> Path:
@@ -166,7 +217,19 @@ def resolve_map(name: str, robot: Any) -> Path:
 def from_description(robot: Any) -> BreakSafeRegion | None:
     """The region the description names (``[safety] break_safe_map``), or None when it names none."""
     name = str(robot.section("safety").get("break_safe_map") or "")
-    return BreakSafeRegion.load(resolve_map(name, robot), robot) if name else None
+    if not name:
+        return None
+    path = resolve_map(name, robot)
+    region = BreakSafeRegion.load(path, robot)
+    region.stale = staleness(path, robot)
+    return region
+
+
+def refuse_stale(region: BreakSafeRegion) -> None:
+    """A required region must be this robot's: InputError naming why the map may not be (staleness)."""
+    if region.stale:
+        raise InputError(f"safety.require_break_safe: the break-safe map {Path(region.path).name} is stale, "
+                         f"{region.stale}: make it anew with `cablebot study break-safe`")
 
 
 def combined_check(pose_check: Any, region: BreakSafeRegion | None, required: bool):
@@ -174,6 +237,7 @@ def combined_check(pose_check: Any, region: BreakSafeRegion | None, required: bo
     leaves the break-safe region), else ``pose_check`` itself."""
     if region is None or not required:
         return pose_check
+    refuse_stale(region)
 
     def check(pose: np.ndarray) -> str | None:
         return pose_check(pose) or region.why(pose)

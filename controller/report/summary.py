@@ -110,6 +110,7 @@ LABELS: tuple[tuple[str, str, str, str], ...] = (
     (r"break_safety\.unsafe_share", SAFETY, "share of the path where a break may not be caught", ""),
     (r"break_safety\.first_unsafe", SAFETY, "first such sample", ""),
     (r"break_safety\.required", SAFETY, "break safety required (safety.require_break_safe)", ""),
+    (r"break_safety\.stale", SAFETY, "why the map may not be this robot's (none: it is)", ""),
     # after a fault stop on the embedded rig (controller/loop/post_fault.py)
     (r"post_fault", AFTER_FAULT, "recording after a fault stop", ""),
     (r"post_fault\.outcome", AFTER_FAULT, "outcome", ""),

@@ -40,11 +40,13 @@ class Control:
         self.active_jog_cable = False               # ... a cable jog (cable_m_s), not a Cartesian one
         # [safety] require_break_safe: a job's path must stay in the break-safe region (break_safe_region.py;
         # the map is read here, at start: a bad map is exit 2 before the service runs)
-        from controller.loop.break_safe_region import from_description
+        from controller.loop.break_safe_region import from_description, refuse_stale
 
         robot = svc.robot
         self.break_safe = (from_description(robot) if robot.section("safety").get("require_break_safe")
                            else None)
+        if self.break_safe is not None:
+            refuse_stale(self.break_safe)   # (a map made for another robot: exit 2 too)
 
     def job_ended(self, jid: int) -> None:
         """A job's outcome went out (the socket thread, draining the loop's outbox)."""
