@@ -26,11 +26,14 @@ BREAK_NODE = NODES[1]
 BREAK_AT_S = 8.0 * PERIOD_S
 
 
-def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vcan0, tmp_path):
+def _run_break(tmp_path, name: str, *controller_args: str):
+    """The emulator process playing the break of BREAK_NODE at BREAK_AT_S, the controller process
+    (``cablebot run``, its extra arguments) until it exits: 3 (a fault stop) without a traceback in
+    either. Returns (run.json's summary, the run's folder)."""
     scenario = tmp_path / "break.toml"
     scenario.write_text(f'[[event]]\nat_s = {BREAK_AT_S!r}\nkind = "break-cable"\nnode = {BREAK_NODE}\n')
     emulator = _emulator(tmp_path / "emulator", "--scenario", str(scenario))
-    ctl = _controller(tmp_path, "break", 120.0, "--skip-preflight")
+    ctl = _controller(tmp_path, name, 120.0, "--skip-preflight", *controller_args)
     try:
         rc = ctl.wait(PROC_TIMEOUT_S)
     finally:
@@ -40,7 +43,11 @@ def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vc
     _no_traceback(ctl)
     _no_traceback(emulator)
     assert rc == 3, ctl.describe()
-    summary, run_dir = run_dir_from_json(ctl.stdout())
+    return run_dir_from_json(ctl.stdout())
+
+
+def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vcan0, tmp_path):
+    summary, run_dir = _run_break(tmp_path, "break")
     f = summary["faults"][0]
     assert summary["stop_reason"] == "fault" and f["kind"] == "cable-break" and f["node"] == BREAK_NODE, summary
     rows = read_cycles(run_dir)
@@ -64,22 +71,10 @@ def test_a_cable_break_on_the_emulator_process_is_named_and_stops_every_drive(vc
 def test_a_cable_break_with_the_recovery_ends_recovered_on_the_remaining_cables(vcan0, tmp_path):
     """The same break with ``[safety] cable_break_response = "recover"`` (controller/loop/recovery.py):
     only the broken cable's drive is quick-stopped; the controller, with nothing but its own estimate on
-    the three remaining cables (the emulator is another process: no truth), moves them to a target it
-    can hold, sees the platform at rest there and stops the drives: recovered, above the pond."""
-    scenario = tmp_path / "break.toml"
-    scenario.write_text(f'[[event]]\nat_s = {BREAK_AT_S!r}\nkind = "break-cable"\nnode = {BREAK_NODE}\n')
-    emulator = _emulator(tmp_path / "emulator", "--scenario", str(scenario))
-    ctl = _controller(tmp_path, "recover", 120.0, "--skip-preflight", "--set", "safety.cable_break_response=recover")
-    try:
-        rc = ctl.wait(PROC_TIMEOUT_S)
-    finally:
-        if ctl.popen.poll() is None:
-            ctl.stop(signal.SIGKILL)
-        emulator.stop(signal.SIGINT)
-    _no_traceback(ctl)
-    _no_traceback(emulator)
-    assert rc == 3, ctl.describe()
-    summary, run_dir = run_dir_from_json(ctl.stdout())
+    the three remaining cables (the emulator is another process: no truth), moves them to a target they
+    can hold (or holds their lengths where every target would pay a cable out), sees the platform at
+    rest there and stops the drives: recovered, above the pond."""
+    summary, run_dir = _run_break(tmp_path, "recover", "--set", "safety.cable_break_response=recover")
     assert [f["kind"] for f in summary["faults"]] == ["cable-break"] and summary["faults"][0]["node"] == BREAK_NODE
     rec = summary["recovery"]
     assert rec is not None and rec["outcome"] == "recovered", rec
