@@ -34,7 +34,7 @@ EMCY (queued in ``emcy_out`` as (code, error register)); when the last one clear
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from protocol import cia402
 from protocol import objects as obj

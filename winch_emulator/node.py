@@ -32,7 +32,6 @@ from canopen.sdo import SdoAbortedError
 
 from protocol import objects as obj
 from protocol import pdo
-from protocol.cia402 import State
 from protocol.pdo_layout import drive_layout, load_cell_source
 from protocol.units import interpolation_period_s
 

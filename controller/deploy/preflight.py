@@ -43,7 +43,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from protocol import busload, pdo
+from protocol import busload
 from protocol import objects as obj
 from protocol.errors import InputError
 from protocol.pdo_layout import drive_layout, load_cell_source

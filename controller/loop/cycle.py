@@ -51,7 +51,6 @@ cycle's record says so (``ipk_status`` 1). Nothing here allocates arrays of note
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 

@@ -339,7 +339,6 @@ class PoseEstimator:
             return False
         ok = self.measure(lengths, tensions)
         self.source = SOURCE_NONE if not ok else SOURCE_LENGTHS if tensions is None else SOURCE_TENSIONS
-        kf = self.kf
         self._predict()
         self._update_measured(ok)
         self._store_state()

@@ -28,13 +28,12 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from protocol import objects as obj
 from protocol.errors import ConfigurationError, InputError
 
 from controller.loop import realtime
@@ -564,7 +563,7 @@ class Controller:
                 run_started = True
                 cyc.start_motion(t_s, traj)
                 rec.event(t_rec, k, "start", None, {"step": "motion", "pose_m": list(cyc.desired)})
-            us = cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n_slots)
+            cyc.compute(t_s, io.position, io.tension, io.fresh >= io.n_slots)
             # Safety supervision on this cycle's readings and estimate: a detection quick-stops every
             # drive in this very cycle (the controlwords are recomputed before the RPDOs go out).
             det = safety.step(k, phase == RUNNING and (hooks is None or hooks.supervising), io, cyc,

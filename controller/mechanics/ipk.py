@@ -65,7 +65,7 @@ from controller.mechanics import kernels
 from controller.mechanics.allocation.qp import _BIG, _CODES
 from controller.mechanics.allocation.solution import INFEASIBLE, NUMERICS, SOLVED
 from controller.mechanics.catenary import SPAN_RTOL, inv_stiffness, solve_given_H
-from controller.mechanics.kernels import (P_BIG, P_BX, P_BY, P_BZ, P_CURV, P_HASREF, P_HMIN, P_IEA, P_INNER,
+from controller.mechanics.kernels import (P_BIG, P_BX, P_BY, P_BZ, P_CURV, P_HMIN, P_IEA, P_INNER,
                                           P_PMAX, P_PMIN, P_POLISH, P_PX, P_PY, P_PZ, P_RAD, P_RTOL, P_TMAX,
                                           P_TMIN, P_TOLCAP, P_W, R_AX, R_AY, R_AZ, R_D2L, R_D2V, R_G, R_H,
                                           R_HH, R_HXX, R_I11, R_I12, R_I21, R_I22, R_K, R_L, R_LE, R_ML, R_P,

@@ -6,7 +6,6 @@ forces on the end-effector are A T. Frame {A}, SI units.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

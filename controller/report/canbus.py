@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.busload import frame_bits, frame_bits_exact
+from protocol.busload import frame_bits
 
 from .budget import period_us, stats, Stats
 from .load import RunData

@@ -20,8 +20,6 @@ import numpy as np  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from controller.loop.records import STAGES  # noqa: E402
-
 from . import budget, canbus  # noqa: E402
 from .cyclictest import CyclictestResult  # noqa: E402
 from .load import RunData  # noqa: E402
