@@ -192,6 +192,45 @@ def test_a_swing_that_the_estimate_does_not_see_is_not_rest():
     assert rc.phase == RECOVERED and (j - k) * DT <= rc.p.rest_tension_window_s + 1.0
 
 
+def test_a_profile_ruckig_cannot_time_is_a_fallback_not_an_exception():
+    # a motion of hours (an estimate gone far away asks for one): ruckig's -101, which its Python
+    # binding has no name for (ValueError out of calculate); here a RuntimeError, the step's fallback
+    from ruckig import InputParameter, Ruckig, Trajectory
+
+    from controller.loop.ruckig_result import calculate
+
+    inp = InputParameter(1)
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
+    inp.target_position, inp.target_velocity, inp.target_acceleration = [1.0], [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [1.0], [2.0], [20.0]
+    inp.minimum_duration = 1e5
+    assert calculate(Ruckig(1, DT), inp, Trajectory(1)) == -101
+    rc = _recovery()
+    pose = (-3.0, -4.0, 1.0)
+    L = _hold_lengths(pose)
+    rc.begin(0, 0.0, 0, pose, L, [0.0] * 4, MODEL.mass)
+    with pytest.raises(RuntimeError, match="ruckig: -101"):
+        rc._plan(0.0, [0.0] * 3, [0.0] * 3, [0.0] * 3, [1.0] * 3, 1e5)
+
+
+def test_an_estimate_outside_the_towers_box_is_no_estimate():
+    # a creeping Gauss-Newton on three cables was seen at 1e99 m after a break: such a pose is a
+    # failed estimate (the last good one stays; lost after lost_s, the fallback), never the pose
+    from controller.mechanics.results import FPKResult
+
+    rc = _recovery()
+    pose = (-3.0, -4.0, 1.0)
+    L = _hold_lengths(pose)
+    rc.begin(0, 0.0, 0, pose, L, [0.0] * 4, MODEL.mass)
+    far = FPKResult(np.array([2e99, 4e99, 3e99]), np.zeros(3), np.zeros(3), 6, 1.0, "not converged after 6", False)
+    rc.fpk[0].solve = lambda *a, **k: far
+    got = [rc.step(k, k * DT, L, [10e3] * 4) for k in range(rc.lost_cycles)]
+    assert got[:-1] == [None] * (rc.lost_cycles - 1)
+    kind, reason = got[-1]
+    assert kind == "estimator" and "lost" in reason
+    assert np.allclose(rc.pose, pose)   # never the far one
+
+
 def test_an_overloaded_remaining_cable_falls_back():
     rc = _recovery()
     pose = (0.0, 0.0, 1.0)

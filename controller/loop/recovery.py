@@ -76,6 +76,7 @@ from scipy.spatial import ConvexHull
 
 from controller.loop.damping import CableDamping
 from controller.loop.post_fault import REST_HOLD_S, REST_SPEED_M_S, RestCriterion
+from controller.loop.ruckig_result import calculate
 from controller.mechanics.fpk import ConsistentFPK
 from controller.mechanics.model import RobotModel
 from controller.mechanics.remaining import DEFAULT_MARGIN, RemainingWorkspace
@@ -184,6 +185,10 @@ class CableBreakRecovery:
             # three cables then admit a second pose ~11 m higher, which the iteration found.)
             self.fpk.append(ConsistentFPK(ws.sub, max_iter=6))
             self.safe_xy.append((cx, cy))
+        # where an estimate can be at all: the towers' box, 10 m wider, down to 10 m below the surface
+        self.pose_lo = model.anchors.min(axis=0) - 10.0
+        self.pose_lo[2] = min(float(model.anchors[:, 2].min()), 0.0) - 10.0
+        self.pose_hi = model.anchors.max(axis=0) + 10.0
         top = float(model.anchors[:, 2].min()) - 1.0
         self.z_max = min(top, model.workspace[2][1]) if model.workspace is not None else top
         # the way to the dock's holds (allocated once: the longest way, the anchors' box diagonal)
@@ -379,7 +384,7 @@ class CableBreakRecovery:
             inp.control_interface = ControlInterface.Position
             inp.target_position = list(target)
             inp.target_velocity, inp.target_acceleration = [0.0] * m, [0.0] * m
-        res = self.otg.calculate(inp, self.out_traj)
+        res = calculate(self.otg, inp, self.out_traj)
         if res not in _OK:
             raise RuntimeError(f"ruckig: {res}")
         self.t_plan = float(t_s)
@@ -404,8 +409,11 @@ class CableBreakRecovery:
         # Gauss-Newton on lengths and tensions that the ropes' own dynamics keep from fitting exactly
         # (their waves after the break) reaches its cap still creeping: its pose is then kept (each
         # step lowered the residual); a step that failed (non-finite, no admissible step) is not.
-        usable = res.converged or res.status.startswith("not converged after")
-        if usable and np.all(np.isfinite(res.pose_m)):
+        # A pose outside the towers' box (with a margin) is no estimate at all: a creeping iteration has
+        # been seen to reach 1e99 m 0.17 s after a break (large damper gains, issue 25's (0, 0, 1)).
+        usable = (res.converged or res.status.startswith("not converged after")) and bool(
+            np.all(np.isfinite(res.pose_m)) and np.all(res.pose_m >= self.pose_lo) and np.all(res.pose_m <= self.pose_hi))
+        if usable:
             # The speed: the pose low-passed (speed_filter_s), differenced over speed_window_s. The FPK's
             # pose scatters by centimetres with the load cells' noise and the ropes' waves; a
             # one-period difference of it would never be "at rest".
@@ -576,7 +584,7 @@ class CableBreakRecovery:
                 inp.max_velocity = [min(self.p.park_speed_m_s, self.p.v_share * self.v_max / slope)]
                 inp.max_acceleration = [min(self.p.park_accel_m_s2, self.p.a_share * self.a_max / slope)]
                 inp.max_jerk = [self.p.jerk_m_s3]
-                res = self.park_otg.calculate(inp, self.park_traj)
+                res = calculate(self.park_otg, inp, self.park_traj)
                 if res not in _OK:
                     return self._fail("cable-break", f"cable-break recovery: ruckig on the way to the dock: {res}")
                 self.t_park = float(t_s)

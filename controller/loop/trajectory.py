@@ -104,12 +104,14 @@ def _ruckig_leg(length: float, v_max: float, a_max: float, j_max: float):
     t_acc is the time to the peak speed (the first phase), for the report; the profile is exact."""
     from ruckig import InputParameter, Result, Ruckig, Trajectory as RTrajectory
 
+    from controller.loop.ruckig_result import calculate
+
     inp = InputParameter(1)
     inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [0.0], [0.0]
     inp.target_position, inp.target_velocity, inp.target_acceleration = [float(length)], [0.0], [0.0]
     inp.max_velocity, inp.max_acceleration, inp.max_jerk = [float(v_max)], [float(a_max)], [float(j_max)]
     prof = RTrajectory(1)
-    res = Ruckig(1).calculate(inp, prof)
+    res = calculate(Ruckig(1), inp, prof)
     if res not in (Result.Working, Result.Finished):
         raise InputError(f"ruckig could not time a leg of {length:.3f} m ({res})")
     t_total = float(prof.duration)

@@ -40,6 +40,7 @@ from typing import Sequence
 
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory as RTrajectory
 
+from controller.loop.ruckig_result import calculate
 from controller.service.motion import JOG_HOLD_S, MotionError
 
 _OK = (Result.Working, Result.Finished)
@@ -106,7 +107,7 @@ class CableJog:
         inp.max_velocity = [self.v_max] * self.n
         inp.max_acceleration = [self.a_max] * self.n
         inp.max_jerk = [self.j_max] * self.n
-        res = self.otg.calculate(inp, self.traj)
+        res = calculate(self.otg, inp, self.traj)
         if res not in _OK:
             raise MotionError(f"ruckig: {res}")
         self.t0 = t

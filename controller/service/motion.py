@@ -29,6 +29,8 @@ from typing import Any, Sequence
 
 from ruckig import ControlInterface, InputParameter, Result, Ruckig, Trajectory as RTrajectory
 
+from controller.loop.ruckig_result import calculate
+
 #: A jog holds its velocity this long after its last request, s (cli.md).
 JOG_HOLD_S = 0.3
 #: The jerk limit when the description has none, m/s^3.
@@ -64,7 +66,7 @@ class _Axis1:
         else:
             inp.control_interface = ControlInterface.Position
             inp.target_position, inp.target_velocity, inp.target_acceleration = [target], [0.0], [0.0]
-        res = self.otg.calculate(inp, self.traj)
+        res = calculate(self.otg, inp, self.traj)
         if res not in _OK:
             raise MotionError(f"ruckig: {res}")
         self.t0 = t0
@@ -267,7 +269,7 @@ class OnlineMotion:
         inp.max_velocity = [self.v_max] * 3
         inp.max_acceleration = [self.a_max] * 3
         inp.max_jerk = [self.j_max] * 3
-        res = self.otg3.calculate(inp, self.traj3)
+        res = calculate(self.otg3, inp, self.traj3)
         if res not in _OK:
             raise MotionError(f"ruckig: {res}")
         self.t3 = t
