@@ -185,9 +185,10 @@ class CableBreakRecovery:
             # three cables then admit a second pose ~11 m higher, which the iteration found.)
             self.fpk.append(ConsistentFPK(ws.sub, max_iter=6))
             self.safe_xy.append((cx, cy))
-        # where an estimate can be at all: the towers' box, 10 m wider, down to 10 m below the surface
+        # where an estimate can be at all: the towers' box 10 m wider, above the pond's bottom (0.5 m
+        # below it: the FPK's scatter; 10 m below the surface without a bottom)
         self.pose_lo = model.anchors.min(axis=0) - 10.0
-        self.pose_lo[2] = min(float(model.anchors[:, 2].min()), 0.0) - 10.0
+        self.pose_lo[2] = (model.ground_z if math.isfinite(model.ground_z) else -10.0) - 0.5
         self.pose_hi = model.anchors.max(axis=0) + 10.0
         top = float(model.anchors[:, 2].min()) - 1.0
         self.z_max = min(top, model.workspace[2][1]) if model.workspace is not None else top
@@ -409,8 +410,10 @@ class CableBreakRecovery:
         # Gauss-Newton on lengths and tensions that the ropes' own dynamics keep from fitting exactly
         # (their waves after the break) reaches its cap still creeping: its pose is then kept (each
         # step lowered the residual); a step that failed (non-finite, no admissible step) is not.
-        # A pose outside the towers' box (with a margin) is no estimate at all: a creeping iteration has
-        # been seen to reach 1e99 m 0.17 s after a break (large damper gains, issue 25's (0, 0, 1)).
+        # A pose outside the towers' box (with a margin) or under the pond's bottom is no estimate at
+        # all: a creeping iteration has been seen to reach 1e99 m 0.17 s after a break (large damper
+        # gains, issue 25's (0, 0, 1)), and while a platform falls into the pond the three cables'
+        # lengths and tensions fit a pose 12 m under the surface (issue 25's (20, 10, 2), cable 3).
         usable = (res.converged or res.status.startswith("not converged after")) and bool(
             np.all(np.isfinite(res.pose_m)) and np.all(res.pose_m >= self.pose_lo) and np.all(res.pose_m <= self.pose_hi))
         if usable:
