@@ -51,7 +51,7 @@ simpler, and bounded in every cycle:
 
 Fallbacks, each ending in today's quick stop of every drive (the runner's ``quick_stop_all``): no
 recovery target (the search found none), the estimate lost (the FPK fails ``lost_cycles`` cycles in a
-row), a remaining cable overloaded (above ``tension.max_N`` for the safety supervision's overload
+row, or puts the platform outside the towers' box widened by 10 m or under the pond's bottom), a remaining cable overloaded (above ``tension.max_N`` for the safety supervision's overload
 debounce), no rest within ``settle_limit_s`` after the motion, ruckig failing; and any fault of a
 remaining drive (the CiA 402 master's supervision goes on for them).
 
